@@ -1,0 +1,40 @@
+# Two entry points a new user needs: `make demo` and `make test`.
+# Everything installs into .venv; torch is pinned and installed first so that no
+# other package can pull a multi-GB CUDA build.
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-stamp
+
+.PHONY: setup test test-all lint demo clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[sim,toolchain,dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+## make test: set up everything and run the default suite (slow runs excluded), then lint.
+test: $(STAMP)
+	$(PY) -m pytest -m "not slow" -q
+	$(MAKE) --no-print-directory lint
+
+## make test-all: also the slow runs (long training / long simulations).
+test-all: $(STAMP)
+	$(PY) -m pytest -q
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m mypy onboard
+
+demo: $(STAMP)
+	@echo "make demo: the onboard service over a simulated CAN bus is not built yet (issue 5)." >&2
+	@exit 2
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

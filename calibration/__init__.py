@@ -1,0 +1,1 @@
+"""Calibration wizard for the spool modules (issue 7)."""

@@ -1,0 +1,75 @@
+"""Observation and action layout of the policy, version 1 (paper Sec. 6.3; ``docs/layout.md``).
+
+This is the one function that training, evaluation and the robot call to build the policy input,
+and the one that maps the policy output back to the 24 physical cables.
+
+Observation ``y`` (float32, 45 values, reduced frame and reduced labels):
+
+====== ===== ================================================================
+index  count meaning
+====== ===== ================================================================
+0      1     bottom triangle type: 1.0 for Delta, 0.0 for Lambda
+1-24   24    reduced cable rest lengths, in units of bar length b
+25-42  18    reduced bar angular velocities, rad/s, bar-major (x, y, z per bar)
+43-44  2     reduced direction to the active waypoint: cos nu, sin nu
+====== ===== ================================================================
+
+Action ``u`` (24 values): reduced rest-length targets in units of b. ``action_to_rest_lengths``
+applies H^-1 (relabel back to physical cables), scales by b and clips to the bounds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from onboard.robot.remap import Remap, reduce_bar_pseudovectors, reduce_cables, restore_cables
+from onboard.robot.topology import DELTA, N_BARS, N_CABLES, FloatArray
+
+LAYOUT_VERSION = 1
+OBS_DIM = 1 + N_CABLES + 3 * N_BARS + 2
+ACT_DIM = N_CABLES
+OBS_SLICES = {
+    "triangle_type": slice(0, 1),
+    "rest_length_b": slice(1, 1 + N_CABLES),
+    "bar_omega_rad_s": slice(1 + N_CABLES, 1 + N_CABLES + 3 * N_BARS),
+    "waypoint_dir": slice(OBS_DIM - 2, OBS_DIM),
+}
+REST_MIN_B = 0.25
+REST_MAX_B = 0.75
+
+
+def build_observation(
+    h: Remap,
+    rest_length_m: FloatArray,
+    bar_omega_rad_s: FloatArray,
+    goal_dir: FloatArray,
+    bar_length_m: float,
+) -> np.ndarray:
+    """The policy input y for one instant, ``[45]`` float32.
+
+    Args:
+        h: the selected remapping (``onboard.robot.remap.select``, or the robot's estimate).
+        rest_length_m: ``[24]`` physical cable rest lengths, m.
+        bar_omega_rad_s: ``[6, 3]`` bar angular velocities in the frame ``h.A`` maps from.
+        goal_dir: ``[2]`` or ``[3]`` direction to the active waypoint in that same frame.
+        bar_length_m: b.
+    """
+    y = np.empty(OBS_DIM, dtype=np.float32)
+    y[0] = 1.0 if h.face_type == DELTA else 0.0
+    y[OBS_SLICES["rest_length_b"]] = reduce_cables(rest_length_m, h) / bar_length_m
+    y[OBS_SLICES["bar_omega_rad_s"]] = reduce_bar_pseudovectors(bar_omega_rad_s, h).ravel()
+    d = h.reduce_direction(goal_dir)
+    n = float(np.hypot(d[0], d[1]))
+    y[OBS_SLICES["waypoint_dir"]] = d / n if n > 0.0 else (1.0, 0.0)
+    return y
+
+
+def rest_lengths_to_action(rest_length_m: FloatArray, h: Remap, bar_length_m: float) -> FloatArray:
+    """Physical rest-length targets, m ``[24]`` -> reduced action in units of b ``[24]``."""
+    return reduce_cables(np.asarray(rest_length_m, dtype=np.float64) / bar_length_m, h)
+
+
+def action_to_rest_lengths(u: FloatArray, h: Remap, bar_length_m: float) -> FloatArray:
+    """Reduced action (units of b) ``[24]`` -> physical rest-length targets, m, clipped to bounds."""
+    u = np.clip(np.asarray(u, dtype=np.float64), REST_MIN_B, REST_MAX_B)
+    return restore_cables(u, h) * bar_length_m

@@ -1,0 +1,1 @@
+"""Offline training CLI: rollouts, GPS-SyNC, evaluation, kNN classifier, ONNX export."""
