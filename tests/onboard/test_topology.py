@@ -83,4 +83,6 @@ def test_numbering_doc_is_in_sync():
     from onboard.robot.tables import numbering_markdown
 
     doc = Path(__file__).resolve().parents[2] / "docs" / "numbering.md"
-    assert doc.read_text() == numbering_markdown(), "run: python -m onboard.robot.tables > docs/numbering.md"
+    assert doc.read_text() == numbering_markdown(), (
+        "run: python -m onboard.robot.tables > docs/numbering.md"
+    )

@@ -1,0 +1,150 @@
+"""Simulator throughput benchmark: ``python -m sim.bench``.
+
+Flat / Normal at the default physics step. The robot is reset (seed 0) and driven for ``--steps``
+control steps with a fixed, seeded sequence of random shape commands (a new one every second).
+
+* ``control_steps_per_s``: control steps per second of the full ``Episode.step`` (cables, actuators,
+  sensors, ground truth, waypoints, divergence checks).
+* ``overhead_ratio``: time inside ``world.step`` / full step time. The same run is repeated from the
+  same saved state with a timer around each ``world.step`` call; runs are bitwise deterministic, so
+  both see the same trajectory and the same contacts. Each is run three times, alternating, and
+  the fastest of each kept. (A loop of bare ``world.step`` calls alone
+  would let the unstrung bars collapse and measure different contacts; it is printed for
+  information as ``bare_loop_us``.)
+* The second line runs the same benchmark in two processes at once.
+
+Ratios are measured within one run; absolute numbers depend on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+
+import numpy as np
+
+from sim.episode import Episode
+from sim.params import SimConfig
+from sim.terrain import flat
+
+
+def _commands(steps: int, b: float) -> np.ndarray:
+    rng = np.random.default_rng(1)
+    every = 10
+    shapes = rng.uniform(0.35, 0.7, size=(steps // every + 1, 24)) * b
+    return np.repeat(shapes, every, axis=0)[:steps]
+
+
+def run(steps: int, physics_dt_s: float, repeats: int = 3) -> dict[str, float]:
+    cfg = SimConfig(physics_dt_s=physics_dt_s)
+    ep = Episode(cfg, flat())
+    ep.reset(seed=0)
+    ph = ep.physics
+    saved = (*ph.generalized(), ph.rest_m.copy(), ph.target_m.copy())
+    cmds = _commands(steps, cfg.robot.b)
+
+    def restore() -> None:
+        ph.set_state(saved[0], saved[1], saved[2], saved[3])
+
+    world = ph.world
+    inner = world.step
+    perf = time.perf_counter
+    spent = 0.0
+
+    class Timed:
+        """Stands in for the world and times each ``world.step`` call."""
+
+        def step(self) -> None:
+            nonlocal spent
+            t = perf()
+            inner()
+            spent += perf() - t
+
+        def __getattr__(self, name: str) -> object:
+            return getattr(world, name)
+
+    # A (uninstrumented) and B (timing world.step) alternate; the fastest of each is kept, which
+    # is robust to the stalls of a shared virtual machine.
+    full_runs, world_runs, ends = [], [], []
+    for _ in range(repeats):
+        restore()
+        t0 = perf()
+        for u in cmds:
+            ep.step(u)
+        full_runs.append(perf() - t0)
+        ends.append(ph.generalized()[0].copy())
+        restore()
+        spent = 0.0
+        ph.world = Timed()
+        try:
+            for u in cmds:
+                ep.step(u)
+        finally:
+            ph.world = world
+        world_runs.append(spent)
+        ends.append(ph.generalized()[0].copy())
+    full_s, spent = min(full_runs), min(world_runs)
+    same = all(np.array_equal(ends[0], e) for e in ends)
+
+    # bare loop for information (no cables: the bars collapse, contacts differ)
+    restore()
+    n = steps * cfg.substeps
+    t0 = time.perf_counter()
+    for _ in range(n):
+        inner()
+    bare_s = time.perf_counter() - t0
+    return {
+        "control_steps_per_s": steps / full_s,
+        "overhead_ratio": spent / full_s,
+        "world_step_us": spent / n * 1e6,
+        "full_physics_step_us": full_s / n * 1e6,
+        "bare_loop_us": bare_s / n * 1e6,
+        "deterministic": float(same),
+    }
+
+
+def _worker(args: tuple[int, float]) -> dict[str, float]:
+    return run(*args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m sim.bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=300,
+        help="control steps per run (default 300 = 30 s simulated)",
+    )
+    p.add_argument(
+        "--physics-dt", type=float, default=SimConfig().physics_dt_s, help="physics step, s"
+    )
+    p.add_argument("--no-parallel", action="store_true", help="skip the two-process line")
+    a = p.parse_args(argv)
+    one = run(a.steps, a.physics_dt)
+    print(
+        f"detail: world_step_us={one['world_step_us']:.1f} full_physics_step_us={one['full_physics_step_us']:.1f} "
+        f"bare_loop_us={one['bare_loop_us']:.1f} same_trajectory_both_runs={bool(one['deterministic'])}"
+    )
+    if not a.no_parallel:
+        t0 = time.perf_counter()
+        with mp.get_context("spawn").Pool(2) as pool:
+            both = pool.map(_worker, [(a.steps, a.physics_dt)] * 2)
+        wall = time.perf_counter() - t0
+        total = sum(r["control_steps_per_s"] for r in both)
+        print(
+            f"sim-2proc: control_steps_per_s={total:.0f} speedup={total / one['control_steps_per_s']:.2f} "
+            f"(per process {both[0]['control_steps_per_s']:.0f}, {both[1]['control_steps_per_s']:.0f}; wall {wall:.1f} s incl. start-up)"
+        )
+    print(
+        f"sim: control_steps_per_s={one['control_steps_per_s']:.0f} overhead_ratio={one['overhead_ratio']:.2f}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,239 @@
+"""Episodes: randomised resets, 10 Hz stepping, sensor readings and ground truth, waypoints.
+
+The episode's clock starts at 0 after the reset has settled the robot. Ground truth is returned
+beside the sensor readings and never mixed into them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.robot.orientation import bottom_face
+from onboard.robot.state import RobotState
+from onboard.robot.topology import neutral_nodes
+from onboard.spool import SpoolParams
+from sim import kernel
+from sim.params import SimConfig
+from sim.sensors import NoiseParams, SensorFrame, SensorModel
+from sim.terrain import Terrain
+from sim.waypoints import WaypointConfig, WaypointTracker, meandering_path, straight_path
+from sim.world import Physics, generalized_from_nodes
+
+IMU_WINDOW_STEPS = 10
+SETTLE_RATE_M_S = 0.5  # rest lengths move this fast toward the random start shape during reset
+SETTLE_SHAPE_S = 2.0
+SETTLE_REST_S = 1.0
+
+
+@dataclass(frozen=True)
+class ResetConfig:
+    """How resets are randomised (paper Sec. 6.2: deformation, orientation, location)."""
+
+    rest_min_b: float = 0.25  # random start rest lengths, uniform in [min, max] * b
+    rest_max_b: float = 0.75
+    location_radius_m: float = 2.0  # random start within this radius (flat and rough)
+    ascent_start_x_m: float = -2.5  # ascent: start on a line at the foot of the slope
+    ascent_half_width_m: float = 4.0
+    drop_clearance_m: float = 0.05
+
+
+@dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """Everything the simulator knows, kept apart from the sensor readings."""
+
+    time_s: float
+    node_pos_m: np.ndarray  # [12, 3]
+    node_vel_m_s: np.ndarray  # [12, 3]
+    bar_omega_rad_s: np.ndarray  # [6, 3], world frame
+    rest_length_m: np.ndarray  # [24]
+    tension_n: np.ndarray  # [24]
+    com_m: np.ndarray  # [3]
+    com_vel_m_s: np.ndarray  # [3]
+    bottom_face: int
+    contacts: np.ndarray  # [12] bool: end cap touching the ground
+
+    def robot_state(self) -> RobotState:
+        return RobotState(
+            self.node_pos_m, self.node_vel_m_s, self.bar_omega_rad_s, self.rest_length_m
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Step:
+    """What one control step returns."""
+
+    sensors: SensorFrame
+    truth: GroundTruth
+    waypoint_event: str | None
+
+
+@dataclass
+class Episode:
+    """A simulated SBv2 on a terrain, stepped at the control rate.
+
+    Args:
+        cfg: simulation configuration.
+        terrain: the ground.
+        spools: the robot's true spool parameters (default nominal).
+        noise: sensor noise (default ``NoiseParams()``).
+        waypoints: waypoint settings.
+        resets: reset randomisation.
+    """
+
+    cfg: SimConfig
+    terrain: Terrain
+    spools: SpoolParams = field(default_factory=SpoolParams.nominal)
+    noise: NoiseParams = field(default_factory=NoiseParams)
+    waypoints: WaypointConfig = field(default_factory=WaypointConfig)
+    resets: ResetConfig = field(default_factory=ResetConfig)
+
+    def __post_init__(self) -> None:
+        self.physics = Physics(self.cfg, self.terrain)
+        self.sensor_model = SensorModel(self.spools, self.noise, self.cfg.system.gravity_m_s2)
+        self.rng = np.random.default_rng(0)
+        self.tracker = WaypointTracker(np.zeros((1, 2)), self.cfg.robot.b, self.waypoints)
+        self._t0 = 0.0
+        self._acc = np.zeros((12, 3))
+        self.last: Step | None = None
+
+    # --- reset ---------------------------------------------------------------------------
+
+    def reset(
+        self,
+        seed: int,
+        heading_rad: float | None = None,
+        constant_heading: bool = False,
+        start_rest_m: np.ndarray | None = None,
+    ) -> Step:
+        """Randomised reset (deformation, orientation, location), settled; clock back to 0.
+
+        ``constant_heading`` gives a straight waypoint line (the hardware-style task) along
+        ``heading_rad`` (random if None); otherwise a meandering path.
+        """
+        rng = np.random.default_rng(seed)
+        self.rng = rng
+        b = self.cfg.robot.b
+        lo, hi = self.cfg.robot.rest_bounds_m
+        if start_rest_m is None:
+            target = rng.uniform(self.resets.rest_min_b * b, self.resets.rest_max_b * b, 24)
+        else:
+            target = np.asarray(start_rest_m, dtype=np.float64)
+        target = np.clip(target, lo, hi)
+        q = neutral_nodes(b) @ _random_rotation(rng).T
+        if self.terrain.kind == "ascent":
+            xy = np.array(
+                [self.resets.ascent_start_x_m, rng.uniform(-1, 1) * self.resets.ascent_half_width_m]
+            )
+        else:
+            r = self.resets.location_radius_m * np.sqrt(rng.uniform())
+            a = rng.uniform(-np.pi, np.pi)
+            xy = np.array([r * np.cos(a), r * np.sin(a)])
+        q[:, :2] += xy
+        ground = self.terrain.height(q[:, 0], q[:, 1])
+        q[:, 2] += (
+            np.max(ground - q[:, 2])
+            + self.cfg.robot.bar.endcap_radius_m
+            + self.resets.drop_clearance_m
+        )
+        ph = self.physics
+        ph.set_state(
+            generalized_from_nodes(q),
+            np.zeros(36),
+            np.full(24, self.cfg.robot.neutral_rest_length_m),
+        )
+        nominal_rate = ph.params[kernel.P_RATE_DT]
+        ph.params[kernel.P_RATE_DT] = SETTLE_RATE_M_S * self.cfg.physics_dt_s
+        try:
+            for _ in range(round(SETTLE_SHAPE_S / self.cfg.control_dt_s)):
+                ph.step(target)
+        finally:
+            ph.params[kernel.P_RATE_DT] = nominal_rate
+        for _ in range(round(SETTLE_REST_S / self.cfg.control_dt_s)):
+            ph.step(target)
+        self._t0 = ph.time_s
+        self.sensor_model.reset(rng)
+        x, _ = ph.nodes()
+        com = x.mean(axis=0)
+        if constant_heading:
+            h = rng.uniform(-np.pi, np.pi) if heading_rad is None else heading_rad
+            pts = straight_path(com, h, b, self.waypoints)
+        else:
+            pts = meandering_path(com, b, rng, self.waypoints, heading_rad)
+        self.tracker = WaypointTracker(pts, b, self.waypoints)
+        self._acc = np.zeros((12, 3))
+        self._acc[:] = 0.0  # at rest after settling
+        self.last = self._observe(None)
+        return self.last
+
+    # --- stepping ------------------------------------------------------------------------
+
+    @property
+    def time_s(self) -> float:
+        return self.physics.time_s - self._t0
+
+    def step(self, target_rest_m: np.ndarray) -> Step:
+        """One control period toward ``target_rest_m`` ``[24]`` (m, physical cable order).
+
+        Raises:
+            SimulationDiverged: see ``Physics.step``.
+        """
+        ph = self.physics
+        n = self.cfg.substeps
+        w = min(IMU_WINDOW_STEPS, n)
+        ph.step(target_rest_m, n - w, check=False)
+        _, v0 = ph.nodes()
+        ph.step(target_rest_m, w)
+        _, v1 = ph.nodes()
+        self._acc = (v1 - v0) / (w * self.cfg.physics_dt_s)
+        truth = self.truth()
+        event = self.tracker.update(truth.com_m[:2], self.time_s)
+        self.last = self._observe(event, truth)
+        return self.last
+
+    def truth(self) -> GroundTruth:
+        ph = self.physics
+        x, v = ph.nodes()
+        gpos, gvel = ph.generalized()
+        omega = gvel.reshape(6, 6)[:, :3].copy()
+        ground = self.terrain.height(x[:, 0], x[:, 1])
+        contacts = x[:, 2] - ground < self.cfg.robot.bar.endcap_radius_m + 0.01
+        return GroundTruth(
+            time_s=self.time_s,
+            node_pos_m=x,
+            node_vel_m_s=v,
+            bar_omega_rad_s=omega,
+            rest_length_m=ph.rest_m.copy(),
+            tension_n=ph.tension_n.copy(),
+            com_m=x.mean(axis=0),
+            com_vel_m_s=v.mean(axis=0),
+            bottom_face=bottom_face(x),
+            contacts=contacts,
+        )
+
+    def _observe(self, event: str | None, truth: GroundTruth | None = None) -> Step:
+        truth = self.truth() if truth is None else truth
+        sensors = self.sensor_model.read(
+            truth.time_s,
+            truth.rest_length_m,
+            self.physics.bar_rotations(),
+            truth.bar_omega_rad_s,
+            self._acc,
+            self.rng,
+        )
+        return Step(sensors, truth, event)
+
+    def goal_direction(self) -> np.ndarray:
+        """Unit ground-plane direction to the active waypoint, ``[2]``."""
+        assert self.last is not None
+        return self.tracker.goal_direction(self.last.truth.com_m[:2])
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    m = rng.normal(size=(3, 3))
+    qm, r = np.linalg.qr(m)
+    qm = qm * np.sign(np.diag(r))
+    if np.linalg.det(qm) < 0:
+        qm[:, 0] = -qm[:, 0]
+    return qm

@@ -1,0 +1,190 @@
+"""Terrains (paper Sec. 6.2): Flat, Rough and Ascent.
+
+Rough and Ascent are height fields on a square grid, triangulated two triangles per cell and loaded
+into DART as a mesh (an OBJ file referenced from a URDF string: dartpy cannot build a MeshShape or
+a height field directly; REFERENCE.md section 3). Flat is a large box.
+
+* Rough: a seeded Gaussian random field (correlation length 0.4 m, plus a finer 0.25 m component
+  at 30 %) on a 0.25 m grid, its amplitude solved by bisection so the mean per-facet maximal slope
+  is 44 degrees; the standard deviation then comes out near 15 degrees (paper: 44 +- 16). Heights
+  vary by about b/2 between neighbouring hills and by up to about b at the extremes.
+* Ascent: flat for x < 0, then an incline of 20, 25 or 30 degrees rising along +x, with roughness
+  of 4 cm amplitude at a 0.3 m correlation length (smaller than the robot).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sim.errors import ConfigError
+
+ROUGH_SPACING_M = 0.25
+ROUGH_CORRELATION_M = 0.4
+ROUGH_MEAN_SLOPE_DEG = 44.0
+
+
+@dataclass(frozen=True, eq=False)
+class Terrain:
+    """A terrain: ``kind`` plus, for mesh terrains, a height grid.
+
+    Attributes:
+        kind: "flat", "rough" or "ascent".
+        heights_m: ``[nx, ny]`` grid heights (None for flat).
+        origin_m: (x, y) of grid node [0, 0].
+        spacing_m: grid spacing.
+        slope_deg: mean incline (ascent only).
+    """
+
+    kind: str
+    heights_m: np.ndarray | None = None
+    origin_m: tuple[float, float] = (0.0, 0.0)
+    spacing_m: float = 1.0
+    slope_deg: float = 0.0
+
+    def height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+        """Ground height under (x, y), exact on the triangulation; 0 for flat. Clamped at edges."""
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        if self.heights_m is None:
+            return np.zeros(np.broadcast(x, y).shape)
+        h = self.heights_m
+        u = np.clip((x - self.origin_m[0]) / self.spacing_m, 0, h.shape[0] - 1 - 1e-9)
+        v = np.clip((y - self.origin_m[1]) / self.spacing_m, 0, h.shape[1] - 1 - 1e-9)
+        i, j = np.floor(u).astype(int), np.floor(v).astype(int)
+        fu, fv = u - i, v - j
+        h00, h10, h11, h01 = h[i, j], h[i + 1, j], h[i + 1, j + 1], h[i, j + 1]
+        lower = fu >= fv  # triangle (00, 10, 11) else (00, 11, 01)
+        z_lower = h00 + fu * (h10 - h00) + fv * (h11 - h10)
+        z_upper = h00 + fv * (h01 - h00) + fu * (h11 - h01)
+        return np.where(lower, z_lower, z_upper)
+
+    def facet_slopes_deg(self) -> np.ndarray:
+        """Maximal slope of every triangle of the mesh, degrees (empty for flat)."""
+        if self.heights_m is None:
+            return np.zeros(0)
+        return facet_slopes_deg(self.heights_m, self.spacing_m)
+
+    @property
+    def extent_m(self) -> tuple[float, float, float, float]:
+        """(xmin, xmax, ymin, ymax) of the mesh; a large square for flat."""
+        if self.heights_m is None:
+            return (-500.0, 500.0, -500.0, 500.0)
+        nx, ny = self.heights_m.shape
+        x0, y0 = self.origin_m
+        return (x0, x0 + (nx - 1) * self.spacing_m, y0, y0 + (ny - 1) * self.spacing_m)
+
+
+def facet_slopes_deg(h: np.ndarray, s: float) -> np.ndarray:
+    """Per-triangle maximal slope of a height grid ``h [nx, ny]`` with spacing ``s``, degrees."""
+    g1 = np.hypot(h[1:, :-1] - h[:-1, :-1], h[1:, 1:] - h[1:, :-1]) / s
+    g2 = np.hypot(h[1:, 1:] - h[:-1, 1:], h[:-1, 1:] - h[:-1, :-1]) / s
+    return np.degrees(np.arctan(np.concatenate([g1.ravel(), g2.ravel()])))
+
+
+def _gaussian_field(n: int, spacing: float, corr_m: float, rng: np.random.Generator) -> np.ndarray:
+    """Unit-variance periodic Gaussian random field with a Gaussian correlation kernel."""
+    white = rng.normal(size=(n, n))
+    k = np.fft.fftfreq(n, d=spacing)
+    kx, ky = np.meshgrid(k, k, indexing="ij")
+    filt = np.exp(-0.5 * (2 * np.pi) ** 2 * (kx**2 + ky**2) * corr_m**2)
+    f = np.real(np.fft.ifft2(np.fft.fft2(white) * filt))
+    return f / f.std()
+
+
+def flat() -> Terrain:
+    return Terrain("flat")
+
+
+def rough(seed: int = 0, size_m: float = 40.0) -> Terrain:
+    """The Rough terrain, centred on the origin, seeded."""
+    if size_m < 5:
+        raise ConfigError("rough terrain must be at least 5 m across")
+    rng = np.random.default_rng(seed)
+    n = int(round(size_m / ROUGH_SPACING_M)) + 1
+    base = _gaussian_field(n, ROUGH_SPACING_M, ROUGH_CORRELATION_M, rng)
+    base = base + 0.3 * _gaussian_field(n, ROUGH_SPACING_M, 0.25, rng)
+    lo, hi = 0.0, 10.0
+    for _ in range(60):  # amplitude giving the target mean slope (monotone in amplitude)
+        mid = 0.5 * (lo + hi)
+        if facet_slopes_deg(base * mid, ROUGH_SPACING_M).mean() < ROUGH_MEAN_SLOPE_DEG:
+            lo = mid
+        else:
+            hi = mid
+    h = base * 0.5 * (lo + hi)
+    h -= h[n // 2, n // 2]  # start area at height 0
+    half = (n - 1) * ROUGH_SPACING_M / 2
+    return Terrain("rough", h, (-half, -half), ROUGH_SPACING_M)
+
+
+def ascent(
+    slope_deg: float = 25.0, seed: int = 0, length_m: float = 30.0, width_m: float = 20.0
+) -> Terrain:
+    """The Ascent terrain: flat for x < 0, then ``slope_deg`` rising along +x, with small roughness."""
+    if not 0 < slope_deg < 60:
+        raise ConfigError(f"ascent slope must be in (0, 60) degrees, got {slope_deg}")
+    rng = np.random.default_rng(seed)
+    s = 0.2
+    x0, y0 = -5.0, -width_m / 2
+    nx, ny = int(round((length_m + 5.0) / s)) + 1, int(round(width_m / s)) + 1
+    n = max(nx, ny)
+    noise = 0.04 * _gaussian_field(n, s, 0.3, rng)[:nx, :ny]
+    x = x0 + s * np.arange(nx)
+    incline = np.where(x > 0, x * np.tan(np.radians(slope_deg)), 0.0)
+    h = incline[:, None] + noise
+    return Terrain("ascent", h, (x0, y0), s, slope_deg)
+
+
+def make(kind: str, seed: int = 0, slope_deg: float = 25.0) -> Terrain:
+    """A terrain by name: "flat", "rough" or "ascent"."""
+    kind = kind.lower()
+    if kind == "flat":
+        return flat()
+    if kind == "rough":
+        return rough(seed)
+    if kind == "ascent":
+        return ascent(slope_deg, seed)
+    raise ConfigError(f"unknown terrain {kind!r}; choose flat, rough or ascent")
+
+
+def write_obj(t: Terrain, path: Path) -> None:
+    """Write the terrain's triangulation as a Wavefront OBJ (outward normals up)."""
+    assert t.heights_m is not None
+    h = t.heights_m
+    nx, ny = h.shape
+    xs = t.origin_m[0] + t.spacing_m * np.arange(nx)
+    ys = t.origin_m[1] + t.spacing_m * np.arange(ny)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    verts = np.stack([X.ravel(), Y.ravel(), h.ravel()], axis=1)
+    idx = np.arange(nx * ny).reshape(nx, ny) + 1  # OBJ is 1-based
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    tris = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    )
+    with open(path, "w") as fh:
+        fh.write("# superball terrain\n")
+        np.savetxt(fh, verts, fmt="v %.5f %.5f %.5f")
+        np.savetxt(fh, tris, fmt="f %d %d %d")
+
+
+def mesh_file(t: Terrain) -> Path:
+    """The terrain's OBJ in a cache directory, written once per distinct terrain."""
+    assert t.heights_m is not None
+    key = hashlib.sha256(
+        t.heights_m.tobytes() + repr((t.origin_m, t.spacing_m)).encode()
+    ).hexdigest()[:16]
+    root = Path(
+        os.environ.get("SUPERBALL_CACHE", Path(tempfile.gettempdir()) / "superball-terrain")
+    )
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / f"{t.kind}-{key}.obj"
+    if not path.exists():
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        write_obj(t, tmp)
+        tmp.replace(path)  # atomic: parallel workers never see a half-written file
+    return path

@@ -1,0 +1,94 @@
+"""Waypoint paths and the hit/miss bookkeeping of the paper's Sec. 6.1.
+
+Meandering paths start at the robot's CoM, with b/2 between neighbouring waypoints; the heading of
+each leg turns by a random amount (Gaussian, 25 degrees by default) pulled back toward the path's
+initial heading so the path meanders instead of curling up. A waypoint is hit when the CoM comes
+within b/4 (ground-plane distance); it is missed when ``timeout_s`` (10 s) passes since the last
+hit or miss (or the start); either way the next one becomes active.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class WaypointConfig:
+    spacing_b: float = 0.5
+    hit_radius_b: float = 0.25
+    timeout_s: float = 10.0
+    turn_sigma_deg: float = 25.0
+    pull_back: float = 0.1  # fraction of the heading error to the initial heading removed per leg
+    count: int = 400
+
+    def __post_init__(self) -> None:
+        if self.spacing_b <= 0 or self.hit_radius_b <= 0 or self.timeout_s <= 0 or self.count < 1:
+            raise ValueError("waypoint spacing, hit radius, timeout and count must be positive")
+
+
+def meandering_path(
+    start_xy: np.ndarray,
+    b: float,
+    rng: np.random.Generator,
+    cfg: WaypointConfig = WaypointConfig(),
+    heading_rad: float | None = None,
+) -> np.ndarray:
+    """``[count, 2]`` waypoints; the first is ``spacing`` away from ``start_xy``."""
+    h0 = rng.uniform(-np.pi, np.pi) if heading_rad is None else heading_rad
+    h = h0
+    pts = np.empty((cfg.count, 2))
+    p = np.asarray(start_xy, dtype=np.float64)[:2].copy()
+    for k in range(cfg.count):
+        h += np.radians(cfg.turn_sigma_deg) * rng.normal() - cfg.pull_back * (h - h0)
+        p = p + cfg.spacing_b * b * np.array([np.cos(h), np.sin(h)])
+        pts[k] = p
+    return pts
+
+
+def straight_path(
+    start_xy: np.ndarray, heading_rad: float, b: float, cfg: WaypointConfig = WaypointConfig()
+) -> np.ndarray:
+    """Waypoints along a constant heading (the hardware-style constant-heading task)."""
+    d = np.array([np.cos(heading_rad), np.sin(heading_rad)])
+    k = np.arange(1, cfg.count + 1)[:, None]
+    return np.asarray(start_xy, dtype=np.float64)[:2] + k * cfg.spacing_b * b * d
+
+
+@dataclass
+class WaypointTracker:
+    """Which waypoint is active, and the hits and misses so far."""
+
+    points: np.ndarray
+    b: float
+    cfg: WaypointConfig = field(default_factory=WaypointConfig)
+    active: int = 0
+    hits: int = 0
+    misses: int = 0
+    last_event_s: float = 0.0
+    events: list[tuple[float, int, str]] = field(default_factory=list)
+
+    def goal_direction(self, com_xy: np.ndarray) -> np.ndarray:
+        """Unit ground-plane direction from the CoM to the active waypoint, ``[2]``."""
+        g = self.points[min(self.active, len(self.points) - 1)] - np.asarray(com_xy)[:2]
+        n = float(np.hypot(*g))
+        return g / n if n > 1e-12 else np.array([1.0, 0.0])
+
+    def update(self, com_xy: np.ndarray, t_s: float) -> str | None:
+        """Register a hit or a miss at time ``t_s``; returns "hit", "miss" or None."""
+        if self.active >= len(self.points):
+            return None
+        d = float(np.hypot(*(self.points[self.active] - np.asarray(com_xy)[:2])))
+        event = None
+        if d < self.cfg.hit_radius_b * self.b:
+            self.hits += 1
+            event = "hit"
+        elif t_s - self.last_event_s >= self.cfg.timeout_s:
+            self.misses += 1
+            event = "miss"
+        if event is not None:
+            self.events.append((t_s, self.active, event))
+            self.active += 1
+            self.last_event_s = t_s
+        return event

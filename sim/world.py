@@ -1,0 +1,265 @@
+"""The DART world of SBv2: six free bars, end-cap contact spheres, terrain, cables in the kernel.
+
+``Physics`` is the bare simulator: generalised state in and out, one control step at a time. The
+episode logic (resets, waypoints, sensors) lives in ``sim.episode`` and ``sim.sensors``.
+
+The six bars are FreeJoint trees of one Skeleton with self-collision off (the cables are forces,
+not constraints). Bar k's body frame has its z axis along the bar, from node 2k to node 2k+1.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from onboard.robot.topology import topology
+from sim import kernel
+from sim.errors import ConfigError, SimulationDiverged
+from sim.params import SimConfig
+from sim.terrain import Terrain, mesh_file
+
+
+def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
+    """Rotation vector ``[3]`` -> ``[3, 3]`` (Rodrigues)."""
+    out = np.empty((3, 3))
+    kernel._rotation(np.ascontiguousarray(rv, dtype=np.float64), out)
+    return out
+
+
+def rotvecs_to_matrices(rv: np.ndarray) -> np.ndarray:
+    """Rotation vectors ``[n, 3]`` -> ``[n, 3, 3]`` (vectorised Rodrigues)."""
+    th = np.linalg.norm(rv, axis=1)
+    safe = np.where(th > 1e-12, th, 1.0)
+    k = rv / safe[:, None]
+    kx = np.zeros((len(rv), 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx -= kx.transpose(0, 2, 1)
+    s, c = np.sin(th)[:, None, None], (1.0 - np.cos(th))[:, None, None]
+    return np.eye(3) + s * kx + c * (kx @ kx)
+
+
+def matrix_to_rotvec(r: np.ndarray) -> np.ndarray:
+    """``[3, 3]`` rotation -> rotation vector ``[3]`` (log map, robust near pi)."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = math.acos(cos)
+    if angle < 1e-9:
+        return np.zeros(3)
+    if angle > math.pi - 1e-6:
+        # axis from the symmetric part: R = 2 a a^T - I
+        m = (r + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(m)))
+        axis = m[:, k] / math.sqrt(max(m[k, k], 1e-300))
+        return axis / np.linalg.norm(axis) * angle
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return w / (2.0 * math.sin(angle)) * angle
+
+
+def bar_frame(axis: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
+    """A rotation whose z column is the unit ``axis``, turned by ``roll_rad`` about it."""
+    z = axis / np.linalg.norm(axis)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = math.cos(roll_rad), math.sin(roll_rad)
+    return np.stack([c * x + s * y, -s * x + c * y, z], axis=1)
+
+
+def generalized_from_nodes(q: np.ndarray, rolls: np.ndarray | None = None) -> np.ndarray:
+    """Generalised positions ``[36]`` placing each bar between its two nodes (``q [12, 3]``)."""
+    g = np.zeros(36)
+    for k in range(6):
+        a, b = q[2 * k], q[2 * k + 1]
+        r = bar_frame(b - a, 0.0 if rolls is None else float(rolls[k]))
+        g[6 * k : 6 * k + 3] = matrix_to_rotvec(r)
+        g[6 * k + 3 : 6 * k + 6] = 0.5 * (a + b)
+    return g
+
+
+class Physics:
+    """One DART world with the robot and a terrain.
+
+    Args:
+        cfg: simulation configuration (system, robot parameters, time steps).
+        terrain: the ground.
+    """
+
+    def __init__(self, cfg: SimConfig, terrain: Terrain) -> None:
+        import dartpy as dart  # heavy: imported only when a world is built
+
+        self.cfg = cfg
+        self.terrain = terrain
+        self._dart = dart
+        robot = cfg.robot
+        self.b = robot.b
+        topo = topology()
+        self.cables = np.ascontiguousarray(topo.cables, dtype=np.int64)
+
+        world = dart.simulation.World()
+        world.setTimeStep(cfg.physics_dt_s)
+        world.setGravity([0.0, 0.0, -cfg.system.gravity_m_s2])
+        detectors = {
+            "bullet": dart.collision.BulletCollisionDetector,
+            "ode": dart.collision.OdeCollisionDetector,
+            "dart": dart.collision.DARTCollisionDetector,
+        }
+        world.getConstraintSolver().setCollisionDetector(detectors[cfg.collision_detector]())
+        world.addSkeleton(self._ground(terrain))
+
+        sk = dart.dynamics.Skeleton("superball")
+        transverse, axial = robot.bar.inertia_kg_m2
+        for k in range(6):
+            _, body = sk.createFreeJointAndBodyNodePair(None)
+            body.setName(f"bar{k}")
+            body.setMass(robot.bar.mass_kg)
+            body.setMomentOfInertia(transverse, transverse, axial, 0.0, 0.0, 0.0)
+            for sign in (-1.0, 1.0):
+                shape = body.createShapeNode(dart.dynamics.SphereShape(robot.bar.endcap_radius_m))
+                tf = dart.math.Isometry3()
+                tf.set_translation([0.0, 0.0, sign * self.b / 2])
+                shape.setRelativeTransform(tf)
+                shape.createCollisionAspect()
+                shape.createVisualAspect()
+                shape.createDynamicsAspect().setFrictionCoeff(robot.friction)
+        sk.disableSelfCollisionCheck()
+        world.addSkeleton(sk)
+        self.world: Any = world
+        self.skeleton: Any = sk
+
+        lo, hi = robot.rest_bounds_m
+        self.params = np.zeros(kernel.N_PARAMS)
+        self.params[kernel.P_HALF_LEN] = self.b / 2
+        self.params[kernel.P_K] = robot.cable.stiffness_n_m
+        self.params[kernel.P_C] = robot.cable.damping_n_s_m
+        self.params[kernel.P_RATE_DT] = cfg.system.rate_m_s * cfg.physics_dt_s
+        self.params[kernel.P_LO] = lo
+        self.params[kernel.P_HI] = hi
+        self.params[kernel.P_TMAX] = robot.cable.max_tension_n
+        self._buf = np.zeros(kernel.N_BUF)
+        self._buf[kernel.B_REST : kernel.B_TENSION] = robot.neutral_rest_length_m
+        kernel.warm_up()
+
+    def _ground(self, terrain: Terrain) -> Any:
+        dart = self._dart
+        if terrain.kind == "flat":
+            sk = dart.dynamics.Skeleton("ground")
+            joint, body = sk.createWeldJointAndBodyNodePair(None)
+            shape = body.createShapeNode(dart.dynamics.BoxShape([1000.0, 1000.0, 1.0]))
+            tf = dart.math.Isometry3()
+            tf.set_translation([0.0, 0.0, -0.5])
+            joint.setTransformFromParentBodyNode(tf)
+        else:
+            path = mesh_file(terrain)
+            urdf = (
+                '<?xml version="1.0"?><robot name="ground"><link name="ground">'
+                f'<collision><geometry><mesh filename="{path}"/></geometry></collision>'
+                f'<visual><geometry><mesh filename="{path}"/></geometry></visual>'
+                "</link></robot>"
+            )
+            sk = dart.utils.DartLoader().parseSkeletonString(urdf, f"file://{path.parent}/")
+            if sk is None:
+                raise ConfigError(f"DART could not load the terrain mesh {path}")
+            sk.setName("ground")
+            body = sk.getBodyNode(0)
+            shape = body.getShapeNode(0)
+        sk.setMobile(False)
+        for i in range(body.getNumShapeNodes()):
+            sn = body.getShapeNode(i)
+            if not sn.hasCollisionAspect():
+                sn.createCollisionAspect()
+            dyn = sn.getDynamicsAspect() if sn.hasDynamicsAspect() else sn.createDynamicsAspect()
+            dyn.setFrictionCoeff(self.cfg.robot.friction)
+        del shape
+        return sk
+
+    # --- state ---------------------------------------------------------------------------
+
+    def set_state(
+        self,
+        gpos: np.ndarray,
+        gvel: np.ndarray,
+        rest_m: np.ndarray,
+        target_m: np.ndarray | None = None,
+    ) -> None:
+        """Set generalised positions/velocities ``[36]`` and rest lengths ``[24]``."""
+        self.skeleton.setPositions(np.asarray(gpos, dtype=np.float64))
+        self.skeleton.setVelocities(np.asarray(gvel, dtype=np.float64))
+        self._buf[kernel.B_REST : kernel.B_TARGET] = rest_m
+        self._buf[kernel.B_TARGET : kernel.B_TENSION] = rest_m if target_m is None else target_m
+        self._buf[kernel.B_TENSION : kernel.B_FORCES] = 0.0
+        self.world.setTime(0.0)
+
+    def generalized(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.skeleton.getPositions(), self.skeleton.getVelocities()
+
+    def nodes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Node positions and velocities, each ``[12, 3]``."""
+        gpos, gvel = self.generalized()
+        x, v = np.empty((12, 3)), np.empty((12, 3))
+        kernel.node_states(gpos, gvel, self.b / 2, x, v)
+        return x, v
+
+    def bar_rotations(self) -> np.ndarray:
+        """``[6, 3, 3]`` body-to-world rotations."""
+        return rotvecs_to_matrices(self.skeleton.getPositions().reshape(6, 6)[:, :3])
+
+    @property
+    def rest_m(self) -> np.ndarray:
+        """Current rest lengths ``[24]``, m (a view; the kernel updates it)."""
+        return self._buf[kernel.B_REST : kernel.B_TARGET]
+
+    @property
+    def target_m(self) -> np.ndarray:
+        return self._buf[kernel.B_TARGET : kernel.B_TENSION]
+
+    @property
+    def tension_n(self) -> np.ndarray:
+        """Cable tensions ``[24]``, N, as of the last physics step."""
+        return self._buf[kernel.B_TENSION : kernel.B_FORCES]
+
+    @property
+    def time_s(self) -> float:
+        return float(self.world.getTime())
+
+    # --- stepping ------------------------------------------------------------------------
+
+    def step(self, target_m: np.ndarray, substeps: int | None = None, check: bool = True) -> None:
+        """Advance one control period (or ``substeps`` physics steps) toward ``target_m`` ``[24]``.
+
+        Raises:
+            SimulationDiverged: the state became non-finite or faster than ``max_speed_m_s``
+                (checked at the end unless ``check`` is False).
+        """
+        target = np.asarray(target_m, dtype=np.float64)
+        if target.shape != (24,) or not np.all(np.isfinite(target)):
+            raise ConfigError("target rest lengths must be 24 finite numbers")
+        buf = self._buf
+        buf[kernel.B_TARGET : kernel.B_TENSION] = target
+        sk, world, params, cables = self.skeleton, self.world, self.params, self.cables
+        forces = buf[kernel.B_FORCES : kernel.B_X]
+        step_kernel, get_pos, get_vel, set_forces, world_step = (
+            kernel.cable_step,
+            sk.getPositions,
+            sk.getVelocities,
+            sk.setForces,
+            world.step,
+        )
+        for _ in range(self.cfg.substeps if substeps is None else substeps):
+            step_kernel(get_pos(), get_vel(), buf, params, cables)
+            set_forces(forces)
+            world_step()
+        if check:
+            self.check()
+
+    def check(self) -> None:
+        """Raise ``SimulationDiverged`` if the state is non-finite or blown up."""
+        gpos, gvel = self.generalized()
+        if not (np.all(np.isfinite(gpos)) and np.all(np.isfinite(gvel))):
+            raise SimulationDiverged(f"non-finite state at t={self.time_s:.3f} s")
+        speed = float(np.max(np.abs(gvel)))  # m/s for bar centres, rad/s for spins
+        if speed > self.cfg.max_speed_m_s:
+            raise SimulationDiverged(
+                f"state blew up at t={self.time_s:.3f} s: |velocity| {speed:.1f} > {self.cfg.max_speed_m_s}"
+            )
