@@ -15,8 +15,8 @@ import numpy as np
 from numba import njit
 
 # layout of the ``p`` parameter vector
-P_HALF_LEN, P_K, P_C, P_RATE_DT, P_LO, P_HI, P_TMAX = range(7)
-N_PARAMS = 7
+P_HALF_LEN, P_K, P_C, P_RATE_DT, P_LO, P_HI, P_TMAX, P_SPIN = range(8)
+N_PARAMS = 8
 
 
 @njit(cache=True, fastmath=False)
@@ -80,14 +80,16 @@ def cable_step(
 
     Cable law (NTRT): T = k (L - L0) + c dL/dt, zero when slack (L <= L0), the damping term capped
     at |k (L - L0)|, never negative. Actuator: L0 moves toward the target (clipped to [lo, hi]) by
-    at most rate * dt, and does not shorten while the tension is at or above the motor limit.
+    at most rate * dt; it does not shorten while the tension is at the motor limit and, above
+    the limit, is back-driven and pays out cable at the rate (so other cables shortening cannot
+    push a stalled one far past the limit).
 
     Args:
         gpos, gvel: ``[36]`` generalised positions and velocities.
         buf: ``[N_BUF]`` working vector: rest lengths (m, updated in place by the actuator step),
             targets (m), tensions (N, output, before this step's actuator move), generalised
             forces (output) and scratch, at the ``B_*`` offsets. One array keeps the call cheap.
-        p: ``[7]`` parameters, see ``P_*``.
+        p: ``[8]`` parameters, see ``P_*``.
         cables: ``[24, 2]`` node indices.
     """
     rest = buf[B_REST:B_TARGET]
@@ -130,9 +132,11 @@ def cable_step(
             step = p[P_RATE_DT]
         elif step < -p[P_RATE_DT]:
             step = -p[P_RATE_DT]
-        if step < 0.0 and t >= p[P_TMAX]:
+        if t > p[P_TMAX]:  # over the motor's limit: it is back-driven and pays cable out
+            step = p[P_RATE_DT]
+        elif step < 0.0 and t >= p[P_TMAX]:
             step = 0.0
-        rest[i] += step
+        rest[i] = min(rest[i] + step, p[P_HI])
     for kbar in range(6):
         fx = fy = fz = tx = ty = tz = 0.0
         cx = 0.5 * (x[2 * kbar, 0] + x[2 * kbar + 1, 0])
@@ -147,9 +151,18 @@ def cable_step(
             tx += ry * f[n, 2] - rz * f[n, 1]
             ty += rz * f[n, 0] - rx * f[n, 2]
             tz += rx * f[n, 1] - ry * f[n, 0]
-        forces[6 * kbar + 0] = tx
-        forces[6 * kbar + 1] = ty
-        forces[6 * kbar + 2] = tz
+        # roll damping about the bar axis: the cables attach off-axis at the caps on the real
+        # robot and restrain the roll that on-axis attachment here would leave free
+        ax, ay, az = x[2 * kbar + 1, 0] - cx, x[2 * kbar + 1, 1] - cy, x[2 * kbar + 1, 2] - cz
+        inv = 1.0 / (ax * ax + ay * ay + az * az)
+        spin = (
+            (gvel[6 * kbar] * ax + gvel[6 * kbar + 1] * ay + gvel[6 * kbar + 2] * az)
+            * inv
+            * p[P_SPIN]
+        )
+        forces[6 * kbar + 0] = tx - spin * ax
+        forces[6 * kbar + 1] = ty - spin * ay
+        forces[6 * kbar + 2] = tz - spin * az
         forces[6 * kbar + 3] = fx
         forces[6 * kbar + 4] = fy
         forces[6 * kbar + 5] = fz

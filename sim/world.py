@@ -137,6 +137,7 @@ class Physics:
         self.params[kernel.P_LO] = lo
         self.params[kernel.P_HI] = hi
         self.params[kernel.P_TMAX] = robot.cable.max_tension_n
+        self.params[kernel.P_SPIN] = robot.bar.roll_damping_n_m_s
         self._buf = np.zeros(kernel.N_BUF)
         self._buf[kernel.B_REST : kernel.B_TENSION] = robot.neutral_rest_length_m
         kernel.warm_up()
@@ -183,7 +184,15 @@ class Physics:
         rest_m: np.ndarray,
         target_m: np.ndarray | None = None,
     ) -> None:
-        """Set generalised positions/velocities ``[36]`` and rest lengths ``[24]``."""
+        """Set generalised positions/velocities ``[36]`` and rest lengths ``[24]``.
+
+        Raises:
+            ConfigError: a non-finite or wrongly shaped input (DART would silently replace it).
+        """
+        for name, value, n in (("gpos", gpos, 36), ("gvel", gvel, 36), ("rest_m", rest_m, 24)):
+            arr = np.asarray(value, dtype=np.float64)
+            if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+                raise ConfigError(f"{name} must be {n} finite numbers")
         self.skeleton.setPositions(np.asarray(gpos, dtype=np.float64))
         self.skeleton.setVelocities(np.asarray(gvel, dtype=np.float64))
         self._buf[kernel.B_REST : kernel.B_TARGET] = rest_m

@@ -1,0 +1,184 @@
+"""Render a rollout so a person can watch it: ``python -m sim.render --terrain rough --out r.gif``.
+
+Draws bars (thick, one colour each), cables (thin grey), the bottom triangle (filled: blue for
+Delta, orange for Lambda), the CoM track, the waypoints (hit: green, missed: red, active: black
+ring, pending: grey) and the terrain around the robot. Writes a GIF (Pillow) or, for a ``.png``
+output, a strip of still frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from onboard.robot.topology import DELTA, topology
+
+BAR_COLOURS = ["tab:red", "tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:olive"]
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """What is drawn for one instant."""
+
+    time_s: float
+    node_pos_m: np.ndarray  # [12, 3]
+    bottom_face: int
+    active_waypoint: int
+
+
+@dataclass(frozen=True, eq=False)
+class Recording:
+    frames: Sequence[Frame]
+    waypoints: np.ndarray  # [n, 2]
+    events: Sequence[tuple[float, int, str]]
+    terrain: object  # sim.terrain.Terrain
+    title: str = ""
+
+
+def record(episode: object, controller: object, seconds: float, every: int = 2) -> Recording:
+    """Run ``controller(step) -> target_rest_m`` on a reset ``episode`` and keep every n-th frame."""
+    from sim.episode import Episode
+
+    assert isinstance(episode, Episode) and episode.last is not None
+    frames = []
+    step = episode.last
+    n = round(seconds / episode.cfg.control_dt_s)
+    for i in range(n + 1):
+        if i % every == 0:
+            t = step.truth
+            frames.append(Frame(t.time_s, t.node_pos_m, t.bottom_face, episode.tracker.active))
+        if i < n:
+            step = episode.step(controller(step))  # type: ignore[operator]
+    return Recording(frames, episode.tracker.points, list(episode.tracker.events), episode.terrain)
+
+
+def _draw(ax: object, rec: Recording, fr: Frame, track: np.ndarray) -> None:
+    topo = topology()
+    q = fr.node_pos_m
+    com = q.mean(axis=0)
+    ax.cla()  # type: ignore[attr-defined]
+    r = 2.0
+    terr = rec.terrain
+    xs = np.linspace(com[0] - r, com[0] + r, 25)
+    ys = np.linspace(com[1] - r, com[1] + r, 25)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    Z = terr.height(X, Y)  # type: ignore[attr-defined]
+    ax.plot_surface(X, Y, Z, color="0.8", alpha=0.5, linewidth=0, shade=True)  # type: ignore[attr-defined]
+    for a, b in topo.cables:
+        ax.plot(*q[[a, b]].T, color="0.45", lw=0.8)  # type: ignore[attr-defined]
+    for k, (a, b) in enumerate(topo.bars):
+        ax.plot(*q[[a, b]].T, color=BAR_COLOURS[k], lw=4)  # type: ignore[attr-defined]
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    tri = q[topo.faces[fr.bottom_face]]
+    colour = "tab:blue" if topo.face_type[fr.bottom_face] == DELTA else "tab:orange"
+    ax.add_collection3d(Poly3DCollection([tri], facecolor=colour, alpha=0.6))  # type: ignore[attr-defined]
+    status = {i: e for _, i, e in rec.events}
+    wp = rec.waypoints
+    near = np.flatnonzero(np.hypot(*(wp - com[:2]).T) < 2.5 * r)
+    for i in near:
+        z = float(terr.height(wp[i, 0], wp[i, 1]))  # type: ignore[attr-defined]
+        kind = status.get(int(i))
+        colour = "tab:green" if kind == "hit" else "tab:red" if kind == "miss" else "0.5"
+        marker = "o" if int(i) != fr.active_waypoint else "X"
+        size = 40 if int(i) != fr.active_waypoint else 90
+        ax.scatter(
+            [wp[i, 0]],
+            [wp[i, 1]],
+            [z + 0.02],
+            color=colour if marker == "o" else "k",
+            s=size,
+            marker=marker,
+        )  # type: ignore[attr-defined]
+    if len(track) > 1:
+        ax.plot(
+            track[:, 0],
+            track[:, 1],
+            np.full(len(track), 0.02) + terr.height(track[:, 0], track[:, 1]),
+            "k--",
+            lw=1,
+        )  # type: ignore[attr-defined]
+    ax.set_xlim(com[0] - r, com[0] + r)  # type: ignore[attr-defined]
+    ax.set_ylim(com[1] - r, com[1] + r)  # type: ignore[attr-defined]
+    ax.set_zlim(com[2] - r, com[2] + r)  # type: ignore[attr-defined]
+    ax.set_box_aspect((1, 1, 1))  # type: ignore[attr-defined]
+    kind = "Delta" if topo.face_type[fr.bottom_face] == DELTA else "Lambda"
+    ax.set_title(f"{rec.title}  t = {fr.time_s:5.1f} s  bottom {kind} {fr.bottom_face}", fontsize=9)  # type: ignore[attr-defined]
+
+
+def render(rec: Recording, out: Path, fps: int = 5) -> Path:
+    """Write ``rec`` to ``out`` (.gif animation, or .png strip of up to 6 frames)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    coms = np.array([f.node_pos_m.mean(axis=0) for f in rec.frames])
+    if out.suffix.lower() == ".png":
+        idx = np.unique(np.linspace(0, len(rec.frames) - 1, min(6, len(rec.frames))).astype(int))
+        fig = plt.figure(figsize=(3.2 * len(idx), 3.4))
+        for n, i in enumerate(idx):
+            ax = fig.add_subplot(1, len(idx), n + 1, projection="3d")
+            _draw(ax, rec, rec.frames[i], coms[: i + 1])
+        fig.tight_layout()
+        fig.savefig(out, dpi=80)
+        plt.close(fig)
+        return out
+    fig = plt.figure(figsize=(5, 5))
+    ax = fig.add_subplot(projection="3d")
+
+    def update(i: int) -> list[object]:
+        _draw(ax, rec, rec.frames[i], coms[: i + 1])
+        return []
+
+    anim = FuncAnimation(fig, update, frames=len(rec.frames), blit=False)
+    anim.save(out, writer=PillowWriter(fps=fps), dpi=70)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sim import terrain as terrains
+    from sim.episode import Episode
+    from sim.params import SimConfig, system
+
+    p = argparse.ArgumentParser(
+        prog="python -m sim.render",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--terrain", default="flat", choices=["flat", "rough", "ascent"])
+    p.add_argument("--slope", type=float, default=25.0, help="ascent incline, degrees")
+    p.add_argument("--system", default="normal", help="hardware, normal, fast, lowgrav, lgfast")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--every", type=int, default=2, help="keep every n-th control step")
+    p.add_argument("--out", type=Path, default=Path("out/rollout.gif"), help=".gif or .png")
+    a = p.parse_args(argv)
+    ep = Episode(SimConfig(system=system(a.system)), terrains.make(a.terrain, a.seed, a.slope))
+    ep.reset(a.seed)
+    rng = np.random.default_rng(a.seed)
+    b = ep.cfg.robot.b
+    shape = {"u": rng.uniform(0.3, 0.7, 24) * b, "n": 0}
+
+    def random_shapes(_: object) -> np.ndarray:  # a new random shape every 2 s
+        shape["n"] += 1
+        if shape["n"] % 20 == 0:
+            shape["u"] = rng.uniform(0.3, 0.7, 24) * b
+        return shape["u"]
+
+    rec = record(ep, random_shapes, a.seconds, a.every)
+    rec = Recording(rec.frames, rec.waypoints, rec.events, rec.terrain, f"{a.terrain}/{a.system}")
+    print(f"wrote {render(rec, a.out)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,83 @@
+import numpy as np
+import pytest
+
+from onboard.spool import SpoolParams
+from sim import terrain as T
+from sim.episode import Episode
+from sim.params import SimConfig
+from sim.sensors import NoiseParams
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rough_statistics_match_the_paper(seed):
+    s = T.rough(seed).facet_slopes_deg()
+    assert abs(s.mean() - 44.0) <= 5.0 and abs(s.std() - 16.0) <= 5.0, (s.mean(), s.std())
+
+
+def test_rough_feature_heights_are_robot_scale():
+    t = T.rough(0)
+    h = t.heights_m
+    # height changes over one bar length: typically about b/2, rarely above b
+    step = int(round(1.94 / t.spacing_m))
+    d = np.abs(h[step:, :] - h[:-step, :]).ravel()
+    assert 0.35 * 1.94 < np.median(d) * 2 < 1.5 * 1.94
+    assert np.percentile(d, 99) < 1.5 * 1.94
+
+
+def test_ascent_incline_and_height_lookup():
+    t = T.ascent(25.0, seed=0)
+    x = np.linspace(2, 20, 50)
+    z = t.height(x, np.zeros_like(x))
+    slope = np.degrees(np.arctan(np.polyfit(x, z, 1)[0]))
+    assert abs(slope - 25.0) < 1.0
+    assert np.all(np.abs(t.height(np.array([-3.0, -1.0]), np.zeros(2))) < 0.2)
+
+
+def test_height_matches_grid_nodes():
+    t = T.rough(3)
+    i, j = 17, 40
+    x = t.origin_m[0] + i * t.spacing_m
+    y = t.origin_m[1] + j * t.spacing_m
+    assert np.isclose(t.height(x, y), t.heights_m[i, j])
+
+
+@pytest.mark.parametrize("kind", ["rough", "ascent"])
+def test_random_commands_60s_without_blowing_up(kind):
+    ep = Episode(SimConfig(), T.make(kind, seed=4, slope_deg=25.0))
+    ep.reset(seed=4)
+    rng = np.random.default_rng(1)
+    for i in range(600):
+        if i % 10 == 0:
+            cmd = rng.uniform(0.25, 0.75, 24) * 1.94
+        s = ep.step(cmd)
+    assert np.all(np.isfinite(s.truth.node_pos_m))
+    ground = ep.terrain.height(s.truth.node_pos_m[:, 0], s.truth.node_pos_m[:, 1])
+    assert np.all(s.truth.node_pos_m[:, 2] - ground > -0.1), "fell through the terrain"
+
+
+def test_sensors_at_rest_read_gravity_and_spool_angle():
+    spools = SpoolParams.nominal().perturbed(np.random.default_rng(0))
+    ep = Episode(SimConfig(), T.flat(), spools=spools, noise=NoiseParams.none())
+    ep.reset(seed=1)
+    for _ in range(10):
+        s = ep.step(ep.physics.rest_m.copy())
+    acc = s.sensors.accel_m_s2
+    assert np.allclose(np.linalg.norm(acc, axis=1), 9.8, atol=0.1)
+    rots = ep.physics.bar_rotations()
+    from sim.sensors import module_mounts
+
+    bar, _, mount = module_mounts()
+    up_in_module = np.einsum("mji,j->mi", rots[bar] @ mount, [0, 0, 9.8])
+    assert np.allclose(acc, up_in_module, atol=0.1)
+    assert np.allclose(spools.rest_length(s.sensors.encoder_rad), s.truth.rest_length_m, atol=1e-9)
+    assert np.allclose(s.sensors.gyro_rad_s, 0.0, atol=0.05)
+
+
+def test_spool_model_round_trip_and_layering():
+    sp = SpoolParams.nominal()
+    th = np.linspace(0, 100, 24)
+    assert np.allclose(sp.angle(sp.rest_length(th)), th)
+    r = sp.rate_m_per_rad(th)
+    assert r[-1] > r[0] * 1.1, "layering should raise the effective radius"
+    with pytest.raises(ValueError):
+        SpoolParams(np.zeros(24), np.zeros(24), np.ones(24))
