@@ -1,0 +1,44 @@
+import numpy as np
+import pytest
+
+from onboard.robot import select
+from onboard.robot.remap import reduce_cables
+from toolchain.controllers import quickstep
+from toolchain.evaluate import run_trial, summarise
+from toolchain.pool import WorldSpec, run_parallel
+
+B = 1.94
+
+
+def _trial(ep, u, seed, seconds):
+    return run_trial(ep, quickstep(u, B), seed, seconds)
+
+
+def test_quickstep_applies_the_constant_reduced_shape_through_the_remap():
+    ep = WorldSpec().build()
+    step = ep.reset(3)
+    u = np.linspace(0.3, 0.7, 24)
+    g = np.array([0.0, 1.0])
+    d = quickstep(u, B).decide(step, g)
+    h = select(step.truth.node_pos_m, g)
+    assert d.remap.j == h.j
+    assert np.allclose(reduce_cables(d.target_rest_m, h) / B, u)
+    with pytest.raises(ValueError):
+        quickstep(np.zeros(3), B)
+
+
+def test_trial_metrics_and_summary():
+    ep = WorldSpec().build()
+    r = run_trial(ep, quickstep(np.full(24, 0.56), B), seed=1, duration_s=3.0)
+    assert r.duration_s == pytest.approx(3.0)
+    assert not r.diverged and r.hits >= 0 and r.misses == 0  # no 10 s timeout within 3 s
+    assert abs(r.forward_cm_s) < 20, "a neutral constant shape should not roll fast"
+    s = summarise([r, r])
+    assert s["hits"]["std"] == 0.0 and s["forward_cm_s"]["mean"] == pytest.approx(r.forward_cm_s)
+
+
+def test_parallel_rollouts_reproduce_serial_ones():
+    args = [(np.full(24, 0.5), s, 1.0) for s in (5, 6)]
+    serial = list(run_parallel(WorldSpec(), _trial, args, workers=1))
+    parallel = list(run_parallel(WorldSpec(), _trial, args, workers=2))
+    assert [r.track_xy for r in serial] == [r.track_xy for r in parallel]

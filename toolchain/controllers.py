@@ -1,0 +1,53 @@
+"""Controllers the toolchain can roll out and evaluate.
+
+Every controller goes through the symmetry-reduced path of the paper's Fig. 7: selection j(x) from
+the state and the commanded direction, observation by the shared ``onboard.robot.layout``
+function, a reduced action, and H_j^-1 back to the 24 physical cables.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.robot.layout import ACT_DIM, action_to_rest_lengths, build_observation
+from onboard.robot.remap import Remap, select
+from sim.episode import Step
+
+ReducedPolicy = Callable[[np.ndarray], np.ndarray]  # y [45] -> u [24] (units of b)
+
+
+@dataclass(frozen=True, eq=False)
+class Decision:
+    """What a controller decided on one tick."""
+
+    remap: Remap
+    observation: np.ndarray  # [45]
+    reduced_action: np.ndarray  # [24], units of b
+    target_rest_m: np.ndarray  # [24], physical order
+
+
+class ReducedController:
+    """Runs a reduced-space policy ``y -> u`` on the simulator's state (ground-truth selection)."""
+
+    def __init__(self, policy: ReducedPolicy, bar_length_m: float, name: str = "policy") -> None:
+        self.policy = policy
+        self.b = bar_length_m
+        self.name = name
+
+    def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
+        t = step.truth
+        h = select(t.node_pos_m, goal_dir)
+        y = build_observation(h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b)
+        u = np.asarray(self.policy(y), dtype=np.float64).reshape(ACT_DIM)
+        return Decision(h, y, u, action_to_rest_lengths(u, h, self.b))
+
+
+def quickstep(u_bar: np.ndarray, bar_length_m: float) -> ReducedController:
+    """QuickStep (paper Sec. 6.6): one constant reduced shape applied through H_j^-1 every tick."""
+    u = np.asarray(u_bar, dtype=np.float64).copy()
+    if u.shape != (ACT_DIM,):
+        raise ValueError(f"QuickStep shape must have {ACT_DIM} values, got {u.shape}")
+    return ReducedController(lambda y: u, bar_length_m, name="quickstep")

@@ -1,0 +1,76 @@
+"""Worker processes that each own one simulator (one per core by default).
+
+Tasks are (controller spec, seed, duration, task kind) tuples; workers build their Episode once.
+Ctrl-C terminates the pool cleanly.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+_EPISODE: Any = None
+
+
+@dataclass(frozen=True)
+class WorldSpec:
+    """Enough to build the same Episode in every worker (picklable)."""
+
+    system: str = "normal"
+    terrain: str = "flat"
+    terrain_seed: int = 0
+    slope_deg: float = 25.0
+
+    def build(self) -> Any:
+        from sim import terrain as terrains
+        from sim.episode import Episode
+        from sim.params import SimConfig, system
+
+        return Episode(
+            SimConfig(system=system(self.system)),
+            terrains.make(self.terrain, self.terrain_seed, self.slope_deg),
+        )
+
+
+def _init(spec: WorldSpec) -> None:
+    global _EPISODE
+    _EPISODE = spec.build()
+
+
+def _call(job: tuple[Callable[..., Any], tuple[Any, ...]]) -> Any:
+    fn, args = job
+    return fn(_EPISODE, *args)
+
+
+def default_workers() -> int:
+    return max(
+        1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    )
+
+
+def run_parallel(
+    spec: WorldSpec,
+    fn: Callable[..., Any],
+    arg_list: Iterable[tuple[Any, ...]],
+    workers: int | None = None,
+) -> Iterator[Any]:
+    """Yield ``fn(episode, *args)`` for each args, in order, computed in worker processes."""
+    jobs = [(fn, tuple(a)) for a in arg_list]
+    n = workers or default_workers()
+    if n == 1:
+        _init(spec)
+        for j in jobs:
+            yield _call(j)
+        return
+    pool = mp.get_context("spawn").Pool(n, initializer=_init, initargs=(spec,))
+    try:
+        yield from pool.imap(_call, jobs)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
