@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from onboard.robot.orientation import bottom_face
+from onboard.robot.orientation import bottom_face, random_rotation
 from onboard.robot.state import RobotState
 from onboard.robot.topology import neutral_nodes
 from onboard.spool import SpoolParams
@@ -121,7 +121,7 @@ class Episode:
         else:
             target = np.asarray(start_rest_m, dtype=np.float64)
         target = np.clip(target, lo, hi)
-        q = neutral_nodes(b) @ _random_rotation(rng).T
+        q = neutral_nodes(b) @ random_rotation(rng).T
         if self.terrain.kind == "ascent":
             xy = np.array(
                 [self.resets.ascent_start_x_m, rng.uniform(-1, 1) * self.resets.ascent_half_width_m]
@@ -228,12 +228,3 @@ class Episode:
         """Unit ground-plane direction to the active waypoint, ``[2]``."""
         assert self.last is not None
         return self.tracker.goal_direction(self.last.truth.com_m[:2])
-
-
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    m = rng.normal(size=(3, 3))
-    qm, r = np.linalg.qr(m)
-    qm = qm * np.sign(np.diag(r))
-    if np.linalg.det(qm) < 0:
-        qm[:, 0] = -qm[:, 0]
-    return qm

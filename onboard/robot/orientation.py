@@ -103,3 +103,13 @@ def rot_z(angle_rad: float) -> FloatArray:
 
 
 LATERAL_REFLECTION = np.diag([1.0, -1.0, 1.0])
+
+
+def random_rotation(rng: np.random.Generator) -> FloatArray:
+    """A uniformly distributed random rotation matrix ``[3, 3]`` (QR of a Gaussian, sign-fixed)."""
+    m = rng.normal(size=(3, 3))
+    qm, r = np.linalg.qr(m)
+    qm = qm * np.sign(np.diag(r))
+    if np.linalg.det(qm) < 0:
+        qm[:, 0] = -qm[:, 0]
+    return qm

@@ -6,18 +6,9 @@ import numpy as np
 from hypothesis import strategies as st
 
 from onboard.robot import RobotState, neutral_nodes, topology
+from onboard.robot.orientation import random_rotation
 
 B = 1.94
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """Uniform random rotation matrix (QR of a Gaussian matrix, sign-fixed)."""
-    m = rng.normal(size=(3, 3))
-    qm, r = np.linalg.qr(m)
-    qm = qm * np.sign(np.diag(r))
-    if np.linalg.det(qm) < 0:
-        qm[:, 0] = -qm[:, 0]
-    return qm
 
 
 def deformed_nodes(rng: np.random.Generator, amplitude_b: float, b: float = B) -> np.ndarray:
