@@ -162,8 +162,7 @@ class Episode:
         else:
             pts = meandering_path(com, b, rng, self.waypoints, heading_rad)
         self.tracker = WaypointTracker(pts, b, self.waypoints)
-        self._acc = np.zeros((12, 3))
-        self._acc[:] = 0.0  # at rest after settling
+        self._acc = np.zeros((12, 3))  # at rest after settling
         self.last = self._observe(None)
         return self.last
 

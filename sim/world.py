@@ -147,7 +147,7 @@ class Physics:
         if terrain.kind == "flat":
             sk = dart.dynamics.Skeleton("ground")
             joint, body = sk.createWeldJointAndBodyNodePair(None)
-            shape = body.createShapeNode(dart.dynamics.BoxShape([1000.0, 1000.0, 1.0]))
+            body.createShapeNode(dart.dynamics.BoxShape([1000.0, 1000.0, 1.0]))
             tf = dart.math.Isometry3()
             tf.set_translation([0.0, 0.0, -0.5])
             joint.setTransformFromParentBodyNode(tf)
@@ -164,7 +164,6 @@ class Physics:
                 raise ConfigError(f"DART could not load the terrain mesh {path}")
             sk.setName("ground")
             body = sk.getBodyNode(0)
-            shape = body.getShapeNode(0)
         sk.setMobile(False)
         for i in range(body.getNumShapeNodes()):
             sn = body.getShapeNode(i)
@@ -172,7 +171,6 @@ class Physics:
                 sn.createCollisionAspect()
             dyn = sn.getDynamicsAspect() if sn.hasDynamicsAspect() else sn.createDynamicsAspect()
             dyn.setFrictionCoeff(self.cfg.robot.friction)
-        del shape
         return sk
 
     # --- state ---------------------------------------------------------------------------
