@@ -51,3 +51,28 @@ def quickstep(u_bar: np.ndarray, bar_length_m: float) -> ReducedController:
     if u.shape != (ACT_DIM,):
         raise ValueError(f"QuickStep shape must have {ACT_DIM} values, got {u.shape}")
     return ReducedController(lambda y: u, bar_length_m, name="quickstep")
+
+
+def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedController:
+    """Build a controller from a picklable spec (for worker processes).
+
+    ``("quickstep", u_bar)``, ``("quickstep-json", path)`` or ``("bundle", path)``.
+    """
+    kind, payload = spec
+    if kind == "quickstep":
+        return quickstep(np.asarray(payload), bar_length_m)
+    if kind == "quickstep-json":
+        import json
+        from pathlib import Path
+
+        return quickstep(
+            np.asarray(json.loads(Path(str(payload)).read_text())["u_bar_b"]), bar_length_m
+        )
+    if kind == "bundle":
+        from onboard.bundle import load_bundle
+
+        bundle = load_bundle(str(payload))
+        return ReducedController(
+            bundle.policy, bar_length_m, name=str(bundle.manifest.get("controller", "bundle"))
+        )
+    raise ValueError(f"unknown controller kind {kind!r}")

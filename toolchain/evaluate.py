@@ -9,6 +9,7 @@ Both in cm/s, averaged over the trial's control steps.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -136,3 +137,63 @@ def summarise(results: list[TrialResult]) -> dict[str, dict[str, float]]:
     }
     out["diverged"] = {"mean": float(sum(r.diverged for r in results)), "std": 0.0}
     return out
+
+
+EVAL_SEED_BASE = 1_000_000  # trial i of every evaluation uses reset seed EVAL_SEED_BASE + i
+
+
+def eval_seeds(trials: int) -> list[int]:
+    return [EVAL_SEED_BASE + i for i in range(trials)]
+
+
+def table_row(name: str, train_test: str, s: dict[str, dict[str, float]]) -> str:
+    def pm(k: str, f: str = "{:.1f}") -> str:
+        return f"{f.format(s[k]['mean'])} ± {f.format(s[k]['std'])}"
+
+    return (
+        f"| {name} | {train_test} | {pm('hits')} | {pm('misses')} | {pm('forward_cm_s')} | "
+        f"{pm('lateral_cm_s')} | {100 * s['lambda_lambda_share']['mean']:.1f} % |"
+    )
+
+
+TABLE_HEADER = (
+    "| controller | train→test | hits | misses | forward (cm/s) | lateral (cm/s) | Λ→Λ |\n"
+    "|---|---|---|---|---|---|---|"
+)
+
+
+def plot_tracks(
+    results: list[TrialResult], waypoints: list[np.ndarray], out: Any, title: str, n: int = 16
+) -> None:
+    """Ground tracks with waypoints (paper Fig. 18): hit green, missed red, not reached grey."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = min(n, len(results))
+    cols = 4
+    rows = int(np.ceil(k / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows), squeeze=False)
+    for ax, r, wp in zip(axes.ravel(), results[:k], waypoints[:k], strict=False):
+        tr = np.array(r.track_xy)
+        last = max([*r.waypoints_hit, *r.waypoints_missed, -1]) + 2
+        shown = wp[: max(last, 2)]
+        ax.plot(shown[:, 0], shown[:, 1], ":", color="0.7", lw=0.8)
+        ax.scatter(
+            *wp[r.waypoints_hit].T, s=14, color="tab:green", label="hit", zorder=3
+        ) if r.waypoints_hit else None
+        ax.scatter(
+            *wp[r.waypoints_missed].T, s=22, color="tab:red", marker="x", label="missed", zorder=3
+        ) if r.waypoints_missed else None
+        ax.plot(tr[:, 0], tr[:, 1], "k-", lw=1)
+        ax.plot(*tr[0], "ko", ms=4)
+        ax.set_title(f"seed {r.seed}: {r.hits} hit, {r.misses} missed", fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.tick_params(labelsize=6)
+    for ax in axes.ravel()[k:]:
+        ax.axis("off")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)

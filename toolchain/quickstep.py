@@ -1,6 +1,8 @@
 """QuickStep baseline search (paper Sec. 6.6): the cross-entropy method over one constant reduced
 shape u_bar, maximising mean progress along a commanded heading in short simulated trials.
 
+Every candidate of every iteration is scored on the same trials (common random numbers: the
+same reset seeds and headings), which keeps the noisy objective comparable across iterations.
 Deterministic for a given seed. Usage: ``python -m toolchain quickstep --system normal``.
 """
 
@@ -17,11 +19,11 @@ from toolchain.pool import WorldSpec, run_parallel
 
 @dataclass(frozen=True)
 class CemConfig:
-    iterations: int = 6
+    iterations: int = 10
     population: int = 24
     elite: int = 6
-    trials: int = 2
-    trial_s: float = 15.0
+    trials: int = 6
+    trial_s: float = 20.0
     init_mean_b: float = 0.55
     init_std_b: float = 0.12
     min_std_b: float = 0.02
@@ -41,24 +43,40 @@ def _score(ep: object, u: np.ndarray, seed: int, duration_s: float, heading: flo
 
 
 def search(
-    spec: WorldSpec, cfg: CemConfig = CemConfig(), workers: int | None = None, log: object = print
+    spec: WorldSpec,
+    cfg: CemConfig = CemConfig(),
+    workers: int | None = None,
+    log: object = print,
+    init: np.ndarray | None = None,
+    init_std_b: float | None = None,
 ) -> tuple[np.ndarray, list[dict[str, float]]]:
-    """Returns the best mean shape and the per-iteration history."""
+    """Returns the best shape found (highest score on the common trials) and the history.
+
+    ``init`` continues from an earlier result (its shape as the first mean, ``init_std_b`` as the
+    spread), so a search can be resumed or refined.
+    """
     rng = np.random.default_rng(cfg.seed)
-    mean = np.full(24, cfg.init_mean_b)
-    std = np.full(24, cfg.init_std_b)
+    mean = (
+        np.full(24, cfg.init_mean_b) if init is None else np.asarray(init, dtype=np.float64).copy()
+    )
+    std = np.full(24, cfg.init_std_b if init_std_b is None else init_std_b)
     history = []
+    best_u, best_score = mean.copy(), -np.inf
+    seeds = [
+        (100_000 + 1000 * cfg.seed + k, float(rng.uniform(-np.pi, np.pi)))
+        for k in range(cfg.trials)
+    ]
     for it in range(cfg.iterations):
         pop = np.clip(mean + std * rng.normal(size=(cfg.population, 24)), 0.25, 0.75)
-        seeds = [
-            (1000 * cfg.seed + 7919 * it + k, rng.uniform(-np.pi, np.pi)) for k in range(cfg.trials)
-        ]
+        pop[0] = mean  # the current mean is always re-scored on the same trials
         args = [(u, s, cfg.trial_s, h) for u in pop for s, h in seeds]
         scores = (
             np.array(list(run_parallel(spec, _score, args, workers)))
             .reshape(cfg.population, cfg.trials)
             .mean(1)
         )
+        if scores.max() > best_score:
+            best_score, best_u = float(scores.max()), pop[int(np.argmax(scores))].copy()
         elite = pop[np.argsort(scores)[::-1][: cfg.elite]]
         mean, std = elite.mean(0), np.maximum(elite.std(0), cfg.min_std_b)
         rec = {
@@ -70,6 +88,7 @@ def search(
         history.append(rec)
         log(
             f"quickstep iter {it}: best {100 * rec['best_m_s']:.1f} cm/s, elite {100 * rec['elite_m_s']:.1f} cm/s, "
-            f"mean {100 * rec['mean_m_s']:.1f} cm/s"
+            f"mean {100 * rec['mean_m_s']:.1f} cm/s",
+            flush=True,
         )  # type: ignore[operator]
-    return mean, history
+    return best_u, history

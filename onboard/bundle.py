@@ -1,0 +1,153 @@
+"""Policy/classifier bundles: a directory with ``manifest.json``, ``policy.onnx`` and
+``classifier.onnx`` (format in ``docs/bundle.md``). ``load_bundle`` verifies everything before the
+service may use it and refuses, with a message that says what is wrong, a bundle that is missing a
+file, has a file whose sha256 differs from the manifest, or was made for another format, layout
+or feature version.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.errors import BundleError
+from onboard.features import FEATURES_VERSION, N_FEATURES
+from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM
+
+BUNDLE_FORMAT = "superball-bundle"
+BUNDLE_FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class Bundle:
+    """A verified bundle, ready to run (onnxruntime, one thread each)."""
+
+    path: Path
+    manifest: dict[str, Any]
+    _policy: Any
+    _classifier: Any
+
+    @property
+    def bar_length_m(self) -> float:
+        return float(self.manifest["bar_length_m"])
+
+    def policy(self, y: np.ndarray) -> np.ndarray:
+        """Observation ``[45]`` or ``[n, 45]`` -> reduced action ``[24]`` / ``[n, 24]`` (units of b)."""
+        y = np.asarray(y, dtype=np.float32)
+        single = y.ndim == 1
+        out = self._policy.run(None, {self._policy.get_inputs()[0].name: y.reshape(-1, OBS_DIM)})[0]
+        return out[0] if single else out
+
+    def classify(self, features: np.ndarray) -> np.ndarray:
+        """Features ``[72]`` or ``[n, 72]`` -> bottom face id(s)."""
+        x = np.asarray(features, dtype=np.float32)
+        single = x.ndim == 1
+        out = self._classifier.run(
+            None, {self._classifier.get_inputs()[0].name: x.reshape(-1, N_FEATURES)}
+        )[0]
+        out = np.asarray(out).astype(np.int64).reshape(-1)
+        return out[0] if single else out
+
+
+def _session(path: Path, what: str) -> Any:
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    opts.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as err:  # onnxruntime raises its own exception types
+        raise BundleError(f"{what} {path} is not a loadable ONNX model: {err}") from err
+
+
+def _require(cond: bool, msg: str) -> None:
+    if not cond:
+        raise BundleError(msg)
+
+
+def load_bundle(path: str | Path) -> Bundle:
+    """Load and verify a bundle directory.
+
+    Raises:
+        BundleError: with a message naming what is wrong.
+    """
+    root = Path(path)
+    _require(root.is_dir(), f"bundle {root} does not exist or is not a directory")
+    mpath = root / MANIFEST
+    _require(mpath.is_file(), f"bundle {root} has no {MANIFEST}")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise BundleError(f"bundle {root}: {MANIFEST} is not valid JSON ({err})") from err
+    _require(isinstance(manifest, dict), f"bundle {root}: {MANIFEST} must hold a JSON object")
+    _require(
+        manifest.get("format") == BUNDLE_FORMAT,
+        f"bundle {root}: format is {manifest.get('format')!r}, expected {BUNDLE_FORMAT!r}",
+    )
+    _require(
+        manifest.get("format_version") == BUNDLE_FORMAT_VERSION,
+        f"bundle {root}: format_version {manifest.get('format_version')!r}, this software reads {BUNDLE_FORMAT_VERSION}",
+    )
+    _require(
+        manifest.get("layout_version") == LAYOUT_VERSION,
+        f"bundle {root}: observation/action layout version {manifest.get('layout_version')!r}, "
+        f"this software uses {LAYOUT_VERSION} (docs/layout.md); retrain or re-export the policy",
+    )
+    _require(
+        manifest.get("features_version") == FEATURES_VERSION,
+        f"bundle {root}: classifier features version {manifest.get('features_version')!r}, this software uses {FEATURES_VERSION}",
+    )
+    b = manifest.get("bar_length_m")
+    _require(
+        isinstance(b, int | float) and 0.5 < float(b) < 5.0,
+        f"bundle {root}: implausible bar_length_m {b!r}",
+    )
+    files = manifest.get("files")
+    _require(
+        isinstance(files, dict) and {"policy", "classifier"} <= set(files),
+        f"bundle {root}: manifest must list files.policy and files.classifier",
+    )
+    sessions = {}
+    for role in ("policy", "classifier"):
+        entry = files[role]
+        _require(
+            isinstance(entry, dict) and "name" in entry and "sha256" in entry,
+            f"bundle {root}: files.{role} needs name and sha256",
+        )
+        fpath = root / str(entry["name"])
+        _require(fpath.is_file(), f"bundle {root}: {role} file {entry['name']} is missing")
+        digest = sha256_file(fpath)
+        _require(
+            digest == entry["sha256"],
+            f"bundle {root}: {role} file {entry['name']} is corrupt (sha256 {digest[:12]}... != manifest {str(entry['sha256'])[:12]}...)",
+        )
+        sessions[role] = _session(fpath, role)
+    bundle = Bundle(root, manifest, sessions["policy"], sessions["classifier"])
+    # shape check with a real inference
+    try:
+        u = bundle.policy(np.zeros(OBS_DIM, dtype=np.float32))
+        face = bundle.classify(np.zeros(N_FEATURES, dtype=np.float32))
+    except Exception as err:
+        raise BundleError(f"bundle {root}: a test inference failed: {err}") from err
+    _require(
+        np.shape(u) == (ACT_DIM,),
+        f"bundle {root}: policy returns shape {np.shape(u)}, expected ({ACT_DIM},)",
+    )
+    _require(0 <= int(face) < 20, f"bundle {root}: classifier returned face {face}, expected 0..19")
+    return bundle

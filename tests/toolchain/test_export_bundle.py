@@ -1,0 +1,117 @@
+"""ONNX export parity, kNN export parity and bundle verification (issue 4)."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from onboard.bundle import load_bundle
+from onboard.errors import BundleError
+from onboard.features import classifier_features
+from toolchain.export import knn_onnx, linear_policy_onnx, quickstep_onnx, run_onnx, write_bundle
+
+pytest.importorskip("sklearn")
+
+
+def _knn():
+    from sklearn.neighbors import KNeighborsClassifier
+
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(20, 24, 3))
+    y = rng.integers(0, 20, 2000)
+    x = classifier_features(centres[y] + 0.3 * rng.normal(size=(2000, 24, 3)))
+    return KNeighborsClassifier(5).fit(x[:1500], y[:1500]), x[1500:], y[1500:]
+
+
+def test_linear_and_quickstep_policies_match_python():
+    rng = np.random.default_rng(1)
+    w, c = rng.normal(size=(45, 24)), rng.normal(size=24)
+    y = rng.normal(size=(100, 45)).astype(np.float32)
+    assert np.allclose(
+        run_onnx(linear_policy_onnx(w, c), y), y @ w.astype(np.float32) + c, atol=1e-4
+    )
+    u = rng.uniform(0.25, 0.75, 24)
+    assert np.allclose(run_onnx(quickstep_onnx(u), y), np.broadcast_to(u, (100, 24)), atol=1e-7)
+
+
+def test_knn_onnx_equals_sklearn_on_every_sample():
+    model, xt, _ = _knn()
+    pred = run_onnx(knn_onnx(model), xt).reshape(-1)
+    assert np.array_equal(pred, model.predict(xt))
+
+
+@pytest.fixture()
+def bundle(tmp_path):
+    model, _, _ = _knn()
+    return write_bundle(
+        tmp_path / "b",
+        quickstep_onnx(np.full(24, 0.5)),
+        knn_onnx(model),
+        bar_length_m=1.94,
+        controller="quickstep",
+        system="Normal",
+        terrain="flat",
+    )
+
+
+def test_good_bundle_loads_and_runs(bundle):
+    b = load_bundle(bundle)
+    assert np.allclose(b.policy(np.zeros(45)), 0.5)
+    assert 0 <= int(b.classify(np.zeros(72))) < 20
+
+
+def test_flipped_byte_is_refused(bundle):
+    p = bundle / "policy.onnx"
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+    with pytest.raises(BundleError, match="policy file policy.onnx is corrupt"):
+        load_bundle(bundle)
+
+
+def test_missing_file_is_refused(bundle):
+    (bundle / "classifier.onnx").unlink()
+    with pytest.raises(BundleError, match="classifier file classifier.onnx is missing"):
+        load_bundle(bundle)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "match"),
+    [
+        ("layout_version", 99, "layout version 99"),
+        ("format_version", 2, "format_version 2"),
+        ("features_version", 0, "features version 0"),
+        ("format", "zip", "format is 'zip'"),
+        ("bar_length_m", -1, "implausible bar_length_m"),
+    ],
+)
+def test_wrong_versions_are_refused(bundle, key, value, match):
+    m = json.loads((bundle / "manifest.json").read_text())
+    m[key] = value
+    (bundle / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match=match):
+        load_bundle(bundle)
+
+
+def test_missing_or_garbled_manifest_and_directory(bundle, tmp_path):
+    with pytest.raises(BundleError, match="does not exist"):
+        load_bundle(tmp_path / "nope")
+    (bundle / "manifest.json").write_text("{not json")
+    with pytest.raises(BundleError, match="not valid JSON"):
+        load_bundle(bundle)
+    (bundle / "manifest.json").unlink()
+    with pytest.raises(BundleError, match="no manifest.json"):
+        load_bundle(bundle)
+
+
+def test_a_valid_onnx_of_the_wrong_shape_is_refused(bundle):
+    m = json.loads((bundle / "manifest.json").read_text())
+    # a classifier file in the policy slot: loads, but the test inference fails
+    shutil.copy(bundle / "classifier.onnx", bundle / "policy.onnx")
+    from onboard.bundle import sha256_file
+
+    m["files"]["policy"]["sha256"] = sha256_file(bundle / "policy.onnx")
+    (bundle / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError):
+        load_bundle(bundle)

@@ -1,0 +1,310 @@
+"""``python -m toolchain`` (console script ``superball-toolchain``): the offline training CLI.
+
+Subcommands:
+  quickstep  search the QuickStep baseline shape (cross-entropy method) and write it as JSON
+  eval       evaluate a controller (bundle or QuickStep JSON) with the paper's metrics
+  knn        train and export the bottom-triangle classifier from simulated rollouts
+  bundle     package a policy and a classifier as a verified bundle for the onboard service
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("toolchain")
+
+
+def _cmd_quickstep(a: argparse.Namespace) -> int:
+    from toolchain.pool import WorldSpec
+    from toolchain.quickstep import CemConfig, search
+
+    cfg = CemConfig(
+        iterations=a.iterations,
+        population=a.population,
+        elite=a.elite,
+        trials=a.trials,
+        trial_s=a.trial_seconds,
+        seed=a.seed,
+    )
+    spec = WorldSpec(system=a.system, terrain=a.terrain)
+    t0 = time.perf_counter()
+    init, earlier = None, []
+    if a.init:
+        prev = json.loads(a.init.read_text())
+        init, earlier = np.asarray(prev["u_bar_b"]), prev.get("history", [])
+    u, history = search(
+        spec, cfg, workers=a.workers, init=init, init_std_b=a.init_std if a.init else None
+    )
+    history = earlier + history
+    out = {
+        "kind": "quickstep",
+        "u_bar_b": [round(float(x), 6) for x in u],
+        "system": a.system,
+        "terrain": a.terrain,
+        "search": cfg.__dict__,
+        "history": history,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "command": "python -m toolchain " + " ".join(sys.argv[1:]),
+    }
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(out, indent=1) + "\n")
+    print(
+        f"quickstep: wrote {a.out} (best {100 * max(h['best_m_s'] for h in history):.1f} cm/s on the search trials)"
+    )
+    return 0
+
+
+def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
+    if a.bundle:
+        return ("bundle", str(a.bundle))
+    if a.quickstep:
+        return ("quickstep-json", str(a.quickstep))
+    raise SystemExit("give --bundle DIR or --quickstep JSON")
+
+
+def _eval_trial(
+    ep: object, spec: tuple[str, object], seed: int, seconds: float, constant: bool, heading: float
+) -> tuple[object, list[list[float]]]:
+    from toolchain.controllers import from_spec
+    from toolchain.evaluate import run_trial
+
+    ctrl = from_spec(spec, ep.cfg.robot.b)  # type: ignore[attr-defined]
+    r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)  # type: ignore[arg-type]
+    return r, ep.tracker.points[
+        : max(len(r.waypoints_hit) + len(r.waypoints_missed) + 2, 2)
+    ].tolist()  # type: ignore[attr-defined]
+
+
+def _cmd_eval(a: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
+    from toolchain.pool import WorldSpec, run_parallel
+
+    spec = _controller_spec(a)
+    world = WorldSpec(
+        system=a.system, terrain=a.terrain, terrain_seed=a.terrain_seed, slope_deg=a.slope
+    )
+    seeds = eval_seeds(a.trials)
+    rng = np.random.default_rng(0)
+    headings = rng.uniform(-np.pi, np.pi, a.trials)
+    t0 = time.perf_counter()
+    results, paths = [], []
+    args = [
+        (spec, s, a.seconds, a.constant_heading, float(h))
+        for s, h in zip(seeds, headings, strict=True)
+    ]
+    with tqdm(
+        total=len(args), desc=f"eval {a.system}/{a.terrain}", unit="trial", disable=a.no_progress
+    ) as bar:
+        for r, wp in run_parallel(world, _eval_trial, args, a.workers):
+            results.append(r)
+            paths.append(np.array(wp))
+            bar.update(1)
+    wall = time.perf_counter() - t0
+    s = summarise(results)
+    name = a.name or (Path(a.bundle).name if a.bundle else Path(a.quickstep).stem)
+    row = table_row(name, f"{a.train_system or '?'}→{a.system}", s)
+    a.out.mkdir(parents=True, exist_ok=True)
+    task = "constant heading" if a.constant_heading else "waypoints"
+    (a.out / "table.md").write_text(
+        f"{a.trials} trials × {a.seconds:g} s, {a.terrain}, {task}, seeds {seeds[0]}..{seeds[-1]}\n\n"
+        f"{TABLE_HEADER}\n{row}\n\nwall time {wall:.0f} s; command: python -m toolchain {' '.join(sys.argv[1:])}\n"
+    )
+    (a.out / "results.json").write_text(
+        json.dumps(
+            {
+                "controller": name,
+                "system": a.system,
+                "terrain": a.terrain,
+                "task": task,
+                "trials": a.trials,
+                "seconds": a.seconds,
+                "seeds": seeds,
+                "wall_s": round(wall, 1),
+                "summary": s,
+                "per_trial": [r.as_dict() for r in results],
+                "command": "python -m toolchain " + " ".join(sys.argv[1:]),
+            },
+            indent=1,
+        )
+        + "\n"
+    )
+    plot_tracks(results, paths, a.out / "tracks.png", f"{name} on {a.system}/{a.terrain} ({task})")
+    print(TABLE_HEADER)
+    print(row)
+    if a.constant_heading:
+        print(
+            f"constant heading: distance {s['distance_m']['mean']:.2f} ± {s['distance_m']['std']:.2f} m, "
+            f"speed {100 * s['distance_m']['mean'] / a.seconds:.1f} cm/s, drift {s['drift_deg']['mean']:.1f} ± {s['drift_deg']['std']:.1f} deg"
+        )
+    print(f"eval: trials={a.trials} wall_s={wall:.0f} out={a.out}")
+    return 0
+
+
+def _cmd_knn(a: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from toolchain import knn
+    from toolchain.export import knn_onnx, run_onnx
+    from toolchain.pool import WorldSpec
+
+    u = np.asarray(json.loads(a.quickstep.read_text())["u_bar_b"])
+    world = WorldSpec(system=a.system, terrain=a.terrain)
+    steps = round(a.seconds / 0.1)
+    train_seeds = [2_000_000 + i for i in range(a.train_rollouts)]
+    test_seeds = [3_000_000 + i for i in range(a.test_rollouts)]
+    t0 = time.perf_counter()
+    with tqdm(
+        total=a.train_rollouts + a.test_rollouts,
+        desc="kNN rollouts",
+        unit="rollout",
+        disable=a.no_progress,
+    ) as bar:
+        x, y = knn.collect_samples(world, u, train_seeds, steps, a.workers, bar)
+        xt, yt = knn.collect_samples(world, u, test_seeds, steps, a.workers, bar)
+    model = knn.train(x, y, a.k)
+    rep = knn.report(model, xt, yt)
+    blob = knn_onnx(model)
+    onnx_pred = run_onnx(blob, xt).reshape(-1)
+    skl_pred = model.predict(xt)
+    rep["onnx_equals_sklearn"] = int(np.sum(onnx_pred == skl_pred))
+    rep["train_samples"] = int(len(y))
+    rep["k"] = a.k
+    rep["wall_s"] = round(time.perf_counter() - t0, 1)
+    rep["command"] = "python -m toolchain " + " ".join(sys.argv[1:])
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "classifier.onnx").write_bytes(blob)
+    (a.out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
+    print(
+        f"knn: held-out accuracy {100 * rep['accuracy']:.2f} % on {rep['samples']} samples "
+        f"({rep['errors_between_neighbouring_faces']} of {rep['errors']} errors between neighbouring faces); "
+        f"ONNX equals scikit-learn on {rep['onnx_equals_sklearn']} of {rep['samples']}"
+    )
+    return 0 if rep["onnx_equals_sklearn"] == rep["samples"] else 1
+
+
+def _cmd_bundle(a: argparse.Namespace) -> int:
+    from onboard.bundle import load_bundle
+    from toolchain.export import quickstep_onnx, run_onnx, write_bundle
+
+    q = json.loads(a.quickstep.read_text())
+    u = np.asarray(q["u_bar_b"], dtype=np.float32)
+    policy = quickstep_onnx(u)
+    y = np.random.default_rng(0).normal(size=(64, 45)).astype(np.float32)
+    if not np.allclose(run_onnx(policy, y), u[None, :], atol=1e-6):
+        raise SystemExit("QuickStep ONNX does not reproduce the shape")
+    evaluation = json.loads(a.evaluation.read_text())["summary"] if a.evaluation else {}
+    classifier_report = (
+        json.loads((a.classifier.parent / "report.json").read_text())
+        if (a.classifier.parent / "report.json").exists()
+        else {}
+    )
+    out = write_bundle(
+        a.out,
+        policy,
+        a.classifier.read_bytes(),
+        bar_length_m=1.94,
+        controller="quickstep",
+        system=q["system"],
+        terrain=q["terrain"],
+        evaluation=evaluation,
+        classifier_report={
+            k: classifier_report.get(k) for k in ("accuracy", "samples", "k", "onnx_equals_sklearn")
+        },
+        command="python -m toolchain " + " ".join(sys.argv[1:]),
+    )
+    load_bundle(out)
+    print(f"bundle: wrote and verified {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m toolchain",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("-v", "--verbose", action="store_true")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    q = sub.add_parser("quickstep", help="search the QuickStep baseline shape")
+    q.add_argument("--system", default="normal")
+    q.add_argument("--terrain", default="flat")
+    q.add_argument("--iterations", type=int, default=10)
+    q.add_argument("--population", type=int, default=24)
+    q.add_argument("--elite", type=int, default=6)
+    q.add_argument("--trials", type=int, default=6, help="common trials per candidate")
+    q.add_argument("--trial-seconds", type=float, default=20.0)
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--workers", type=int, default=None, help="default: one per core")
+    q.add_argument(
+        "--init", type=Path, default=None, help="continue from an earlier QuickStep JSON"
+    )
+    q.add_argument("--init-std", type=float, default=0.05, help="spread around --init, units of b")
+    q.add_argument("--out", type=Path, required=True, help="JSON file for the shape")
+    q.set_defaults(fn=_cmd_quickstep)
+
+    e = sub.add_parser("eval", help="evaluate a controller with the paper's metrics")
+    e.add_argument("--bundle", type=Path, help="bundle directory")
+    e.add_argument("--quickstep", type=Path, help="QuickStep JSON from `quickstep`")
+    e.add_argument("--name", default=None, help="name in the table")
+    e.add_argument("--system", default="normal")
+    e.add_argument("--train-system", default=None, help="for the table's train→test column")
+    e.add_argument("--terrain", default="flat")
+    e.add_argument("--terrain-seed", type=int, default=0)
+    e.add_argument("--slope", type=float, default=25.0)
+    e.add_argument("--trials", type=int, default=64)
+    e.add_argument("--seconds", type=float, default=100.0)
+    e.add_argument("--constant-heading", action="store_true", help="hardware-style task (Sec. 8.2)")
+    e.add_argument("--workers", type=int, default=None)
+    e.add_argument("--no-progress", action="store_true")
+    e.add_argument(
+        "--out", type=Path, required=True, help="directory for table.md, results.json, tracks.png"
+    )
+    e.set_defaults(fn=_cmd_eval)
+
+    k = sub.add_parser("knn", help="train the bottom-triangle kNN classifier and export it to ONNX")
+    k.add_argument(
+        "--quickstep", type=Path, required=True, help="controller used to generate the rollouts"
+    )
+    k.add_argument("--system", default="normal")
+    k.add_argument("--terrain", default="flat")
+    k.add_argument("--train-rollouts", type=int, default=48)
+    k.add_argument("--test-rollouts", type=int, default=16)
+    k.add_argument("--seconds", type=float, default=60.0, help="per rollout")
+    k.add_argument("-k", type=int, default=5, help="neighbours")
+    k.add_argument("--workers", type=int, default=None)
+    k.add_argument("--no-progress", action="store_true")
+    k.add_argument(
+        "--out", type=Path, required=True, help="directory for classifier.onnx and report.json"
+    )
+    k.set_defaults(fn=_cmd_knn)
+
+    b = sub.add_parser("bundle", help="package policy + classifier as a verified bundle")
+    b.add_argument("--quickstep", type=Path, required=True)
+    b.add_argument("--classifier", type=Path, required=True, help="classifier.onnx from `knn`")
+    b.add_argument("--evaluation", type=Path, default=None, help="results.json from `eval`")
+    b.add_argument("--out", type=Path, required=True)
+    b.set_defaults(fn=_cmd_bundle)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if a.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(a.fn(a))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

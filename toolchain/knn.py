@@ -1,0 +1,69 @@
+"""Bottom-triangle classifier (paper Sec. 8.1): k-nearest neighbours on the 72 accelerometer
+features (``onboard.features``), trained on simulated rollouts labelled with the true mu.
+
+Data: rollouts of a controller on the evaluation task (meandering waypoints, exploration noise),
+every control step a sample. Train and held-out sets come from disjoint reset seeds.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from onboard.robot.topology import topology
+from toolchain.controllers import quickstep
+from toolchain.pool import WorldSpec, run_parallel
+from toolchain.rollout import collect
+
+DEFAULT_K = 5
+
+
+def _samples(ep: Any, u_bar: np.ndarray, seed: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    r = collect(ep, quickstep(u_bar, ep.cfg.robot.b), seed, steps)
+    return r.features, r.face
+
+
+def collect_samples(
+    spec: WorldSpec,
+    u_bar: np.ndarray,
+    seeds: list[int],
+    steps: int,
+    workers: int | None = None,
+    progress: Any = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Features ``[n, 72]`` and true faces ``[n]`` from rollouts with the given seeds."""
+    xs, ys = [], []
+    for x, y in run_parallel(spec, _samples, [(u_bar, s, steps) for s in seeds], workers):
+        xs.append(x)
+        ys.append(y)
+        if progress is not None:
+            progress.update(1)
+    return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.int64)
+
+
+def train(x: np.ndarray, y: np.ndarray, k: int = DEFAULT_K) -> Any:
+    from sklearn.neighbors import KNeighborsClassifier
+
+    return KNeighborsClassifier(n_neighbors=k).fit(x, y)
+
+
+def report(model: Any, x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+    """Held-out accuracy and which faces it confuses (and whether they are neighbours)."""
+    topo = topology()
+    pred = model.predict(x)
+    wrong = pred != y
+    pairs = Counter((int(a), int(b)) for a, b in zip(y[wrong], pred[wrong], strict=True))
+    neighbour = sum(n for (a, b), n in pairs.items() if b in topo.face_neighbors[a])
+    per_face = {int(f): float(np.mean(pred[y == f] == f)) for f in np.unique(y)}
+    return {
+        "samples": int(len(y)),
+        "accuracy": float(np.mean(~wrong)),
+        "errors": int(wrong.sum()),
+        "errors_between_neighbouring_faces": int(neighbour),
+        "top_confusions": [
+            {"true": a, "predicted": b, "count": n} for (a, b), n in pairs.most_common(8)
+        ],
+        "per_face_accuracy": per_face,
+    }

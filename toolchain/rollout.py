@@ -1,0 +1,106 @@
+"""Seeded rollouts with smooth exploration noise (paper Sec. 6.3), recorded for training and for
+the classifier.
+
+Noise: white Gaussian noise per cable, smoothed over time with a Gaussian kernel (``smooth_steps``
+standard deviation, 3 control steps = 0.3 s by default), rescaled to a standard deviation of
+``amplitude_b`` (0.08 b) and multiplied by one U(0, 1) factor per rollout; it is added to the
+reduced action before H^-1, as the policy's own output would be.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.features import classifier_features
+from onboard.robot.layout import action_to_rest_lengths
+from sim.episode import Episode
+from sim.errors import SimulationDiverged
+from toolchain.controllers import ReducedController
+
+NOISE_AMPLITUDE_B = 0.08
+
+
+def smooth_noise(
+    rng: np.random.Generator, steps: int, dim: int, amplitude: float, smooth_steps: float = 3.0
+) -> np.ndarray:
+    """``[steps, dim]`` temporally smooth Gaussian noise with standard deviation ``amplitude``."""
+    if amplitude == 0.0 or steps == 0:
+        return np.zeros((steps, dim))
+    half = int(np.ceil(3 * smooth_steps))
+    k = np.exp(-0.5 * (np.arange(-half, half + 1) / smooth_steps) ** 2)
+    white = rng.normal(size=(steps + 2 * half, dim))
+    out = np.stack([np.convolve(white[:, i], k, mode="valid") for i in range(dim)], axis=1)
+    return out / out.std() * amplitude if out.std() > 0 else out
+
+
+@dataclass(frozen=True, eq=False)
+class Rollout:
+    """One recorded rollout of T control steps (arrays indexed by step; states have T + 1)."""
+
+    seed: int
+    noise_scale: float
+    obs: np.ndarray  # [T, 45]
+    action: np.ndarray  # [T, 24] reduced action applied (policy + noise), units of b
+    j: np.ndarray  # [T] selected relabeling
+    face: np.ndarray  # [T + 1] true bottom face
+    node_pos: np.ndarray  # [T + 1, 12, 3]
+    node_vel: np.ndarray  # [T + 1, 12, 3]
+    bar_omega: np.ndarray  # [T + 1, 6, 3]
+    rest: np.ndarray  # [T + 1, 24]
+    goal: np.ndarray  # [T, 2] commanded direction
+    features: np.ndarray  # [T + 1, 72] classifier features from the accelerometers
+    hits: int
+    misses: int
+    diverged: bool
+
+    @property
+    def steps(self) -> int:
+        return len(self.obs)
+
+
+def collect(
+    ep: Episode, ctrl: ReducedController, seed: int, steps: int, noise_b: float = NOISE_AMPLITUDE_B
+) -> Rollout:
+    """Reset with ``seed`` and run ``steps`` control steps of ``ctrl`` plus smooth noise."""
+    rng = np.random.default_rng([seed, 7])
+    scale = float(rng.uniform())
+    noise = scale * smooth_noise(rng, steps, 24, noise_b)
+    step = ep.reset(seed)
+    b = ep.cfg.robot.b
+    obs, act, js, goal = [], [], [], []
+    truths, feats = [step.truth], [classifier_features(step.sensors.accel_m_s2)]
+    diverged = False
+    for t in range(steps):
+        g = ep.goal_direction()
+        d = ctrl.decide(step, g)
+        u = np.clip(d.reduced_action + noise[t], 0.25, 0.75)
+        try:
+            step = ep.step(action_to_rest_lengths(u, d.remap, b))
+        except SimulationDiverged:
+            diverged = True
+            break
+        obs.append(d.observation)
+        act.append(u)
+        js.append(d.remap.j)
+        goal.append(g)
+        truths.append(step.truth)
+        feats.append(classifier_features(step.sensors.accel_m_s2))
+    return Rollout(
+        seed=seed,
+        noise_scale=scale,
+        obs=np.array(obs, dtype=np.float32).reshape(-1, 45),
+        action=np.array(act).reshape(-1, 24),
+        j=np.array(js, dtype=np.int64),
+        face=np.array([t.bottom_face for t in truths]),
+        node_pos=np.array([t.node_pos_m for t in truths]),
+        node_vel=np.array([t.node_vel_m_s for t in truths]),
+        bar_omega=np.array([t.bar_omega_rad_s for t in truths]),
+        rest=np.array([t.rest_length_m for t in truths]),
+        goal=np.array(goal).reshape(-1, 2),
+        features=np.array(feats),
+        hits=ep.tracker.hits,
+        misses=ep.tracker.misses,
+        diverged=diverged,
+    )
