@@ -32,6 +32,7 @@ def _cmd_quickstep(a: argparse.Namespace) -> int:
         trials=a.trials,
         trial_s=a.trial_seconds,
         seed=a.seed,
+        task=a.task,
     )
     spec = WorldSpec(system=a.system, terrain=a.terrain)
     t0 = time.perf_counter()
@@ -244,6 +245,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--trials", type=int, default=6, help="common trials per candidate")
     q.add_argument("--trial-seconds", type=float, default=20.0)
     q.add_argument("--seed", type=int, default=0)
+    q.add_argument(
+        "--task",
+        choices=["heading", "waypoints"],
+        default="heading",
+        help="score: progress along a constant heading, or forward speed on waypoints",
+    )
     q.add_argument("--workers", type=int, default=None, help="default: one per core")
     q.add_argument(
         "--init", type=Path, default=None, help="continue from an earlier QuickStep JSON"

@@ -28,9 +28,17 @@ class CemConfig:
     init_std_b: float = 0.12
     min_std_b: float = 0.02
     seed: int = 0
+    task: str = (
+        "heading"  # "heading": progress along a constant heading; "waypoints": forward speed
+    )
 
 
-def _score(ep: object, u: np.ndarray, seed: int, duration_s: float, heading: float) -> float:
+def _score(
+    ep: object, u: np.ndarray, seed: int, duration_s: float, heading: float, task: str = "heading"
+) -> float:
+    if task == "waypoints":  # forward speed toward the active waypoint on a meandering path
+        w = run_trial(ep, quickstep(u, ep.cfg.robot.b), seed, duration_s)  # type: ignore[attr-defined]
+        return w.forward_cm_s / 100.0
     r = run_trial(
         ep,
         quickstep(u, ep.cfg.robot.b),
@@ -69,7 +77,7 @@ def search(
     for it in range(cfg.iterations):
         pop = np.clip(mean + std * rng.normal(size=(cfg.population, 24)), 0.25, 0.75)
         pop[0] = mean  # the current mean is always re-scored on the same trials
-        args = [(u, s, cfg.trial_s, h) for u in pop for s, h in seeds]
+        args = [(u, s, cfg.trial_s, h, cfg.task) for u in pop for s, h in seeds]
         scores = (
             np.array(list(run_parallel(spec, _score, args, workers)))
             .reshape(cfg.population, cfg.trials)

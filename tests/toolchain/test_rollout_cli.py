@@ -29,23 +29,93 @@ def test_collect_records_a_consistent_rollout():
 
 def test_cli_pipeline_smoke(tmp_path, capsys):
     qs = tmp_path / "qs.json"
-    assert main(["quickstep", "--iterations", "1", "--population", "3", "--elite", "2", "--trials", "1",
-                 "--trial-seconds", "1", "--workers", "1", "--out", str(qs)]) == 0
+    assert (
+        main(
+            [
+                "quickstep",
+                "--iterations",
+                "1",
+                "--population",
+                "3",
+                "--elite",
+                "2",
+                "--trials",
+                "1",
+                "--trial-seconds",
+                "1",
+                "--workers",
+                "1",
+                "--out",
+                str(qs),
+            ]
+        )
+        == 0
+    )
     assert len(json.loads(qs.read_text())["u_bar_b"]) == 24
     knn_dir = tmp_path / "knn"
-    assert main(["knn", "--quickstep", str(qs), "--train-rollouts", "2", "--test-rollouts", "1",
-                 "--seconds", "2", "--workers", "1", "--no-progress", "--out", str(knn_dir)]) == 0
+    assert (
+        main(
+            [
+                "knn",
+                "--quickstep",
+                str(qs),
+                "--train-rollouts",
+                "2",
+                "--test-rollouts",
+                "1",
+                "--seconds",
+                "2",
+                "--workers",
+                "1",
+                "--no-progress",
+                "--out",
+                str(knn_dir),
+            ]
+        )
+        == 0
+    )
     rep = json.loads((knn_dir / "report.json").read_text())
     assert rep["onnx_equals_sklearn"] == rep["samples"] > 0
     ev = tmp_path / "eval"
-    assert main(["eval", "--quickstep", str(qs), "--trials", "2", "--seconds", "2", "--workers", "1",
-                 "--no-progress", "--out", str(ev)]) == 0
+    assert (
+        main(
+            [
+                "eval",
+                "--quickstep",
+                str(qs),
+                "--trials",
+                "2",
+                "--seconds",
+                "2",
+                "--workers",
+                "1",
+                "--no-progress",
+                "--out",
+                str(ev),
+            ]
+        )
+        == 0
+    )
     res = json.loads((ev / "results.json").read_text())
     assert res["seeds"] == [1_000_000, 1_000_001] and len(res["per_trial"]) == 2
     assert (ev / "tracks.png").stat().st_size > 5000
     bundle = tmp_path / "bundle"
-    assert main(["bundle", "--quickstep", str(qs), "--classifier", str(knn_dir / "classifier.onnx"),
-                 "--evaluation", str(ev / "results.json"), "--out", str(bundle)]) == 0
+    assert (
+        main(
+            [
+                "bundle",
+                "--quickstep",
+                str(qs),
+                "--classifier",
+                str(knn_dir / "classifier.onnx"),
+                "--evaluation",
+                str(ev / "results.json"),
+                "--out",
+                str(bundle),
+            ]
+        )
+        == 0
+    )
     from onboard.bundle import load_bundle
 
     b = load_bundle(bundle)

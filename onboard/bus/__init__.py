@@ -1,0 +1,1 @@
+"""The CAN bus: message definitions (``superball.dbc``), encoding/decoding, transports."""

@@ -1,0 +1,226 @@
+"""Encode and decode the bus's frames through the DBC (cantools), for both sides of the bus.
+
+``decode`` never raises: a frame that is not ours or not well-formed comes back as a
+``BadFrame`` with the reason, so the 10 Hz path can count it, log it (rate-limited) and go on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from onboard.bus.dbc_gen import (
+    CMD_GROUP,
+    ID_ACCEL,
+    ID_ESTOP,
+    ID_GYRO,
+    ID_HEARTBEAT,
+    ID_MOTOR_CMD,
+    ID_STATE,
+    N_MODULES,
+)
+
+HOLD_VELOCITY = -327.68  # raw 0x8000 in a MOTOR_CMD slot: hold (motor off, brake on)
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A well-formed frame: ``kind`` in {state, accel, gyro, motor_cmd, heartbeat, estop}."""
+
+    kind: str
+    module: int  # module id, or command group for motor_cmd, -1 for bus-wide messages
+    values: dict[str, float]
+    timestamp: float
+
+
+@dataclass(frozen=True)
+class BadFrame:
+    reason: str
+    arbitration_id: int
+
+
+@cache
+def database() -> Any:
+    import cantools
+
+    text = resources.files("onboard.bus").joinpath("superball.dbc").read_text()
+    return cantools.database.load_string(text, database_format="dbc")
+
+
+@cache
+def _by_id() -> dict[int, tuple[str, int, Any]]:
+    table: dict[int, tuple[str, int, Any]] = {}
+    db = database()
+    for msg in db.messages:
+        fid = msg.frame_id
+        if fid == ID_ESTOP:
+            table[fid] = ("estop", -1, msg)
+        elif fid == ID_HEARTBEAT:
+            table[fid] = ("heartbeat", -1, msg)
+        elif ID_MOTOR_CMD <= fid < ID_MOTOR_CMD + N_MODULES // CMD_GROUP:
+            table[fid] = ("motor_cmd", fid - ID_MOTOR_CMD, msg)
+        elif ID_STATE <= fid < ID_STATE + N_MODULES:
+            table[fid] = ("state", fid - ID_STATE, msg)
+        elif ID_ACCEL <= fid < ID_ACCEL + N_MODULES:
+            table[fid] = ("accel", fid - ID_ACCEL, msg)
+        elif ID_GYRO <= fid < ID_GYRO + N_MODULES:
+            table[fid] = ("gyro", fid - ID_GYRO, msg)
+    return table
+
+
+def _frame(fid: int, data: bytes) -> Any:
+    import can
+
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+
+def decode(msg: Any) -> Decoded | BadFrame:
+    """A received ``can.Message`` -> ``Decoded`` or ``BadFrame`` (never raises)."""
+    try:
+        fid = int(msg.arbitration_id)
+        if getattr(msg, "is_error_frame", False):
+            return BadFrame("error frame", fid)
+        if getattr(msg, "is_remote_frame", False):
+            return BadFrame("remote frame", fid)
+        if getattr(msg, "is_extended_id", False):
+            return BadFrame("extended identifier", fid)
+        entry = _by_id().get(fid)
+        if entry is None:
+            return BadFrame("unknown identifier", fid)
+        kind, module, dbmsg = entry
+        data = bytes(msg.data)
+        if len(data) != dbmsg.length:
+            return BadFrame(f"length {len(data)}, expected {dbmsg.length}", fid)
+        values = dbmsg.decode(data, decode_choices=False, scaling=True)
+        return Decoded(
+            kind, module, {k: float(v) for k, v in values.items()}, float(msg.timestamp or 0.0)
+        )
+    except Exception as err:  # anything a hostile frame can provoke
+        return BadFrame(f"undecodable: {err}", int(getattr(msg, "arbitration_id", -1) or -1))
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return float(min(max(x, lo), hi)) if np.isfinite(x) else 0.0
+
+
+# --- onboard side ----------------------------------------------------------------------------
+
+
+def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray) -> list[Any]:
+    """24 spool velocity commands (``hold`` True: motor off) -> 6 MOTOR_CMD frames."""
+    frames = []
+    table = _by_id()
+    for g in range(N_MODULES // CMD_GROUP):
+        fid = ID_MOTOR_CMD + g
+        vals = {}
+        for k in range(CMD_GROUP):
+            m = g * CMD_GROUP + k
+            v = HOLD_VELOCITY if hold[m] else _clip(float(velocity_rad_s[m]), -327.67, 327.67)
+            vals[f"velocity_{m:02d}"] = v
+        frames.append(_frame(fid, table[fid][2].encode(vals)))
+    return frames
+
+
+def encode_heartbeat(state: int, tick: int, faults: int) -> Any:
+    msg = _by_id()[ID_HEARTBEAT][2]
+    return _frame(
+        ID_HEARTBEAT,
+        msg.encode({"state": state & 0xFF, "tick": tick & 0xFFFF, "faults": faults & 0xFF}),
+    )
+
+
+def encode_estop(active: bool, source: int = 0) -> Any:
+    return _frame(
+        ID_ESTOP, _by_id()[ID_ESTOP][2].encode({"active": int(active), "source": source & 0xFF})
+    )
+
+
+# --- module side (the simulated robot, bench tools) ---------------------------------------------
+
+
+def encode_state(
+    module: int, angle_rad: float, velocity_rad_s: float, status: int, counter: int
+) -> Any:
+    fid = ID_STATE + module
+    return _frame(
+        fid,
+        _by_id()[fid][2].encode(
+            {
+                "encoder_angle": _clip(angle_rad, -214748.0, 214748.0),
+                "motor_velocity": _clip(velocity_rad_s, -327.67, 327.67),
+                "status": status & 0xFF,
+                "counter": counter & 0xFF,
+            }
+        ),
+    )
+
+
+def encode_accel(module: int, a: np.ndarray, counter: int) -> Any:
+    fid = ID_ACCEL + module
+    return _frame(
+        fid,
+        _by_id()[fid][2].encode(
+            {
+                "ax": _clip(a[0], -65.5, 65.5),
+                "ay": _clip(a[1], -65.5, 65.5),
+                "az": _clip(a[2], -65.5, 65.5),
+                "counter": counter & 0xFF,
+            }
+        ),
+    )
+
+
+def encode_gyro(module: int, w: np.ndarray, counter: int) -> Any:
+    fid = ID_GYRO + module
+    return _frame(
+        fid,
+        _by_id()[fid][2].encode(
+            {
+                "gx": _clip(w[0], -32.7, 32.7),
+                "gy": _clip(w[1], -32.7, 32.7),
+                "gz": _clip(w[2], -32.7, 32.7),
+                "counter": counter & 0xFF,
+            }
+        ),
+    )
+
+
+def bus_load(bitrate: int = 1_000_000) -> tuple[float, list[tuple[str, float, float]]]:
+    """Worst-case load of the DBC at its cycle times: (fraction, [(message, frames/s, bits)]).
+
+    Classic CAN, 11-bit id, worst-case bit stuffing: 8n + 47 + floor((34 + 8n - 1) / 4) bits for n
+    data bytes (135 for 8 bytes).
+    """
+    rows = []
+    total = 0.0
+    for msg in database().messages:
+        n = msg.length
+        bits = 8 * n + 47 + (34 + 8 * n - 1) // 4
+        rate = 1000.0 / msg.cycle_time if msg.cycle_time else 0.0
+        rows.append((msg.name, rate, float(bits)))
+        total += rate * bits
+    return total / bitrate, rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m onboard.bus.codec``: print the worst-case bus load from the DBC."""
+    load, rows = bus_load()
+    kinds: dict[str, list[float]] = {}
+    for name, rate, bits in rows:
+        key = name.rstrip("0123456789").rstrip("_")
+        k = kinds.setdefault(key, [0, 0.0, 0.0])
+        k[0] += 1
+        k[1] += rate
+        k[2] += rate * bits
+    for key, (count, rate, bps) in kinds.items():
+        print(f"{key:10s} x{int(count):2d}  {rate:7.0f} frames/s  {bps / 1e6 * 100:5.1f} %")
+    print(f"bus: worst_case_load={100 * load:.1f}% of 1 Mbit/s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

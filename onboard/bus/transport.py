@@ -1,0 +1,41 @@
+"""Open the bus named by configuration: SocketCAN (robot), slcan over a serial port (bench USB
+adapters, pyserial), python-can ``virtual`` (tests in one process), or ``tcp`` (the loopback hub
+of ``onboard.bus.tcphub``, for two processes)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+INTERFACES = ("socketcan", "slcan", "virtual", "tcp")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str = "virtual"
+    channel: str = "superball"
+    bitrate: int = 1_000_000
+
+    def __post_init__(self) -> None:
+        if self.interface not in INTERFACES:
+            raise ValueError(f"bus interface must be one of {INTERFACES}, got {self.interface!r}")
+        if self.bitrate <= 0:
+            raise ValueError("bitrate must be positive")
+
+
+def open_bus(cfg: BusConfig) -> Any:
+    """A python-can bus for ``cfg``; raises ``can.CanInitializationError`` when it cannot open."""
+    import can
+
+    if cfg.interface == "tcp":
+        from onboard.bus.tcphub import TcpHubBus
+
+        return TcpHubBus(channel=cfg.channel)
+    if cfg.interface == "virtual":
+        return can.Bus(interface="virtual", channel=cfg.channel, receive_own_messages=False)
+    if cfg.interface == "slcan":
+        # channel: serial device, e.g. /dev/ttyACM0; sleep_after_open=0 (REFERENCE.md section 4)
+        return can.Bus(
+            interface="slcan", channel=cfg.channel, bitrate=cfg.bitrate, sleep_after_open=0
+        )
+    return can.Bus(interface="socketcan", channel=cfg.channel)

@@ -1,0 +1,113 @@
+"""The bus definition, codec and transports (issue 5, part)."""
+
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from onboard.bus import codec
+from onboard.bus.dbc_gen import generate
+from onboard.bus.tcphub import Hub, TcpHubBus
+from onboard.bus.transport import BusConfig, open_bus
+
+
+def test_dbc_is_generated_and_in_sync():
+    path = Path(codec.__file__).with_name("superball.dbc")
+    assert path.read_text() == generate(), (
+        "run: python -m onboard.bus.dbc_gen > onboard/bus/superball.dbc"
+    )
+    assert len(codec.database().messages) == 2 + 6 + 3 * 24
+
+
+def test_worst_case_bus_load_is_under_half():
+    load, rows = codec.bus_load()
+    assert 0.05 < load < 0.5
+    assert all(bits <= 135 for _, _, bits in rows)
+
+
+def test_round_trips():
+    f = codec.encode_state(5, 123.4567, -2.5, 0b11, 300)
+    d = codec.decode(f)
+    assert d.kind == "state" and d.module == 5
+    assert abs(d.values["encoder_angle"] - 123.4567) < 1e-4 and d.values["counter"] == 300 % 256
+    d = codec.decode(codec.encode_accel(23, np.array([0.1, -9.8, 3.0]), 1))
+    assert d.kind == "accel" and d.module == 23 and abs(d.values["ay"] + 9.8) < 0.002
+    d = codec.decode(codec.encode_gyro(0, np.array([1.0, 2.0, -3.0]), 2))
+    assert d.kind == "gyro" and abs(d.values["gz"] + 3.0) < 0.001
+    frames = codec.encode_motor_cmds(np.arange(24) * 0.1, np.arange(24) % 5 == 0)
+    assert len(frames) == 6
+    vals = {}
+    for fr in frames:
+        vals.update(codec.decode(fr).values)
+    assert vals["velocity_00"] == codec.HOLD_VELOCITY and abs(vals["velocity_03"] - 0.3) < 0.01
+    hb = codec.decode(codec.encode_heartbeat(1, 70000, 3))
+    assert hb.kind == "heartbeat" and hb.values["tick"] == 70000 % 65536
+    assert codec.decode(codec.encode_estop(True)).values["active"] == 1
+
+
+def test_out_of_range_and_nan_values_are_clipped_not_raised():
+    d = codec.decode(codec.encode_accel(1, np.array([np.nan, 1e9, -1e9]), 0))
+    assert d.values["ax"] == 0.0 and d.values["ay"] > 65 and d.values["az"] < -65
+    frames = codec.encode_motor_cmds(np.full(24, np.inf), np.zeros(24, bool))
+    assert all(isinstance(codec.decode(f), codec.Decoded) for f in frames)
+
+
+def test_bad_frames_come_back_as_reasons():
+    cases = [
+        (
+            can.Message(arbitration_id=0x7FF, data=b"\0" * 8, is_extended_id=False),
+            "unknown identifier",
+        ),
+        (can.Message(arbitration_id=0x103, data=b"\0" * 3, is_extended_id=False), "length 3"),
+        (can.Message(arbitration_id=0x103, data=b"\0" * 8, is_extended_id=True), "extended"),
+        (can.Message(arbitration_id=0x103, is_error_frame=True), "error frame"),
+        (can.Message(arbitration_id=0x103, is_remote_frame=True, is_extended_id=False), "remote"),
+    ]
+    for msg, reason in cases:
+        out = codec.decode(msg)
+        assert isinstance(out, codec.BadFrame) and reason in out.reason
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.integers(0, 0x7FF), st.binary(max_size=8), st.booleans())
+def test_fuzzed_frames_never_raise(fid, data, ext):
+    out = codec.decode(can.Message(arbitration_id=fid, data=data, is_extended_id=ext))
+    assert isinstance(out, codec.Decoded | codec.BadFrame)
+    if isinstance(out, codec.Decoded):
+        assert all(np.isfinite(v) for v in out.values.values())
+
+
+def test_tcp_hub_relays_in_order_between_clients():
+    hub = Hub().start()
+    try:
+        a, b = TcpHubBus(channel=hub.port), TcpHubBus(channel=hub.port)
+        time.sleep(0.05)
+        for i in range(200):
+            a.send(codec.encode_state(i % 24, float(i), 0.0, 0, i))
+        got = [b.recv(1.0) for _ in range(200)]
+        assert [codec.decode(m).values["encoder_angle"] for m in got] == [
+            float(i) for i in range(200)
+        ]
+        assert b.recv(0.05) is None  # a does not hear itself through b, and nothing extra arrives
+        a.shutdown()
+        b.shutdown()
+    finally:
+        hub.close()
+
+
+def test_virtual_transport_by_configuration():
+    a = open_bus(BusConfig("virtual", "t-virt"))
+    b = open_bus(BusConfig("virtual", "t-virt"))
+    try:
+        a.send(codec.encode_heartbeat(1, 2, 0))
+        assert codec.decode(b.recv(1.0)).kind == "heartbeat"
+    finally:
+        a.shutdown()
+        b.shutdown()
+    import pytest
+
+    with pytest.raises(ValueError):
+        BusConfig("pcan")
