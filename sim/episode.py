@@ -172,14 +172,15 @@ class Episode:
     def time_s(self) -> float:
         return self.physics.time_s - self._t0
 
-    def step(self, target_rest_m: np.ndarray) -> Step:
-        """One control period toward ``target_rest_m`` ``[24]`` (m, physical cable order).
+    def step(self, target_rest_m: np.ndarray, physics_steps: int | None = None) -> Step:
+        """One control period (or ``physics_steps``) toward ``target_rest_m`` ``[24]`` (m, physical
+        cable order).
 
         Raises:
             SimulationDiverged: see ``Physics.step``.
         """
         ph = self.physics
-        n = self.cfg.substeps
+        n = self.cfg.substeps if physics_steps is None else physics_steps
         w = min(IMU_WINDOW_STEPS, n)
         ph.step(target_rest_m, n - w, check=False)
         _, v0 = ph.nodes()

@@ -15,8 +15,8 @@ import numpy as np
 from numba import njit
 
 # layout of the ``p`` parameter vector
-P_HALF_LEN, P_K, P_C, P_RATE_DT, P_LO, P_HI, P_TMAX, P_SPIN = range(8)
-N_PARAMS = 8
+P_HALF_LEN, P_K, P_C, P_RATE_DT, P_LO, P_HI, P_TMAX, P_SPIN, P_ROLL_K = range(9)
+N_PARAMS = 9
 
 
 @njit(cache=True, fastmath=False)
@@ -89,7 +89,7 @@ def cable_step(
         buf: ``[N_BUF]`` working vector: rest lengths (m, updated in place by the actuator step),
             targets (m), tensions (N, output, before this step's actuator move), generalised
             forces (output) and scratch, at the ``B_*`` offsets. One array keeps the call cheap.
-        p: ``[8]`` parameters, see ``P_*``.
+        p: ``[9]`` parameters, see ``P_*``.
         cables: ``[24, 2]`` node indices.
     """
     rest = buf[B_REST:B_TARGET]
@@ -101,6 +101,7 @@ def cable_step(
     f = buf[B_F:N_BUF].reshape((12, 3))
     f[:] = 0.0
     half_len, k, c = p[P_HALF_LEN], p[P_K], p[P_C]
+    rot = np.empty((3, 3))
     node_states(gpos, gvel, half_len, x, v)
     for i in range(24):
         a, b = cables[i, 0], cables[i, 1]
@@ -151,8 +152,10 @@ def cable_step(
             tx += ry * f[n, 2] - rz * f[n, 1]
             ty += rz * f[n, 0] - rx * f[n, 2]
             tz += rx * f[n, 1] - ry * f[n, 0]
-        # roll damping about the bar axis: the cables attach off-axis at the caps on the real
-        # robot and restrain the roll that on-axis attachment here would leave free
+        # Roll about the bar's own axis. On the robot the cables attach off-axis at the caps and
+        # hold each bar's roll; here they attach on the axis, so a torsional spring keeps the bar's
+        # body x axis toward its parallel partner bar (either way: sin 2 phi, which is mirror-
+        # symmetric) and a damper stands in for the cables' damping.
         ax, ay, az = x[2 * kbar + 1, 0] - cx, x[2 * kbar + 1, 1] - cy, x[2 * kbar + 1, 2] - cz
         inv = 1.0 / (ax * ax + ay * ay + az * az)
         spin = (
@@ -160,9 +163,27 @@ def cable_step(
             * inv
             * p[P_SPIN]
         )
-        forces[6 * kbar + 0] = tx - spin * ax
-        forces[6 * kbar + 1] = ty - spin * ay
-        forces[6 * kbar + 2] = tz - spin * az
+        pb = kbar ^ 1
+        rx = 0.5 * (x[2 * pb, 0] + x[2 * pb + 1, 0]) - cx
+        ry = 0.5 * (x[2 * pb, 1] + x[2 * pb + 1, 1]) - cy
+        rz = 0.5 * (x[2 * pb, 2] + x[2 * pb + 1, 2]) - cz
+        ra = (rx * ax + ry * ay + rz * az) * inv
+        rx, ry, rz = rx - ra * ax, ry - ra * ay, rz - ra * az
+        rn = np.sqrt(rx * rx + ry * ry + rz * rz)
+        _rotation(gpos[6 * kbar : 6 * kbar + 3], rot)
+        bx, by, bz = rot[0, 0], rot[1, 0], rot[2, 0]
+        roll = 0.0
+        if rn > 1e-9:
+            # sin(phi) along the axis and cos(phi), phi = angle from r to the body x axis
+            an = np.sqrt(ax * ax + ay * ay + az * az)
+            sn = (
+                (ry * bz - rz * by) * ax + (rz * bx - rx * bz) * ay + (rx * by - ry * bx) * az
+            ) / (rn * an)
+            cs = (rx * bx + ry * by + rz * bz) / rn
+            roll = p[P_ROLL_K] * 2.0 * sn * cs / an  # torque -k sin(2 phi), per unit axis length
+        forces[6 * kbar + 0] = tx - spin * ax - roll * ax
+        forces[6 * kbar + 1] = ty - spin * ay - roll * ay
+        forces[6 * kbar + 2] = tz - spin * az - roll * az
         forces[6 * kbar + 3] = fx
         forces[6 * kbar + 4] = fy
         forces[6 * kbar + 5] = fz

@@ -34,6 +34,7 @@ class BarParams:
     endcap_mass_kg: float = 0.2
     endcap_radius_m: float = 0.08  # contact sphere
     roll_damping_n_m_s: float = 0.2  # about the bar axis; see sim.kernel.cable_step
+    roll_stiffness_n_m_rad: float = 20.0  # holds the bar's roll (off-axis cable attachment)
 
     def __post_init__(self) -> None:
         for name in ("length_m", "tube_mass_kg", "motor_mass_kg", "endcap_mass_kg"):

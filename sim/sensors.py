@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from onboard.robot.topology import topology
+from onboard.sensing import module_mounts as onboard_mounts
 from onboard.spool import SpoolParams
 
 
@@ -55,18 +56,10 @@ class SensorFrame:
 
 
 def module_mounts() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(bar ``[24]``, end sign ``[24]`` (-1 first node, +1 second), module-in-body rotation ``[24, 3, 3]``)."""
-    topo = topology()
-    node = topo.cable_module_node
-    bar = node // 2
-    sign = np.where(node % 2 == 0, -1.0, 1.0)
-    rot = np.zeros((24, 3, 3))
-    seen: dict[int, int] = {}
-    for c in range(24):
-        k = seen.get(int(node[c]), 0)
-        seen[int(node[c])] = k + 1
-        a = 0.5 * np.pi * k
-        rot[c] = [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
+    """(bar ``[24]``, end sign ``[24]`` (-1 first node, +1 second), module-in-body rotation
+    ``[24, 3, 3]``): the mounting the onboard fusion assumes (``onboard.sensing.module_mounts``)."""
+    bar, rot = onboard_mounts()
+    sign = np.where(topology().cable_module_node % 2 == 0, -1.0, 1.0)
     return bar, sign, rot
 
 

@@ -56,11 +56,18 @@ def matrix_to_rotvec(r: np.ndarray) -> np.ndarray:
     return w / (2.0 * math.sin(angle)) * angle
 
 
-def bar_frame(axis: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
-    """A rotation whose z column is the unit ``axis``, turned by ``roll_rad`` about it."""
+def bar_frame(
+    axis: np.ndarray, roll_rad: float = 0.0, toward: np.ndarray | None = None
+) -> np.ndarray:
+    """A rotation whose z column is the unit ``axis``; its x column points along ``toward``
+    (made perpendicular to the axis) or an arbitrary perpendicular, then turned by ``roll_rad``."""
     z = axis / np.linalg.norm(axis)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
+    x = np.zeros(3)
+    if toward is not None:
+        x = toward - (toward @ z) * z
+    if np.linalg.norm(x) < 1e-9:
+        helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        x = np.cross(helper, z)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     c, s = math.cos(roll_rad), math.sin(roll_rad)
@@ -68,11 +75,16 @@ def bar_frame(axis: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
 
 
 def generalized_from_nodes(q: np.ndarray, rolls: np.ndarray | None = None) -> np.ndarray:
-    """Generalised positions ``[36]`` placing each bar between its two nodes (``q [12, 3]``)."""
+    """Generalised positions ``[36]`` placing each bar between its two nodes (``q [12, 3]``).
+
+    Each bar's body x axis points toward its parallel partner bar (the roll the kernel's roll
+    spring holds), turned by ``rolls[k]`` if given.
+    """
     g = np.zeros(36)
     for k in range(6):
         a, b = q[2 * k], q[2 * k + 1]
-        r = bar_frame(b - a, 0.0 if rolls is None else float(rolls[k]))
+        partner = 0.5 * (q[2 * (k ^ 1)] + q[2 * (k ^ 1) + 1]) - 0.5 * (a + b)
+        r = bar_frame(b - a, 0.0 if rolls is None else float(rolls[k]), partner)
         g[6 * k : 6 * k + 3] = matrix_to_rotvec(r)
         g[6 * k + 3 : 6 * k + 6] = 0.5 * (a + b)
     return g
@@ -138,6 +150,7 @@ class Physics:
         self.params[kernel.P_HI] = hi
         self.params[kernel.P_TMAX] = robot.cable.max_tension_n
         self.params[kernel.P_SPIN] = robot.bar.roll_damping_n_m_s
+        self.params[kernel.P_ROLL_K] = robot.bar.roll_stiffness_n_m_rad
         self._buf = np.zeros(kernel.N_BUF)
         self._buf[kernel.B_REST : kernel.B_TENSION] = robot.neutral_rest_length_m
         kernel.warm_up()

@@ -19,7 +19,7 @@ ID_STATE = 0x100  # + module
 ID_ACCEL = 0x140  # + module
 ID_GYRO = 0x180  # + module
 
-RATE_HZ = {"STATE": 50, "ACCEL": 20, "GYRO": 20, "MOTOR_CMD": 50, "HEARTBEAT": 10, "ESTOP": 10}
+RATE_HZ = {"STATE": 50, "ACCEL": 25, "GYRO": 25, "MOTOR_CMD": 50, "HEARTBEAT": 10, "ESTOP": 10}
 
 STATUS_BITS = {
     0: "motor_enabled",

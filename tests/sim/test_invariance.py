@@ -13,7 +13,7 @@ from sim.world import matrix_to_rotvec, rotvec_to_matrix
 B = 1.94
 TOL_M = 0.01  # documented in docs/sim.md
 FLIP = np.diag([1.0, -1.0, -1.0])  # turns a bar end for end (proper)
-BODY_MIRROR = np.diag([-1.0, 1.0, 1.0])  # keeps the bar axis, makes S R D proper
+BODY_MIRROR = np.diag([1.0, -1.0, 1.0])  # keeps the bar axis and body x, makes S R D proper
 
 
 def _start():

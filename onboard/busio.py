@@ -1,0 +1,150 @@
+"""Bus I/O for the service: open (and reopen) the configured bus, drain and decode every frame
+into the ``SensorTable``, send commands, count and (rate-limited) log everything that goes wrong,
+and mirror all traffic into the raw bus log. Never raises on the control path."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+from onboard.bus import codec
+from onboard.bus.transport import BusConfig, open_bus
+from onboard.sensing import SensorTable
+
+log = logging.getLogger(__name__)
+
+
+class RateLimitedLog:
+    """At most one message per key per ``every_s``; counts what it suppressed."""
+
+    def __init__(self, logger: logging.Logger, every_s: float = 2.0) -> None:
+        self.logger, self.every = logger, every_s
+        self.last: dict[str, float] = {}
+        self.suppressed: dict[str, int] = {}
+
+    def warning(self, key: str, msg: str, *args: Any) -> None:
+        now = time.monotonic()
+        if now - self.last.get(key, -1e9) >= self.every:
+            n = self.suppressed.pop(key, 0)
+            self.logger.warning(msg + (f" (+{n} similar)" if n else ""), *args)
+            self.last[key] = now
+        else:
+            self.suppressed[key] = self.suppressed.get(key, 0) + 1
+
+
+class BusIO:
+    def __init__(
+        self,
+        cfg: BusConfig,
+        table: SensorTable,
+        bus_logger: Any = None,
+        stamp: Callable[[codec.Decoded], float] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.stamp = stamp or (lambda d: time.monotonic())
+        self.table = table
+        self.bus: Any = None
+        self.logger = bus_logger
+        self.rl = RateLimitedLog(log)
+        self.bad_frames = 0
+        self.rejected_values = 0
+        self.send_errors = 0
+        self.recv_errors = 0
+        self.frames_in = 0
+        self.frames_out = 0
+        self.last_error = ""
+        self._next_open = 0.0
+
+    def ensure_open(self) -> bool:
+        if self.bus is not None:
+            return True
+        if time.monotonic() < self._next_open:
+            return False
+        try:
+            self.bus = open_bus(self.cfg)
+            log.info("bus: opened %s %s", self.cfg.interface, self.cfg.channel)
+            return True
+        except Exception as err:  # python-can raises several kinds on open
+            self.last_error = f"bus open failed: {err}"
+            self.rl.warning(
+                "open",
+                "bus: cannot open %s %s: %s; retrying",
+                self.cfg.interface,
+                self.cfg.channel,
+                err,
+            )
+            self._next_open = time.monotonic() + 1.0
+            return False
+
+    def _handle(self, msg: Any) -> None:
+        self.frames_in += 1
+        if self.logger is not None:
+            self.logger(msg)
+        d = codec.decode(msg)
+        if isinstance(d, codec.BadFrame):
+            self.bad_frames += 1
+            self.rl.warning(
+                "bad:" + d.reason.split(":")[0],
+                "bus: ignored frame 0x%03X: %s",
+                d.arbitration_id,
+                d.reason,
+            )
+            return
+        reason = self.table.update(d, self.stamp(d))
+        if reason is not None:
+            self.rejected_values += 1
+            self.rl.warning("value:" + reason.split(":")[0], "bus: rejected value: %s", reason)
+
+    def poll(self, timeout_s: float = 0.0) -> Any:
+        """Receive one frame (waiting up to ``timeout_s``), process it and return it, or None."""
+        if not self.ensure_open():
+            return None
+        try:
+            msg = self.bus.recv(timeout=timeout_s)
+        except Exception as err:
+            self.recv_errors += 1
+            self.last_error = f"bus receive failed: {err}"
+            self.rl.warning("recv", "bus: receive failed: %s", err)
+            self._reopen()
+            return None
+        if msg is not None:
+            self._handle(msg)
+        return msg
+
+    def drain(self, max_frames: int = 100_000) -> int:
+        n = 0
+        while n < max_frames and self.poll(0.0) is not None:
+            n += 1
+        return n
+
+    def send(self, msgs: list[Any], timestamp: float) -> bool:
+        if not self.ensure_open():
+            return False
+        ok = True
+        for m in msgs:
+            m.timestamp = timestamp
+            try:
+                self.bus.send(m)
+                self.frames_out += 1
+                if self.logger is not None:
+                    self.logger(m)
+            except Exception as err:
+                self.send_errors += 1
+                ok = False
+                self.last_error = f"bus send failed: {err}"
+                self.rl.warning("send", "bus: send failed: %s", err)
+        return ok
+
+    def _reopen(self) -> None:
+        if self.cfg.interface == "tcp":  # a lost hub connection is not coming back by itself
+            self.close()
+
+    def close(self) -> None:
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except Exception:  # noqa: BLE001 - shutting down anyway
+                pass
+            self.bus = None

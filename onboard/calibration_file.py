@@ -1,0 +1,177 @@
+"""The calibration file the onboard service loads (format in ``docs/calibration.md``).
+
+TOML, versioned and dated, one ``[[spool]]`` table per module in module order (module id = cable
+id), each with the spool model (``onboard.spool``), the PID gains and the fit residuals. The
+nominal file ``onboard/data/calibration-nominal.toml`` is the shipped default.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.errors import CalibrationFileError
+from onboard.spool import N_SPOOLS, SpoolParams
+
+CALIBRATION_FORMAT_VERSION = 1
+NOMINAL = "calibration-nominal.toml"
+
+
+@dataclass(frozen=True)
+class PidGains:
+    kp: float  # (rad/s) per rad of spool-angle error
+    ki: float  # (rad/s) per (rad s)
+    kd: float  # (rad/s) per (rad/s)
+    max_velocity_rad_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("kp", "ki", "kd", "max_velocity_rad_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise CalibrationFileError(
+                    f"PID gain {name} must be a finite number >= 0, got {v!r}"
+                )
+        if self.max_velocity_rad_s <= 0 or self.kp <= 0:
+            raise CalibrationFileError("PID kp and max_velocity_rad_s must be > 0")
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    version: int
+    date: str
+    robot: str
+    spools: SpoolParams
+    pid: tuple[PidGains, ...]  # [24]
+    residual_m: np.ndarray  # [24] RMS fit residual of each spool model (NaN: not fitted)
+    source: str
+
+    def pid_arrays(self) -> dict[str, np.ndarray]:
+        return {
+            k: np.array([getattr(g, k) for g in self.pid])
+            for k in ("kp", "ki", "kd", "max_velocity_rad_s")
+        }
+
+
+def _num(d: dict[str, Any], key: str, where: str) -> float:
+    if key not in d:
+        raise CalibrationFileError(f"{where}: missing {key}")
+    v = d[key]
+    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(float(v)):
+        raise CalibrationFileError(f"{where}: {key} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def parse_calibration(text: str, source: str = "<string>") -> Calibration:
+    """Parse and validate calibration TOML; ``CalibrationFileError`` says what is wrong."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise CalibrationFileError(f"{source}: not valid TOML ({err})") from err
+    if doc.get("format_version") != CALIBRATION_FORMAT_VERSION:
+        raise CalibrationFileError(
+            f"{source}: format_version {doc.get('format_version')!r}, this software reads {CALIBRATION_FORMAT_VERSION}"
+        )
+    spools = doc.get("spool")
+    if not isinstance(spools, list) or len(spools) != N_SPOOLS:
+        raise CalibrationFileError(
+            f"{source}: needs exactly {N_SPOOLS} [[spool]] tables, found {len(spools) if isinstance(spools, list) else 0}"
+        )
+    r, k, l0, res, pid = [], [], [], [], []
+    for i, s in enumerate(spools):
+        where = f"{source}: spool {i}"
+        if not isinstance(s, dict) or s.get("module") != i:
+            raise CalibrationFileError(f"{where}: tables must be in module order with module = {i}")
+        r.append(_num(s, "radius_m", where))
+        k.append(_num(s, "layer_m_per_rad", where))
+        l0.append(_num(s, "length_at_zero_m", where))
+        res.append(float(s.get("residual_m", float("nan"))))
+        if not 0.003 < r[-1] < 0.03:
+            raise CalibrationFileError(
+                f"{where}: radius_m {r[-1]} is implausible (expected 3-30 mm)"
+            )
+        if not 0 <= k[-1] < 1e-3:
+            raise CalibrationFileError(f"{where}: layer_m_per_rad {k[-1]} is implausible")
+        if not 0.5 < l0[-1] < 3.0:
+            raise CalibrationFileError(f"{where}: length_at_zero_m {l0[-1]} is implausible")
+        pid.append(
+            PidGains(
+                _num(s, "kp", where),
+                _num(s, "ki", where),
+                _num(s, "kd", where),
+                _num(s, "max_velocity_rad_s", where),
+            )
+        )
+    try:
+        params = SpoolParams(np.array(r), np.array(k), np.array(l0))
+    except ValueError as err:
+        raise CalibrationFileError(f"{source}: {err}") from err
+    return Calibration(
+        int(doc["format_version"]),
+        str(doc.get("date", "")),
+        str(doc.get("robot", "")),
+        params,
+        tuple(pid),
+        np.array(res),
+        source,
+    )
+
+
+def load_calibration(path: str | Path | None = None) -> Calibration:
+    """Load a calibration file, or the shipped nominal one when ``path`` is None."""
+    if path is None:
+        text = resources.files("onboard.data").joinpath(NOMINAL).read_text()
+        return parse_calibration(text, f"nominal ({NOMINAL})")
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise CalibrationFileError(f"cannot read calibration file {p}: {err}") from err
+    return parse_calibration(text, str(p))
+
+
+def dump_calibration(
+    spools: SpoolParams,
+    pid: list[PidGains] | tuple[PidGains, ...],
+    *,
+    date: str,
+    robot: str,
+    residual_m: np.ndarray | None = None,
+    comment: str = "",
+) -> str:
+    """The TOML text of a calibration (the wizard writes it; the nominal file was made by it)."""
+    lines = [f"# {line}" for line in comment.splitlines()] if comment else []
+    lines += [
+        f"format_version = {CALIBRATION_FORMAT_VERSION}",
+        f'date = "{date}"',
+        f'robot = "{robot}"',
+        "",
+    ]
+    res = np.full(N_SPOOLS, np.nan) if residual_m is None else residual_m
+    for i in range(N_SPOOLS):
+        g = pid[i]
+        lines += [
+            "[[spool]]",
+            f"module = {i}",
+            f"radius_m = {spools.radius_m[i]:.7g}",
+            f"layer_m_per_rad = {spools.layer_m_per_rad[i]:.7g}",
+            f"length_at_zero_m = {spools.length_at_zero_m[i]:.7g}",
+        ]
+        if np.isfinite(res[i]):
+            lines.append(f"residual_m = {res[i]:.3g}")
+        lines += [
+            f"kp = {g.kp:.6g}",
+            f"ki = {g.ki:.6g}",
+            f"kd = {g.kd:.6g}",
+            f"max_velocity_rad_s = {g.max_velocity_rad_s:.6g}",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+NOMINAL_PID = PidGains(kp=8.0, ki=1.0, kd=0.0, max_velocity_rad_s=34.0)

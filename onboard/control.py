@@ -1,0 +1,71 @@
+"""The 10 Hz policy step: classifier -> debouncer -> heading -> selection -> observation ->
+ONNX policy -> H^-1 -> bounds. Pure computation on fused sensor data; never raises (a failure
+comes back as a fault string and no targets)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.bundle import Bundle
+from onboard.robot.layout import build_observation
+from onboard.robot.remap import Remap, restore_cables, select
+from onboard.sensing import Fused
+from onboard.tracking import Debouncer, HeadingTracker, bar_rotations, estimated_nodes
+
+
+@dataclass(frozen=True, eq=False)
+class ControlResult:
+    raw_face: int
+    face: int | None  # debounced
+    remap: Remap | None
+    observation: np.ndarray | None
+    targets_m: np.ndarray | None  # [24] physical order, within bounds
+    fault: str | None
+
+
+class PolicyStep:
+    def __init__(
+        self, bundle: Bundle, heading_rad: float, debounce: int, rest_bounds_m: tuple[float, float]
+    ) -> None:
+        self.bundle = bundle
+        self.b = bundle.bar_length_m
+        self.heading_rad = heading_rad
+        self.debouncer = Debouncer(debounce)
+        self.tracker: HeadingTracker | None = None
+        self.bounds = rest_bounds_m
+        self._rot: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """After a safe hold: re-acquire the bottom triangle (the heading is kept)."""
+        self.debouncer.reset()
+        self._rot = None
+
+    def step(self, fused: Fused) -> ControlResult:
+        try:
+            raw = int(self.bundle.classify(fused.features))
+        except Exception as err:  # onnxruntime errors
+            return ControlResult(-1, None, None, None, None, f"classifier failed: {err}")
+        if not 0 <= raw < 20:
+            return ControlResult(raw, None, None, None, None, f"classifier answered face {raw}")
+        face = self.debouncer.update(raw)
+        if face is None:
+            return ControlResult(raw, None, None, None, None, None)  # acquiring: hold the shape
+        if self.tracker is None:
+            self.tracker = HeadingTracker(face, self.heading_rad)
+        self.tracker.on_face(face)
+        q = estimated_nodes(face, self.b)
+        goal = self.tracker.goal_world()
+        h = select(q, goal, face=face)
+        self._rot = bar_rotations(face, fused.bar_up_body, self._rot)
+        omega = np.einsum("kij,kj->ki", self._rot, fused.bar_omega_body)
+        y = build_observation(h, fused.rest_length_m, omega, goal, self.b)
+        try:
+            u = np.asarray(self.bundle.policy(y), dtype=np.float64)
+        except Exception as err:
+            return ControlResult(raw, face, h, y, None, f"policy failed: {err}")
+        if u.shape != (24,) or not np.all(np.isfinite(u)):
+            return ControlResult(raw, face, h, y, None, "policy output not finite")
+        targets = np.clip(restore_cables(u, h) * self.b, *self.bounds)
+        return ControlResult(raw, face, h, y, targets, None)

@@ -1,0 +1,119 @@
+"""Per-module sensor state from decoded frames, and sensor fusion for the controller.
+
+``SensorTable`` keeps the latest value and bus timestamp of every module's encoder, motor
+velocity, status, accelerometer and gyro, rejecting implausible values (counted, never raised).
+``fuse`` turns it into what the policy path needs: rest lengths through the calibrated spool model,
+per-bar "up" direction and angular velocity in each bar's body frame, and classifier features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.bus.codec import Decoded
+from onboard.features import classifier_features
+from onboard.spool import SpoolParams
+
+N = 24
+ENCODER_RANGE_RAD = (-50.0, 400.0)
+ACCEL_MAX = 65.0
+GYRO_MAX = 32.0
+
+
+def module_mounts() -> tuple[np.ndarray, np.ndarray]:
+    """(bar of each module ``[24]``, module-to-bar-body rotation ``[24, 3, 3]``).
+
+    Module c sits on end cap ``cable_module_node[c]``; its frame is the bar frame turned about
+    the bar axis by 0 (first module on that cap) or 90 degrees (second). The simulator's modules
+    use this same function.
+    """
+    from onboard.robot.topology import topology
+
+    node = topology().cable_module_node
+    rot = np.zeros((N, 3, 3))
+    seen: dict[int, int] = {}
+    for c in range(N):
+        k = seen.get(int(node[c]), 0)
+        seen[int(node[c])] = k + 1
+        a = 0.5 * np.pi * k
+        rot[c] = [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
+    return node // 2, rot
+
+
+@dataclass
+class SensorTable:
+    encoder_rad: np.ndarray = field(default_factory=lambda: np.zeros(N))
+    motor_vel_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(N))
+    status: np.ndarray = field(default_factory=lambda: np.zeros(N, dtype=np.int64))
+    accel: np.ndarray = field(default_factory=lambda: np.zeros((N, 3)))
+    gyro: np.ndarray = field(default_factory=lambda: np.zeros((N, 3)))
+    state_time: np.ndarray = field(default_factory=lambda: np.full(N, -np.inf))
+    accel_time: np.ndarray = field(default_factory=lambda: np.full(N, -np.inf))
+    gyro_time: np.ndarray = field(default_factory=lambda: np.full(N, -np.inf))
+    invalid: np.ndarray = field(default_factory=lambda: np.zeros(N, dtype=np.int64))
+    invalid_now: np.ndarray = field(default_factory=lambda: np.zeros(N, dtype=bool))
+    estop_active: bool = False
+
+    def update(self, d: Decoded, t: float) -> str | None:
+        """Take one decoded frame received at time ``t`` (the clock's time base); returns a reason
+        string when its values are rejected."""
+        m, v = d.module, d.values
+        if d.kind == "state":
+            ang = v["encoder_angle"]
+            if not ENCODER_RANGE_RAD[0] <= ang <= ENCODER_RANGE_RAD[1]:
+                self.invalid[m] += 1
+                self.invalid_now[m] = True
+                return f"module {m}: encoder angle {ang:.1f} rad out of range"
+            self.encoder_rad[m] = ang
+            self.motor_vel_rad_s[m] = v["motor_velocity"]
+            self.status[m] = int(v["status"])
+            self.state_time[m] = t
+            self.invalid_now[m] = False
+        elif d.kind == "accel":
+            a = np.array([v["ax"], v["ay"], v["az"]])
+            if np.max(np.abs(a)) >= ACCEL_MAX:  # saturated: an impact or a broken sensor
+                self.invalid[m] += 1
+                return f"module {m}: accelerometer saturated"
+            self.accel[m] = a
+            self.accel_time[m] = t
+        elif d.kind == "gyro":
+            w = np.array([v["gx"], v["gy"], v["gz"]])
+            if np.max(np.abs(w)) >= GYRO_MAX:
+                self.invalid[m] += 1
+                return f"module {m}: gyro saturated"
+            self.gyro[m] = w
+            self.gyro_time[m] = t
+        elif d.kind == "estop":
+            self.estop_active = bool(v["active"])
+        return None
+
+
+@dataclass(frozen=True, eq=False)
+class Fused:
+    rest_length_m: np.ndarray  # [24]
+    bar_up_body: np.ndarray  # [6, 3] unit "up" (specific force direction) in each bar's body frame
+    bar_omega_body: np.ndarray  # [6, 3] rad/s in each bar's body frame
+    features: np.ndarray  # [72] classifier input
+
+
+class Fusion:
+    """Sensor fusion with a fixed calibration."""
+
+    def __init__(self, spools: SpoolParams) -> None:
+        self.spools = spools
+        self.bar, self.mount = module_mounts()
+
+    def fuse(self, s: SensorTable) -> Fused:
+        rest = self.spools.rest_length(s.encoder_rad)
+        a_body = np.einsum("mij,mj->mi", self.mount, s.accel)
+        w_body = np.einsum("mij,mj->mi", self.mount, s.gyro)
+        up = np.zeros((6, 3))
+        om = np.zeros((6, 3))
+        np.add.at(up, self.bar, a_body)
+        np.add.at(om, self.bar, w_body)
+        om /= 4.0  # four modules per bar
+        n = np.linalg.norm(up, axis=1, keepdims=True)
+        up = np.divide(up, n, out=np.zeros_like(up), where=n > 1e-9)
+        return Fused(rest, up, om, classifier_features(s.accel))

@@ -1,0 +1,362 @@
+"""The onboard service: ``python -m onboard.service --config service.toml`` (console script
+``superball-onboard``), started by systemd on the robot (``deploy/superball-onboard.service``).
+
+Every PID tick (50 Hz): wait for the tick's deadline while draining the bus, check health
+(watchdog), run the 10 Hz policy step every fifth tick, ramp the commanded rest lengths at the rate
+limit, run the spool PIDs and send the motor commands; in safe hold, send hold commands instead.
+The control path never raises: faults become log lines (rate-limited), a safe hold and telemetry.
+SIGTERM stops it cleanly (motors to hold, logs closed); SIGUSR1 latches an e-stop, SIGUSR2
+releases it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import statistics
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.bundle import Bundle, load_bundle
+from onboard.bus import codec
+from onboard.busio import BusIO, RateLimitedLog
+from onboard.calibration_file import Calibration, load_calibration
+from onboard.clock import BusClock, MonotonicClock
+from onboard.config import ServiceConfig, load_config
+from onboard.control import ControlResult, PolicyStep
+from onboard.errors import BundleError, CalibrationFileError
+from onboard.pid import SpoolPid
+from onboard.robot.topology import DELTA
+from onboard.sensing import Fusion, SensorTable
+from onboard.watchdog import Watchdog
+
+log = logging.getLogger("onboard.service")
+
+STATE_INIT, STATE_RUN, STATE_HOLD, STATE_ESTOP = 0, 1, 2, 3
+
+
+def sd_notify(message: str) -> None:
+    """systemd notification (Type=notify, WatchdogSec): a datagram to $NOTIFY_SOCKET."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+            s.connect(addr)
+            s.sendall(message.encode())
+    except OSError:
+        pass
+
+
+class Telemetry:
+    """One JSON line per control tick (flushed every line) and the raw bus log."""
+
+    def __init__(self, directory: Path, bus_log: bool) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        self.ticks = open(directory / "ticks.jsonl", "w", buffering=1)  # noqa: SIM115 - closed in close()
+        self.bus: Any = None
+        if bus_log:
+            import can
+
+            self.bus = can.Logger(str(directory / "bus.log"))
+
+    def frame(self, msg: Any) -> None:
+        if self.bus is not None:
+            self.bus.on_message_received(msg)
+
+    def line(self, record: dict[str, Any]) -> None:
+        self.ticks.write(json.dumps(record, separators=(",", ":")) + "\n")
+
+    def close(self) -> None:
+        self.ticks.close()
+        if self.bus is not None:
+            self.bus.stop()
+
+
+class Service:
+    def __init__(self, cfg: ServiceConfig) -> None:
+        self.cfg = cfg
+        self.period = 1.0 / cfg.control.pid_rate_hz
+        self.control_every = round(cfg.control.pid_rate_hz / cfg.control.rate_hz)
+        self.telemetry = Telemetry(Path(cfg.telemetry.dir), cfg.telemetry.bus_log)
+        self.table = SensorTable()
+        self.clock: BusClock | MonotonicClock = (
+            BusClock(period_s=self.period) if cfg.control.clock == "bus" else MonotonicClock()
+        )
+        self.io = BusIO(cfg.bus, self.table, self.telemetry.frame, self.clock.stamp)
+        self.watchdog = Watchdog(cfg.limits.stale_s, cfg.limits.resume_ticks)
+        self.rl = RateLimitedLog(log)
+        self.stop = threading.Event()
+        self.local_estop = False
+        self.bundle: Bundle | None = None
+        self.calib: Calibration | None = None
+        self.file_faults: list[str] = []
+        self._next_load = 0.0
+        self.policy: PolicyStep | None = None
+        self.fusion: Fusion | None = None
+        self.pid: SpoolPid | None = None
+        self.setpoint_m: np.ndarray | None = None
+        self.targets_m: np.ndarray | None = None
+        self.last_result: ControlResult | None = None
+        self.ticks = 0
+        self.control_ticks = 0
+        self.overruns = 0
+        self.compute_s: list[float] = []
+        self._load_files()
+
+    # --- files ---------------------------------------------------------------------------------
+
+    def _load_files(self) -> None:
+        faults = []
+        if self.calib is None:
+            try:
+                self.calib = load_calibration(self.cfg.files.calibration or None)
+                self.fusion = Fusion(self.calib.spools)
+                g = self.calib.pid_arrays()
+                self.pid = SpoolPid(g["kp"], g["ki"], g["kd"], g["max_velocity_rad_s"])
+                log.info("calibration: loaded %s", self.calib.source)
+            except CalibrationFileError as err:
+                faults.append("calibration")
+                log.error("calibration: %s; holding until it is fixed", err)
+        if self.bundle is None:
+            try:
+                self.bundle = load_bundle(self.cfg.files.bundle)
+                b = self.bundle.bar_length_m
+                lim = self.cfg.limits
+                self.policy = PolicyStep(
+                    self.bundle,
+                    math.radians(self.cfg.control.heading_deg),
+                    self.cfg.control.debounce,
+                    (lim.rest_min_b * b, lim.rest_max_b * b),
+                )
+                log.info(
+                    "bundle: loaded %s (%s)",
+                    self.cfg.files.bundle,
+                    self.bundle.manifest.get("controller"),
+                )
+            except BundleError as err:
+                faults.append("bundle")
+                log.error("bundle: %s; holding until it is fixed", err)
+        self.file_faults = faults
+        self._next_load = time.monotonic() + self.cfg.files.retry_s
+
+    # --- one PID tick ----------------------------------------------------------------------------
+
+    def tick(self, t: float) -> None:
+        start = time.perf_counter()
+        if self.file_faults and time.monotonic() >= self._next_load:
+            self._load_files()
+        faults = list(self.file_faults)
+        faults += self.watchdog.sensor_faults(self.table, t)
+        if self.local_estop:
+            faults.append("estop(local)")
+        if isinstance(self.clock, MonotonicClock):
+            late = self.clock.now() - t
+            if late > self.cfg.limits.deadline_miss_periods * self.period:
+                faults.append(f"deadline({1000 * late:.0f} ms late)")
+        measured = self.calib.spools.rest_length(self.table.encoder_rad) if self.calib else None
+        control = self.ticks % self.control_every == 0
+        sensors_ok = not any(f.split(":")[0] in ("stale", "imu_stale", "invalid") for f in faults)
+        if control and sensors_ok and self.policy is not None and self.fusion is not None:
+            res = self.policy.step(self.fusion.fuse(self.table))
+            self.last_result = res
+            if res.fault:
+                faults.append(res.fault)
+            elif res.targets_m is not None:
+                self.targets_m = res.targets_m
+        hold = self.watchdog.update(faults)
+        if faults:
+            self.rl.warning(
+                "faults:" + ",".join(f.split(":")[0] for f in faults),
+                "safe hold: %s",
+                "; ".join(faults),
+            )
+        sent_ok = True
+        if hold or measured is None or self.pid is None or self.calib is None:
+            if measured is not None:
+                self.setpoint_m = measured.copy()
+                self.targets_m = None
+            if self.pid is not None:
+                self.pid.reset()
+            if self.policy is not None and faults:
+                self.policy.reset()
+            sent_ok = self.io.send(codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool)), t)
+        else:
+            if self.setpoint_m is None:
+                self.setpoint_m = measured.copy()
+            if self.targets_m is not None:
+                step = self.cfg.limits.rate_m_s * self.period
+                self.setpoint_m = self.setpoint_m + np.clip(
+                    self.targets_m - self.setpoint_m, -step, step
+                )
+            theta_target = self.calib.spools.angle(self.setpoint_m)
+            vel = self.pid.update(theta_target, self.table.encoder_rad, self.period)
+            sent_ok = self.io.send(codec.encode_motor_cmds(vel, np.zeros(24, bool)), t)
+        if not sent_ok:
+            self.rl.warning("send", "bus: commands not sent")
+        if control:
+            state = (
+                STATE_ESTOP
+                if (self.local_estop or self.table.estop_active)
+                else STATE_HOLD
+                if hold
+                else STATE_RUN
+            )
+            self.io.send([codec.encode_heartbeat(state, self.control_ticks, len(faults))], t)
+            if self.local_estop:
+                self.io.send([codec.encode_estop(True, 1)], t)
+            self._telemetry(t, hold, faults, measured)
+            self.control_ticks += 1
+            sd_notify("WATCHDOG=1")
+        self.ticks += 1
+        spent = time.perf_counter() - start
+        self.compute_s.append(spent)
+        if spent > self.period:
+            self.overruns += 1
+
+    def _telemetry(
+        self, t: float, hold: bool, faults: list[str], measured: np.ndarray | None
+    ) -> None:
+        r = self.last_result
+        rec: dict[str, Any] = {
+            "t": round(t, 4),
+            "tick": self.control_ticks,
+            "hold": hold,
+            "faults": faults,
+            "overruns": self.overruns,
+            "bad_frames": self.io.bad_frames,
+            "rejected_values": self.io.rejected_values,
+            "send_errors": self.io.send_errors,
+        }
+        if r is not None:
+            rec["mu_raw"] = r.raw_face
+            rec["mu"] = r.face
+            if r.remap is not None:
+                rec["j"] = r.remap.j
+                rec["face_type"] = "delta" if r.remap.face_type == DELTA else "lambda"
+                rec["reflect"] = r.remap.reflect
+            if r.observation is not None:
+                y = r.observation
+                rec["obs"] = {
+                    "rest_b": [round(float(y[1:25].min()), 3), round(float(y[1:25].max()), 3)],
+                    "omega_max": round(float(np.abs(y[25:43]).max()), 3),
+                    "nu_deg": round(math.degrees(math.atan2(float(y[44]), float(y[43]))), 1),
+                }
+        if self.policy is not None and self.policy.tracker is not None:
+            rec["edge_crossings"] = self.policy.tracker.crossings
+        if self.setpoint_m is not None:
+            rec["setpoint_m"] = [round(float(x), 4) for x in self.setpoint_m]
+        if self.targets_m is not None:
+            rec["targets_m"] = [round(float(x), 4) for x in self.targets_m]
+        if measured is not None:
+            rec["measured_m"] = [round(float(x), 4) for x in measured]
+        self.telemetry.line(rec)
+
+    # --- loop ------------------------------------------------------------------------------------
+
+    def _announce(self) -> None:
+        """Lock-step: send INIT heartbeats until the modules start talking (they wait for one)."""
+        next_hb = 0.0
+        while not self.stop.is_set() and not np.isfinite(self.table.state_time).any():
+            if time.monotonic() >= next_hb:
+                self.io.send([codec.encode_heartbeat(STATE_INIT, 0, 0)], 0.0)
+                next_hb = time.monotonic() + 0.2
+            self.io.poll(0.01)
+
+    def run(self) -> int:
+        sd_notify("READY=1")
+        k = 0
+        try:
+            if isinstance(self.clock, BusClock):
+                self._announce()
+            while not self.stop.is_set():
+                t = k * self.period
+                if self.cfg.duration_s and t > self.cfg.duration_s:
+                    break
+                self.clock.wait_until(t, self.io, self.stop)
+                if self.stop.is_set():
+                    break
+                self.tick(t)
+                k += 1
+        finally:
+            sd_notify("STOPPING=1")
+            self.io.send(codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool)), self.clock.now())
+            self.io.close()
+            self.telemetry.close()
+        return 0
+
+    def summary(self) -> dict[str, float]:
+        c = sorted(self.compute_s) or [0.0]
+        return {
+            "ticks": self.ticks,
+            "control_ticks": self.control_ticks,
+            "overruns": self.overruns,
+            "holds": self.watchdog.hold_events,
+            "bad_frames": self.io.bad_frames,
+            "compute_p50_ms": 1000 * statistics.median(c),
+            "compute_p99_ms": 1000 * c[int(0.99 * (len(c) - 1))],
+        }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="superball-onboard",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--config", type=Path, default=None, help="service TOML (default: built-in defaults)"
+    )
+    p.add_argument(
+        "--duration", type=float, default=None, help="stop after this many seconds (0: never)"
+    )
+    p.add_argument("--log-level", default="INFO")
+    a = p.parse_args(argv)
+    logging.basicConfig(
+        level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        cfg = load_config(a.config)
+    except (OSError, ValueError) as err:
+        log.error("configuration: %s", err)
+        return 2
+    if a.duration is not None:
+        from dataclasses import replace
+
+        cfg = replace(cfg, duration_s=a.duration)
+    svc = Service(cfg)
+
+    def on_term(*_: Any) -> None:
+        svc.stop.set()
+
+    def on_estop(signum: int, *_: Any) -> None:
+        svc.local_estop = signum == signal.SIGUSR1
+        log.warning("e-stop %s", "latched" if svc.local_estop else "released")
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    signal.signal(signal.SIGUSR1, on_estop)
+    signal.signal(signal.SIGUSR2, on_estop)
+    rc = svc.run()
+    s = svc.summary()
+    print(
+        "onboard: "
+        + " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()),
+        flush=True,
+    )
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

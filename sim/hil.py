@@ -1,0 +1,309 @@
+"""Hardware-in-the-loop: the unchanged onboard service drives the simulated robot over a
+simulated CAN bus. ``python -m sim.hil`` (and ``make demo``).
+
+* ``--transport tcp`` (default): two processes. This process runs the TCP loopback hub and the
+  simulated robot; the onboard service runs as its own process (``python -m onboard.service``)
+  with a generated config (bus = the hub, clock = bus lock-step). SIGTERM ends it at the end.
+* ``--transport virtual``: one process, python-can's virtual bus, the service in a thread.
+
+The task is the hardware one (Sec. 8.2): a constant commanded heading, measured in the first
+bottom triangle's frame (``heading_deg``, 0 = its heading h). The robot's ground truth gives the
+distance along that heading, the mean speed and the drift (the angle between the commanded
+direction and the actual displacement).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.robot.orientation import face_heading_angle
+from onboard.robot.topology import topology
+from onboard.spool import SpoolParams
+from sim import terrain as terrains
+from sim.episode import Episode
+from sim.params import SimConfig, system
+from sim.robot_bus import RobotOnBus
+
+
+@dataclass(frozen=True)
+class HilResult:
+    distance_m: float
+    speed_cm_s: float
+    drift_deg: float
+    seconds: float
+    ticks: int
+    overruns: int
+    track_xy: list[list[float]]
+    heading_world_rad: float
+    rest_rms_error_m: float
+    service: dict[str, Any]
+
+    def line(self) -> str:
+        return (
+            f"distance_m={self.distance_m:.2f} speed_cm_s={self.speed_cm_s:.1f} drift_deg={self.drift_deg:.1f} "
+            f"ticks={self.ticks} overruns={self.overruns}"
+        )
+
+
+def service_toml(
+    *,
+    interface: str,
+    channel: str,
+    bundle: str,
+    calibration: str,
+    heading_deg: float,
+    telemetry_dir: str,
+    rate_m_s: float,
+) -> str:
+    return (
+        "\n".join(
+            [
+                "[bus]",
+                f'interface = "{interface}"',
+                f'channel = "{channel}"',
+                "",
+                "[control]",
+                'clock = "bus"',
+                f"heading_deg = {heading_deg}",
+                "",
+                "[limits]",
+                f"rate_m_s = {rate_m_s}",
+                "",
+                "[files]",
+                f'bundle = "{bundle}"',
+                f'calibration = "{calibration}"',
+                "",
+                "[telemetry]",
+                f'dir = "{telemetry_dir}"',
+                "",
+            ]
+        )
+        + "\n"
+    )
+
+
+def _world_heading(ep: Episode, heading_deg: float) -> float:
+    t = ep.last.truth  # type: ignore[union-attr]
+    f = t.bottom_face
+    nodes = tuple(int(n) for n in topology().faces[f])
+    return face_heading_angle(t.node_pos_m, nodes, int(topology().face_type[f])) + math.radians(
+        heading_deg
+    )
+
+
+def run_hil(
+    *,
+    seconds: float = 60.0,
+    bundle: str = "models/quickstep-flat-normal",
+    transport: str = "tcp",
+    system_name: str = "normal",
+    seed: int = 0,
+    heading_deg: float = 0.0,
+    calibration: str = "",
+    spools: SpoolParams | None = None,
+    out_dir: str | Path = "out/hil",
+    silent: set[int] | None = None,
+    log_level: str = "WARNING",
+) -> HilResult:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = SimConfig(system=system(system_name))
+    ep = Episode(cfg, terrains.flat(), spools=spools or SpoolParams.nominal())
+    ep.reset(seed, constant_heading=True, heading_rad=0.0)
+    heading_world = _world_heading(ep, heading_deg)
+    start = ep.last.truth.com_m[:2].copy()  # type: ignore[union-attr]
+    track: list[list[float]] = []
+    rest_err: list[float] = []
+    toml = service_toml(
+        interface="tcp" if transport == "tcp" else "virtual",
+        channel="",
+        bundle=bundle,
+        calibration=calibration,
+        heading_deg=heading_deg,
+        telemetry_dir=str(out / "telemetry"),
+        rate_m_s=cfg.system.rate_m_s,
+    )
+    summary: dict[str, Any] = {}
+    if transport == "tcp":
+        from onboard.bus.tcphub import Hub, TcpHubBus
+
+        hub = Hub().start()
+        toml = toml.replace('channel = ""', f'channel = "{hub.port}"')
+        (out / "service.toml").write_text(toml)
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "onboard.service",
+                "--config",
+                str(out / "service.toml"),
+                "--log-level",
+                log_level,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=sys.stderr,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        bus = TcpHubBus(channel=hub.port)
+        try:
+            robot = RobotOnBus(ep, bus, silent=silent or set())
+            _drive(robot, seconds, track, rest_err)
+        finally:
+            proc.terminate()
+            try:
+                stdout, _ = proc.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                stdout, _ = proc.communicate()
+            bus.shutdown()
+            hub.close()
+        for line in stdout.splitlines():
+            if line.startswith("onboard: "):
+                summary = {
+                    k: float(v)
+                    for k, v in (kv.split("=") for kv in line[len("onboard: ") :].split())
+                }
+        if proc.returncode != 0:
+            raise RuntimeError(f"onboard service exited with {proc.returncode}")
+    else:
+        import can
+
+        from onboard.config import parse_config
+        from onboard.service import Service
+
+        channel = f"hil-{os.getpid()}-{time.monotonic_ns()}"
+        toml = toml.replace('channel = ""', f'channel = "{channel}"')
+        (out / "service.toml").write_text(toml)
+        svc = Service(parse_config(toml))
+        th = threading.Thread(target=svc.run, name="onboard-service", daemon=True)
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        th.start()
+        try:
+            robot = RobotOnBus(ep, bus, silent=silent or set())
+            _drive(robot, seconds, track, rest_err)
+        finally:
+            svc.stop.set()
+            th.join(timeout=30)
+            bus.shutdown()
+        summary = svc.summary()
+    end = np.array(track[-1])
+    disp = end - start
+    h = np.array([math.cos(heading_world), math.sin(heading_world)])
+    along = float(disp @ h)
+    drift = (
+        math.degrees(math.atan2(float(disp[0] * -h[1] + disp[1] * h[0]), along))
+        if np.hypot(*disp) > 1e-6
+        else 0.0
+    )
+    res = HilResult(
+        along,
+        100 * along / seconds,
+        drift,
+        seconds,
+        int(summary.get("control_ticks", 0)),
+        int(summary.get("overruns", 0)),
+        track[::10],
+        heading_world,
+        float(np.sqrt(np.mean(np.square(rest_err)))) if rest_err else float("nan"),
+        summary,
+    )
+    (out / "result.json").write_text(json.dumps(res.__dict__, indent=1) + "\n")
+    plot_track(res, start, out / "ground_track.png", f"HIL {transport}, {system_name}, {bundle}")
+    return res
+
+
+def _drive(
+    robot: RobotOnBus, seconds: float, track: list[list[float]], rest_err: list[float]
+) -> None:
+    robot.start()
+    ep = robot.episode
+    for _ in range(round(seconds / 0.02)):
+        robot.publish()
+        robot.receive(lockstep=True)
+        robot.advance()
+        t = ep.last.truth  # type: ignore[union-attr]
+        track.append(t.com_m[:2].tolist())
+        rest_err.append(float(np.sqrt(np.mean((ep.physics.rest_m - ep.physics.target_m) ** 2))))
+
+
+def plot_track(res: HilResult, start: np.ndarray, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tr = np.array(res.track_xy)
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.plot(tr[:, 0], tr[:, 1], "k-", lw=1.2, label="CoM")
+    ax.plot(*start, "ko")
+    L = max(1.0, abs(res.distance_m) * 1.2)
+    ax.annotate(
+        "",
+        xy=(
+            start[0] + L * math.cos(res.heading_world_rad),
+            start[1] + L * math.sin(res.heading_world_rad),
+        ),
+        xytext=tuple(start),
+        arrowprops={"arrowstyle": "->", "color": "tab:blue"},
+    )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(
+        f"{title}\n{res.distance_m:.2f} m along the heading (blue), {res.speed_cm_s:.1f} cm/s, drift {res.drift_deg:.1f} deg",
+        fontsize=8,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m sim.hil",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds")
+    p.add_argument("--bundle", default="models/quickstep-flat-normal")
+    p.add_argument("--transport", choices=["tcp", "virtual"], default="tcp")
+    p.add_argument("--system", default="normal")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--heading-deg", type=float, default=0.0)
+    p.add_argument(
+        "--calibration", default="", help="calibration file for the service (default nominal)"
+    )
+    p.add_argument("--out", default="out/demo")
+    p.add_argument("--prefix", default="hil", help="name on the result line (make demo: demo)")
+    a = p.parse_args(argv)
+    t0 = time.perf_counter()
+    res = run_hil(
+        seconds=a.seconds,
+        bundle=a.bundle,
+        transport=a.transport,
+        system_name=a.system,
+        seed=a.seed,
+        heading_deg=a.heading_deg,
+        calibration=a.calibration,
+        out_dir=a.out,
+    )
+    print(
+        f"ground track: {Path(a.out) / 'ground_track.png'}; telemetry: {Path(a.out) / 'telemetry'}; wall {time.perf_counter() - t0:.0f} s"
+    )
+    print(f"{a.prefix}: {res.line()}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

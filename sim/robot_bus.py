@@ -1,0 +1,173 @@
+"""The simulated robot on the bus: the 24 spool modules emulated from the DART simulator.
+
+Each module answers as the hardware would (``docs/bus.md``): STATE (encoder, motor velocity,
+status) at 50 Hz, ACCEL and GYRO at 25 Hz, stamped with simulated time. Motors are
+velocity-commanded with a first-order response (time constant 50 ms) and the system's rate limit
+(the cable moves at most ``rate_m_s``); the encoder is the true spool angle of the cable's actual
+rest length through that module's true spool model (layering included). A module stops its motor
+when the heartbeat has been missing for 250 ms and latches off on ESTOP.
+
+Lock-step (default): after publishing a period's frames the robot waits for the onboard service's
+six MOTOR_CMD frames before simulating the next 20 ms, so tests run faster than real time and
+deterministically. ``realtime=True`` paces simulated time to the wall clock instead.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from onboard.bus import codec
+from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
+from sim.episode import Episode
+
+log = logging.getLogger(__name__)
+
+PERIOD_S = 0.02
+IMU_EVERY = 2  # periods: 25 Hz
+MOTOR_TAU_S = 0.05
+HEARTBEAT_TIMEOUT_S = 0.25
+STATUS_MOTOR_ENABLED, STATUS_ESTOP, STATUS_HB_LOST = 1, 1 << 4, 1 << 5
+
+
+@dataclass
+class RobotOnBus:
+    episode: Episode
+    bus: Any
+    silent: set[int] = field(default_factory=set)  # modules that do not transmit (fault tests)
+    command_timeout_s: float = 2.0  # lock-step: wall time to wait for commands
+
+    def __post_init__(self) -> None:
+        self.spools = self.episode.spools
+        self.rate = self.episode.cfg.system.rate_m_s
+        self.omega = np.zeros(N_MODULES)
+        self.omega_cmd = np.zeros(N_MODULES)
+        self.hold = np.ones(N_MODULES, dtype=bool)
+        self.theta = np.zeros(N_MODULES)
+        self.last_heartbeat = -np.inf
+        self.estop = False
+        self.period = 0
+        self.frames_sent = 0
+        self.commands_received = 0
+
+    @property
+    def time_s(self) -> float:
+        return self.period * PERIOD_S
+
+    def start(self, wait_for_master_s: float = 30.0) -> None:
+        """Zero the clock and, in lock-step use, wait for the service's first heartbeat."""
+        self.theta = self.spools.angle(self.episode.physics.rest_m)
+        self.period = 0
+        deadline = time.monotonic() + wait_for_master_s
+        while wait_for_master_s > 0 and time.monotonic() < deadline:
+            msg = self.bus.recv(timeout=0.1)
+            if msg is not None:
+                d = codec.decode(msg)
+                if isinstance(d, codec.Decoded) and d.kind == "heartbeat":
+                    self.last_heartbeat = 0.0
+                    return
+        if wait_for_master_s > 0:
+            log.warning(
+                "robot: no heartbeat from the onboard service within %.0f s; starting anyway",
+                wait_for_master_s,
+            )
+
+    def _send(self, msg: Any) -> None:
+        msg.timestamp = self.time_s
+        self.bus.send(msg)
+        self.frames_sent += 1
+
+    def publish(self) -> None:
+        s = self.episode.last
+        assert s is not None
+        status = np.full(N_MODULES, 0)
+        status[~self.hold] |= STATUS_MOTOR_ENABLED
+        if self.estop:
+            status |= STATUS_ESTOP
+        if self.time_s - self.last_heartbeat > HEARTBEAT_TIMEOUT_S:
+            status |= STATUS_HB_LOST
+        c = self.period & 0xFF
+        if self.period % IMU_EVERY == 0:
+            for m in range(N_MODULES):
+                if m not in self.silent:
+                    self._send(codec.encode_accel(m, s.sensors.accel_m_s2[m], c))
+                    self._send(codec.encode_gyro(m, s.sensors.gyro_rad_s[m], c))
+        enc = s.sensors.encoder_rad  # true spool angle of the actual rest length, plus noise
+        for m in range(N_MODULES):
+            if m not in self.silent:
+                self._send(
+                    codec.encode_state(m, float(enc[m]), float(self.omega[m]), int(status[m]), c)
+                )
+
+    def _take(self, msg: Any) -> bool:
+        """Apply one received frame; True for a MOTOR_CMD."""
+        d = codec.decode(msg)
+        if isinstance(d, codec.BadFrame):
+            return False
+        if d.kind == "heartbeat":
+            self.last_heartbeat = self.time_s
+        elif d.kind == "estop":
+            self.estop = bool(d.values["active"])
+        elif d.kind == "motor_cmd":
+            for k in range(CMD_GROUP):
+                m = d.module * CMD_GROUP + k
+                v = d.values[f"velocity_{m:02d}"]
+                self.hold[m] = v <= codec.HOLD_VELOCITY + 1e-6
+                self.omega_cmd[m] = 0.0 if self.hold[m] else v
+            self.commands_received += 1
+            return True
+        return False
+
+    def receive(self, lockstep: bool) -> None:
+        """Lock-step: block until six MOTOR_CMD frames arrived (or the timeout); else drain."""
+        need = N_MODULES // CMD_GROUP if lockstep else 0
+        got = 0
+        deadline = time.monotonic() + self.command_timeout_s
+        while True:
+            wait = max(0.0, deadline - time.monotonic()) if got < need else 0.0
+            msg = self.bus.recv(timeout=wait)
+            if msg is None:
+                if got < need:
+                    log.warning(
+                        "robot: no motor commands for %.1f s (t=%.2f s)",
+                        self.command_timeout_s,
+                        self.time_s,
+                    )
+                return
+            if self._take(msg):
+                got += 1
+
+    def advance(self) -> None:
+        """Motors and physics over one 20 ms period."""
+        stop = self.hold | self.estop | (self.time_s - self.last_heartbeat > HEARTBEAT_TIMEOUT_S)
+        target = np.where(stop, 0.0, self.omega_cmd)
+        a = PERIOD_S / (MOTOR_TAU_S + PERIOD_S)
+        self.omega = np.where(stop, 0.0, self.omega + a * (target - self.omega))
+        r_eff = self.spools.rate_m_per_rad(self.theta)
+        max_omega = self.rate / r_eff
+        self.omega = np.clip(self.omega, -max_omega, max_omega)
+        theta_end = self.theta + self.omega * PERIOD_S
+        ep = self.episode
+        lo, hi = ep.cfg.robot.rest_bounds_m
+        target_rest = np.clip(self.spools.rest_length(theta_end), lo, hi)
+        ep.step(target_rest, physics_steps=round(PERIOD_S / ep.cfg.physics_dt_s))
+        self.theta = self.spools.angle(ep.physics.rest_m)  # what the cable actually did
+        self.period += 1
+
+    def run(
+        self, seconds: float, lockstep: bool = True, realtime: bool = False, stop: Any = None
+    ) -> None:
+        self.start(30.0 if lockstep else 0.0)
+        t0 = time.monotonic()
+        for _ in range(round(seconds / PERIOD_S)):
+            if stop is not None and stop.is_set():
+                break
+            self.publish()
+            self.receive(lockstep)
+            self.advance()
+            if realtime:
+                time.sleep(max(0.0, t0 + self.time_s - time.monotonic()))
