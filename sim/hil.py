@@ -22,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,7 @@ def service_toml(
     heading_deg: float,
     telemetry_dir: str,
     rate_m_s: float,
+    retry_s: float = 5.0,
 ) -> str:
     return (
         "\n".join(
@@ -84,6 +86,7 @@ def service_toml(
                 "[files]",
                 f'bundle = "{bundle}"',
                 f'calibration = "{calibration}"',
+                f"retry_s = {retry_s}",
                 "",
                 "[telemetry]",
                 f'dir = "{telemetry_dir}"',
@@ -116,7 +119,12 @@ def run_hil(
     out_dir: str | Path = "out/hil",
     silent: set[int] | None = None,
     log_level: str = "WARNING",
+    on_period: Callable[[RobotOnBus], None] | None = None,
+    extra_toml: str = "",
+    retry_s: float = 5.0,
 ) -> HilResult:
+    """Run the service against the simulated robot; ``on_period(robot)`` is called before every
+    20 ms period (fault injection in tests); ``extra_toml`` is appended to the service config."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = SimConfig(system=system(system_name))
@@ -126,14 +134,18 @@ def run_hil(
     start = ep.last.truth.com_m[:2].copy()  # type: ignore[union-attr]
     track: list[list[float]] = []
     rest_err: list[float] = []
-    toml = service_toml(
-        interface="tcp" if transport == "tcp" else "virtual",
-        channel="",
-        bundle=bundle,
-        calibration=calibration,
-        heading_deg=heading_deg,
-        telemetry_dir=str(out / "telemetry"),
-        rate_m_s=cfg.system.rate_m_s,
+    toml = (
+        service_toml(
+            interface="tcp" if transport == "tcp" else "virtual",
+            channel="",
+            bundle=bundle,
+            calibration=calibration,
+            heading_deg=heading_deg,
+            telemetry_dir=str(out / "telemetry"),
+            rate_m_s=cfg.system.rate_m_s,
+            retry_s=retry_s,
+        )
+        + extra_toml
     )
     summary: dict[str, Any] = {}
     if transport == "tcp":
@@ -160,7 +172,7 @@ def run_hil(
         bus = TcpHubBus(channel=hub.port)
         try:
             robot = RobotOnBus(ep, bus, silent=silent or set())
-            _drive(robot, seconds, track, rest_err)
+            _drive(robot, seconds, track, rest_err, on_period)
         finally:
             proc.terminate()
             try:
@@ -193,7 +205,7 @@ def run_hil(
         th.start()
         try:
             robot = RobotOnBus(ep, bus, silent=silent or set())
-            _drive(robot, seconds, track, rest_err)
+            _drive(robot, seconds, track, rest_err, on_period)
         finally:
             svc.stop.set()
             th.join(timeout=30)
@@ -226,11 +238,17 @@ def run_hil(
 
 
 def _drive(
-    robot: RobotOnBus, seconds: float, track: list[list[float]], rest_err: list[float]
+    robot: RobotOnBus,
+    seconds: float,
+    track: list[list[float]],
+    rest_err: list[float],
+    on_period: Callable[[RobotOnBus], None] | None = None,
 ) -> None:
     robot.start()
     ep = robot.episode
     for _ in range(round(seconds / 0.02)):
+        if on_period is not None:
+            on_period(robot)
         robot.publish()
         robot.receive(lockstep=True)
         robot.advance()

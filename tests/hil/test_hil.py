@@ -1,0 +1,29 @@
+"""Hardware-in-the-loop (issue 5): the unchanged onboard service drives the simulated robot over a
+simulated bus, Flat/Normal, shipped QuickStep bundle, constant heading."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from sim.hil import run_hil
+
+BUNDLE = str(Path(__file__).resolve().parents[2] / "models" / "quickstep-flat-normal")
+
+
+def _ticks(out: Path) -> list[dict]:
+    return [
+        json.loads(line) for line in (out / "telemetry" / "ticks.jsonl").read_text().splitlines()
+    ]
+
+
+@pytest.mark.parametrize("transport", ["tcp", "virtual"])
+def test_hil_60s_constant_heading(tmp_path, transport):
+    res = run_hil(seconds=60.0, bundle=BUNDLE, transport=transport, out_dir=tmp_path)
+    print(f"HIL {transport}: {res.line()}")
+    assert res.speed_cm_s >= 10.0, res.line()
+    assert res.ticks >= 599
+    ticks = _ticks(tmp_path)
+    assert [t["tick"] for t in ticks] == list(range(len(ticks))), "no telemetry line lost"
+    assert (tmp_path / "ground_track.png").stat().st_size > 5000
+    assert (tmp_path / "telemetry" / "bus.log").stat().st_size > 1000
