@@ -32,9 +32,10 @@ lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m mypy onboard
 
+## make demo: the onboard service (its own process) drives the simulated robot over the
+## simulated CAN bus (TCP loopback hub), 60 s simulated, shipped bundle, constant heading.
 demo: $(STAMP)
-	@echo "make demo: the onboard service over a simulated CAN bus is not built yet (issue 5)." >&2
-	@exit 2
+	$(PY) -m sim.hil --seconds 60 --transport tcp --bundle models/quickstep-flat-normal --out out/demo --prefix demo
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

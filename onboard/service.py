@@ -18,7 +18,6 @@ import math
 import os
 import signal
 import socket
-import statistics
 import threading
 import time
 from pathlib import Path
@@ -113,6 +112,7 @@ class Service:
         self.control_ticks = 0
         self.overruns = 0
         self.compute_s: list[float] = []
+        self.control_compute_s: list[float] = []
         self._load_files()
 
     # --- files ---------------------------------------------------------------------------------
@@ -222,6 +222,8 @@ class Service:
         self.ticks += 1
         spent = time.perf_counter() - start
         self.compute_s.append(spent)
+        if control:
+            self.control_compute_s.append(spent)
         if spent > self.period:
             self.overruns += 1
 
@@ -297,16 +299,33 @@ class Service:
         return 0
 
     def summary(self) -> dict[str, float]:
-        c = sorted(self.compute_s) or [0.0]
+        def pct(x: list[float], q: float) -> float:
+            x = sorted(x) or [0.0]
+            return 1000 * x[min(len(x) - 1, int(q * (len(x) - 1)))]
+
         return {
             "ticks": self.ticks,
             "control_ticks": self.control_ticks,
             "overruns": self.overruns,
             "holds": self.watchdog.hold_events,
             "bad_frames": self.io.bad_frames,
-            "compute_p50_ms": 1000 * statistics.median(c),
-            "compute_p99_ms": 1000 * c[int(0.99 * (len(c) - 1))],
+            "pid_tick_p50_ms": pct(self.compute_s, 0.5),
+            "pid_tick_p99_ms": pct(self.compute_s, 0.99),
+            "control_tick_p50_ms": pct(self.control_compute_s, 0.5),
+            "control_tick_p99_ms": pct(self.control_compute_s, 0.99),
+            "peak_rss_mib": peak_rss_mib(),
         }
+
+
+def peak_rss_mib() -> float:
+    """Peak resident memory of this process (VmHWM), MiB; NaN where /proc is unavailable."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:

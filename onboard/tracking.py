@@ -112,10 +112,22 @@ class HeadingTracker:
         return (frames[self.face] @ self.goal_body)[:2]
 
 
+@cache
 def estimated_nodes(face: int, b: float) -> np.ndarray:
-    """Neutral node positions in ``face``'s estimated world frame, ``[12, 3]``."""
+    """Neutral node positions in ``face``'s estimated world frame, ``[12, 3]`` (read-only)."""
     _, frames = face_frames()
-    return neutral_nodes(b) @ frames[face].T
+    q = neutral_nodes(b) @ frames[face].T
+    q.setflags(write=False)
+    return q
+
+
+@cache
+def _bar_axes(face: int) -> np.ndarray:
+    q = estimated_nodes(face, 1.0)
+    u = q[1::2] - q[0::2]
+    u = u / np.linalg.norm(u, axis=1, keepdims=True)
+    u.setflags(write=False)
+    return u
 
 
 def bar_rotations(face: int, up_body: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
@@ -123,25 +135,21 @@ def bar_rotations(face: int, up_body: np.ndarray, previous: np.ndarray | None = 
 
     Primary vector: the bar axis from the neutral shape; secondary: the measured "up" direction
     in the bar's frame, which fixes the bar's roll. Where up is nearly along the bar (roll not
-    observable) the ``previous`` estimate's roll, or a default, is kept.
+    observable) the ``previous`` estimate, or a default roll, is kept.
     """
-    q = estimated_nodes(face, 1.0)
-    out = np.zeros((6, 3, 3))
-    ez = np.array([0.0, 0.0, 1.0])
-    for k in range(6):
-        u = q[2 * k + 1] - q[2 * k]
-        u /= np.linalg.norm(u)
-        g = up_body[k]
-        t2 = np.cross(ez, g)
-        r2 = np.cross(u, ez)
-        if np.linalg.norm(t2) < 0.2 or np.linalg.norm(r2) < 0.2:
-            if previous is not None:
-                out[k] = previous[k]
-                continue
-            t2 = np.cross(ez, [1.0, 0.0, 0.0])
-        t2 /= np.linalg.norm(t2)
-        r2 /= np.linalg.norm(r2)
-        body = np.stack([ez, t2, np.cross(ez, t2)], axis=1)
-        world = np.stack([u, r2, np.cross(u, r2)], axis=1)
-        out[k] = world @ body.T
+    u = _bar_axes(face)
+    g = np.asarray(up_body, dtype=np.float64)
+    zeros = np.zeros(6)
+    t2 = np.stack([-g[:, 1], g[:, 0], zeros], axis=1)  # e_z x up (body)
+    r2 = np.stack([u[:, 1], -u[:, 0], zeros], axis=1)  # axis x e_z (world)
+    nt, nr = np.linalg.norm(t2, axis=1), np.linalg.norm(r2, axis=1)
+    ok = (nt >= 0.2) & (nr >= 0.2)
+    t2 = np.where(ok[:, None], t2 / np.where(ok, nt, 1.0)[:, None], [0.0, 1.0, 0.0])
+    r2 = r2 / np.where(nr > 1e-9, nr, 1.0)[:, None]
+    ez = np.broadcast_to([0.0, 0.0, 1.0], (6, 3))
+    body = np.stack([ez, t2, np.cross(ez, t2)], axis=2)
+    world = np.stack([u, r2, np.cross(u, r2)], axis=2)
+    out = world @ body.transpose(0, 2, 1)
+    if previous is not None:
+        out[~ok] = previous[~ok]
     return out
