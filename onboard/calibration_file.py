@@ -175,3 +175,42 @@ def dump_calibration(
 
 
 NOMINAL_PID = PidGains(kp=8.0, ki=1.0, kd=0.0, max_velocity_rad_s=34.0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m onboard.calibration_file --nominal``: print the nominal calibration file."""
+    import argparse
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m onboard.calibration_file", description=main.__doc__)
+    p.add_argument("--nominal", action="store_true", help="print the shipped nominal file")
+    p.add_argument("--check", metavar="FILE", help="validate a calibration file")
+    a = p.parse_args(argv)
+    if a.check:
+        try:
+            c = load_calibration(a.check)
+        except CalibrationFileError as err:
+            print(f"invalid: {err}")
+            return 1
+        print(f"ok: {c.source}, {c.robot}, {c.date}")
+        return 0
+    if a.nominal:
+        sys.stdout.write(nominal_text())
+        return 0
+    p.print_help()
+    return 2
+
+
+def nominal_text() -> str:
+    return dump_calibration(
+        SpoolParams.nominal(),
+        [NOMINAL_PID] * N_SPOOLS,
+        date="2026-12-12",
+        robot="SBv2 nominal",
+        comment="Nominal calibration shipped as the default: SBv2 design values, not measured.\n"
+        "Regenerate: python -m onboard.calibration_file --nominal > onboard/data/calibration-nominal.toml",
+    )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -17,7 +17,7 @@ from toolchain.controllers import quickstep
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import collect
 
-DEFAULT_K = 5
+DEFAULT_K = 9
 
 
 def _samples(ep: Any, u_bar: np.ndarray, seed: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -43,10 +43,10 @@ def collect_samples(
     return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.int64)
 
 
-def train(x: np.ndarray, y: np.ndarray, k: int = DEFAULT_K) -> Any:
+def train(x: np.ndarray, y: np.ndarray, k: int = DEFAULT_K, weights: str = "uniform") -> Any:
     from sklearn.neighbors import KNeighborsClassifier
 
-    return KNeighborsClassifier(n_neighbors=k).fit(x, y)
+    return KNeighborsClassifier(n_neighbors=k, weights=weights).fit(x, y)
 
 
 def report(model: Any, x: np.ndarray, y: np.ndarray) -> dict[str, Any]:

@@ -121,7 +121,7 @@ def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray) -> list[Any]
             m = g * CMD_GROUP + k
             v = HOLD_VELOCITY if hold[m] else _clip(float(velocity_rad_s[m]), -327.67, 327.67)
             vals[f"velocity_{m:02d}"] = v
-        frames.append(_frame(fid, table[fid][2].encode(vals)))
+        frames.append(_frame(fid, table[fid][2].encode(vals, strict=False)))  # clipped above
     return frames
 
 

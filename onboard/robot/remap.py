@@ -23,6 +23,7 @@ The selection (Eq. 10) minimises the absolute reduced track of the commanded dir
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
@@ -40,6 +41,7 @@ from onboard.robot.symmetry import symmetry_group
 from onboard.robot.topology import DELTA, FloatArray, reference_face, topology
 
 _THIRD = 2.0 * np.pi / 3.0
+_REFLECT_ROW = np.diag(LATERAL_REFLECTION)  # [1, -1, 1]: x @ S == x * this, M @ S == M * this
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,37 +86,47 @@ def candidates(q: FloatArray, face: int | None = None) -> tuple[Remap, ...]:
     increasing ``j``.
     """
     g = symmetry_group()
-    topo = topology()
     q = np.asarray(q, dtype=np.float64)
     mu = bottom_face(q) if face is None else int(face)
-    ftype = int(topo.face_type[mu])
-    ref = reference_face(ftype)
-    js = [j for j in range(len(g.matrices)) if g.face_perm[j, ref] == mu]
+    ftype, js, roles = _face_candidates(mu)
     handed = signed_volume(q) >= 0.0
-    roles: list[tuple[int, int, int]] = []
-    for j in js:
-        a, b, c = (int(g.node_perm[j][n]) for n in topo.faces[ref])
-        roles.append((a, b, c))
-
     out = []
+    delta_base: dict[bool, float] = {}  # symmetrised heading of roles[0], per reflection state
     for j, (a, b, c) in zip(js, roles, strict=True):
         reflect = handed != bool(g.proper[j])
-        qs = q @ LATERAL_REFLECTION if reflect else q  # LATERAL_REFLECTION is symmetric
+        qs = q * _REFLECT_ROW if reflect else q  # the lateral reflection, row-wise
         if ftype == DELTA:
             base = roles[0]
             m = base.index(a)
             # Symmetrised median direction (docs/symmetry.md): candidate with alpha = base[m] is
             # the candidate with alpha = base[0] turned by -120 deg * m.
-            z = sum(
-                np.exp(1j * (horizontal_angle(median_vector(qs, *_rot(base, n))) + _THIRD * n))
-                for n in range(3)
-            )
-            psi = float(np.angle(z)) - _THIRD * m
+            if reflect not in delta_base:
+                z = sum(
+                    np.exp(1j * (horizontal_angle(median_vector(qs, *_rot(base, n))) + _THIRD * n))
+                    for n in range(3)
+                )
+                delta_base[reflect] = float(np.angle(z))
+            psi = delta_base[reflect] - _THIRD * m
         else:
             psi = horizontal_angle(median_vector(qs, a, b, c)) + 0.5 * np.pi
-        A = rot_z(-psi) @ (LATERAL_REFLECTION if reflect else np.eye(3))
+        A = rot_z(-psi) * _REFLECT_ROW if reflect else rot_z(-psi)
         out.append(Remap(j=j, face=mu, face_type=ftype, reflect=reflect, heading_rad=psi, A=A))
     return tuple(out)
+
+
+@cache
+def _face_candidates(mu: int) -> tuple[int, list[int], list[tuple[int, int, int]]]:
+    """(face type, the j with L_j(mu) = reference face, their alpha/beta/gamma roles)."""
+    g = symmetry_group()
+    topo = topology()
+    ftype = int(topo.face_type[mu])
+    ref = reference_face(ftype)
+    js = [j for j in range(len(g.matrices)) if g.face_perm[j, ref] == mu]
+    roles: list[tuple[int, int, int]] = []
+    for j in js:
+        a, b, c = (int(g.node_perm[j][n]) for n in topo.faces[ref])
+        roles.append((a, b, c))
+    return ftype, js, roles
 
 
 def _rot(t: tuple[int, int, int], n: int) -> tuple[int, int, int]:
