@@ -143,19 +143,16 @@ class TcpHubBus(can.BusABC):
                     raise can.CanInitializationError(f"no CAN hub at {host}:{port}: {err}") from err
                 time.sleep(0.05)
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._sock.setblocking(False)
+        self._sock.settimeout(None)  # blocking; receives only read after select() says data is there
         self._buf = b""
         self.channel_info = f"tcp-hub {host}:{port}"
         super().__init__(channel=channel, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         try:
-            self._sock.setblocking(True)
             self._sock.sendall(pack(msg))
         except OSError as err:
             raise can.CanOperationError(f"CAN hub connection lost: {err}") from err
-        finally:
-            self._sock.setblocking(False)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if len(self._buf) >= FRAME.size:
