@@ -159,34 +159,18 @@ def encode_state(
     )
 
 
+def _encode_vector(fid: int, names: str, v: np.ndarray, limit: float, counter: int) -> Any:
+    values = {n: _clip(v[k], -limit, limit) for k, n in enumerate(names.split())}
+    values["counter"] = counter & 0xFF
+    return _frame(fid, _by_id()[fid][2].encode(values, strict=False))  # clipped above
+
+
 def encode_accel(module: int, a: np.ndarray, counter: int) -> Any:
-    fid = ID_ACCEL + module
-    return _frame(
-        fid,
-        _by_id()[fid][2].encode(
-            {
-                "ax": _clip(a[0], -65.5, 65.5),
-                "ay": _clip(a[1], -65.5, 65.5),
-                "az": _clip(a[2], -65.5, 65.5),
-                "counter": counter & 0xFF,
-            }
-        ),
-    )
+    return _encode_vector(ID_ACCEL + module, "ax ay az", a, 65.5, counter)
 
 
 def encode_gyro(module: int, w: np.ndarray, counter: int) -> Any:
-    fid = ID_GYRO + module
-    return _frame(
-        fid,
-        _by_id()[fid][2].encode(
-            {
-                "gx": _clip(w[0], -32.7, 32.7),
-                "gy": _clip(w[1], -32.7, 32.7),
-                "gz": _clip(w[2], -32.7, 32.7),
-                "counter": counter & 0xFF,
-            }
-        ),
-    )
+    return _encode_vector(ID_GYRO + module, "gx gy gz", w, 32.7, counter)
 
 
 def bus_load(bitrate: int = 1_000_000) -> tuple[float, list[tuple[str, float, float]]]:

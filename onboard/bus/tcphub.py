@@ -143,7 +143,9 @@ class TcpHubBus(can.BusABC):
                     raise can.CanInitializationError(f"no CAN hub at {host}:{port}: {err}") from err
                 time.sleep(0.05)
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._sock.settimeout(None)  # blocking; receives only read after select() says data is there
+        self._sock.settimeout(
+            None
+        )  # blocking; receives only read after select() says data is there
         self._buf = b""
         self.channel_info = f"tcp-hub {host}:{port}"
         super().__init__(channel=channel, **kwargs)
