@@ -20,6 +20,7 @@ import signal
 import socket
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -111,8 +112,10 @@ class Service:
         self.ticks = 0
         self.control_ticks = 0
         self.overruns = 0
-        self.compute_s: list[float] = []
-        self.control_compute_s: list[float] = []
+        # bounded: the service runs for days; percentiles come from the last 100k ticks
+        self.compute_s: deque[float] = deque(maxlen=100_000)
+        self.control_compute_s: deque[float] = deque(maxlen=20_000)
+        self._estop_announced = False
         self._load_files()
 
     # --- files ---------------------------------------------------------------------------------
@@ -214,8 +217,10 @@ class Service:
                 else STATE_RUN
             )
             self.io.send([codec.encode_heartbeat(state, self.control_ticks, len(faults))], t)
-            if self.local_estop:
-                self.io.send([codec.encode_estop(True, 1)], t)
+            if self.local_estop or self._estop_announced:
+                # while latched, repeat it at 10 Hz; on release, tell the modules once
+                self.io.send([codec.encode_estop(self.local_estop, 1)], t)
+                self._estop_announced = self.local_estop
             self._telemetry(t, hold, faults, measured)
             self.control_ticks += 1
             sd_notify("WATCHDOG=1")
@@ -299,8 +304,8 @@ class Service:
         return 0
 
     def summary(self) -> dict[str, float]:
-        def pct(x: list[float], q: float) -> float:
-            x = sorted(x) or [0.0]
+        def pct(values: deque[float], q: float) -> float:
+            x = sorted(values) or [0.0]
             return 1000 * x[min(len(x) - 1, int(q * (len(x) - 1)))]
 
         return {

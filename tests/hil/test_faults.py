@@ -179,3 +179,18 @@ def test_bad_files_hold_then_recover_when_fixed(tmp_path, caplog, what):
         key in r.message and "holding until it is fixed" in r.message for r in caplog.records
     )
     assert any(not t["hold"] for t in _window(ticks, 6.0, 14.0)), "should recover once fixed"
+
+
+def test_estop_from_another_node_holds_until_released(tmp_path, caplog):
+    def inject(robot):
+        if robot.period == 200:  # t = 4 s: someone presses the e-stop
+            robot.bus.send(codec.encode_estop(True, 7))
+        if robot.period == 300:  # t = 6 s: released
+            robot.bus.send(codec.encode_estop(False, 7))
+
+    with caplog.at_level(logging.WARNING):
+        _run(tmp_path, 10.0, inject)
+    ticks = _ticks(tmp_path)
+    held = _window(ticks, 4.1, 6.0)
+    assert held and all(t["hold"] and "estop" in t["faults"] for t in held)
+    assert not any(t["hold"] for t in _window(ticks, 6.5, 10.0))
