@@ -68,6 +68,7 @@ def service_toml(
     telemetry_dir: str,
     rate_m_s: float,
     retry_s: float = 5.0,
+    clock: str = "bus",
 ) -> str:
     return (
         "\n".join(
@@ -77,7 +78,7 @@ def service_toml(
                 f'channel = "{channel}"',
                 "",
                 "[control]",
-                'clock = "bus"',
+                f'clock = "{clock}"',
                 f"heading_deg = {heading_deg}",
                 "",
                 "[limits]",
@@ -122,6 +123,7 @@ def run_hil(
     on_period: Callable[[RobotOnBus], None] | None = None,
     extra_toml: str = "",
     retry_s: float = 5.0,
+    realtime: bool = False,
 ) -> HilResult:
     """Run the service against the simulated robot; ``on_period(robot)`` is called before every
     20 ms period (fault injection in tests); ``extra_toml`` is appended to the service config."""
@@ -144,6 +146,7 @@ def run_hil(
             telemetry_dir=str(out / "telemetry"),
             rate_m_s=cfg.system.rate_m_s,
             retry_s=retry_s,
+            clock="monotonic" if realtime else "bus",
         )
         + extra_toml
     )
@@ -172,7 +175,7 @@ def run_hil(
         bus = TcpHubBus(channel=hub.port)
         try:
             robot = RobotOnBus(ep, bus, silent=silent or set())
-            _drive(robot, seconds, track, rest_err, on_period)
+            _drive(robot, seconds, track, rest_err, on_period, realtime)
         finally:
             proc.terminate()
             try:
@@ -205,7 +208,7 @@ def run_hil(
         th.start()
         try:
             robot = RobotOnBus(ep, bus, silent=silent or set())
-            _drive(robot, seconds, track, rest_err, on_period)
+            _drive(robot, seconds, track, rest_err, on_period, realtime)
         finally:
             svc.stop.set()
             th.join(timeout=30)
@@ -243,15 +246,20 @@ def _drive(
     track: list[list[float]],
     rest_err: list[float],
     on_period: Callable[[RobotOnBus], None] | None = None,
+    realtime: bool = False,
 ) -> None:
+    """Lock-step (default), or paced to the wall clock with the service on its own clock."""
     robot.start()
     ep = robot.episode
+    t0 = time.monotonic()
     for _ in range(round(seconds / 0.02)):
         if on_period is not None:
             on_period(robot)
         robot.publish()
-        robot.receive(lockstep=True)
+        robot.receive(lockstep=not realtime)
         robot.advance()
+        if realtime:
+            time.sleep(max(0.0, t0 + robot.time_s - time.monotonic()))
         t = ep.last.truth  # type: ignore[union-attr]
         track.append(t.com_m[:2].tolist())
         rest_err.append(float(np.sqrt(np.mean((ep.physics.rest_m - ep.physics.target_m) ** 2))))
@@ -304,6 +312,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", default="out/demo")
     p.add_argument("--prefix", default="hil", help="name on the result line (make demo: demo)")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace simulated time to the wall clock; the service runs on its own monotonic clock",
+    )
     a = p.parse_args(argv)
     t0 = time.perf_counter()
     res = run_hil(
@@ -315,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
         heading_deg=a.heading_deg,
         calibration=a.calibration,
         out_dir=a.out,
+        realtime=a.realtime,
     )
     print(
         f"ground track: {Path(a.out) / 'ground_track.png'}; telemetry: {Path(a.out) / 'telemetry'}; wall {time.perf_counter() - t0:.0f} s"

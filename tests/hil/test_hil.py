@@ -26,4 +26,8 @@ def test_hil_60s_constant_heading(tmp_path, transport):
     ticks = _ticks(tmp_path)
     assert [t["tick"] for t in ticks] == list(range(len(ticks))), "no telemetry line lost"
     assert (tmp_path / "ground_track.png").stat().st_size > 5000
-    assert (tmp_path / "telemetry" / "bus.log").stat().st_size > 1000
+    import can
+
+    frames = list(can.LogReader(str(tmp_path / "telemetry" / "bus.log")))
+    assert len(frames) > 100_000, "the raw bus log replays with python-can"
+    assert {f.arbitration_id for f in frames} >= {0x020, 0x080, 0x100, 0x140, 0x180}
