@@ -180,12 +180,17 @@ def plot_tracks(
         last = max([*r.waypoints_hit, *r.waypoints_missed, -1]) + 2
         shown = wp[: max(last, 2)]
         ax.plot(shown[:, 0], shown[:, 1], ":", color="0.7", lw=0.8)
-        ax.scatter(
-            *wp[r.waypoints_hit].T, s=14, color="tab:green", label="hit", zorder=3
-        ) if r.waypoints_hit else None
-        ax.scatter(
-            *wp[r.waypoints_missed].T, s=22, color="tab:red", marker="x", label="missed", zorder=3
-        ) if r.waypoints_missed else None
+        if r.waypoints_hit:
+            ax.scatter(*wp[r.waypoints_hit].T, s=14, color="tab:green", label="hit", zorder=3)
+        if r.waypoints_missed:
+            ax.scatter(
+                *wp[r.waypoints_missed].T,
+                s=22,
+                color="tab:red",
+                marker="x",
+                label="missed",
+                zorder=3,
+            )
         ax.plot(tr[:, 0], tr[:, 1], "k-", lw=1)
         ax.plot(*tr[0], "ko", ms=4)
         ax.set_title(f"seed {r.seed}: {r.hits} hit, {r.misses} missed", fontsize=8)
