@@ -115,6 +115,7 @@ class Service:
         # bounded: the service runs for days; percentiles come from the last 100k ticks
         self.compute_s: deque[float] = deque(maxlen=100_000)
         self.control_compute_s: deque[float] = deque(maxlen=20_000)
+        self.control_cpu_s: deque[float] = deque(maxlen=20_000)  # CPU time of the same ticks
         self._estop_announced = False
         self._load_files()
 
@@ -158,6 +159,7 @@ class Service:
 
     def tick(self, t: float) -> None:
         start = time.perf_counter()
+        start_cpu = time.thread_time()
         if self.file_faults and time.monotonic() >= self._next_load:
             self._load_files()
         faults = list(self.file_faults)
@@ -229,6 +231,7 @@ class Service:
         self.compute_s.append(spent)
         if control:
             self.control_compute_s.append(spent)
+            self.control_cpu_s.append(time.thread_time() - start_cpu)
         if spent > self.period:
             self.overruns += 1
 
@@ -318,6 +321,8 @@ class Service:
             "pid_tick_p99_ms": pct(self.compute_s, 0.99),
             "control_tick_p50_ms": pct(self.control_compute_s, 0.5),
             "control_tick_p99_ms": pct(self.control_compute_s, 0.99),
+            "control_tick_cpu_p50_ms": pct(self.control_cpu_s, 0.5),
+            "control_tick_cpu_p99_ms": pct(self.control_cpu_s, 0.99),
             "peak_rss_mib": peak_rss_mib(),
         }
 

@@ -3,7 +3,8 @@
 Runs the service as its own process against the simulated robot (lock-step over the TCP hub,
 Flat/Normal, shipped bundle) for ``--seconds`` of simulated time and prints the service's
 per-tick compute time (p50/p99 of the 10 Hz control ticks, which include the classifier and the
-policy, and of all 50 Hz PID ticks) and its peak resident memory. Targets on the dev machine:
+policy, and of all 50 Hz PID ticks; wall clock, and the control ticks' CPU time) and its peak
+resident memory. Targets on the dev machine:
 control-tick p50 <= 1 ms, RSS <= 150 MiB.
 """
 
@@ -31,6 +32,10 @@ def main(argv: list[str] | None = None) -> int:
     s = res.service
     print(
         f"service ticks: control={int(s['control_ticks'])} pid={int(s['ticks'])} overruns={int(s['overruns'])}"
+    )
+    print(
+        "control tick CPU time (thread_time: excludes time spent waiting for the CPU): "
+        f"p50={s['control_tick_cpu_p50_ms']:.3f} ms p99={s['control_tick_cpu_p99_ms']:.3f} ms"
     )
     print(
         f"onboard: control_tick_p50_ms={s['control_tick_p50_ms']:.3f} control_tick_p99_ms={s['control_tick_p99_ms']:.3f} "
