@@ -42,6 +42,7 @@ from onboard.watchdog import Watchdog
 log = logging.getLogger("onboard.service")
 
 STATE_INIT, STATE_RUN, STATE_HOLD, STATE_ESTOP = 0, 1, 2, 3
+RESYNC_PERIODS = 5  # further behind than this, the scheduler skips ticks rather than bursting
 
 
 def sd_notify(message: str) -> None:
@@ -117,6 +118,7 @@ class Service:
         self.control_compute_s: deque[float] = deque(maxlen=20_000)
         self.control_cpu_s: deque[float] = deque(maxlen=20_000)  # CPU time of the same ticks
         self._estop_announced = False
+        self.skipped_ticks = 0
         self._load_files()
 
     # --- files ---------------------------------------------------------------------------------
@@ -299,6 +301,14 @@ class Service:
                     break
                 self.tick(t)
                 k += 1
+                if isinstance(self.clock, MonotonicClock):
+                    behind = int(self.clock.now() / self.period) - k
+                    if behind > RESYNC_PERIODS:  # a long stall: skip ahead instead of bursting
+                        self.skipped_ticks += behind
+                        self.rl.warning(
+                            "resync", "scheduler: %d ticks behind, skipping ahead", behind
+                        )
+                        k += behind
         finally:
             sd_notify("STOPPING=1")
             self.io.send(codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool)), self.clock.now())
@@ -315,6 +325,7 @@ class Service:
             "ticks": self.ticks,
             "control_ticks": self.control_ticks,
             "overruns": self.overruns,
+            "skipped_ticks": self.skipped_ticks,
             "holds": self.watchdog.hold_events,
             "bad_frames": self.io.bad_frames,
             "pid_tick_p50_ms": pct(self.compute_s, 0.5),
