@@ -4,6 +4,7 @@ comes back as a fault string and no targets)."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,8 @@ class PolicyStep:
         self.tracker: HeadingTracker | None = None
         self.bounds = rest_bounds_m
         self._rot: np.ndarray | None = None
+        self.stage_s = {"classify": 0.0, "select": 0.0, "observe": 0.0, "policy": 0.0}
+        self.stage_n = 0  # steps that ran the whole pipeline
 
     def reset(self) -> None:
         """After a safe hold: re-acquire the bottom triangle (the heading is kept)."""
@@ -43,12 +46,15 @@ class PolicyStep:
         self._rot = None
 
     def step(self, fused: Fused) -> ControlResult:
+        t0 = time.perf_counter()
         try:
             raw = int(self.bundle.classify(fused.features))
         except Exception as err:  # onnxruntime errors
             return ControlResult(-1, None, None, None, None, f"classifier failed: {err}")
         if not 0 <= raw < 20:
             return ControlResult(raw, None, None, None, None, f"classifier answered face {raw}")
+        t1 = time.perf_counter()
+        self.stage_s["classify"] += t1 - t0
         face = self.debouncer.update(raw)
         if face is None:
             return ControlResult(raw, None, None, None, None, None)  # acquiring: hold the shape
@@ -58,11 +64,17 @@ class PolicyStep:
         q = estimated_nodes(face, self.b)
         goal = self.tracker.goal_world()
         h = select(q, goal, face=face)
+        t2 = time.perf_counter()
         self._rot = bar_rotations(face, fused.bar_up_body, self._rot)
         omega = np.einsum("kij,kj->ki", self._rot, fused.bar_omega_body)
         y = build_observation(h, fused.rest_length_m, omega, goal, self.b)
+        t3 = time.perf_counter()
+        self.stage_s["select"] += t2 - t1
+        self.stage_s["observe"] += t3 - t2
         try:
             u = np.asarray(self.bundle.policy(y), dtype=np.float64)
+            self.stage_s["policy"] += time.perf_counter() - t3
+            self.stage_n += 1
         except Exception as err:
             return ControlResult(raw, face, h, y, None, f"policy failed: {err}")
         if u.shape != (24,) or not np.all(np.isfinite(u)):

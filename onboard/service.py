@@ -335,7 +335,15 @@ class Service:
             "control_tick_cpu_p50_ms": pct(self.control_cpu_s, 0.5),
             "control_tick_cpu_p99_ms": pct(self.control_cpu_s, 0.99),
             "peak_rss_mib": peak_rss_mib(),
+            **self._stage_means(),
         }
+
+    def _stage_means(self) -> dict[str, float]:
+        """Mean wall time of each policy-step stage, ms (classify, select, observe, policy)."""
+        p = self.policy
+        if p is None or p.stage_n == 0:
+            return {}
+        return {f"stage_{k}_ms": 1000 * v / p.stage_n for k, v in p.stage_s.items()}
 
 
 def peak_rss_mib() -> float:

@@ -41,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
         f"onboard: control_tick_p50_ms={s['control_tick_p50_ms']:.3f} control_tick_p99_ms={s['control_tick_p99_ms']:.3f} "
         f"pid_tick_p50_ms={s['pid_tick_p50_ms']:.3f} pid_tick_p99_ms={s['pid_tick_p99_ms']:.3f} rss_mib={s['peak_rss_mib']:.0f}"
     )
+    stages = {k[len("stage_") : -3]: v for k, v in s.items() if k.startswith("stage_")}
+    print("policy-step stages, mean ms: " + " ".join(f"{k}={v:.3f}" for k, v in stages.items()))
     return 0
 
 
