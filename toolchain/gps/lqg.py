@@ -1,0 +1,99 @@
+"""LQG backward pass with a KL penalty to the sampling policy (REFERENCE.md §2; paper Sec. 5),
+vectorised over N independent sub-trajectories of T steps.
+
+Cost per step: 1/2 [x;u]^T C [x;u] + c^T [x;u]. Sampling policy p(u|x) = N(K_bar x + k_bar, S_bar).
+The augmented cost is (C + eta * (-log p_bar)) / (1 + eta) — for eta = 0 plain LQR, for eta -> inf
+the sampling policy itself. A Q_uu whose smallest eigenvalue is below 1e-3 of its mean diagonal
+(or not positive) is shifted up to that floor and counted (``Policy.regularised``), never a silent
+NaN; the GPS loop should respond by raising eta.
+
+Shapes: ``[N, T, ...]``; dx states, du actions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class Policy:
+    K: np.ndarray  # [N, T, du, dx]
+    k: np.ndarray  # [N, T, du]
+    cov: np.ndarray  # [N, T, du, du]
+    regularised: int  # how many (n, t) needed Q_uu regularisation
+
+
+def _kl_cost(
+    K_bar: np.ndarray, k_bar: np.ndarray, S_bar: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Quadratic (C, c) of -log p_bar(u|x) over [x; u], up to a constant."""
+    P = np.linalg.inv(S_bar)  # [..., du, du]
+    KtP = np.swapaxes(K_bar, -1, -2) @ P
+    Cxx = KtP @ K_bar
+    Cxu = -KtP
+    Cuu = P
+    top = np.concatenate([Cxx, Cxu], axis=-1)
+    bot = np.concatenate([np.swapaxes(Cxu, -1, -2), Cuu], axis=-1)
+    C = np.concatenate([top, bot], axis=-2)
+    cx = (KtP @ k_bar[..., None])[..., 0]
+    cu = -(P @ k_bar[..., None])[..., 0]
+    return C, np.concatenate([cx, cu], axis=-1)
+
+
+def backward(
+    F: np.ndarray,
+    f: np.ndarray,
+    C: np.ndarray,
+    c: np.ndarray,
+    K_bar: np.ndarray,
+    k_bar: np.ndarray,
+    S_bar: np.ndarray,
+    eta: float,
+    reg: float = 1e-6,
+) -> Policy:
+    """Time-varying linear-Gaussian policy minimising cost + eta * KL(p || p_bar).
+
+    Args:
+        F: ``[N, T, dx, dx + du]``; f: ``[N, T, dx]`` dynamics x_{t+1} = F [x; u] + f.
+        C: ``[N, T, D, D]``; c: ``[N, T, D]`` cost, D = dx + du.
+        K_bar, k_bar, S_bar: ``[N, T, du, dx]``, ``[N, T, du]``, ``[N, T, du, du]`` sampling policy.
+        eta: KL weight (>= 0).
+    """
+    n, t_len, dx, dxu = F.shape
+    du = dxu - dx
+    Ck, ck = _kl_cost(K_bar, k_bar, S_bar)
+    Ct = (C + eta * Ck) / (1.0 + eta)
+    ct = (c + eta * ck) / (1.0 + eta)
+    V = np.zeros((n, dx, dx))
+    v = np.zeros((n, dx))
+    K = np.zeros((n, t_len, du, dx))
+    k = np.zeros((n, t_len, du))
+    cov = np.zeros((n, t_len, du, du))
+    regularised = 0
+    ix, iu = slice(0, dx), slice(dx, dxu)
+    for t in range(t_len - 1, -1, -1):
+        Ft = F[:, t]
+        FtT = np.swapaxes(Ft, -1, -2)
+        Q = Ct[:, t] + FtT @ V @ Ft
+        q = ct[:, t] + (FtT @ (v + (V @ f[:, t][..., None])[..., 0])[..., None])[..., 0]
+        Quu = 0.5 * (Q[:, iu, iu] + np.swapaxes(Q[:, iu, iu], -1, -2))
+        eig = np.linalg.eigvalsh(Quu)
+        # floor for the smallest eigenvalue: relative to the matrix's own scale, so a barely
+        # positive Q_uu cannot produce enormous gains that overflow V further back in time
+        floor = np.maximum(reg, 1e-3 * np.abs(np.diagonal(Quu, axis1=1, axis2=2)).mean(axis=1))
+        bad = eig.min(axis=1) < floor
+        if bad.any():
+            regularised += int(bad.sum())
+            shift = np.where(bad, floor - eig.min(axis=1), 0.0)
+            Quu = Quu + shift[:, None, None] * np.eye(du)
+        Quu_inv = np.linalg.inv(Quu)
+        K[:, t] = -Quu_inv @ Q[:, iu, ix]
+        k[:, t] = -(Quu_inv @ q[:, iu][..., None])[..., 0]
+        cov[:, t] = Quu_inv  # Sigma_pi = Q_uu^-1 of the augmented cost
+        Qxu = Q[:, ix, iu]
+        V = Q[:, ix, ix] + Qxu @ K[:, t]
+        V = 0.5 * (V + np.swapaxes(V, -1, -2))
+        v = q[:, ix] + (Qxu @ k[:, t][..., None])[..., 0]
+    return Policy(K, k, cov, regularised)
