@@ -127,3 +127,28 @@ def test_vectorised_equals_one_by_one_and_guards_indefinite_costs():
     pol = backward(F, f, bad, c, K_bar, k_bar, S_bar, eta=0.0)
     assert pol.regularised > 0
     assert np.all(np.isfinite(pol.K)) and np.all(np.isfinite(pol.k))
+
+
+def test_eta_bracketing_meets_the_kl_step_and_kl_falls_with_eta():
+    from toolchain.gps.lqg import forward, kl_to_sampling, solve_eta
+
+    A, B, f0 = _system()
+    T, n = 10, 3
+    F = _tile(np.hstack([A, B]), n, T)
+    f = _tile(f0, n, T)
+    dyn = _tile(1e-4 * np.eye(2), n, T)
+    C = _tile(np.diag([1.0, 0.1, 0.01]), n, T)
+    c = np.zeros((n, T, 3))
+    K_bar, k_bar = np.zeros((n, T, 1, 2)), np.full((n, T, 1), 0.5)
+    S_bar = _tile(np.array([[0.1]]), n, T)
+    mu0 = RNG.normal(size=(n, 2))
+    cov0 = _tile(0.01 * np.eye(2), n, 1)[:, 0]
+    kls = []
+    for eta in (0.01, 1.0, 100.0):
+        pol = backward(F, f, C, c, K_bar, k_bar, S_bar, eta)
+        mus, covs = forward(F, f, dyn, pol, mu0, cov0)
+        kls.append(kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar))
+    assert np.all(kls[0] > kls[1]) and np.all(kls[1] > kls[2]) and np.all(kls[2] >= -1e-9)
+    pol, eta, kl = solve_eta(F, f, dyn, C, c, K_bar, k_bar, S_bar, mu0, cov0, step_kl=0.5)
+    assert np.allclose(kl, 0.5, rtol=0.05), kl
+    assert eta.shape == (n,)

@@ -50,7 +50,7 @@ def backward(
     K_bar: np.ndarray,
     k_bar: np.ndarray,
     S_bar: np.ndarray,
-    eta: float,
+    eta: float | np.ndarray,
     reg: float = 1e-6,
 ) -> Policy:
     """Time-varying linear-Gaussian policy minimising cost + eta * KL(p || p_bar).
@@ -59,13 +59,15 @@ def backward(
         F: ``[N, T, dx, dx + du]``; f: ``[N, T, dx]`` dynamics x_{t+1} = F [x; u] + f.
         C: ``[N, T, D, D]``; c: ``[N, T, D]`` cost, D = dx + du.
         K_bar, k_bar, S_bar: ``[N, T, du, dx]``, ``[N, T, du]``, ``[N, T, du, du]`` sampling policy.
-        eta: KL weight (>= 0).
+        eta: KL weight (>= 0), one for all or ``[N]``, one per sub-trajectory.
     """
     n, t_len, dx, dxu = F.shape
     du = dxu - dx
     Ck, ck = _kl_cost(K_bar, k_bar, S_bar)
-    Ct = (C + eta * Ck) / (1.0 + eta)
-    ct = (c + eta * ck) / (1.0 + eta)
+    e = np.broadcast_to(np.asarray(eta, dtype=np.float64), (n,))
+    e4, e3 = e[:, None, None, None], e[:, None, None]
+    Ct = (C + e4 * Ck) / (1.0 + e4)
+    ct = (c + e3 * ck) / (1.0 + e3)
     V = np.zeros((n, dx, dx))
     v = np.zeros((n, dx))
     K = np.zeros((n, t_len, du, dx))
@@ -97,3 +99,85 @@ def backward(
         V = 0.5 * (V + np.swapaxes(V, -1, -2))
         v = q[:, ix] + (Qxu @ k[:, t][..., None])[..., 0]
     return Policy(K, k, cov, regularised)
+
+
+def forward(
+    F: np.ndarray,
+    f: np.ndarray,
+    dyn_cov: np.ndarray,
+    pol: Policy,
+    mu0: np.ndarray,
+    cov0: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Trajectory distribution under ``pol``: state means ``[N, T, dx]`` and covariances
+    ``[N, T, dx, dx]`` (mu' = F [mu; K mu + k] + f, Sigma' = F Sigma_xu F^T + Sigma_dyn)."""
+    n, t_len, dx, _ = F.shape
+    mus = np.zeros((n, t_len, dx))
+    covs = np.zeros((n, t_len, dx, dx))
+    mu, cov = mu0.copy(), cov0.copy()
+    for t in range(t_len):
+        mus[:, t], covs[:, t] = mu, cov
+        K, k = pol.K[:, t], pol.k[:, t]
+        mu_u = (K @ mu[..., None])[..., 0] + k
+        cxu = cov @ np.swapaxes(K, -1, -2)
+        top = np.concatenate([cov, cxu], axis=-1)
+        bot = np.concatenate([np.swapaxes(cxu, -1, -2), K @ cxu + pol.cov[:, t]], axis=-1)
+        joint = np.concatenate([top, bot], axis=-2)
+        Ft = F[:, t]
+        mu = (Ft @ np.concatenate([mu, mu_u], axis=-1)[..., None])[..., 0] + f[:, t]
+        cov = Ft @ joint @ np.swapaxes(Ft, -1, -2) + dyn_cov[:, t]
+        cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    return mus, covs
+
+
+def kl_to_sampling(
+    pol: Policy,
+    mus: np.ndarray,
+    covs: np.ndarray,
+    K_bar: np.ndarray,
+    k_bar: np.ndarray,
+    S_bar: np.ndarray,
+) -> np.ndarray:
+    """Mean over time of E_x KL(p(u|x) || p_bar(u|x)) under the trajectory distribution, ``[N]``."""
+    P = np.linalg.inv(S_bar)
+    dK = pol.K - K_bar
+    dmu = (dK @ mus[..., None])[..., 0] + pol.k - k_bar
+    du = pol.k.shape[-1]
+    tr = np.trace(P @ pol.cov, axis1=-2, axis2=-1)
+    spread = np.trace(P @ dK @ covs @ np.swapaxes(dK, -1, -2), axis1=-2, axis2=-1)
+    mean = np.einsum("nti,ntij,ntj->nt", dmu, P, dmu)
+    logdet = np.linalg.slogdet(S_bar)[1] - np.linalg.slogdet(pol.cov)[1]
+    return 0.5 * (tr + spread + mean - du + logdet).mean(axis=1)
+
+
+def solve_eta(
+    F: np.ndarray,
+    f: np.ndarray,
+    dyn_cov: np.ndarray,
+    C: np.ndarray,
+    c: np.ndarray,
+    K_bar: np.ndarray,
+    k_bar: np.ndarray,
+    S_bar: np.ndarray,
+    mu0: np.ndarray,
+    cov0: np.ndarray,
+    step_kl: float,
+    iterations: int = 30,
+    eta_range: tuple[float, float] = (1e-4, 1e8),
+) -> tuple[Policy, np.ndarray, np.ndarray]:
+    """Per sub-trajectory, the eta whose policy's KL to the sampling policy is closest to
+    ``step_kl`` (geometric bisection; the KL falls as eta grows). Returns (policy, eta, kl)."""
+    n = F.shape[0]
+    lo = np.full(n, eta_range[0])
+    hi = np.full(n, eta_range[1])
+    for _ in range(iterations):
+        eta = np.sqrt(lo * hi)
+        pol = backward(F, f, C, c, K_bar, k_bar, S_bar, eta)
+        mus, covs = forward(F, f, dyn_cov, pol, mu0, cov0)
+        too_far = kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar) > step_kl
+        lo = np.where(too_far, eta, lo)  # too far from the sampling policy: larger eta
+        hi = np.where(too_far, hi, eta)
+    eta = np.sqrt(lo * hi)
+    pol = backward(F, f, C, c, K_bar, k_bar, S_bar, eta)
+    mus, covs = forward(F, f, dyn_cov, pol, mu0, cov0)
+    return pol, eta, kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar)

@@ -1,0 +1,107 @@
+"""The policy network (paper Sec. 6.3): 4 hidden layers of 128 ReLU units, observation (layout v1,
+45 values) -> reduced rest-length targets (24, units of b), with the input normalisation and the
+output squashing into the actuation bounds inside the network, so the exported ONNX is the whole
+policy. S-step (Sec. 5): precision-weighted regression onto the improved actions with Adam,
+warm-started from the previous iteration's weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from onboard.robot.layout import ACT_DIM, OBS_DIM, REST_MAX_B, REST_MIN_B
+
+HIDDEN = 128
+LAYERS = 4
+
+
+class PolicyNet(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("obs_mean", torch.zeros(OBS_DIM))
+        self.register_buffer("obs_std", torch.ones(OBS_DIM))
+        layers: list[nn.Module] = []
+        width = OBS_DIM
+        for _ in range(LAYERS):
+            layers += [nn.Linear(width, HIDDEN), nn.ReLU()]
+            width = HIDDEN
+        layers.append(nn.Linear(width, ACT_DIM))
+        self.body = nn.Sequential(*layers)
+
+    def set_normalisation(self, obs: np.ndarray) -> None:
+        """Fix the input normalisation from training observations ``[n, 45]``."""
+        self.obs_mean.copy_(torch.as_tensor(obs.mean(axis=0), dtype=torch.float32))
+        self.obs_std.copy_(torch.as_tensor(obs.std(axis=0) + 1e-3, dtype=torch.float32))
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        z = self.body((y - self.obs_mean) / self.obs_std)
+        half = 0.5 * (REST_MAX_B - REST_MIN_B)
+        return REST_MIN_B + half + half * torch.tanh(z)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 50
+    batch: int = 256
+    lr: float = 1e-3
+    seed: int = 0
+
+
+def train(
+    net: PolicyNet,
+    obs: np.ndarray,
+    target: np.ndarray,
+    precision: np.ndarray | None = None,
+    cfg: TrainConfig = TrainConfig(),
+) -> list[float]:
+    """S-step: minimise mean (u* - pi(y))^T Lambda (u* - pi(y)) over ``[n, 45]`` -> ``[n, 24]``.
+
+    ``precision`` ``[n, 24, 24]`` (Sigma_pi^-1 of each improved action) or None (identity).
+    Returns the loss of each epoch. Warm start: pass the previous iteration's ``net``.
+    """
+    g = torch.Generator().manual_seed(cfg.seed)
+    y = torch.as_tensor(obs, dtype=torch.float32)
+    u = torch.as_tensor(target, dtype=torch.float32)
+    lam = None if precision is None else torch.as_tensor(precision, dtype=torch.float32)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    losses = []
+    n = len(y)
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(n, generator=g)
+        total = 0.0
+        for i in range(0, n, cfg.batch):
+            idx = perm[i : i + cfg.batch]
+            err = net(y[idx]) - u[idx]
+            if lam is None:
+                loss = (err * err).sum(dim=1).mean()
+            else:
+                loss = torch.einsum("bi,bij,bj->b", err, lam[idx], err).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(idx)
+        losses.append(total / n)
+    return losses
+
+
+def export_onnx(net: PolicyNet) -> bytes:
+    """The whole policy as ONNX: input "y" [n, 45] float32, output "u" [n, 24]."""
+    import io
+
+    net.eval()
+    buf = io.BytesIO()
+    torch.onnx.export(
+        net,
+        (torch.zeros(1, OBS_DIM),),
+        buf,
+        input_names=["y"],
+        output_names=["u"],
+        dynamic_axes={"y": {0: "n"}, "u": {0: "n"}},
+        opset_version=17,
+        dynamo=False,
+    )
+    return buf.getvalue()
