@@ -1,0 +1,44 @@
+import numpy as np
+import pytest
+
+from toolchain.controllers import quickstep
+from toolchain.gps.reduce import SUBSPACES, reduce_rollouts
+from toolchain.pool import WorldSpec
+from toolchain.rollout import collect
+
+
+@pytest.fixture(scope="module")
+def rollouts():
+    ep = WorldSpec().build()
+    u = np.full(24, 0.55)
+    u[:6] = 0.4
+    return [collect(ep, quickstep(u, 1.94), seed=s, steps=40) for s in (1, 2)]
+
+
+def test_samples_have_the_documented_shapes_and_classes(rollouts):
+    s = reduce_rollouts(rollouts, "bottom3")
+    n = sum(r.steps for r in rollouts)
+    assert s.x.shape == (n, 3 + 9) and s.x_next.shape == (n, 12) and s.u.shape == (n, 24)
+    assert set(np.unique(s.xi)) <= {0, 1, 2, 3}
+    assert np.all(np.isfinite(s.x)) and np.allclose(np.linalg.norm(s.goal, axis=1), 1.0)
+    # the bottom triangle's nodes sit below the CoM in the reduced frame
+    assert np.all(s.x[:, 3:].reshape(n, 3, 3)[:, :, 2] < 0)
+    # where the frame is kept, x' of step t is x of step t + 1
+    kept = np.flatnonzero((s.xi % 2 == 0) & (s.step < rollouts[0].steps - 1) & (s.rollout == 0))
+    assert len(kept) > 0
+    assert np.allclose(s.x_next[kept], s.x[kept + 1])
+
+
+def test_all_subspaces(rollouts):
+    dims = {
+        "bottom3": 12,
+        "lower6": 21,
+        "all12": 39,
+        "bottom3+vel": 21,
+        "lower6+vel": 39,
+        "all12+vel": 75,
+    }
+    for sub in SUBSPACES:
+        assert reduce_rollouts(rollouts[:1], sub).x.shape[1] == dims[sub]
+    with pytest.raises(ValueError):
+        reduce_rollouts(rollouts, "cables")

@@ -1,0 +1,95 @@
+"""Symmetry reduction of recorded rollouts into GPS dynamics samples (paper Sec. 5.3, 6.4).
+
+Every step t of a rollout becomes one sample (x_t, u_t, x'_t) in the reduced frame H_j(t):
+
+* x: the dimension-reduced state x-breve — the CoM velocity followed by the CoM-relative positions of
+  a node subset (Sec. 6.4: ``bottom3`` = the bottom triangle's nodes, ``lower6``, ``all12``; ``+vel``
+  appends those nodes' velocities), all in the frame of step t;
+* u: the reduced action actually applied at t (units of b);
+* x': the same quantities at t + 1, in the frame chosen at t + 1 (across a frame change this is
+  what the class's model has to learn, Fig. 12);
+* class xi = 2 * (face type Delta/Lambda at t) + (frame changed between t and t + 1).
+
+Shapes: ``[n, dim]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.robot.remap import Remap, reduce_node_vectors, reduce_positions, select
+from onboard.robot.topology import DELTA, reference_face, topology
+from toolchain.rollout import Rollout
+
+SUBSPACES = ("bottom3", "lower6", "all12", "bottom3+vel", "lower6+vel", "all12+vel")
+
+
+def _node_subset(kind: str, face_type: int) -> np.ndarray:
+    """Reduced-label node ids of a subspace (reduced labels put the bottom face at the reference)."""
+    topo = topology()
+    ref = topo.faces[reference_face(face_type)]
+    if kind.startswith("bottom3"):
+        return np.asarray(ref)
+    if kind.startswith("all12"):
+        return np.arange(12)
+    # lower6: the six nodes lowest in the neutral shape resting on the reference face
+    from onboard.tracking import estimated_nodes
+
+    q = estimated_nodes(int(reference_face(face_type)), 1.0)
+    return np.argsort(q[:, 2])[:6]
+
+
+def reduced_state(q: np.ndarray, v: np.ndarray, h: Remap, subspace: str) -> np.ndarray:
+    """x-breve for node positions/velocities ``[12, 3]`` in frame ``h``."""
+    nodes = _node_subset(subspace, h.face_type)
+    com_vel = h.A @ v.mean(axis=0)
+    parts = [com_vel, reduce_positions(q, h)[nodes].ravel()]
+    if subspace.endswith("+vel"):
+        parts.append(reduce_node_vectors(v, h)[nodes].ravel())
+    return np.concatenate(parts)
+
+
+@dataclass(frozen=True, eq=False)
+class Samples:
+    x: np.ndarray  # [n, dx]
+    u: np.ndarray  # [n, 24]
+    x_next: np.ndarray  # [n, dx]
+    xi: np.ndarray  # [n] class 0..3
+    goal: np.ndarray  # [n, 2] commanded direction in the frame of step t
+    obs: np.ndarray  # [n, 45] policy observation at t
+    rollout: np.ndarray  # [n] index of the rollout
+    step: np.ndarray  # [n] step within it
+
+
+def reduce_rollouts(rollouts: list[Rollout], subspace: str = "bottom3") -> Samples:
+    """All steps of ``rollouts`` as reduced dynamics samples."""
+    if subspace not in SUBSPACES:
+        raise ValueError(f"subspace must be one of {SUBSPACES}")
+    xs, us, xn, xi, goal, obs, ri, si = [], [], [], [], [], [], [], []
+    for r_id, r in enumerate(rollouts):
+        frames = [select(r.node_pos[t], r.goal[min(t, r.steps - 1)]) for t in range(r.steps + 1)]
+        for t in range(r.steps):
+            h, h1 = frames[t], frames[t + 1]
+            if h.j != r.j[t]:
+                raise AssertionError("rollout frame and recomputed frame disagree")
+            xs.append(reduced_state(r.node_pos[t], r.node_vel[t], h, subspace))
+            xn.append(reduced_state(r.node_pos[t + 1], r.node_vel[t + 1], h1, subspace))
+            us.append(r.action[t])
+            changed = h1.j != h.j or h1.face != h.face
+            xi.append(2 * (h.face_type != DELTA) + int(changed))
+            goal.append(h.reduce_direction(r.goal[t]))
+            obs.append(r.obs[t])
+            ri.append(r_id)
+            si.append(t)
+    return Samples(
+        np.array(xs),
+        np.array(us),
+        np.array(xn),
+        np.array(xi),
+        np.array(goal),
+        np.array(obs),
+        np.array(ri),
+        np.array(si),
+    )
