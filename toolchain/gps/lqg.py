@@ -2,9 +2,11 @@
 vectorised over N independent sub-trajectories of T steps.
 
 Cost per step: 1/2 [x;u]^T C [x;u] + c^T [x;u]. Sampling policy p(u|x) = N(K_bar x + k_bar, S_bar).
-The augmented cost is (C + eta * (-log p_bar)) / (1 + eta) — for eta = 0 plain LQR, for eta -> inf
-the sampling policy itself. A Q_uu whose smallest eigenvalue is below 1e-3 of its mean diagonal
-(or not positive) is shifted up to that floor and counted (``Policy.regularised``), never a silent
+The augmented cost is C / eta + (-log p_bar) (the KL-constrained form, no entropy bonus): the gains
+are those of C + eta * (-log p_bar) — for eta = 0 plain LQR, for eta -> inf the sampling policy —
+and the policy covariance is (Q_uu / eta)^-1, which is never wider than S_bar, so the KL budget is
+spent on moving the mean. A Q_uu whose smallest eigenvalue is below 1e-3 of its mean diagonal (or
+not positive) is shifted up to that floor and counted (``Policy.regularised``), never a silent
 NaN; the GPS loop should respond by raising eta.
 
 Shapes: ``[N, T, ...]``; dx states, du actions.
@@ -66,8 +68,10 @@ def backward(
     Ck, ck = _kl_cost(K_bar, k_bar, S_bar)
     e = np.broadcast_to(np.asarray(eta, dtype=np.float64), (n,))
     e4, e3 = e[:, None, None, None], e[:, None, None]
-    Ct = (C + e4 * Ck) / (1.0 + e4)
-    ct = (c + e3 * ck) / (1.0 + e3)
+    # gains come from C + eta * (-log p_bar); the covariance from its scaling C / eta - log p_bar
+    Ct = C + e4 * Ck
+    ct = c + e3 * ck
+    cov_scale = np.maximum(e, 1e-12)[:, None, None]
     V = np.zeros((n, dx, dx))
     v = np.zeros((n, dx))
     K = np.zeros((n, t_len, du, dx))
@@ -93,7 +97,7 @@ def backward(
         Quu_inv = np.linalg.inv(Quu)
         K[:, t] = -Quu_inv @ Q[:, iu, ix]
         k[:, t] = -(Quu_inv @ q[:, iu][..., None])[..., 0]
-        cov[:, t] = Quu_inv  # Sigma_pi = Q_uu^-1 of the augmented cost
+        cov[:, t] = cov_scale * Quu_inv  # Sigma_pi = (Q_uu / eta)^-1, never wider than S_bar
         Qxu = Q[:, ix, iu]
         V = Q[:, ix, ix] + Qxu @ K[:, t]
         V = 0.5 * (V + np.swapaxes(V, -1, -2))
