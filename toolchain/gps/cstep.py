@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from toolchain.gps.lingauss import condition
 from toolchain.gps.lqg import solve_eta
 from toolchain.gps.reduce import Samples
 
@@ -88,13 +89,8 @@ def local_models(
             "nk,kij->nij", w, g.covs + np.einsum("ki,kj->kij", g.means, g.means)
         )
     cov = second - np.einsum("ni,nj->nij", mu, mu)
-    ixu, iy = slice(0, dx + du), slice(dx + du, dim)
-    s_xu = cov[:, ixu, ixu] + reg * np.eye(dx + du)
-    F = np.linalg.solve(s_xu, np.swapaxes(cov[:, iy, ixu], -1, -2)).swapaxes(-1, -2)
-    f = mu[:, iy] - np.einsum("nij,nj->ni", F, mu[:, ixu])
-    dyn = cov[:, iy, iy] - F @ s_xu @ np.swapaxes(F, -1, -2)
-    dyn = 0.5 * (dyn + np.swapaxes(dyn, -1, -2)) + reg * np.eye(dx)
-    return F, f, dyn
+    F, f, dyn = condition(mu, cov, dx, du, reg)
+    return F, f, dyn + reg * np.eye(dx)
 
 
 def step_cost(x: np.ndarray, goal: np.ndarray, cfg: CStepConfig) -> np.ndarray:

@@ -71,11 +71,19 @@ def fit(
     else:
         sigma = emp
     sigma = 0.5 * (sigma + sigma.T)
-    i_xu = slice(0, dx + du)
-    i_y = slice(dx + du, dx + du + dx)
-    s_xu = sigma[i_xu, i_xu] + reg * np.eye(dx + du)
-    s_yxu = sigma[i_y, i_xu]
-    F = np.linalg.solve(s_xu, s_yxu.T).T
-    f = mu[i_y] - F @ mu[i_xu]
-    dyn = sigma[i_y, i_y] - F @ s_xu @ F.T
-    return LinearGaussian(F, f, 0.5 * (dyn + dyn.T))
+    F, f, dyn = condition(mu, sigma, dx, du, reg)
+    return LinearGaussian(F, f, dyn)
+
+
+def condition(
+    mu: np.ndarray, cov: np.ndarray, dx: int, du: int, reg: float = 1e-6
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Condition joint Gaussians over [x, u, x'] (``mu [..., D]``, ``cov [..., D, D]``) into
+    x' = F [x; u] + f + N(0, Sigma): F = S_{x',xu} S_{xu}^-1, f = mu_x' - F mu_xu,
+    Sigma = S_{x'x'} - F S_{xu} F^T; ``reg`` regularises the (x, u) block. Batched."""
+    ixu, iy = slice(0, dx + du), slice(dx + du, dx + du + dx)
+    s_xu = cov[..., ixu, ixu] + reg * np.eye(dx + du)
+    F = np.swapaxes(np.linalg.solve(s_xu, np.swapaxes(cov[..., iy, ixu], -1, -2)), -1, -2)
+    f = mu[..., iy] - np.einsum("...ij,...j->...i", F, mu[..., ixu])
+    dyn = cov[..., iy, iy] - F @ s_xu @ np.swapaxes(F, -1, -2)
+    return F, f, 0.5 * (dyn + np.swapaxes(dyn, -1, -2))
