@@ -63,15 +63,21 @@ class Bundle:
         return out[0] if single else out
 
 
-def _session(path: Path, what: str) -> Any:
+def inference_session(model: str | Path | bytes) -> Any:
+    """An onnxruntime session on the CPU with one thread (a file path or the model's bytes)."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
+    source = model if isinstance(model, bytes) else str(model)
+    return ort.InferenceSession(source, opts, providers=["CPUExecutionProvider"])
+
+
+def _session(path: Path, what: str) -> Any:
     try:
-        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        return inference_session(path)
     except Exception as err:  # onnxruntime raises its own exception types
         raise BundleError(f"{what} {path} is not a loadable ONNX model: {err}") from err
 

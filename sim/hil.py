@@ -248,21 +248,22 @@ def _drive(
     on_period: Callable[[RobotOnBus], None] | None = None,
     realtime: bool = False,
 ) -> None:
-    """Lock-step (default), or paced to the wall clock with the service on its own clock."""
-    robot.start()
+    """Lock-step (default), or paced to the wall clock with the service on its own clock;
+    records the CoM track and the rest-length tracking error after every period."""
     ep = robot.episode
-    t0 = time.monotonic()
-    for _ in range(round(seconds / 0.02)):
-        if on_period is not None:
-            on_period(robot)
-        robot.publish()
-        robot.receive(lockstep=not realtime)
-        robot.advance()
-        if realtime:
-            time.sleep(max(0.0, t0 + robot.time_s - time.monotonic()))
+
+    def record(_: RobotOnBus) -> None:
         t = ep.last.truth  # type: ignore[union-attr]
         track.append(t.com_m[:2].tolist())
         rest_err.append(float(np.sqrt(np.mean((ep.physics.rest_m - ep.physics.target_m) ** 2))))
+
+    robot.run(
+        seconds,
+        lockstep=not realtime,
+        realtime=realtime,
+        before_period=on_period,
+        after_period=record,
+    )
 
 
 def plot_track(res: HilResult, start: np.ndarray, path: Path, title: str) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -159,15 +160,29 @@ class RobotOnBus:
         self.period += 1
 
     def run(
-        self, seconds: float, lockstep: bool = True, realtime: bool = False, stop: Any = None
+        self,
+        seconds: float,
+        lockstep: bool = True,
+        realtime: bool = False,
+        stop: Any = None,
+        wait_for_master_s: float = 30.0,
+        before_period: Callable[[RobotOnBus], None] | None = None,
+        after_period: Callable[[RobotOnBus], None] | None = None,
     ) -> None:
-        self.start(30.0 if lockstep else 0.0)
+        """Simulate ``seconds``: each 20 ms period publishes, receives (lock-step: waits for the
+        commands) and advances; ``realtime`` paces it to the wall clock. The callbacks run before
+        and after every period (fault injection, recording)."""
+        self.start(wait_for_master_s)
         t0 = time.monotonic()
         for _ in range(round(seconds / PERIOD_S)):
             if stop is not None and stop.is_set():
                 break
+            if before_period is not None:
+                before_period(self)
             self.publish()
             self.receive(lockstep)
             self.advance()
+            if after_period is not None:
+                after_period(self)
             if realtime:
                 time.sleep(max(0.0, t0 + self.time_s - time.monotonic()))

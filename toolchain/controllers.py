@@ -69,11 +69,9 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
             np.asarray(json.loads(Path(str(payload)).read_text())["u_bar_b"]), bar_length_m
         )
     if kind == "onnx":  # policy ONNX bytes (training workers)
-        import onnxruntime as ort
+        from onboard.bundle import inference_session
 
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = 1
-        sess = ort.InferenceSession(bytes(payload), opts, providers=["CPUExecutionProvider"])  # type: ignore[arg-type]
+        sess = inference_session(bytes(payload))  # type: ignore[arg-type]
 
         def run(y: np.ndarray) -> np.ndarray:
             return sess.run(None, {"y": np.asarray(y, dtype=np.float32).reshape(1, -1)})[0][0]

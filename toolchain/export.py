@@ -17,7 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from onboard.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, MANIFEST, sha256_file
+from onboard.bundle import (
+    BUNDLE_FORMAT,
+    BUNDLE_FORMAT_VERSION,
+    MANIFEST,
+    inference_session,
+    sha256_file,
+)
 from onboard.features import FEATURES_VERSION, N_FEATURES
 from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM, REST_MAX_B, REST_MIN_B
 
@@ -69,11 +75,7 @@ def knn_onnx(model: Any) -> bytes:
 
 def run_onnx(blob: bytes, x: np.ndarray) -> np.ndarray:
     """First output of an ONNX model on ``x`` (float32), one thread."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    s = ort.InferenceSession(blob, opts, providers=["CPUExecutionProvider"])
+    s = inference_session(blob)
     return np.asarray(s.run(None, {s.get_inputs()[0].name: np.asarray(x, dtype=np.float32)})[0])
 
 
