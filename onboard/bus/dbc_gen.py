@@ -104,20 +104,18 @@ def generate() -> str:
             "",
         ]
         cycle[ID_STATE + m] = 1000 // RATE_HZ["STATE"]
-        out += [f"BO_ {ID_ACCEL + m} ACCEL_{m:02d}: 7 {mods[m]}"]
-        out += [
-            _sg(f"a{ax}", 16 * i, 16, True, 0.002, -65.536, 65.534, "m/s^2", "ONBOARD")
-            for i, ax in enumerate("xyz")
-        ]
-        out += [_sg("counter", 48, 8, False, 1, 0, 255, "", "ONBOARD"), ""]
-        cycle[ID_ACCEL + m] = 1000 // RATE_HZ["ACCEL"]
-        out += [f"BO_ {ID_GYRO + m} GYRO_{m:02d}: 7 {mods[m]}"]
-        out += [
-            _sg(f"g{ax}", 16 * i, 16, True, 0.001, -32.768, 32.767, "rad/s", "ONBOARD")
-            for i, ax in enumerate("xyz")
-        ]
-        out += [_sg("counter", 48, 8, False, 1, 0, 255, "", "ONBOARD"), ""]
-        cycle[ID_GYRO + m] = 1000 // RATE_HZ["GYRO"]
+        for base, name, prefix, scale, unit in (
+            (ID_ACCEL, "ACCEL", "a", 0.002, "m/s^2"),
+            (ID_GYRO, "GYRO", "g", 0.001, "rad/s"),
+        ):
+            lo, hi = -32768 * scale, 32767 * scale
+            out += [f"BO_ {base + m} {name}_{m:02d}: 7 {mods[m]}"]
+            out += [
+                _sg(f"{prefix}{ax}", 16 * i, 16, True, scale, lo, hi, unit, "ONBOARD")
+                for i, ax in enumerate("xyz")
+            ]
+            out += [_sg("counter", 48, 8, False, 1, 0, 255, "", "ONBOARD"), ""]
+            cycle[base + m] = 1000 // RATE_HZ[name]
     bits = ", ".join(f"bit {b} {n}" for b, n in STATUS_BITS.items())
     comments.append(f'CM_ SG_ {ID_STATE} status "{bits}";')
     out += comments
