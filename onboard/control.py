@@ -11,7 +11,7 @@ import numpy as np
 
 from onboard.bundle import Bundle
 from onboard.robot.layout import build_observation
-from onboard.robot.remap import Remap, restore_cables, select
+from onboard.robot.remap import Remap, candidates, restore_cables, select_among
 from onboard.sensing import Fused
 from onboard.tracking import Debouncer, HeadingTracker, bar_rotations, estimated_nodes
 
@@ -39,6 +39,14 @@ class PolicyStep:
         self._rot: np.ndarray | None = None
         self.stage_s = {"classify": 0.0, "select": 0.0, "observe": 0.0, "policy": 0.0}
         self.stage_n = 0  # steps that ran the whole pipeline
+        self._options: dict[int, tuple[Remap, ...]] = {}
+
+    def _candidates(self, face: int) -> tuple[Remap, ...]:
+        """J_mu for the estimated (neutral) shape on ``face``: a function of the face only."""
+        opts = self._options.get(face)
+        if opts is None:
+            opts = self._options[face] = candidates(estimated_nodes(face, self.b), face)
+        return opts
 
     def reset(self) -> None:
         """After a safe hold: re-acquire the bottom triangle (the heading is kept)."""
@@ -61,9 +69,8 @@ class PolicyStep:
         if self.tracker is None:
             self.tracker = HeadingTracker(face, self.heading_rad)
         self.tracker.on_face(face)
-        q = estimated_nodes(face, self.b)
         goal = self.tracker.goal_world()
-        h = select(q, goal, face=face)
+        h = select_among(self._candidates(face), goal)
         t2 = time.perf_counter()
         self._rot = bar_rotations(face, fused.bar_up_body, self._rot)
         omega = np.einsum("kij,kj->ki", self._rot, fused.bar_omega_body)

@@ -16,6 +16,7 @@ import json
 import logging
 import math
 import os
+import queue
 import signal
 import socket
 import threading
@@ -61,7 +62,12 @@ def sd_notify(message: str) -> None:
 
 
 class Telemetry:
-    """One JSON line per control tick (flushed every line) and the raw bus log."""
+    """One JSON line per control tick and the raw bus log.
+
+    The control tick only hands a record (numbers and numpy arrays) to a queue; a writer thread
+    rounds, serialises and writes it (flushed every line), so file I/O stays off the control
+    path. ``close`` drains the queue before returning: nothing is lost on shutdown.
+    """
 
     def __init__(self, directory: Path, bus_log: bool) -> None:
         directory.mkdir(parents=True, exist_ok=True)
@@ -71,18 +77,48 @@ class Telemetry:
             import can
 
             self.bus = can.Logger(str(directory / "bus.log"))
+        self._queue: queue.SimpleQueue[dict[str, Any] | None] = queue.SimpleQueue()
+        self.write_errors = 0
+        self._writer = threading.Thread(target=self._write_loop, name="telemetry", daemon=True)
+        self._writer.start()
 
     def frame(self, msg: Any) -> None:
         if self.bus is not None:
             self.bus.on_message_received(msg)
 
     def line(self, record: dict[str, Any]) -> None:
-        self.ticks.write(json.dumps(record, separators=(",", ":")) + "\n")
+        self._queue.put(record)
+
+    def _write_loop(self) -> None:
+        while (record := self._queue.get()) is not None:
+            try:
+                self.ticks.write(json.dumps(_jsonable(record), separators=(",", ":")) + "\n")
+            except Exception as err:  # a full disk must not stop the robot
+                self.write_errors += 1
+                if self.write_errors == 1:
+                    log.error("telemetry: cannot write %s: %s", self.ticks.name, err)
 
     def close(self) -> None:
+        self._queue.put(None)
+        self._writer.join()
         self.ticks.close()
         if self.bus is not None:
             self.bus.stop()
+
+
+def _jsonable(x: Any) -> Any:
+    """Telemetry values for JSON: arrays to lists, floats rounded to 0.1 mm / 0.1 ms."""
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray):
+        return [round(float(v), 4) for v in x.ravel()]
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return round(float(x), 4)
+    if isinstance(x, np.integer | np.bool_):
+        return x.item()
+    return x
 
 
 class Service:
@@ -261,18 +297,18 @@ class Service:
             if r.observation is not None:
                 y = r.observation
                 rec["obs"] = {
-                    "rest_b": [round(float(y[1:25].min()), 3), round(float(y[1:25].max()), 3)],
-                    "omega_max": round(float(np.abs(y[25:43]).max()), 3),
-                    "nu_deg": round(math.degrees(math.atan2(float(y[44]), float(y[43]))), 1),
+                    "rest_b": [float(y[1:25].min()), float(y[1:25].max())],
+                    "omega_max": float(np.abs(y[25:43]).max()),
+                    "nu_deg": math.degrees(math.atan2(float(y[44]), float(y[43]))),
                 }
         if self.policy is not None and self.policy.tracker is not None:
             rec["edge_crossings"] = self.policy.tracker.crossings
         if self.setpoint_m is not None:
-            rec["setpoint_m"] = [round(float(x), 4) for x in self.setpoint_m]
+            rec["setpoint_m"] = self.setpoint_m.copy()
         if self.targets_m is not None:
-            rec["targets_m"] = [round(float(x), 4) for x in self.targets_m]
+            rec["targets_m"] = self.targets_m.copy()
         if measured is not None:
-            rec["measured_m"] = [round(float(x), 4) for x in measured]
+            rec["measured_m"] = measured.copy()
         self.telemetry.line(rec)
 
     # --- loop ------------------------------------------------------------------------------------

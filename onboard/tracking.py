@@ -130,26 +130,42 @@ def _bar_axes(face: int) -> np.ndarray:
     return u
 
 
+@cache
+def _world_triads(face: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per bar, the world side of TRIAD for ``face``: columns (axis, axis x e_z normalised, their
+    cross product) ``[6, 3, 3]``, and whether axis x e_z is long enough to fix the roll ``[6]``."""
+    u = _bar_axes(face)
+    r2 = np.stack([u[:, 1], -u[:, 0], np.zeros(6)], axis=1)  # axis x e_z (world)
+    nr = np.linalg.norm(r2, axis=1)
+    r2 = r2 / np.where(nr > 1e-9, nr, 1.0)[:, None]
+    world = np.stack([u, r2, np.cross(u, r2)], axis=2)
+    world.setflags(write=False)
+    ok = nr >= 0.2
+    ok.setflags(write=False)
+    return world, ok
+
+
 def bar_rotations(face: int, up_body: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
     """Per-bar body-to-world rotations ``[6, 3, 3]`` in ``face``'s estimated world frame (TRIAD).
 
     Primary vector: the bar axis from the neutral shape; secondary: the measured "up" direction
     in the bar's frame, which fixes the bar's roll. Where up is nearly along the bar (roll not
     observable) the ``previous`` estimate, or a default roll, is kept.
+
+    The body side is (e_z, t, e_z x t) with t = e_z x up normalised, so ``world @ body.T`` is
+    written out by columns (this runs at 10 Hz on the robot).
     """
-    u = _bar_axes(face)
+    world, ok_world = _world_triads(face)
     g = np.asarray(up_body, dtype=np.float64)
-    zeros = np.zeros(6)
-    t2 = np.stack([-g[:, 1], g[:, 0], zeros], axis=1)  # e_z x up (body)
-    r2 = np.stack([u[:, 1], -u[:, 0], zeros], axis=1)  # axis x e_z (world)
-    nt, nr = np.linalg.norm(t2, axis=1), np.linalg.norm(r2, axis=1)
-    ok = (nt >= 0.2) & (nr >= 0.2)
-    t2 = np.where(ok[:, None], t2 / np.where(ok, nt, 1.0)[:, None], [0.0, 1.0, 0.0])
-    r2 = r2 / np.where(nr > 1e-9, nr, 1.0)[:, None]
-    ez = np.broadcast_to([0.0, 0.0, 1.0], (6, 3))
-    body = np.stack([ez, t2, np.cross(ez, t2)], axis=2)
-    world = np.stack([u, r2, np.cross(u, r2)], axis=2)
-    out = world @ body.transpose(0, 2, 1)
+    nt = np.hypot(g[:, 0], g[:, 1])
+    ok = ok_world & (nt >= 0.2)
+    scale = np.where(ok, nt, 1.0)
+    tx = np.where(ok, -g[:, 1] / scale, 0.0)[:, None]  # t = e_z x up / |..|, default e_y
+    ty = np.where(ok, g[:, 0] / scale, 1.0)[:, None]
+    out = np.empty((6, 3, 3))
+    out[:, :, 0] = world[:, :, 1] * tx - world[:, :, 2] * ty
+    out[:, :, 1] = world[:, :, 1] * ty + world[:, :, 2] * tx
+    out[:, :, 2] = world[:, :, 0]
     if previous is not None:
         out[~ok] = previous[~ok]
     return out

@@ -1,19 +1,108 @@
 """Onboard service benchmark: ``python -m sim.bench_onboard``.
 
-Runs the service as its own process against the simulated robot (lock-step over the TCP hub,
-Flat/Normal, shipped bundle) for ``--seconds`` of simulated time and prints the service's
-per-tick compute time (p50/p99 of the 10 Hz control ticks, which include the classifier and the
-policy, and of all 50 Hz PID ticks; wall clock, and the control ticks' CPU time) and its peak
-resident memory. Targets on the dev machine:
-control-tick p50 <= 1 ms, RSS <= 150 MiB.
+Two measurements of the service's per-tick compute time (p50/p99 of the 10 Hz control ticks,
+which include the classifier and the policy, and of all 50 Hz PID ticks; wall clock, and the
+control ticks' CPU time) and its peak resident memory:
+
+1. **closed loop**: the service as its own process against the simulated robot (lock-step over
+   the TCP hub, Flat/Normal, shipped bundle). On this 2-core machine the DART simulator runs
+   between the service's ticks and evicts its caches (the kNN's training rows are 6 MB), so
+   this is a pessimistic number.
+2. **replay**: the robot's frames recorded in (1) (the service's own bus log) are played back to
+   a fresh service process period by period, in lock-step, with nothing else running: what the
+   service costs on a computer of this speed that runs only the service, as on the robot.
+
+Targets on the dev machine: control-tick p50 <= 1 ms, RSS <= 150 MiB.
 """
 
 from __future__ import annotations
 
 import argparse
 import tempfile
+import time
+from pathlib import Path
+from typing import Any
 
-from sim.hil import run_hil
+from onboard.bus import codec
+from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
+from sim.hil import run_hil, service_toml, start_service_process, stop_service_process
+from sim.params import system
+
+ROBOT_KINDS = ("state", "accel", "gyro")
+
+
+def recorded_periods(bus_log: Path) -> list[list[Any]]:
+    """The robot's frames from a service bus log, grouped into 20 ms periods (a period ends
+    where the service answers with its MOTOR_CMD frames)."""
+    import can
+
+    periods: list[list[Any]] = [[]]
+    for msg in can.LogReader(str(bus_log)):
+        d = codec.decode(msg)
+        if isinstance(d, codec.BadFrame):
+            continue
+        if d.kind in ROBOT_KINDS:
+            if periods[-1] and periods[-1][-1] is None:
+                periods.append([])
+            periods[-1].append(msg)
+        elif d.kind == "motor_cmd" and periods[-1] and periods[-1][-1] is not None:
+            periods[-1].append(None)  # marker: the service answered
+    return [[m for m in p if m is not None] for p in periods if p and p[-1] is None]
+
+
+def replay(periods: list[list[Any]], bundle: str, out: Path, rate_m_s: float) -> dict[str, float]:
+    """Play ``periods`` to a fresh service process over the TCP hub, waiting for its six
+    MOTOR_CMD frames after each period; returns the service's summary."""
+    from onboard.bus.tcphub import Hub, TcpHubBus
+
+    hub = Hub().start()
+    toml = service_toml(
+        interface="tcp",
+        channel=str(hub.port),
+        bundle=bundle,
+        calibration="",
+        heading_deg=0.0,
+        telemetry_dir=str(out / "telemetry"),
+        rate_m_s=rate_m_s,
+    )
+    (out / "service.toml").write_text(toml)
+    proc = start_service_process(out / "service.toml")
+    bus = TcpHubBus(channel=hub.port)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # the service's first heartbeat
+            msg = bus.recv(timeout=0.1)
+            d = codec.decode(msg) if msg is not None else None
+            if isinstance(d, codec.Decoded) and d.kind == "heartbeat":
+                break
+        for frames in periods:
+            for msg in frames:
+                bus.send(msg)
+            got, limit = 0, time.monotonic() + 5.0
+            while got < N_MODULES // CMD_GROUP and time.monotonic() < limit:
+                msg = bus.recv(timeout=0.5)
+                d = codec.decode(msg) if msg is not None else None
+                if isinstance(d, codec.Decoded) and d.kind == "motor_cmd":
+                    got += 1
+    finally:
+        bus.shutdown()
+        summary = stop_service_process(proc)
+        hub.close()
+    return summary
+
+
+def _print(name: str, s: dict[str, float]) -> None:
+    print(
+        f"{name}: control ticks={int(s['control_ticks'])} pid ticks={int(s['ticks'])} "
+        f"overruns={int(s['overruns'])}; control tick CPU p50={s['control_tick_cpu_p50_ms']:.3f} ms"
+    )
+    stages = {k[len("stage_") : -3]: v for k, v in s.items() if k.startswith("stage_")}
+    print(f"  policy-step stages, mean ms: {' '.join(f'{k}={v:.3f}' for k, v in stages.items())}")
+    print(
+        f"onboard-{name}: control_tick_p50_ms={s['control_tick_p50_ms']:.3f} "
+        f"control_tick_p99_ms={s['control_tick_p99_ms']:.3f} pid_tick_p50_ms={s['pid_tick_p50_ms']:.3f} "
+        f"pid_tick_p99_ms={s['pid_tick_p99_ms']:.3f} rss_mib={s['peak_rss_mib']:.0f}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,20 +118,12 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         res = run_hil(seconds=a.seconds, bundle=a.bundle, transport="tcp", out_dir=tmp)
-    s = res.service
-    print(
-        f"service ticks: control={int(s['control_ticks'])} pid={int(s['ticks'])} overruns={int(s['overruns'])}"
-    )
-    print(
-        "control tick CPU time (thread_time: excludes time spent waiting for the CPU): "
-        f"p50={s['control_tick_cpu_p50_ms']:.3f} ms p99={s['control_tick_cpu_p99_ms']:.3f} ms"
-    )
-    print(
-        f"onboard: control_tick_p50_ms={s['control_tick_p50_ms']:.3f} control_tick_p99_ms={s['control_tick_p99_ms']:.3f} "
-        f"pid_tick_p50_ms={s['pid_tick_p50_ms']:.3f} pid_tick_p99_ms={s['pid_tick_p99_ms']:.3f} rss_mib={s['peak_rss_mib']:.0f}"
-    )
-    stages = {k[len("stage_") : -3]: v for k, v in s.items() if k.startswith("stage_")}
-    print("policy-step stages, mean ms: " + " ".join(f"{k}={v:.3f}" for k, v in stages.items()))
+        _print("closed-loop", res.service)
+        periods = recorded_periods(Path(tmp) / "telemetry" / "bus.log")
+        with tempfile.TemporaryDirectory() as tmp2:
+            s = replay(periods, a.bundle, Path(tmp2), rate_m_s=system("normal").rate_m_s)
+        print(f"replay: {len(periods)} recorded periods")
+        _print("replay", s)
     return 0
 
 

@@ -98,6 +98,44 @@ def service_toml(
     )
 
 
+def start_service_process(config: Path, log_level: str = "WARNING") -> subprocess.Popen[str]:
+    """The unchanged onboard service as its own process (``python -m onboard.service``)."""
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "onboard.service",
+            "--config",
+            str(config),
+            "--log-level",
+            log_level,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=sys.stderr,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
+
+
+def stop_service_process(proc: subprocess.Popen[str]) -> dict[str, float]:
+    """SIGTERM, wait, and the service's ``onboard: k=v ...`` summary line as a dict."""
+    proc.terminate()
+    try:
+        stdout, _ = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        stdout, _ = proc.communicate()
+    summary: dict[str, float] = {}
+    for line in stdout.splitlines():
+        if line.startswith("onboard: "):
+            summary = {
+                k: float(v) for k, v in (kv.split("=") for kv in line[len("onboard: ") :].split())
+            }
+    if proc.returncode != 0:
+        raise RuntimeError(f"onboard service exited with {proc.returncode}")
+    return summary
+
+
 def _world_heading(ep: Episode, heading_deg: float) -> float:
     t = ep.last.truth  # type: ignore[union-attr]
     f = t.bottom_face
@@ -157,42 +195,15 @@ def run_hil(
         hub = Hub().start()
         toml = toml.replace('channel = ""', f'channel = "{hub.port}"')
         (out / "service.toml").write_text(toml)
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "onboard.service",
-                "--config",
-                str(out / "service.toml"),
-                "--log-level",
-                log_level,
-            ],
-            stdout=subprocess.PIPE,
-            stderr=sys.stderr,
-            text=True,
-            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-        )
+        proc = start_service_process(out / "service.toml", log_level)
         bus = TcpHubBus(channel=hub.port)
         try:
             robot = RobotOnBus(ep, bus, silent=silent or set())
             _drive(robot, seconds, track, rest_err, on_period, realtime)
         finally:
-            proc.terminate()
-            try:
-                stdout, _ = proc.communicate(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                stdout, _ = proc.communicate()
             bus.shutdown()
+            summary = stop_service_process(proc)
             hub.close()
-        for line in stdout.splitlines():
-            if line.startswith("onboard: "):
-                summary = {
-                    k: float(v)
-                    for k, v in (kv.split("=") for kv in line[len("onboard: ") :].split())
-                }
-        if proc.returncode != 0:
-            raise RuntimeError(f"onboard service exited with {proc.returncode}")
     else:
         import can
 

@@ -171,12 +171,13 @@ def _cmd_knn(a: argparse.Namespace) -> int:
     ) as bar:
         x, y = knn.collect_samples(world, u, train_seeds, steps, a.workers, bar)
         xt, yt = knn.collect_samples(world, u, test_seeds, steps, a.workers, bar)
-    # consecutive control steps are strongly correlated: every n-th sample keeps the accuracy
-    # (91.9 % vs 92.3 % at n = 2 on the flat/normal set) at a fraction of the bundle size
+    # consecutive control steps are strongly correlated: for a given number of rows (= bundle
+    # size and onboard time), more rollouts sampled sparser win (flat/normal, 14,424 rows:
+    # 48 rollouts every 2nd step 91.3 %, 144 rollouts every 6th 92.7 %)
     x, y = x[:: a.subsample], y[:: a.subsample]
     model = knn.train(x, y, a.k, a.weights)
     rep = knn.report(model, xt, yt)
-    blob = knn_onnx(model)
+    blob = knn_onnx(model, "matmul" if a.weights == "uniform" else "skl2onnx")
     onnx_pred = run_onnx(blob, xt).reshape(-1)
     skl_pred = model.predict(xt)
     rep["onnx_equals_sklearn"] = int(np.sum(onnx_pred == skl_pred))
@@ -289,17 +290,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     k.add_argument("--system", default="normal")
     k.add_argument("--terrain", default="flat")
-    k.add_argument("--train-rollouts", type=int, default=48)
+    k.add_argument("--train-rollouts", type=int, default=144)
     k.add_argument("--test-rollouts", type=int, default=16)
     k.add_argument("--seconds", type=float, default=60.0, help="per rollout")
-    k.add_argument("-k", type=int, default=9, help="neighbours")
+    k.add_argument("-k", type=int, default=5, help="neighbours")
     k.add_argument(
         "--weights",
         choices=["uniform", "distance"],
         default="uniform",
-        help="distance weighting breaks exact ONNX parity (float rounding of the weights)",
+        help="distance weighting is exported through skl2onnx and breaks exact ONNX parity "
+        "(float rounding of the weights)",
     )
-    k.add_argument("--subsample", type=int, default=2, help="keep every n-th training sample")
+    k.add_argument(
+        "--subsample",
+        type=int,
+        default=4,
+        help="keep every n-th training sample (more rollouts, sparser: better accuracy per row)",
+    )
     k.add_argument("--workers", type=int, default=None)
     k.add_argument("--no-progress", action="store_true")
     k.add_argument(

@@ -2,8 +2,9 @@
 
 * ``linear_policy_onnx``: u = y W + c, which covers QuickStep (W = 0, c = u_bar).
 * ``mlp_policy_onnx``: a torch MLP (issue 6) through ``torch.onnx``.
-* ``knn_onnx``: scikit-learn kNN through skl2onnx with ``zipmap=False`` and ``optim="cdist"``
-  (REFERENCE.md section 4: about 100x faster than the default, same answers).
+* ``knn_onnx``: a fitted scikit-learn kNN as a six-node ONNX graph (MatMul distances, TopK,
+  vote, ArgMax; ``docs/bundle.md``), 2.6x faster than skl2onnx's ``optim="cdist"`` graph at the
+  same answers; ``method="skl2onnx"`` gives the converter's graph (REFERENCE.md section 4).
 * ``write_bundle``: the directory format that ``onboard.bundle.load_bundle`` verifies.
 """
 
@@ -59,18 +60,68 @@ def quickstep_onnx(u_bar: np.ndarray) -> bytes:
     return linear_policy_onnx(np.zeros((OBS_DIM, ACT_DIM)), u_bar)
 
 
-def knn_onnx(model: Any) -> bytes:
-    """ONNX bytes of a fitted ``KNeighborsClassifier``; input "x" [n, 72], output label."""
-    from skl2onnx import to_onnx
-    from skl2onnx.common.data_types import FloatTensorType
+def knn_onnx(model: Any, method: str = "matmul") -> bytes:
+    """ONNX bytes of a fitted ``KNeighborsClassifier``; input "x" [n, 72], output label [n].
 
-    onx = to_onnx(
-        model,
-        initial_types=[("x", FloatTensorType([None, N_FEATURES]))],
-        options={id(model): {"zipmap": False, "optim": "cdist"}},
-        target_opset={"": OPSET, "ai.onnx.ml": 3},
+    ``matmul``: squared distances up to the per-query constant |x|^2, ``|t|^2 - 2 x.t``, as one
+    MatMul against the stored training rows (onnxruntime's GEMM is about 2.6x faster than the
+    CDist kernel skl2onnx emits; measured 0.20 vs 0.57 ms at 14,424 rows, one thread), the k
+    smallest by TopK, a one-hot vote summed over the k, ArgMax (ties go to the lowest class, as
+    in scikit-learn). Uniform weights only. ``skl2onnx``: the converter's graph with
+    ``zipmap=False, optim="cdist"``.
+    """
+    if method == "skl2onnx":
+        from skl2onnx import to_onnx
+        from skl2onnx.common.data_types import FloatTensorType
+
+        onx = to_onnx(
+            model,
+            initial_types=[("x", FloatTensorType([None, N_FEATURES]))],
+            options={id(model): {"zipmap": False, "optim": "cdist"}},
+            target_opset={"": OPSET, "ai.onnx.ml": 3},
+        )
+        return onx.SerializeToString()
+    if method != "matmul":
+        raise ValueError(f"unknown kNN export method {method!r}")
+    if model.weights != "uniform" or model.effective_metric_ != "euclidean":
+        raise ValueError("the matmul kNN export covers uniform weights and the euclidean metric")
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    train = np.asarray(model._fit_X, dtype=np.float32)
+    labels = np.asarray(model._y, dtype=np.int64)  # indices into classes_
+    classes = np.asarray(model.classes_, dtype=np.int64)
+    k = int(model.n_neighbors)
+    if train.shape[1] != N_FEATURES or not 0 < k <= len(train):
+        raise ValueError(f"kNN with {train.shape} training rows and k={k} cannot be exported")
+    inits = [
+        numpy_helper.from_array(np.ascontiguousarray(-2.0 * train.T), "minus_two_t"),
+        numpy_helper.from_array(np.einsum("ij,ij->i", train, train), "t_norm2"),
+        numpy_helper.from_array(np.array([k], dtype=np.int64), "k"),
+        numpy_helper.from_array(np.eye(len(classes), dtype=np.float32)[labels], "one_hot"),
+        numpy_helper.from_array(np.array([1], dtype=np.int64), "axis1"),
+        numpy_helper.from_array(classes, "classes"),
+    ]
+    nodes = [
+        helper.make_node("MatMul", ["x", "minus_two_t"], ["cross"]),
+        helper.make_node("Add", ["cross", "t_norm2"], ["dist"]),
+        helper.make_node("TopK", ["dist", "k"], ["_", "nearest"], largest=0, sorted=0),
+        helper.make_node("Gather", ["one_hot", "nearest"], ["votes_k"], axis=0),
+        helper.make_node("ReduceSum", ["votes_k", "axis1"], ["votes"], keepdims=0),
+        helper.make_node("ArgMax", ["votes"], ["index"], axis=1, keepdims=0),
+        helper.make_node("Gather", ["classes", "index"], ["label"], axis=0),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "knn_bottom_triangle",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, N_FEATURES])],
+        [helper.make_tensor_value_info("label", TensorProto.INT64, [None])],
+        inits,
     )
-    return onx.SerializeToString()
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+    m.ir_version = 8
+    onnx.checker.check_model(m)
+    return m.SerializeToString()
 
 
 def run_onnx(blob: bytes, x: np.ndarray) -> np.ndarray:

@@ -141,9 +141,19 @@ def select(q: FloatArray, direction: FloatArray, face: int | None = None) -> Rem
         direction: commanded ground-plane direction of motion, ``[2]`` or ``[3]`` (need not be unit).
         face: bottom face override (see ``candidates``).
     """
-    opts = candidates(q, face)
-    tracks = [abs(o.track(direction)) for o in opts]
-    return opts[int(np.argmin(tracks))]
+    return select_among(candidates(q, face), direction)
+
+
+def select_among(opts: tuple[Remap, ...], direction: FloatArray) -> Remap:
+    """Eq. 10 over given candidates: the one with the smallest |reduced track| (first on ties)."""
+    d = np.array([direction[0], direction[1], 0.0])
+    best, best_abs = opts[0], np.inf
+    for o in opts:
+        r = o.A @ d
+        a = abs(np.arctan2(r[1], r[0]))
+        if a < best_abs:
+            best, best_abs = o, a
+    return best
 
 
 def same_tri(q: FloatArray, chosen: Remap) -> tuple[Remap, ...]:

@@ -35,10 +35,29 @@ def test_linear_and_quickstep_policies_match_python():
     assert np.allclose(run_onnx(quickstep_onnx(u), y), np.broadcast_to(u, (100, 24)), atol=1e-7)
 
 
-def test_knn_onnx_equals_sklearn_on_every_sample():
+@pytest.mark.parametrize("method", ["matmul", "skl2onnx"])
+def test_knn_onnx_equals_sklearn_on_every_sample(method):
     model, xt, _ = _knn()
-    pred = run_onnx(knn_onnx(model), xt).reshape(-1)
+    pred = run_onnx(knn_onnx(model, method), xt).reshape(-1)
     assert np.array_equal(pred, model.predict(xt))
+
+
+def test_knn_onnx_keeps_class_labels_that_are_not_0_to_n():
+    from sklearn.neighbors import KNeighborsClassifier
+
+    model, xt, _ = _knn()
+    sparse = KNeighborsClassifier(5).fit(model._fit_X, 3 * model._y + 1)  # labels 1, 4, 7, ...
+    pred = run_onnx(knn_onnx(sparse), xt).reshape(-1)
+    assert np.array_equal(pred, sparse.predict(xt))
+
+
+def test_knn_onnx_refuses_distance_weights():
+    from sklearn.neighbors import KNeighborsClassifier
+
+    model, _, _ = _knn()
+    weighted = KNeighborsClassifier(5, weights="distance").fit(model._fit_X, model._y)
+    with pytest.raises(ValueError, match="uniform"):
+        knn_onnx(weighted)
 
 
 @pytest.fixture()
