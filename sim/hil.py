@@ -35,7 +35,7 @@ from onboard.spool import SpoolParams
 from sim import terrain as terrains
 from sim.episode import Episode
 from sim.params import SimConfig, system
-from sim.robot_bus import RobotOnBus
+from sim.robot_bus import MOTOR_TAU_S, RobotOnBus
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class HilResult:
     overruns: int
     track_xy: list[list[float]]
     heading_world_rad: float
-    rest_rms_error_m: float
+    rest_rms_error_m: float  # service's commanded rest lengths vs the true ones (all ticks, cables)
     service: dict[str, Any]
 
     def line(self) -> str:
@@ -155,6 +155,7 @@ def run_hil(
     heading_deg: float = 0.0,
     calibration: str = "",
     spools: SpoolParams | None = None,
+    motor_tau_s: np.ndarray | float = MOTOR_TAU_S,
     out_dir: str | Path = "out/hil",
     silent: set[int] | None = None,
     log_level: str = "WARNING",
@@ -173,7 +174,7 @@ def run_hil(
     heading_world = _world_heading(ep, heading_deg)
     start = ep.last.truth.com_m[:2].copy()  # type: ignore[union-attr]
     track: list[list[float]] = []
-    rest_err: list[float] = []
+    truth_rest: dict[int, np.ndarray] = {}
     toml = (
         service_toml(
             interface="tcp" if transport == "tcp" else "virtual",
@@ -198,8 +199,8 @@ def run_hil(
         proc = start_service_process(out / "service.toml", log_level)
         bus = TcpHubBus(channel=hub.port)
         try:
-            robot = RobotOnBus(ep, bus, silent=silent or set())
-            _drive(robot, seconds, track, rest_err, on_period, realtime)
+            robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
+            _drive(robot, seconds, track, truth_rest, on_period, realtime)
         finally:
             bus.shutdown()
             summary = stop_service_process(proc)
@@ -218,8 +219,8 @@ def run_hil(
         bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         th.start()
         try:
-            robot = RobotOnBus(ep, bus, silent=silent or set())
-            _drive(robot, seconds, track, rest_err, on_period, realtime)
+            robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
+            _drive(robot, seconds, track, truth_rest, on_period, realtime)
         finally:
             svc.stop.set()
             th.join(timeout=30)
@@ -243,7 +244,7 @@ def run_hil(
         int(summary.get("overruns", 0)),
         track[::10],
         heading_world,
-        float(np.sqrt(np.mean(np.square(rest_err)))) if rest_err else float("nan"),
+        _setpoint_error(out / "telemetry" / "ticks.jsonl", truth_rest),
         summary,
     )
     (out / "result.json").write_text(json.dumps(res.__dict__, indent=1) + "\n")
@@ -251,22 +252,39 @@ def run_hil(
     return res
 
 
+def _setpoint_error(ticks_jsonl: Path, truth_rest: dict[int, np.ndarray]) -> float:
+    """RMS of (the service's commanded rest length - the robot's true rest length) over every
+    control tick and cable: what a calibration error costs (``docs/calibration.md``)."""
+    errs = []
+    try:
+        lines = ticks_jsonl.read_text().splitlines()
+    except OSError:
+        return float("nan")
+    for line in lines:
+        rec = json.loads(line)
+        sp = rec.get("setpoint_m")
+        truth = truth_rest.get(round(rec["t"] / 0.02))
+        if sp is not None and truth is not None and not rec.get("hold"):
+            errs.append(np.asarray(sp) - truth)
+    return float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")
+
+
 def _drive(
     robot: RobotOnBus,
     seconds: float,
     track: list[list[float]],
-    rest_err: list[float],
+    truth_rest: dict[int, np.ndarray],
     on_period: Callable[[RobotOnBus], None] | None = None,
     realtime: bool = False,
 ) -> None:
     """Lock-step (default), or paced to the wall clock with the service on its own clock;
-    records the CoM track and the rest-length tracking error after every period."""
+    records the CoM track and the true rest lengths after every period."""
     ep = robot.episode
 
     def record(_: RobotOnBus) -> None:
         t = ep.last.truth  # type: ignore[union-attr]
         track.append(t.com_m[:2].tolist())
-        rest_err.append(float(np.sqrt(np.mean((ep.physics.rest_m - ep.physics.target_m) ** 2))))
+        truth_rest[robot.period] = ep.physics.rest_m.copy()
 
     robot.run(
         seconds,

@@ -7,6 +7,10 @@ velocity-commanded with a first-order response (time constant 50 ms) and the sys
 rest length through that module's true spool model (layering included). A module stops its motor
 when the heartbeat has been missing for 250 ms and latches off on ESTOP.
 
+``bench=True`` emulates the modules on the bench (or with every cable unhooked from its far
+end, the calibration wizard's set-up): the spools turn freely, no physics is stepped, the
+encoder reads the spool's own angle. ``motor_tau_s`` may differ per module (calibration tests).
+
 Lock-step (default): after publishing a period's frames the robot waits for the onboard service's
 six MOTOR_CMD frames before simulating the next 20 ms, so tests run faster than real time and
 deterministically. ``realtime=True`` paces simulated time to the wall clock instead.
@@ -41,6 +45,9 @@ class RobotOnBus:
     bus: Any
     silent: set[int] = field(default_factory=set)  # modules that do not transmit (fault tests)
     command_timeout_s: float = 2.0  # lock-step: wall time to wait for commands
+    bench: bool = False  # spools turn freely, no physics (see the module docstring)
+    motor_tau_s: np.ndarray | float = MOTOR_TAU_S  # first-order motor time constant(s)
+    seed: int = 0  # bench encoder noise
 
     def __post_init__(self) -> None:
         self.spools = self.episode.spools
@@ -54,6 +61,13 @@ class RobotOnBus:
         self.period = 0
         self.frames_sent = 0
         self.commands_received = 0
+        self.tau = np.broadcast_to(np.asarray(self.motor_tau_s, dtype=np.float64), (N_MODULES,))
+        self._rng = np.random.default_rng(self.seed)
+        lo, hi = self.episode.cfg.robot.rest_bounds_m
+        self.theta_range = (
+            self.spools.angle(np.full(N_MODULES, hi)),
+            self.spools.angle(np.full(N_MODULES, lo)),
+        )
 
     @property
     def time_s(self) -> float:
@@ -97,7 +111,11 @@ class RobotOnBus:
                 if m not in self.silent:
                     self._send(codec.encode_accel(m, s.sensors.accel_m_s2[m], c))
                     self._send(codec.encode_gyro(m, s.sensors.gyro_rad_s[m], c))
-        enc = s.sensors.encoder_rad  # true spool angle of the actual rest length, plus noise
+        if self.bench:
+            sigma = self.episode.noise.encoder_sigma_rad
+            enc = self.theta + self._rng.normal(scale=sigma, size=N_MODULES)
+        else:
+            enc = s.sensors.encoder_rad  # true spool angle of the actual rest length, plus noise
         for m in range(N_MODULES):
             if m not in self.silent:
                 self._send(
@@ -146,12 +164,16 @@ class RobotOnBus:
         """Motors and physics over one 20 ms period."""
         stop = self.hold | self.estop | (self.time_s - self.last_heartbeat > HEARTBEAT_TIMEOUT_S)
         target = np.where(stop, 0.0, self.omega_cmd)
-        a = PERIOD_S / (MOTOR_TAU_S + PERIOD_S)
+        a = PERIOD_S / (self.tau + PERIOD_S)
         self.omega = np.where(stop, 0.0, self.omega + a * (target - self.omega))
         r_eff = self.spools.rate_m_per_rad(self.theta)
         max_omega = self.rate / r_eff
         self.omega = np.clip(self.omega, -max_omega, max_omega)
         theta_end = self.theta + self.omega * PERIOD_S
+        if self.bench:
+            self.theta = np.clip(theta_end, *self.theta_range)
+            self.period += 1
+            return
         ep = self.episode
         lo, hi = ep.cfg.robot.rest_bounds_m
         target_rest = np.clip(self.spools.rest_length(theta_end), lo, hi)

@@ -1,0 +1,3 @@
+from calibration.wizard import main
+
+raise SystemExit(main())

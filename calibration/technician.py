@@ -1,0 +1,182 @@
+"""The simulated technician: ``python -m calibration.technician`` (and the tests).
+
+Runs the simulated robot's modules on the bench (``sim.robot_bus.RobotOnBus(bench=True)``, with
+every spool's parameters and motor time constant perturbed) behind the TCP hub, starts the real
+wizard (``python -m calibration``) in a pseudo-terminal, reads its prompts and answers them the
+way a person would: lengths from the simulator's ground truth (the true rest length of the
+spool's current angle) with measurement noise (steel rule: sigma 0.3 mm, read to 0.1 mm), yes to
+"ready", and optional scripted mistakes (non-numeric and absurd answers) that the wizard must
+re-ask.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pty
+import re
+import select
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.spool import SpoolParams
+
+PROMPT = re.compile(r"\(id ([\w.]+)\): $")
+LENGTH_ID = re.compile(r"length\.p\d+\.r\d+\.m(\d+)")
+
+
+@dataclass
+class Technician:
+    robot: Any  # RobotOnBus
+    rng: np.random.Generator
+    sigma_m: float = 0.0003
+    # qid -> bad answers given first; "__offset__<mm>" answers a length misread by that much
+    mistakes: dict[str, list[str]] = field(default_factory=dict)
+    stop_after: int | None = None  # answer this many lengths, then "walk away" (interrupt)
+    answered: int = 0
+    transcript: list[str] = field(default_factory=list)
+
+    def answer(self, qid: str) -> str | None:
+        offset_m = 0.0
+        if qid in self.mistakes and self.mistakes[qid]:
+            bad = self.mistakes[qid].pop(0)
+            if not bad.startswith("__offset__"):
+                return bad
+            offset_m = float(bad[len("__offset__") :]) / 1000.0  # a misread, plausible length
+        m = LENGTH_ID.fullmatch(qid)
+        if m:
+            if self.stop_after is not None and self.answered >= self.stop_after:
+                return None
+            self.answered += 1
+            k = int(m.group(1))
+            true = float(self.robot.spools.rest_length(self.robot.theta)[k])
+            return f"{round(1000 * (true + offset_m + self.rng.normal(scale=self.sigma_m)), 1)}"
+        return {"resume": "y", "ready": "y", "robot": "SBv2-sim"}.get(qid, "")
+
+
+def robot_on_bench(
+    spools: SpoolParams, tau_s: np.ndarray, silent: set[int] | None = None, seed: int = 0
+) -> Any:
+    from sim import terrain as terrains
+    from sim.episode import Episode
+    from sim.params import SimConfig, system
+    from sim.robot_bus import RobotOnBus
+
+    ep = Episode(SimConfig(system=system("normal")), terrains.flat(), spools=spools)
+    ep.reset(seed)
+    return lambda bus: RobotOnBus(
+        ep, bus, silent=silent or set(), bench=True, motor_tau_s=tau_s, seed=seed
+    )
+
+
+def run_wizard(
+    work: Path,
+    spools: SpoolParams,
+    tau_s: np.ndarray,
+    *,
+    repeats: int = 4,
+    silent: set[int] | None = None,
+    mistakes: dict[str, list[str]] | None = None,
+    stop_after: int | None = None,
+    seed: int = 0,
+    timeout_s: float = 900.0,
+    echo: bool = False,
+) -> tuple[int, Technician]:
+    """The wizard in a pseudo-terminal against the bench robot; returns its exit code and the
+    technician (with the transcript)."""
+    from onboard.bus.tcphub import Hub, TcpHubBus
+
+    work.mkdir(parents=True, exist_ok=True)
+    hub = Hub().start()
+    (work / "bus.toml").write_text(
+        f'[bus]\ninterface = "tcp"\nchannel = "{hub.port}"\n\n[control]\nclock = "bus"\n'
+    )
+    bus = TcpHubBus(channel=hub.port)
+    robot = robot_on_bench(spools, tau_s, silent, seed)(bus)
+    tech = Technician(
+        robot, np.random.default_rng(seed + 1), mistakes=dict(mistakes or {}), stop_after=stop_after
+    )
+    stop = threading.Event()
+    sim = threading.Thread(
+        target=robot.run, args=(1e6,), kwargs={"stop": stop}, name="bench-robot", daemon=True
+    )
+    sim.start()
+    master, slave = pty.openpty()
+    cmd = [
+        sys.executable, "-m", "calibration",
+        "--config", str(work / "bus.toml"),
+        "--out", str(work / "calibration.toml"),
+        "--report", str(work / "report"),
+        "--repeats", str(repeats),
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=slave, close_fds=True)
+    os.close(slave)
+    buf = ""
+    deadline = time.monotonic() + timeout_s
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            r, _, _ = select.select([master], [], [], 0.5)
+            if not r:
+                continue
+            try:
+                chunk = os.read(master, 4096).decode(errors="replace")
+            except OSError:
+                break
+            if echo:
+                sys.stdout.write(chunk)
+            buf += chunk
+            *lines, buf = buf.split("\n")
+            tech.transcript += lines
+            m = PROMPT.search(buf)
+            if m:
+                tech.transcript.append(buf)
+                reply = tech.answer(m.group(1))
+                buf = ""
+                if reply is None:  # walk away: interrupt the wizard like Ctrl-C
+                    proc.send_signal(2)
+                    continue
+                os.write(master, (reply + "\n").encode())
+        try:
+            rest = os.read(master, 65536).decode(errors="replace")
+            tech.transcript += rest.split("\n")
+        except OSError:
+            pass
+        if proc.poll() is None:
+            proc.kill()
+        rc = proc.wait()
+    finally:
+        os.close(master)
+        stop.set()
+        sim.join(timeout=10)
+        bus.shutdown()
+        hub.close()
+    return rc, tech
+
+
+def perturbed_robot(seed: int = 7) -> tuple[SpoolParams, np.ndarray]:
+    """Every spool +-10 % radius, +-10 % layering, +-20 mm offset; motor tau 30-80 ms."""
+    rng = np.random.default_rng(seed)
+    spools = SpoolParams.nominal().perturbed(rng, radius_frac=0.1, layer_frac=0.1, offset_m=0.02)
+    return spools, rng.uniform(0.03, 0.08, 24)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m calibration.technician", description=__doc__)
+    p.add_argument("--out", default="out/calibration-sim")
+    p.add_argument("--repeats", type=int, default=4)
+    p.add_argument("--seed", type=int, default=7)
+    a = p.parse_args(argv)
+    spools, tau = perturbed_robot(a.seed)
+    rc, _ = run_wizard(Path(a.out), spools, tau, repeats=a.repeats, echo=True)
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
