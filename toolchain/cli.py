@@ -67,7 +67,12 @@ def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
         return ("bundle", str(a.bundle))
     if a.quickstep:
         return ("quickstep-json", str(a.quickstep))
-    raise SystemExit("give --bundle DIR or --quickstep JSON")
+    if a.run:
+        import tomllib
+
+        symmetric = tomllib.loads((a.run / "config.toml").read_text()).get("symmetry", True)
+        return ("onnx" if symmetric else "onnx-nosym", (a.run / "policy.onnx").read_bytes())
+    raise SystemExit("give --bundle DIR, --quickstep JSON or --run DIR")
 
 
 def _eval_trial(
@@ -111,7 +116,9 @@ def _cmd_eval(a: argparse.Namespace) -> int:
             bar.update(1)
     wall = time.perf_counter() - t0
     s = summarise(results)
-    name = a.name or (Path(a.bundle).name if a.bundle else Path(a.quickstep).stem)
+    name = a.name or (
+        Path(a.bundle).name if a.bundle else Path(a.run).name if a.run else Path(a.quickstep).stem
+    )
     row = table_row(name, f"{a.train_system or '?'}→{a.system}", s)
     a.out.mkdir(parents=True, exist_ok=True)
     task = "constant heading" if a.constant_heading else "waypoints"
@@ -198,16 +205,43 @@ def _cmd_knn(a: argparse.Namespace) -> int:
     return 0 if rep["onnx_equals_sklearn"] == rep["samples"] else 1
 
 
+def _cmd_train(a: argparse.Namespace) -> int:
+    from toolchain.gps.run import train_run
+
+    t0 = time.perf_counter()
+    metrics = train_run(
+        a.config.read_text(), a.out, progress=not a.no_progress, stop_after=a.stop_after
+    )
+    for m in metrics:
+        print(
+            f"iteration {int(m['iteration'])}: sample cost {m['sample_cost']:.4f}, speed to goal "
+            f"{m['speed_to_goal_cm_s']:.1f} cm/s, {int(m['cumulative_samples'])} samples, {m['wall_s']:.0f} s"
+        )
+    print(
+        f"train: {len(metrics)} iterations in {a.out} ({time.perf_counter() - t0:.0f} s this call)"
+    )
+    return 0
+
+
 def _cmd_bundle(a: argparse.Namespace) -> int:
     from onboard.bundle import load_bundle
     from toolchain.export import quickstep_onnx, run_onnx, write_bundle
 
-    q = json.loads(a.quickstep.read_text())
-    u = np.asarray(q["u_bar_b"], dtype=np.float32)
-    policy = quickstep_onnx(u)
-    y = np.random.default_rng(0).normal(size=(64, 45)).astype(np.float32)
-    if not np.allclose(run_onnx(policy, y), u[None, :], atol=1e-6):
-        raise SystemExit("QuickStep ONNX does not reproduce the shape")
+    if a.quickstep:
+        q = json.loads(a.quickstep.read_text())
+        u = np.asarray(q["u_bar_b"], dtype=np.float32)
+        policy = quickstep_onnx(u)
+        y = np.random.default_rng(0).normal(size=(64, 45)).astype(np.float32)
+        if not np.allclose(run_onnx(policy, y), u[None, :], atol=1e-6):
+            raise SystemExit("QuickStep ONNX does not reproduce the shape")
+        controller, system, terrain = "quickstep", q["system"], q["terrain"]
+    else:
+        import tomllib
+
+        policy = (a.run / "policy.onnx").read_bytes()
+        run_cfg = tomllib.loads((a.run / "config.toml").read_text())
+        controller = "gps-sync"
+        system, terrain = run_cfg.get("system", "normal"), run_cfg.get("terrain", "flat")
     evaluation = json.loads(a.evaluation.read_text())["summary"] if a.evaluation else {}
     classifier_report = (
         json.loads((a.classifier.parent / "report.json").read_text())
@@ -219,9 +253,9 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         policy,
         a.classifier.read_bytes(),
         bar_length_m=1.94,
-        controller="quickstep",
-        system=q["system"],
-        terrain=q["terrain"],
+        controller=controller,
+        system=system,
+        terrain=terrain,
         evaluation=evaluation,
         classifier_report={
             k: classifier_report.get(k) for k in ("accuracy", "samples", "k", "onnx_equals_sklearn")
@@ -268,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="evaluate a controller with the paper's metrics")
     e.add_argument("--bundle", type=Path, help="bundle directory")
     e.add_argument("--quickstep", type=Path, help="QuickStep JSON from `quickstep`")
+    e.add_argument(
+        "--run", type=Path, help="training run directory (its policy.onnx; symmetry-off runs too)"
+    )
     e.add_argument("--name", default=None, help="name in the table")
     e.add_argument("--system", default="normal")
     e.add_argument("--train-system", default=None, help="for the table's train→test column")
@@ -314,8 +351,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     k.set_defaults(fn=_cmd_knn)
 
+    t = sub.add_parser(
+        "train",
+        help="train a GPS-SyNC policy (resumes a killed run in the same --out)",
+        description="GPS-SyNC training from a config file (docs/training.md, configs/*.toml). "
+        "Writes metrics.jsonl, checkpoint.pt, policy.onnx and curve.png to --out after every "
+        "iteration; the same command after a kill resumes from the checkpoint.",
+    )
+    t.add_argument("--config", type=Path, required=True, help="experiment TOML")
+    t.add_argument("--out", type=Path, required=True, help="run directory")
+    t.add_argument(
+        "--stop-after", type=int, default=None, help="run at most this many iterations now"
+    )
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(fn=_cmd_train)
     b = sub.add_parser("bundle", help="package policy + classifier as a verified bundle")
-    b.add_argument("--quickstep", type=Path, required=True)
+    src = b.add_mutually_exclusive_group(required=True)
+    src.add_argument("--quickstep", type=Path, help="QuickStep JSON from `quickstep`")
+    src.add_argument(
+        "--run", type=Path, help="training run directory from `train` (its policy.onnx)"
+    )
     b.add_argument("--classifier", type=Path, required=True, help="classifier.onnx from `knn`")
     b.add_argument("--evaluation", type=Path, default=None, help="results.json from `eval`")
     b.add_argument("--out", type=Path, required=True)

@@ -9,11 +9,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
 from onboard.robot.layout import ACT_DIM, action_to_rest_lengths, build_observation
+from onboard.robot.orientation import bottom_face
 from onboard.robot.remap import Remap, select
+from onboard.robot.symmetry import symmetry_group
+from onboard.robot.topology import topology
 from sim.episode import Step
 
 ReducedPolicy = Callable[[np.ndarray], np.ndarray]  # y [45] -> u [24] (units of b)
@@ -29,17 +33,46 @@ class Decision:
     target_rest_m: np.ndarray  # [24], physical order
 
 
-class ReducedController:
-    """Runs a reduced-space policy ``y -> u`` on the simulator's state (ground-truth selection)."""
+def unreduced_frame(q: np.ndarray) -> Remap:
+    """The symmetry-off ablation's "frame" (Sec. 6.5): the identity relabeling and the world
+    axes, whatever the bottom face; the policy sees physical cables and world directions."""
+    mu = bottom_face(q)
+    return Remap(
+        j=_identity_j(), face=mu, face_type=int(topology().face_type[mu]), reflect=False,
+        heading_rad=0.0, A=np.eye(3),
+    )  # fmt: skip
 
-    def __init__(self, policy: ReducedPolicy, bar_length_m: float, name: str = "policy") -> None:
+
+@cache
+def _identity_j() -> int:
+    g = symmetry_group()
+    return next(j for j in range(len(g.matrices)) if np.array_equal(g.node_perm[j], np.arange(12)))
+
+
+def frame(q: np.ndarray, goal_dir: np.ndarray, symmetry: bool = True) -> Remap:
+    """The frame a controller works in: Eq. 10's selection, or the unreduced one."""
+    return select(q, goal_dir) if symmetry else unreduced_frame(q)
+
+
+class ReducedController:
+    """Runs a reduced-space policy ``y -> u`` on the simulator's state (ground-truth selection;
+    ``symmetry=False``: the unreduced frame of the ablation)."""
+
+    def __init__(
+        self,
+        policy: ReducedPolicy,
+        bar_length_m: float,
+        name: str = "policy",
+        symmetry: bool = True,
+    ) -> None:
         self.policy = policy
         self.b = bar_length_m
         self.name = name
+        self.symmetry = symmetry
 
     def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
         t = step.truth
-        h = select(t.node_pos_m, goal_dir)
+        h = frame(t.node_pos_m, goal_dir, self.symmetry)
         y = build_observation(h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b)
         u = np.asarray(self.policy(y), dtype=np.float64).reshape(ACT_DIM)
         return Decision(h, y, u, action_to_rest_lengths(u, h, self.b))
@@ -68,7 +101,7 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
         return quickstep(
             np.asarray(json.loads(Path(str(payload)).read_text())["u_bar_b"]), bar_length_m
         )
-    if kind == "onnx":  # policy ONNX bytes (training workers)
+    if kind in ("onnx", "onnx-nosym"):  # policy ONNX bytes (training workers)
         from onboard.bundle import inference_session
 
         sess = inference_session(bytes(payload))  # type: ignore[arg-type]
@@ -76,7 +109,7 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
         def run(y: np.ndarray) -> np.ndarray:
             return sess.run(None, {"y": np.asarray(y, dtype=np.float32).reshape(1, -1)})[0][0]
 
-        return ReducedController(run, bar_length_m, name="policy")
+        return ReducedController(run, bar_length_m, name="policy", symmetry=kind == "onnx")
     if kind == "bundle":
         from onboard.bundle import load_bundle
 

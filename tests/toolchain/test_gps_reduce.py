@@ -42,3 +42,24 @@ def test_all_subspaces(rollouts):
         assert reduce_rollouts(rollouts[:1], sub).x.shape[1] == dims[sub]
     with pytest.raises(ValueError):
         reduce_rollouts(rollouts, "cables")
+
+
+def test_symmetry_off_ablation_keeps_the_applied_physical_actions(rollouts):
+    from onboard.robot.layout import action_to_rest_lengths
+    from onboard.robot.remap import select
+    from toolchain.controllers import unreduced_frame
+
+    s = reduce_rollouts(rollouts, "bottom3", symmetry=False, behaviour_symmetric=True)
+    r = rollouts[0]
+    for t in (0, 17, 39):
+        h_sym = select(r.node_pos[t], r.goal[t])
+        h_id = unreduced_frame(r.node_pos[t])
+        assert np.allclose(
+            action_to_rest_lengths(s.u[t], h_id, 1.94),
+            action_to_rest_lengths(r.action[t], h_sym, 1.94),
+        )
+        assert np.allclose(s.obs[t][1:25], r.rest[t] / 1.94)  # physical cable order
+        assert np.allclose(s.goal[t], r.goal[t] / np.linalg.norm(r.goal[t]))  # world axes
+    # the CoM speed is frame-independent
+    sym = reduce_rollouts(rollouts, "bottom3")
+    assert np.allclose(np.linalg.norm(s.x[:, :3], axis=1), np.linalg.norm(sym.x[:, :3], axis=1))

@@ -102,9 +102,13 @@ def step_cost(x: np.ndarray, goal: np.ndarray, cfg: CStepConfig) -> np.ndarray:
 
 
 def improve(
-    samples: Samples, gmms: dict[int, ClassGmm], cfg: CStepConfig = CStepConfig()
+    samples: Samples,
+    gmms: dict[int, ClassGmm],
+    cfg: CStepConfig = CStepConfig(),
+    max_points: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-    """Improved actions u* for every point that starts a full sub-trajectory.
+    """Improved actions u* for every point that starts a full sub-trajectory (or a random
+    ``max_points`` of them, seeded by ``cfg.seed``: the LQG passes cost about 40 ms per point).
 
     Returns (indices of those points, u* ``[m, 24]``, statistics).
     """
@@ -121,6 +125,9 @@ def improve(
         ]
     )
     starts = np.flatnonzero(ok)
+    if max_points is not None and starts.size > max_points:
+        rng = np.random.default_rng(cfg.seed)
+        starts = np.sort(rng.choice(starts, max_points, replace=False))
     if starts.size == 0:
         return starts, np.zeros((0, du)), {"points": 0.0}
     steps = starts[:, None] + np.arange(T)[None]  # [m, T]

@@ -54,6 +54,7 @@ def backward(
     S_bar: np.ndarray,
     eta: float | np.ndarray,
     reg: float = 1e-6,
+    kl_cost: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Policy:
     """Time-varying linear-Gaussian policy minimising cost + eta * KL(p || p_bar).
 
@@ -62,10 +63,11 @@ def backward(
         C: ``[N, T, D, D]``; c: ``[N, T, D]`` cost, D = dx + du.
         K_bar, k_bar, S_bar: ``[N, T, du, dx]``, ``[N, T, du]``, ``[N, T, du, du]`` sampling policy.
         eta: KL weight (>= 0), one for all or ``[N]``, one per sub-trajectory.
+        kl_cost: ``_kl_cost(K_bar, k_bar, S_bar)`` if already computed (``solve_eta``).
     """
     n, t_len, dx, dxu = F.shape
     du = dxu - dx
-    Ck, ck = _kl_cost(K_bar, k_bar, S_bar)
+    Ck, ck = kl_cost if kl_cost is not None else _kl_cost(K_bar, k_bar, S_bar)
     e = np.broadcast_to(np.asarray(eta, dtype=np.float64), (n,))
     e4, e3 = e[:, None, None, None], e[:, None, None]
     # gains come from C + eta * (-log p_bar); the covariance from its scaling C / eta - log p_bar
@@ -85,16 +87,15 @@ def backward(
         Q = Ct[:, t] + FtT @ V @ Ft
         q = ct[:, t] + (FtT @ (v + (V @ f[:, t][..., None])[..., 0])[..., None])[..., 0]
         Quu = 0.5 * (Q[:, iu, iu] + np.swapaxes(Q[:, iu, iu], -1, -2))
-        eig = np.linalg.eigvalsh(Quu)
+        eig, vec = np.linalg.eigh(Quu)
         # floor for the smallest eigenvalue: relative to the matrix's own scale, so a barely
         # positive Q_uu cannot produce enormous gains that overflow V further back in time
         floor = np.maximum(reg, 1e-3 * np.abs(np.diagonal(Quu, axis1=1, axis2=2)).mean(axis=1))
         bad = eig.min(axis=1) < floor
         if bad.any():
             regularised += int(bad.sum())
-            shift = np.where(bad, floor - eig.min(axis=1), 0.0)
-            Quu = Quu + shift[:, None, None] * np.eye(du)
-        Quu_inv = np.linalg.inv(Quu)
+            eig = eig + np.where(bad, floor - eig.min(axis=1), 0.0)[:, None]
+        Quu_inv = (vec / eig[:, None, :]) @ np.swapaxes(vec, -1, -2)  # one eigh: check and inverse
         K[:, t] = -Quu_inv @ Q[:, iu, ix]
         k[:, t] = -(Quu_inv @ q[:, iu][..., None])[..., 0]
         cov[:, t] = cov_scale * Quu_inv  # Sigma_pi = (Q_uu / eta)^-1, never wider than S_bar
@@ -141,16 +142,22 @@ def kl_to_sampling(
     K_bar: np.ndarray,
     k_bar: np.ndarray,
     S_bar: np.ndarray,
+    S_bar_inv_logdet: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Mean over time of E_x KL(p(u|x) || p_bar(u|x)) under the trajectory distribution, ``[N]``."""
-    P = np.linalg.inv(S_bar)
+    """Mean over time of E_x KL(p(u|x) || p_bar(u|x)) under the trajectory distribution, ``[N]``.
+    ``S_bar_inv_logdet``: (inverse, log-determinant) of ``S_bar`` if already computed."""
+    P, logdet_bar = (
+        S_bar_inv_logdet
+        if S_bar_inv_logdet is not None
+        else (np.linalg.inv(S_bar), np.linalg.slogdet(S_bar)[1])
+    )
     dK = pol.K - K_bar
     dmu = (dK @ mus[..., None])[..., 0] + pol.k - k_bar
     du = pol.k.shape[-1]
     tr = np.trace(P @ pol.cov, axis1=-2, axis2=-1)
     spread = np.trace(P @ dK @ covs @ np.swapaxes(dK, -1, -2), axis1=-2, axis2=-1)
     mean = np.einsum("nti,ntij,ntj->nt", dmu, P, dmu)
-    logdet = np.linalg.slogdet(S_bar)[1] - np.linalg.slogdet(pol.cov)[1]
+    logdet = logdet_bar - np.linalg.slogdet(pol.cov)[1]
     return 0.5 * (tr + spread + mean - du + logdet).mean(axis=1)
 
 
@@ -166,22 +173,25 @@ def solve_eta(
     mu0: np.ndarray,
     cov0: np.ndarray,
     step_kl: float,
-    iterations: int = 30,
+    iterations: int = 16,
     eta_range: tuple[float, float] = (1e-4, 1e8),
 ) -> tuple[Policy, np.ndarray, np.ndarray]:
     """Per sub-trajectory, the eta whose policy's KL to the sampling policy is closest to
-    ``step_kl`` (geometric bisection; the KL falls as eta grows). Returns (policy, eta, kl)."""
+    ``step_kl`` (geometric bisection; the KL falls as eta grows; 16 halvings of 12 decades
+    leave eta within 0.05 %). Returns (policy, eta, kl)."""
     n = F.shape[0]
     lo = np.full(n, eta_range[0])
     hi = np.full(n, eta_range[1])
+    kl_cost = _kl_cost(K_bar, k_bar, S_bar)  # the same for every eta
+    inv_logdet = (np.linalg.inv(S_bar), np.linalg.slogdet(S_bar)[1])
     for _ in range(iterations):
         eta = np.sqrt(lo * hi)
-        pol = backward(F, f, C, c, K_bar, k_bar, S_bar, eta)
+        pol = backward(F, f, C, c, K_bar, k_bar, S_bar, eta, kl_cost=kl_cost)
         mus, covs = forward(F, f, dyn_cov, pol, mu0, cov0)
-        too_far = kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar) > step_kl
+        too_far = kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar, inv_logdet) > step_kl
         lo = np.where(too_far, eta, lo)  # too far from the sampling policy: larger eta
         hi = np.where(too_far, hi, eta)
     eta = np.sqrt(lo * hi)
-    pol = backward(F, f, C, c, K_bar, k_bar, S_bar, eta)
+    pol = backward(F, f, C, c, K_bar, k_bar, S_bar, eta, kl_cost=kl_cost)
     mus, covs = forward(F, f, dyn_cov, pol, mu0, cov0)
-    return pol, eta, kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar)
+    return pol, eta, kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar, inv_logdet)

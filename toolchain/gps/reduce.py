@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.robot.remap import Remap, reduce_node_vectors, reduce_positions, select
+from onboard.robot.remap import Remap, reduce_node_vectors, reduce_positions
 from onboard.robot.topology import DELTA, reference_face, topology
 from toolchain.rollout import Rollout
 
@@ -63,24 +63,45 @@ class Samples:
     step: np.ndarray  # [n] step within it
 
 
-def reduce_rollouts(rollouts: list[Rollout], subspace: str = "bottom3") -> Samples:
-    """All steps of ``rollouts`` as reduced dynamics samples."""
+def reduce_rollouts(
+    rollouts: list[Rollout],
+    subspace: str = "bottom3",
+    symmetry: bool = True,
+    behaviour_symmetric: bool = True,
+    bar_length_m: float = 1.94,
+) -> Samples:
+    """All steps of ``rollouts`` as reduced dynamics samples (``symmetry=False``: in the
+    unreduced frame of the ablation, ``toolchain.controllers.unreduced_frame``).
+    ``behaviour_symmetric``: whether the rollouts' controller used the selection (its recorded
+    actions and observations are in those frames) or the unreduced frame."""
+    from onboard.robot.layout import build_observation
+    from onboard.robot.remap import reduce_cables, restore_cables
+    from toolchain.controllers import frame
+
+    convert = symmetry != behaviour_symmetric
     if subspace not in SUBSPACES:
         raise ValueError(f"subspace must be one of {SUBSPACES}")
     xs, us, xn, xi, goal, obs, ri, si = [], [], [], [], [], [], [], []
     for r_id, r in enumerate(rollouts):
-        frames = [select(r.node_pos[t], r.goal[min(t, r.steps - 1)]) for t in range(r.steps + 1)]
+        frames = [
+            frame(r.node_pos[t], r.goal[min(t, r.steps - 1)], symmetry) for t in range(r.steps + 1)
+        ]
         for t in range(r.steps):
             h, h1 = frames[t], frames[t + 1]
-            if h.j != r.j[t]:
+            if not convert and symmetry and h.j != r.j[t]:
                 raise AssertionError("rollout frame and recomputed frame disagree")
             xs.append(reduced_state(r.node_pos[t], r.node_vel[t], h, subspace))
             xn.append(reduced_state(r.node_pos[t + 1], r.node_vel[t + 1], h1, subspace))
-            us.append(r.action[t])
+            if convert:  # the applied action, physically, in this reduction's frame
+                was = frame(r.node_pos[t], r.goal[t], behaviour_symmetric)
+                us.append(reduce_cables(restore_cables(r.action[t], was), h))
+                obs.append(build_observation(h, r.rest[t], r.bar_omega[t], r.goal[t], bar_length_m))
+            else:
+                us.append(r.action[t])
+                obs.append(r.obs[t])
             changed = h1.j != h.j or h1.face != h.face
             xi.append(2 * (h.face_type != DELTA) + int(changed))
             goal.append(h.reduce_direction(r.goal[t]))
-            obs.append(r.obs[t])
             ri.append(r_id)
             si.append(t)
     return Samples(

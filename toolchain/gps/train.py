@@ -28,14 +28,31 @@ class GpsConfig:
     steps: int = 250
     subspace: str = "bottom3"
     same_tri: bool = True
+    symmetry: bool = True  # False: the ablation of Sec. 6.5 (unreduced frame, no duplicates)
     epochs: int = 40
     seed: int = 0
     initial_shape_b: float = 0.55
+    init_quickstep: str = ""  # QuickStep JSON to start from (the first rollouts), else the constant
+    max_points: int | None = 1500  # C-step start points per iteration (None: all)
+    lr: float = 1e-3
     cstep: CStepConfig = field(default_factory=CStepConfig)
 
 
 def _collect(ep: Any, spec: tuple[str, object], seed: int, steps: int) -> Rollout:
     return collect(ep, from_spec(spec, ep.cfg.robot.b), seed, steps)
+
+
+def speed_to_goal(rollouts: list[Rollout], dt_s: float = 0.1) -> float:
+    """Mean CoM speed toward the commanded direction over all steps, m/s (the rollouts' own
+    exploration noise included)."""
+    v = []
+    for r in rollouts:
+        com = r.node_pos.mean(axis=1)[:, :2]
+        d = np.diff(com, axis=0)[: len(r.goal)] / dt_s
+        g = r.goal[: len(d)]
+        g = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
+        v.append(np.sum(d * g, axis=1))
+    return float(np.mean(np.concatenate(v))) if v else float("nan")
 
 
 def duplicates(
@@ -60,29 +77,41 @@ def iteration(
     t0 = time.perf_counter()
     spec: tuple[str, object]
     if net is None:
-        spec = ("quickstep", np.full(24, cfg.initial_shape_b))
+        spec = (
+            ("quickstep-json", cfg.init_quickstep)
+            if cfg.init_quickstep
+            else ("quickstep", np.full(24, cfg.initial_shape_b))
+        )
     else:
-        spec = ("onnx", export_onnx(net))
+        spec = ("onnx" if cfg.symmetry else "onnx-nosym", export_onnx(net))
     seeds = [10_000_000 + 100_000 * cfg.seed + 1000 * it + i for i in range(cfg.rollouts)]
     rollouts = list(run_parallel(world, _collect, [(spec, s, cfg.steps) for s in seeds], workers))
     t1 = time.perf_counter()
-    samples = reduce_rollouts(rollouts, cfg.subspace)
+    # the first rollouts come from QuickStep, which always uses the selection
+    samples = reduce_rollouts(
+        rollouts, cfg.subspace, cfg.symmetry, behaviour_symmetric=net is None or cfg.symmetry
+    )
     cost = float(step_cost(samples.x_next, samples.goal, cfg.cstep).mean())
     gmms = fit_class_gmms(samples, cfg.cstep)
-    idx, u_star, stats = improve(samples, gmms, cfg.cstep)
+    idx, u_star, stats = improve(samples, gmms, cfg.cstep, max_points=cfg.max_points)
     t2 = time.perf_counter()
     y, u = samples.obs[idx], u_star
-    if cfg.same_tri and len(idx):
+    if cfg.same_tri and cfg.symmetry and len(idx):
         y2, u2 = duplicates(rollouts, samples.rollout[idx], samples.step[idx], u_star)
         y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
     if net is None:
+        import torch
+
+        torch.manual_seed(cfg.seed)  # the initial weights: a resumed run repeats them
         net = PolicyNet()
         net.set_normalisation(y)
-    losses = train(net, y, u, cfg=TrainConfig(epochs=cfg.epochs, seed=cfg.seed + it))
+    losses = train(net, y, u, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it))
     t3 = time.perf_counter()
     metrics = {
         "iteration": it,
         "sample_cost": cost,
+        "samples": float(len(samples.x)),
+        "speed_to_goal_cm_s": 100.0 * speed_to_goal(rollouts),
         "pairs": float(len(y)),
         "s_step_loss": losses[-1],
         "rollout_s": t1 - t0,

@@ -1,0 +1,101 @@
+"""The training CLI: config validation, checkpoints, and resume after a kill (issue 6)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from toolchain.gps.run import parse_experiment
+
+TINY = """
+system = "normal"
+terrain = "flat"
+iterations = 2
+rollouts = 4
+steps = 60
+epochs = 5
+workers = 1
+init_quickstep = "results/quickstep/normal.json"
+max_points = 60
+
+[cstep]
+t_sub = 5
+components = 2
+min_class_points = 30
+"""
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(ValueError, match="'rollout'"):
+        parse_experiment("rollout = 3")
+    with pytest.raises(ValueError, match="'tsub'"):
+        parse_experiment("[cstep]\ntsub = 3")
+    e = parse_experiment(TINY)
+    assert e.iterations == 2 and e.gps.rollouts == 4 and e.gps.cstep.t_sub == 5
+
+
+def _train(cfg: Path, out: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "toolchain",
+            "train",
+            "--config",
+            str(cfg),
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def _metrics(out: Path) -> list[dict]:
+    p = out / "metrics.jsonl"
+    return [json.loads(x) for x in p.read_text().splitlines()] if p.exists() else []
+
+
+def test_killed_training_resumes_and_continues_the_same_curve(tmp_path):
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    straight = _train(cfg, tmp_path / "straight")
+    out, _ = straight.communicate(timeout=600)
+    assert straight.returncode == 0, out
+    ref = _metrics(tmp_path / "straight")
+    assert len(ref) == 2
+    assert (tmp_path / "straight" / "policy.onnx").exists()
+    assert (tmp_path / "straight" / "curve.png").exists()
+
+    killed = _train(cfg, tmp_path / "killed")
+    deadline = time.monotonic() + 600
+    while len(_metrics(tmp_path / "killed")) < 1 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    os.kill(killed.pid, signal.SIGKILL)  # in the middle of iteration 1
+    killed.communicate()
+    assert len(_metrics(tmp_path / "killed")) == 1
+    resumed = _train(cfg, tmp_path / "killed")
+    out, _ = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, out
+    got = _metrics(tmp_path / "killed")
+    assert [m["iteration"] for m in got] == [0, 1]
+    for a, b in zip(ref, got, strict=True):  # the same seeds and weights: the same curve
+        assert a["sample_cost"] == pytest.approx(b["sample_cost"], rel=1e-9)
+        assert a["s_step_loss"] == pytest.approx(b["s_step_loss"], rel=1e-6)
+
+
+def test_a_run_directory_refuses_another_config(tmp_path):
+    from toolchain.gps.run import train_run
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.toml").write_text("iterations = 9\n")
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")
+    with pytest.raises(ValueError, match="another config"):
+        train_run(TINY, tmp_path / "run", progress=False)

@@ -1,0 +1,189 @@
+"""GPS-SyNC training runs: ``python -m toolchain train --config configs/gps-flat-normal.toml``.
+
+A run directory holds (format in ``docs/training.md``):
+
+* ``config.toml``: the experiment's configuration, copied at the start; a resumed run must match
+  it except for ``iterations`` (raise it to extend a finished run);
+* ``metrics.jsonl``: one JSON line per finished iteration (sample cost as in Fig. 16, C-step and
+  S-step statistics, timings, cumulative samples and wall time);
+* ``checkpoint.pt``: network weights and the number of finished iterations, written atomically
+  after every iteration; a killed run restarted with the same command continues from it, and
+  since every iteration's rollout seeds derive from (seed, iteration) it continues the same curve;
+* ``policy.onnx`` (the latest policy), ``policy-NNN.onnx`` (after iteration NNN) and
+  ``curve.png`` (the training curve).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from toolchain.gps.cstep import CStepConfig
+from toolchain.gps.train import GpsConfig
+
+RUN_FORMAT_VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    system: str = "normal"
+    terrain: str = "flat"
+    iterations: int = 5
+    workers: int | None = None
+    gps: GpsConfig = dataclasses.field(default_factory=GpsConfig)
+
+
+def parse_experiment(text: str) -> Experiment:
+    """TOML -> ``Experiment``; unknown keys are errors that name the key."""
+    doc = tomllib.loads(text)
+    top = {f.name for f in dataclasses.fields(Experiment)} - {"gps"}
+    gps_keys = {f.name for f in dataclasses.fields(GpsConfig)} - {"cstep"}
+    c_keys = {f.name for f in dataclasses.fields(CStepConfig)}
+    exp: dict[str, Any] = {}
+    gps: dict[str, Any] = {}
+    cstep: dict[str, Any] = {}
+    for k, v in doc.items():
+        if k in top:
+            exp[k] = v
+        elif k in gps_keys:
+            gps[k] = v
+        elif k == "cstep" and isinstance(v, dict):
+            for ck, cv in v.items():
+                if ck not in c_keys:
+                    raise ValueError(f"unknown [cstep] key {ck!r} (known: {sorted(c_keys)})")
+                cstep[ck] = cv
+        else:
+            raise ValueError(f"unknown key {k!r} (known: {sorted(top | gps_keys | {'cstep'})})")
+    return Experiment(**exp, gps=GpsConfig(**gps, cstep=CStepConfig(**cstep)))
+
+
+def _save_checkpoint(path: Path, net: Any, finished: int, elapsed_s: float) -> None:
+    import torch
+
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "format": RUN_FORMAT_VERSION,
+            "finished_iterations": finished,
+            "elapsed_s": elapsed_s,
+            "state_dict": net.state_dict(),
+        },
+        tmp,
+    )
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path) -> tuple[Any, int, float]:
+    import torch
+
+    from toolchain.gps.policy_net import PolicyNet
+
+    ck = torch.load(path, weights_only=True)
+    if ck.get("format") != RUN_FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: checkpoint format {ck.get('format')!r}, expected {RUN_FORMAT_VERSION}"
+        )
+    net = PolicyNet()
+    net.load_state_dict(ck["state_dict"])
+    return net, int(ck["finished_iterations"]), float(ck["elapsed_s"])
+
+
+def plot_curve(metrics: list[dict[str, float]], out: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    it = [m["iteration"] for m in metrics]
+    ax[0].plot(it, [m["sample_cost"] for m in metrics], "o-")
+    ax[0].set_xlabel("iteration")
+    ax[0].set_ylabel("average sample cost (Eq. 15)")
+    ax[1].plot(
+        [m["cumulative_samples"] / 1000 for m in metrics],
+        [m["speed_to_goal_cm_s"] for m in metrics],
+        "o-",
+    )
+    ax[1].set_xlabel("samples, thousands")
+    ax[1].set_ylabel("mean speed toward the waypoint, cm/s")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+
+
+def _without_iterations(text: str) -> dict[str, Any]:
+    doc = tomllib.loads(text)
+    doc.pop("iterations", None)
+    return doc
+
+
+def train_run(
+    config_text: str, out: Path, progress: bool = True, stop_after: int | None = None
+) -> list[dict[str, float]]:
+    """Run (or resume) the experiment in ``out``; returns all iterations' metrics."""
+    from tqdm import tqdm
+
+    from toolchain.gps.policy_net import export_onnx
+    from toolchain.gps.train import iteration
+    from toolchain.pool import WorldSpec
+
+    exp = parse_experiment(config_text)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path, ck_path, metrics_path = (
+        out / "config.toml",
+        out / "checkpoint.pt",
+        out / "metrics.jsonl",
+    )
+    net, done, elapsed = None, 0, 0.0
+    if ck_path.exists():
+        if _without_iterations(cfg_path.read_text()) != _without_iterations(config_text):
+            raise ValueError(
+                f"{out} holds a run with another config.toml (only `iterations` may change, "
+                "to extend a run): use a new --out"
+            )
+        cfg_path.write_text(config_text)
+        net, done, elapsed = _load_checkpoint(ck_path)
+    else:
+        cfg_path.write_text(config_text)
+        metrics_path.unlink(missing_ok=True)
+    metrics = (
+        [json.loads(x) for x in metrics_path.read_text().splitlines()]
+        if metrics_path.exists()
+        else []
+    )
+    metrics = metrics[:done]  # an iteration killed after its line but before its checkpoint
+    metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))
+    world = WorldSpec(system=exp.system, terrain=exp.terrain)
+    todo = range(
+        done, exp.iterations if stop_after is None else min(exp.iterations, done + stop_after)
+    )
+    for it in tqdm(
+        todo,
+        desc="GPS-SyNC",
+        unit="iteration",
+        disable=not progress,
+        initial=done,
+        total=exp.iterations,
+    ):
+        t0 = time.perf_counter()
+        net, m = iteration(world, net, it, exp.gps, exp.workers)
+        elapsed += time.perf_counter() - t0
+        m["cumulative_samples"] = (metrics[-1]["cumulative_samples"] if metrics else 0.0) + m[
+            "samples"
+        ]
+        m["wall_s"] = elapsed
+        metrics.append(m)
+        with metrics_path.open("a") as f:
+            f.write(json.dumps(m) + "\n")
+        blob = export_onnx(net)
+        (out / f"policy-{it:03d}.onnx").write_bytes(blob)  # each iteration's, for evaluations
+        (out / "policy.onnx").write_bytes(blob)
+        _save_checkpoint(ck_path, net, it + 1, elapsed)
+        plot_curve(metrics, out / "curve.png", f"GPS-SyNC {exp.system}/{exp.terrain}")
+    return metrics
