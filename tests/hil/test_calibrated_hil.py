@@ -22,6 +22,6 @@ def test_wizard_file_tracks_better_and_rolls_like_the_unperturbed_robot(tmp_path
         f"rest RMS wizard {wiz.rest_rms_error_m:.4f} nominal {nom.rest_rms_error_m:.4f} ref {ref.rest_rms_error_m:.4f}"
     )
     print(f"speed wizard {wiz.speed_cm_s:.1f} unperturbed {ref.speed_cm_s:.1f}")
-    # measured 12.0 vs 32.4 mm (2.7x; the issue asks 3x: see docs/calibration.md)
-    assert nom.rest_rms_error_m > 2.5 * wiz.rest_rms_error_m
+    # measured 10.45 vs 32.4 mm (3.1x; docs/calibration.md)
+    assert nom.rest_rms_error_m >= 3.0 * wiz.rest_rms_error_m
     assert abs(wiz.speed_cm_s - ref.speed_cm_s) <= 0.1 * ref.speed_cm_s
