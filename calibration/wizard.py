@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from calibration.fit import MotorFit, SpoolFit, fit_motor, fit_spool, pid_gains
+from calibration.link import PERIOD_S, LinkError, RobotLink
 from calibration.prompts import NoAnswer, Prompter, load_answers, parse_number, parse_text
 from onboard.calibration_file import NOMINAL_PID, PidGains, dump_calibration, parse_calibration
 from onboard.config import load_config
@@ -191,16 +192,10 @@ def motor_response(link: Any, ui: Prompter) -> tuple[list[MotorFit], np.ndarray,
     nominal = SpoolParams.nominal()
     link.move_to(nominal.angle(np.full(N_SPOOLS, 1.1)))
     cmd, meas = link.step_test(np.ones(N_SPOOLS, dtype=bool), 4.0, 0.8)
-    fits = [fit_motor(cmd[:, m], meas[:, m], link_period()) for m in range(N_SPOOLS)]
+    fits = [fit_motor(cmd[:, m], meas[:, m], PERIOD_S) for m in range(N_SPOOLS)]
     taus = [f.tau_s for f in fits]
     ui.say(f"  time constants {1000 * np.nanmin(taus):.0f}-{1000 * np.nanmax(taus):.0f} ms")
     return fits, cmd, meas
-
-
-def link_period() -> float:
-    from calibration.link import PERIOD_S
-
-    return PERIOD_S
 
 
 def tracking_test(
@@ -326,8 +321,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(a: argparse.Namespace, ui: Prompter) -> int:
-    from calibration.link import LinkError, RobotLink
-
     out = Path(a.out)
     state = State(Path(a.state) if a.state else out.with_name(out.name + ".state.json"))
     ui.say("SUPERball calibration wizard")
