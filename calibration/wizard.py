@@ -32,7 +32,13 @@ import numpy as np
 from calibration.fit import MotorFit, SpoolFit, fit_motor, fit_spool, pid_gains
 from calibration.link import PERIOD_S, LinkError, RobotLink
 from calibration.prompts import NoAnswer, Prompter, load_answers, parse_number, parse_text
-from onboard.calibration_file import NOMINAL_PID, PidGains, dump_calibration, parse_calibration
+from onboard.calibration_file import (
+    NOMINAL_PID,
+    PidGains,
+    dump_calibration,
+    parse_calibration,
+    pid_arrays,
+)
 from onboard.config import load_config
 from onboard.pid import SpoolPid
 from onboard.spool import N_SPOOLS, SpoolParams
@@ -206,12 +212,8 @@ def tracking_test(
     gains and models; returns the RMS error per spool (m) and the error series (m)."""
     ui.say("\n== Step 4/5: tracking test ==")
     mid = 1.0
-    link.move_to(spools.angle(np.full(N_SPOOLS, mid + 0.0)))
-    arr = {
-        k: np.array([getattr(g, k) for g in gains])
-        for k in ("kp", "ki", "kd", "max_velocity_rad_s")
-    }
-    pid = SpoolPid(arr["kp"], arr["ki"], arr["kd"], arr["max_velocity_rad_s"])
+    link.move_to(spools.angle(np.full(N_SPOOLS, mid)))
+    pid = SpoolPid(**pid_arrays(gains))
     phase = np.linspace(0, 2 * np.pi, N_SPOOLS, endpoint=False)
 
     def theta(s: float) -> np.ndarray:

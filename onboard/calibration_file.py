@@ -52,10 +52,15 @@ class Calibration:
     source: str
 
     def pid_arrays(self) -> dict[str, np.ndarray]:
-        return {
-            k: np.array([getattr(g, k) for g in self.pid])
-            for k in ("kp", "ki", "kd", "max_velocity_rad_s")
-        }
+        return pid_arrays(self.pid)
+
+
+def pid_arrays(gains: tuple[PidGains, ...] | list[PidGains]) -> dict[str, np.ndarray]:
+    """Per-spool gains as arrays ``[24]`` keyed like ``SpoolPid``'s arguments."""
+    return {
+        k: np.array([getattr(g, k) for g in gains])
+        for k in ("kp", "ki", "kd", "max_velocity_rad_s")
+    }
 
 
 def _num(d: dict[str, Any], key: str, where: str) -> float:

@@ -165,8 +165,7 @@ class Service:
             try:
                 self.calib = load_calibration(self.cfg.files.calibration or None)
                 self.fusion = Fusion(self.calib.spools)
-                g = self.calib.pid_arrays()
-                self.pid = SpoolPid(g["kp"], g["ki"], g["kd"], g["max_velocity_rad_s"])
+                self.pid = SpoolPid(**self.calib.pid_arrays())
                 log.info("calibration: loaded %s", self.calib.source)
             except CalibrationFileError as err:
                 faults.append("calibration")

@@ -27,6 +27,7 @@ from onboard.bus import codec
 from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
 from sim.hil import run_hil, service_toml, start_service_process, stop_service_process
 from sim.params import system
+from sim.robot_bus import wait_for_heartbeat
 
 ROBOT_KINDS = ("state", "accel", "gyro")
 
@@ -69,12 +70,7 @@ def replay(periods: list[list[Any]], bundle: str, out: Path, rate_m_s: float) ->
     proc = start_service_process(out / "service.toml")
     bus = TcpHubBus(channel=hub.port)
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:  # the service's first heartbeat
-            msg = bus.recv(timeout=0.1)
-            d = codec.decode(msg) if msg is not None else None
-            if isinstance(d, codec.Decoded) and d.kind == "heartbeat":
-                break
+        wait_for_heartbeat(bus, 30.0)
         for frames in periods:
             for msg in frames:
                 bus.send(msg)

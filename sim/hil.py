@@ -35,7 +35,7 @@ from onboard.spool import SpoolParams
 from sim import terrain as terrains
 from sim.episode import Episode
 from sim.params import SimConfig, system
-from sim.robot_bus import MOTOR_TAU_S, RobotOnBus
+from sim.robot_bus import MOTOR_TAU_S, PERIOD_S, RobotOnBus
 
 
 @dataclass(frozen=True)
@@ -263,7 +263,7 @@ def _setpoint_error(ticks_jsonl: Path, truth_rest: dict[int, np.ndarray]) -> flo
     for line in lines:
         rec = json.loads(line)
         sp = rec.get("setpoint_m")
-        truth = truth_rest.get(round(rec["t"] / 0.02))
+        truth = truth_rest.get(round(rec["t"] / PERIOD_S))
         if sp is not None and truth is not None and not rec.get("hold"):
             errs.append(np.asarray(sp) - truth)
     return float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")

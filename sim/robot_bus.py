@@ -39,6 +39,17 @@ HEARTBEAT_TIMEOUT_S = 0.25
 STATUS_MOTOR_ENABLED, STATUS_ESTOP, STATUS_HB_LOST = 1, 1 << 4, 1 << 5
 
 
+def wait_for_heartbeat(bus: Any, timeout_s: float) -> bool:
+    """Receive until the onboard service's first HEARTBEAT (True) or ``timeout_s`` of wall time."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        msg = bus.recv(timeout=0.1)
+        d = codec.decode(msg) if msg is not None else None
+        if isinstance(d, codec.Decoded) and d.kind == "heartbeat":
+            return True
+    return False
+
+
 @dataclass
 class RobotOnBus:
     episode: Episode
@@ -77,15 +88,11 @@ class RobotOnBus:
         """Zero the clock and, in lock-step use, wait for the service's first heartbeat."""
         self.theta = self.spools.angle(self.episode.physics.rest_m)
         self.period = 0
-        deadline = time.monotonic() + wait_for_master_s
-        while wait_for_master_s > 0 and time.monotonic() < deadline:
-            msg = self.bus.recv(timeout=0.1)
-            if msg is not None:
-                d = codec.decode(msg)
-                if isinstance(d, codec.Decoded) and d.kind == "heartbeat":
-                    self.last_heartbeat = 0.0
-                    return
-        if wait_for_master_s > 0:
+        if wait_for_master_s <= 0:
+            return
+        if wait_for_heartbeat(self.bus, wait_for_master_s):
+            self.last_heartbeat = 0.0
+        else:
             log.warning(
                 "robot: no heartbeat from the onboard service within %.0f s; starting anyway",
                 wait_for_master_s,

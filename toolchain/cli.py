@@ -68,11 +68,16 @@ def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
     if a.quickstep:
         return ("quickstep-json", str(a.quickstep))
     if a.run:
-        import tomllib
-
-        symmetric = tomllib.loads((a.run / "config.toml").read_text()).get("symmetry", True)
-        return ("onnx" if symmetric else "onnx-nosym", (a.run / "policy.onnx").read_bytes())
+        policy, cfg = _run_policy(a.run)
+        return ("onnx" if cfg.get("symmetry", True) else "onnx-nosym", policy)
     raise SystemExit("give --bundle DIR, --quickstep JSON or --run DIR")
+
+
+def _run_policy(run: Path) -> tuple[bytes, dict[str, object]]:
+    """A training run's latest policy ONNX and its config (``docs/training.md``)."""
+    import tomllib
+
+    return (run / "policy.onnx").read_bytes(), tomllib.loads((run / "config.toml").read_text())
 
 
 def _eval_trial(
@@ -236,12 +241,9 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
             raise SystemExit("QuickStep ONNX does not reproduce the shape")
         controller, system, terrain = "quickstep", q["system"], q["terrain"]
     else:
-        import tomllib
-
-        policy = (a.run / "policy.onnx").read_bytes()
-        run_cfg = tomllib.loads((a.run / "config.toml").read_text())
+        policy, run_cfg = _run_policy(a.run)
         controller = "gps-sync"
-        system, terrain = run_cfg.get("system", "normal"), run_cfg.get("terrain", "flat")
+        system, terrain = str(run_cfg.get("system", "normal")), str(run_cfg.get("terrain", "flat"))
     evaluation = json.loads(a.evaluation.read_text())["summary"] if a.evaluation else {}
     classifier_report = (
         json.loads((a.classifier.parent / "report.json").read_text())

@@ -2,7 +2,7 @@
 
 * ``linear_policy_onnx``: u = y W + c, which covers QuickStep (W = 0, c = u_bar).
 * ``mlp_policy_onnx``: a torch MLP (issue 6) through ``torch.onnx``.
-* ``knn_onnx``: a fitted scikit-learn kNN as a six-node ONNX graph (MatMul distances, TopK,
+* ``knn_onnx``: a fitted scikit-learn kNN as a seven-node ONNX graph (MatMul distances, TopK,
   vote, ArgMax; ``docs/bundle.md``), 2.6x faster than skl2onnx's ``optim="cdist"`` graph at the
   same answers; ``method="skl2onnx"`` gives the converter's graph (REFERENCE.md section 4).
 * ``write_bundle``: the directory format that ``onboard.bundle.load_bundle`` verifies.

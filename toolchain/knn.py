@@ -17,7 +17,7 @@ from toolchain.controllers import quickstep
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import collect
 
-DEFAULT_K = 9
+DEFAULT_K = 5  # the CLI's default and the shipped classifier's
 
 
 def _samples(ep: Any, u_bar: np.ndarray, seed: int, steps: int) -> tuple[np.ndarray, np.ndarray]:

@@ -146,14 +146,7 @@ def select(q: FloatArray, direction: FloatArray, face: int | None = None) -> Rem
 
 def select_among(opts: tuple[Remap, ...], direction: FloatArray) -> Remap:
     """Eq. 10 over given candidates: the one with the smallest |reduced track| (first on ties)."""
-    d = np.array([direction[0], direction[1], 0.0])
-    best, best_abs = opts[0], np.inf
-    for o in opts:
-        r = o.A @ d
-        a = abs(np.arctan2(r[1], r[0]))
-        if a < best_abs:
-            best, best_abs = o, a
-    return best
+    return min(opts, key=lambda o: abs(o.track(direction)))
 
 
 def same_tri(q: FloatArray, chosen: Remap) -> tuple[Remap, ...]:
