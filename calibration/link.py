@@ -113,6 +113,29 @@ class RobotLink:
 
         self.run(idle)
 
+    def record(self, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+        """Hold everything for ``seconds`` of robot time and keep every complete IMU sample:
+        accelerometer ``[n, 24, 3]`` and gyro ``[n, 24, 3]``, one row each time all 24 modules
+        have sent a newer pair of frames than the last row's."""
+        accel: list[np.ndarray] = []
+        gyro: list[np.ndarray] = []
+        end: list[float] = []
+        last = [-np.inf]
+
+        def motion(t: float, table: SensorTable) -> Any:
+            if not end:
+                end.append(t + seconds)
+                last[0] = t  # nothing received before the recording started
+            fresh = min(float(table.accel_time.min()), float(table.gyro_time.min()))
+            if fresh > last[0]:
+                last[0] = float(max(table.accel_time.max(), table.gyro_time.max()))
+                accel.append(table.accel.copy())
+                gyro.append(table.gyro.copy())
+            return None if t >= end[0] else (np.zeros(24), np.ones(24, dtype=bool))
+
+        self.run(motion)
+        return np.array(accel).reshape(-1, 24, 3), np.array(gyro).reshape(-1, 24, 3)
+
     # --- motions used by the steps ----------------------------------------------------------
 
     def move_to(

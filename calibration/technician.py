@@ -28,6 +28,7 @@ import numpy as np
 
 from onboard.spool import SpoolParams
 
+DEFAULT_BUNDLE = Path(__file__).resolve().parent.parent / "models" / "quickstep-flat-normal"
 PROMPT = re.compile(r"\(id ([\w.]+)\): $")
 LENGTH_ID = re.compile(r"length\.p\d+\.r\d+\.m(\d+)")
 
@@ -42,6 +43,11 @@ class Technician:
     stop_after: int | None = None  # answer this many lengths, then "walk away" (interrupt)
     answered: int = 0
     transcript: list[str] = field(default_factory=list)
+    placed: dict[int, int] = field(default_factory=dict)  # face -> times put on it
+    skip_faces: set[int] = field(default_factory=set)  # answered "n"
+    wrong_faces: dict[int, int] = field(default_factory=dict)  # asked face -> face it is put on
+    disturb: set[int] = field(default_factory=set)  # faces whose first recording is bumped
+    nudge_rad_s: float = 1.0
 
     def answer(self, qid: str) -> str | None:
         offset_m = 0.0
@@ -58,18 +64,41 @@ class Technician:
             k = int(m.group(1))
             true = float(self.robot.spools.rest_length(self.robot.theta)[k])
             return f"{round(1000 * (true + offset_m + self.rng.normal(scale=self.sigma_m)), 1)}"
+        if qid.startswith("face."):
+            face = int(qid.split(".")[1])
+            if face in self.skip_faces:
+                return "n"
+            if self.placed.get(face, 0) == 0 or face in self.disturb:
+                # roll the robot onto the face (again, after a disturbed recording)
+                self.placed[face] = self.placed.get(face, 0) + 1
+                wrong = self.wrong_faces.get(face)
+                put = face if wrong is None else wrong
+                seed = 1000 + 10 * face + self.placed[face]
+                done = self.robot.call_soon(lambda r: r.place_on_face(put, seed))
+                if not done.wait(60.0):
+                    raise RuntimeError("the robot thread did not take the face placement")
+                if face in self.disturb:  # bumps the robot while the wizard records
+                    self.disturb.discard(face)
+                    self.robot.call_soon(lambda r: r.nudge(self.nudge_rad_s), delay_s=1.0)
+            return "y"
         return {"resume": "y", "ready": "y", "robot": "SBv2-sim"}.get(qid, "")
 
 
 def robot_on_bench(
-    spools: SpoolParams, tau_s: np.ndarray, silent: set[int] | None = None, seed: int = 0
+    spools: SpoolParams,
+    tau_s: np.ndarray,
+    silent: set[int] | None = None,
+    seed: int = 0,
+    mount_error: np.ndarray | None = None,
 ) -> Any:
     from sim import terrain as terrains
     from sim.episode import Episode
     from sim.params import SimConfig, system
     from sim.robot_bus import RobotOnBus
 
-    ep = Episode(SimConfig(system=system("normal")), terrains.flat(), spools=spools)
+    ep = Episode(
+        SimConfig(system=system("normal")), terrains.flat(), spools=spools, mount_error=mount_error
+    )
     ep.reset(seed)
     return lambda bus: RobotOnBus(
         ep, bus, silent=silent or set(), bench=True, motor_tau_s=tau_s, seed=seed
@@ -88,9 +117,15 @@ def run_wizard(
     seed: int = 0,
     timeout_s: float = 900.0,
     echo: bool = False,
+    faces: int = 0,
+    mount_error: np.ndarray | None = None,
+    bundle: Path = DEFAULT_BUNDLE,
+    technician: dict[str, Any] | None = None,
 ) -> tuple[int, Technician]:
     """The wizard in a pseudo-terminal against the bench robot; returns its exit code and the
-    technician (with the transcript)."""
+    technician (with the transcript). ``faces`` > 0 runs step 6 too (``--faces``), retraining
+    ``bundle``'s classifier into ``work/bundle``; ``technician`` sets ``Technician`` fields
+    (``skip_faces``, ``wrong_faces``, ``disturb``)."""
     from onboard.bus.tcphub import Hub, TcpHubBus
 
     work.mkdir(parents=True, exist_ok=True)
@@ -99,9 +134,13 @@ def run_wizard(
         f'[bus]\ninterface = "tcp"\nchannel = "{hub.port}"\n\n[control]\nclock = "bus"\n'
     )
     bus = TcpHubBus(channel=hub.port)
-    robot = robot_on_bench(spools, tau_s, silent, seed)(bus)
+    robot = robot_on_bench(spools, tau_s, silent, seed, mount_error)(bus)
     tech = Technician(
-        robot, np.random.default_rng(seed + 1), mistakes=dict(mistakes or {}), stop_after=stop_after
+        robot,
+        np.random.default_rng(seed + 1),
+        mistakes=dict(mistakes or {}),
+        stop_after=stop_after,
+        **(technician or {}),
     )
     stop = threading.Event()
     sim = threading.Thread(
@@ -115,6 +154,9 @@ def run_wizard(
         "--out", str(work / "calibration.toml"),
         "--report", str(work / "report"),
         "--repeats", str(repeats),
+        "--faces", str(faces),
+        "--bundle", str(bundle),
+        "--bundle-out", str(work / "bundle"),
     ]  # fmt: skip
     proc = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=slave, close_fds=True)
     os.close(slave)
@@ -167,14 +209,32 @@ def perturbed_robot(seed: int = 7) -> tuple[SpoolParams, np.ndarray]:
     return spools, rng.uniform(0.03, 0.08, 24)
 
 
+def perturbed_imus(seed: int = 7, clocking_deg: float = 180.0, tilt_deg: float = 3.0) -> np.ndarray:
+    """Every module's IMU as mounted: clocked about its bar by any angle (default), tilted up to
+    3 degrees (``sim.sensors.mount_errors``; ``toolchain.pool.WorldSpec(imu_mount_seed=seed)``
+    builds the same robot)."""
+    from sim.sensors import mount_errors
+
+    return mount_errors(np.random.default_rng(seed), clocking_deg, tilt_deg)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m calibration.technician", description=__doc__)
     p.add_argument("--out", default="out/calibration-sim")
     p.add_argument("--repeats", type=int, default=4)
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--faces", type=int, default=20, help="faces for step 6 (0 skips it)")
     a = p.parse_args(argv)
     spools, tau = perturbed_robot(a.seed)
-    rc, _ = run_wizard(Path(a.out), spools, tau, repeats=a.repeats, echo=True)
+    rc, _ = run_wizard(
+        Path(a.out),
+        spools,
+        tau,
+        repeats=a.repeats,
+        echo=True,
+        faces=a.faces,
+        mount_error=perturbed_imus(a.seed),
+    )
     return rc
 
 

@@ -11,7 +11,10 @@ onboard service. Steps (``docs/calibration.md``):
    ``calibration.fit.pid_gains``;
 4. tracking test: the new gains and models follow a commanded rest-length wave;
 5. output: the calibration file the onboard service loads, a report with plots; a file whose fits
-   are implausible is refused with the reasons.
+   are implausible is refused with the reasons;
+6. bottom-triangle data: the cables hooked back, the robot rolled onto faces and its
+   accelerometers recorded on each; the bundle's kNN classifier is retrained for this robot's
+   module mounting (``calibration.faces``) and a new bundle written.
 
 Progress is saved after every answer (``--state``); a run that stops resumes where it stopped.
 """
@@ -29,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration.faces import face_nodes, face_order
 from calibration.fit import MotorFit, SpoolFit, fit_motor, fit_spool, pid_gains
 from calibration.link import PERIOD_S, LinkError, RobotLink
 from calibration.prompts import NoAnswer, Prompter, load_answers, parse_number, parse_text
@@ -40,6 +44,7 @@ from onboard.calibration_file import (
     pid_arrays,
 )
 from onboard.config import load_config
+from onboard.features import classifier_features
 from onboard.pid import SpoolPid
 from onboard.spool import N_SPOOLS, SpoolParams
 
@@ -51,6 +56,8 @@ POSITIONS_M = (1.38, 0.98, 0.62)  # nominal-model rest lengths the spools are tu
 STATUS_ESTOP, STATUS_HB_LOST = 1 << 4, 1 << 5
 LENGTH_RANGE_MM = (200.0, 2500.0)
 WAVE_AMPLITUDE_M, WAVE_PERIOD_S = 0.05, 8.0  # tracking test
+STILL_GYRO_RAD_S = 0.2  # a face recording with any module turning faster is retaken
+MIN_TURNED_ACCURACY = 0.9  # of the recorded samples, by the shipped rows turned alone
 
 
 def plan(repeats: int) -> list[tuple[int, int]]:
@@ -95,7 +102,7 @@ def _module_list(ms: Any) -> str:
 
 def bus_check(link: Any, ui: Prompter) -> None:
     """Step 1. Raises ``BusProblem`` with the message to show."""
-    ui.say("\n== Step 1/5: bus check ==")
+    ui.say("\n== Step 1/6: bus check ==")
     link.wait(0.5)
     t = link.now
     table = link.table
@@ -142,7 +149,7 @@ class BusProblem(RuntimeError):
 
 def measure_spools(link: Any, ui: Prompter, state: State, repeats: int) -> None:
     """Step 2: turn the spools to each position, ask the 24 lengths."""
-    ui.say("\n== Step 2/5: spool model ==")
+    ui.say("\n== Step 2/6: spool model ==")
     ui.say(
         "  At each position, measure every cable from the mark at its spool exit to the centre "
         "of its end loop, pulled straight by hand, in millimetres (steel rule, to 0.5 mm)."
@@ -194,7 +201,7 @@ def fit_all(state: State) -> list[SpoolFit]:
 
 def motor_response(link: Any, ui: Prompter) -> tuple[list[MotorFit], np.ndarray, np.ndarray]:
     """Step 3: a velocity step on every spool at once."""
-    ui.say("\n== Step 3/5: motor response ==")
+    ui.say("\n== Step 3/6: motor response ==")
     nominal = SpoolParams.nominal()
     link.move_to(nominal.angle(np.full(N_SPOOLS, 1.1)))
     cmd, meas = link.step_test(np.ones(N_SPOOLS, dtype=bool), 4.0, 0.8)
@@ -210,7 +217,7 @@ def tracking_test(
     """Step 4: follow a rest-length wave (50 mm amplitude, 8 s period: at most 40 mm/s, half the
     Normal rate limit) for 10 s with the new
     gains and models; returns the RMS error per spool (m) and the error series (m)."""
-    ui.say("\n== Step 4/5: tracking test ==")
+    ui.say("\n== Step 4/6: tracking test ==")
     mid = 1.0
     link.move_to(spools.angle(np.full(N_SPOOLS, mid)))
     pid = SpoolPid(**pid_arrays(gains))
@@ -226,6 +233,157 @@ def tracking_test(
     rms = np.sqrt(np.mean(err_m[25:] ** 2, axis=0))  # after the first half second
     ui.say(f"  RMS rest-length error {1000 * rms.min():.1f}-{1000 * rms.max():.1f} mm")
     return rms, err_m
+
+
+def record_faces(
+    link: Any, ui: Prompter, state: State, faces: list[int], seconds: float
+) -> dict[int, np.ndarray]:
+    """Step 6, recording: per face, the technician rolls the robot onto it, the wizard records
+    ``seconds`` of accelerometer samples at rest. Returns face -> feature rows ``[n, 72]``."""
+    ui.say("\n== Step 6/6: bottom-triangle data ==")
+    ui.say(
+        "  Hook every cable back to its end cap and put the robot on the floor, clear space "
+        "around it. For each face named, roll the robot onto it (its three end caps on the "
+        f"floor; docs/numbering.md), let go and answer y; the wizard records {seconds:.0f} s "
+        "of accelerometer data while the robot rests. Each face follows from the last by "
+        "one roll over an edge. Answer n to skip a face."
+    )
+    rec: dict[str, Any] = state.data.setdefault("faces", {})
+    for i, f in enumerate(faces):
+        if str(f) in rec:
+            continue
+        a, b, c = face_nodes(f)
+        while True:
+            if not ui.yes(
+                f"face.{f:02d}",
+                f"  Face {i + 1}/{len(faces)}: robot resting on face {f} (end caps {a}, {b}, {c} "
+                "on the floor)?",
+            ):
+                ui.say(f"  face {f} skipped")
+                rec[str(f)] = None
+                break
+            link.wait(0.5)
+            accel, gyro = link.record(seconds)
+            if len(accel) < 5:
+                stale = np.flatnonzero(link.table.accel_time < link.now - 0.5)
+                raise BusProblem(
+                    f"only {len(accel)} accelerometer samples in {seconds:.1f} s; modules not "
+                    f"sending IMU frames: {_module_list(stale) or 'none'}"
+                )
+            spin = float(np.max(np.linalg.norm(gyro, axis=-1)))
+            if spin > STILL_GYRO_RAD_S:
+                ui.say(
+                    f"  the robot moved while recording (a module turned at {spin:.2f} rad/s, "
+                    f"more than {STILL_GYRO_RAD_S}); let it come to rest on face {f}"
+                )
+                continue
+            rec[str(f)] = np.round(classifier_features(accel), 5).tolist()
+            state.save()
+            ui.say(f"  face {f}: {len(accel)} samples")
+            break
+    state.save()
+    return {int(f): np.asarray(v, dtype=np.float32) for f, v in rec.items() if v}
+
+
+def retrain_bundle(
+    base_dir: Path, out_dir: Path, recorded: dict[int, np.ndarray], robot: str
+) -> tuple[list[str], dict[str, Any]]:
+    """Step 6, output: the base bundle's classifier retrained for this robot (``calibration.faces``)
+    and a new bundle with it in ``out_dir``. Returns (problems, classifier report); nothing is
+    written when there are problems."""
+    from calibration import faces as fc
+    from onboard.bundle import load_bundle
+    from onboard.errors import BundleError
+
+    try:
+        from toolchain import knn
+        from toolchain.export import knn_onnx, knn_rows, run_onnx, write_bundle
+    except ImportError as err:
+        return [f"retraining the classifier needs the toolchain extra ({err})"], {}
+    if len(recorded) < 3:
+        return [f"{len(recorded)} faces recorded; at least 3 are needed"], {}
+    try:
+        base = load_bundle(base_dir)
+        files = base.manifest["files"]
+        blob = (base.path / files["classifier"]["name"]).read_bytes()
+        bx, by, k = knn_rows(blob)
+        fit = fc.fit_mounts(bx, by, recorded)
+    except (BundleError, ValueError) as err:
+        return [f"base bundle {base_dir}: {err}"], {}
+    problems = fit.problems()
+    rec_x = np.concatenate([recorded[f] for f in fit.faces])
+    rec_y = np.concatenate([np.full(len(recorded[f]), f) for f in fit.faces])
+    turned = knn.train(fc.retrained_rows(bx, by, {}, fit)[0], by, k)
+    turned_acc = float(np.mean(turned.predict(rec_x) == rec_y))
+    base_acc = float(np.mean(run_onnx(blob, rec_x) == rec_y))
+    if turned_acc < MIN_TURNED_ACCURACY:
+        problems.append(
+            f"the shipped rows turned into this robot's frames recognise {100 * turned_acc:.0f} % "
+            f"of the recorded samples (< {100 * MIN_TURNED_ACCURACY:.0f} %)"
+        )
+    report = {
+        "source": "calibration wizard (python -m calibration, step 6)",
+        "robot": robot,
+        "base_bundle": str(base_dir),
+        "base_classifier_sha256": files["classifier"]["sha256"],
+        "faces_recorded": fit.faces,
+        "samples_recorded": int(len(rec_y)),
+        "k": k,
+        "mount_angle_deg": [round(float(x), 2) for x in fit.angle_deg],
+        "face_residual_deg_median": round(float(np.median(fit.residual_deg)), 2),
+        "base_accuracy_on_recorded": round(base_acc, 4),
+        "turned_rows_accuracy_on_recorded": round(turned_acc, 4),
+        "base_report": base.manifest.get("classifier_report", {}),
+    }
+    if problems:
+        return problems, report
+    x, y = fc.retrained_rows(bx, by, recorded, fit)
+    model = knn.train(x, y, k)
+    new_blob = knn_onnx(model)
+    equal = int(np.sum(run_onnx(new_blob, rec_x) == model.predict(rec_x)))
+    if equal != len(rec_y):
+        return [
+            f"the exported classifier differs from scikit-learn on {len(rec_y) - equal} samples"
+        ], report
+    report["rows"] = int(len(y))
+    report["onnx_equals_sklearn_on_recorded"] = equal
+    write_bundle(
+        out_dir,
+        (base.path / files["policy"]["name"]).read_bytes(),
+        new_blob,
+        bar_length_m=base.bar_length_m,
+        controller=str(base.manifest.get("controller", "")),
+        system=str(base.manifest.get("training", {}).get("system", "")),
+        terrain=str(base.manifest.get("training", {}).get("terrain", "")),
+        evaluation=base.manifest.get("evaluation", {}),
+        classifier_report=report,
+        command=f"python -m calibration --bundle {base_dir} --bundle-out {out_dir}",
+    )
+    load_bundle(out_dir)  # the service must accept what we wrote
+    return [], report
+
+
+def faces_report(report: dict[str, Any], problems: list[str], out: Path | None) -> str:
+    """The report.md section of step 6."""
+    lines = ["", "## Bottom-triangle data", ""]
+    if report:
+        lines += [
+            f"Faces recorded: {len(report['faces_recorded'])} "
+            f"({report['samples_recorded']} samples). Module mounting found (degrees from the "
+            "design, per module): "
+            + ", ".join(f"{m}: {a:.0f}" for m, a in enumerate(report["mount_angle_deg"])),
+            "",
+            f"Median residual {report['face_residual_deg_median']:.1f} deg. Recorded samples "
+            f"recognised by the shipped classifier: {100 * report['base_accuracy_on_recorded']:.1f} %; "
+            f"by its rows turned into this robot's frames: "
+            f"{100 * report['turned_rows_accuracy_on_recorded']:.1f} %.",
+            "",
+        ]
+    if problems:
+        lines += ["**Refused** to write a bundle: " + "; ".join(problems), ""]
+    elif out is not None:
+        lines += [f"New bundle: `{out}` ({report.get('rows', 0)} classifier rows).", ""]
+    return "\n".join(lines)
 
 
 def write_report(
@@ -308,8 +466,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--state", help="progress file (default: <out>.state.json)")
     p.add_argument("--answers", help="answers file (TOML or JSON, question id -> answer)")
     p.add_argument("--repeats", type=int, default=4, help="measurements per position")
+    p.add_argument(
+        "--faces",
+        type=int,
+        default=20,
+        help="faces to record in step 6 (bottom-triangle data), 3..20; 0 skips the step",
+    )
+    p.add_argument("--face-seconds", type=float, default=2.0, help="recording per face, s")
+    p.add_argument(
+        "--bundle", help="bundle whose classifier step 6 retrains (default: the config's)"
+    )
+    p.add_argument(
+        "--bundle-out", help="where step 6 writes the new bundle (default: <out>-bundle)"
+    )
     p.add_argument("--log-level", default="WARNING")
     a = p.parse_args(argv)
+    if a.faces and not 3 <= a.faces <= 20:
+        p.error("--faces must be 0 (skip) or 3..20")
     logging.basicConfig(level=a.log_level, format="%(levelname)s %(name)s: %(message)s")
     try:
         ui = Prompter(load_answers(a.answers) if a.answers else None)
@@ -330,17 +503,26 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
         "It will: check the bus and the module numbering; turn every spool to "
         f"{len(POSITIONS_M)} positions {a.repeats} times and ask you the 24 cable lengths each "
         f"time ({len(POSITIONS_M) * a.repeats * N_SPOOLS} lengths); step-test the motors; "
-        "compute PID gains; run a tracking test; write the calibration file and a report."
+        "compute PID gains; run a tracking test; write the calibration file and a report"
+        + (
+            f"; then, with the cables hooked back, record the accelerometers on {a.faces} "
+            "faces and write a bundle whose classifier is retrained for this robot."
+            if a.faces
+            else "."
+        )
     )
     ui.say(
         "Prepare: the robot on its stand or the modules on the bench, every cable unhooked from "
         "its far end cap so the spools turn freely, a steel rule, the e-stop within reach."
     )
-    if state.load() and state.measurements:
-        if not ui.yes(
-            "resume",
-            f"A previous run stopped after {len(state.measurements)} lengths. Resume it?",
-        ):
+    if state.load() and (state.measurements or state.data.get("faces")):
+        where = (
+            f"with the calibration file written and {len(state.data.get('faces', {}))} faces "
+            "recorded"
+            if state.data["steps"].get("calibration_file")
+            else f"after {len(state.measurements)} lengths"
+        )
+        if not ui.yes("resume", f"A previous run stopped {where}. Resume it?"):
             state.data = {"version": 1, "measurements": [], "steps": {}}
     if "robot" not in state.data:
         state.data["robot"] = ui.ask("robot", "Robot name", parse_text, "SBv2")
@@ -351,8 +533,12 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
     cfg = load_config(a.config)
     link = RobotLink(cfg).start()
     try:
+        written = state.data["steps"].get("calibration_file")
         try:
             bus_check(link, ui)
+            if written and Path(written).is_file():
+                ui.say(f"\n  steps 2-5 done before: {written}")
+                return _faces_step(a, ui, link, state, cfg)
             measure_spools(link, ui, state, a.repeats)
         except (BusProblem, LinkError) as err:
             ui.say(f"\n  STOP: {err}")
@@ -387,7 +573,7 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
                 problems.append(
                     f"tracking RMS more than twice the expected lag on modules {_module_list(bad)}"
                 )
-        ui.say("\n== Step 5/5: output ==")
+        ui.say("\n== Step 5/6: output ==")
         report = write_report(Path(a.report), fits, motors, gains, track_rms, state, problems)
         if problems:
             ui.say("  REFUSED to write a calibration file:")
@@ -411,11 +597,48 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
         )
         parse_calibration(text, str(out))  # the service must be able to load what we write
         out.write_text(text)
-        state.path.unlink(missing_ok=True)  # done: a new run starts afresh
         ui.say(f"  wrote {out} and {report}")
-        return EXIT_OK
+        state.data["steps"]["calibration_file"] = str(out)
+        state.data["steps"]["report"] = str(report)
+        state.save()
+        try:
+            return _faces_step(a, ui, link, state, cfg)
+        except (BusProblem, LinkError) as err:
+            ui.say(f"\n  STOP: {err}")
+            return EXIT_BUS
     finally:
         link.close()
+
+
+def _faces_step(
+    a: argparse.Namespace, ui: Prompter, link: RobotLink, state: State, cfg: Any
+) -> int:
+    """Step 6 (or nothing with ``--faces 0``); the run is complete when it returns EXIT_OK."""
+    if a.faces:
+        recorded = record_faces(link, ui, state, face_order(a.faces), a.face_seconds)
+        base = Path(a.bundle or cfg.files.bundle)
+        out = Path(a.out)
+        dest = Path(a.bundle_out) if a.bundle_out else out.with_name(out.stem + "-bundle")
+        ui.say(f"  retraining the classifier of {base} ...")
+        problems, rep = retrain_bundle(base, dest, recorded, state.data.get("robot", ""))
+        report = Path(state.data["steps"].get("report", Path(a.report) / "report.md"))
+        if report.is_file():
+            report.write_text(report.read_text() + faces_report(rep, problems, dest))
+        if rep:
+            ui.say(
+                f"  module mounting found: {min(rep['mount_angle_deg']):.0f}-"
+                f"{max(rep['mount_angle_deg']):.0f} deg from the design; the shipped classifier "
+                f"recognised {100 * rep['base_accuracy_on_recorded']:.0f} % of the recorded "
+                f"samples, the retrained rows {100 * rep['turned_rows_accuracy_on_recorded']:.0f} %"
+            )
+        if problems:
+            ui.say("  REFUSED to write a bundle (the calibration file is written):")
+            for pr in problems:
+                ui.say(f"    - {pr}")
+            return EXIT_REFUSED
+        ui.say(f"  wrote {dest}: point the service's [files] bundle at it")
+    state.path.unlink(missing_ok=True)  # done: a new run starts afresh
+    return EXIT_OK
 
 
 if __name__ == "__main__":

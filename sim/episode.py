@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from onboard.robot.orientation import bottom_face, random_rotation
+from onboard.robot.orientation import bottom_face, random_rotation, rot_z
 from onboard.robot.state import RobotState
-from onboard.robot.topology import neutral_nodes
+from onboard.robot.topology import neutral_nodes, topology
 from onboard.spool import SpoolParams
 from sim import kernel
 from sim.params import SimConfig
@@ -60,6 +60,20 @@ class GroundTruth:
         )
 
 
+def face_down_rotation(face: int, b: float, rng: np.random.Generator) -> np.ndarray:
+    """A rotation that turns the neutral shape so that ``face``'s outward normal points down,
+    followed by a random turn about the vertical."""
+    q = neutral_nodes(b)
+    tri = q[topology().faces[face]]
+    n = tri.mean(axis=0) - q.mean(axis=0)
+    n /= np.linalg.norm(n)
+    down = np.array([0.0, 0.0, -1.0])
+    v, c = np.cross(n, down), float(n @ down)
+    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    r = np.eye(3) + k + k @ k / (1.0 + c)  # n -> down (c > -1: n is never straight up here)
+    return rot_z(rng.uniform(-np.pi, np.pi)) @ r
+
+
 @dataclass(frozen=True, eq=False)
 class Step:
     """What one control step returns."""
@@ -80,6 +94,8 @@ class Episode:
         noise: sensor noise (default ``NoiseParams()``).
         waypoints: waypoint settings.
         resets: reset randomisation.
+        mount_error: ``[24, 3, 3]`` the modules' IMU mounting errors (``sim.sensors.mount_errors``;
+            default none: every module mounted as designed).
     """
 
     cfg: SimConfig
@@ -88,10 +104,13 @@ class Episode:
     noise: NoiseParams = field(default_factory=NoiseParams)
     waypoints: WaypointConfig = field(default_factory=WaypointConfig)
     resets: ResetConfig = field(default_factory=ResetConfig)
+    mount_error: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.physics = Physics(self.cfg, self.terrain)
-        self.sensor_model = SensorModel(self.spools, self.noise, self.cfg.system.gravity_m_s2)
+        self.sensor_model = SensorModel(
+            self.spools, self.noise, self.cfg.system.gravity_m_s2, self.mount_error
+        )
         self.rng = np.random.default_rng(0)
         self.tracker = WaypointTracker(np.zeros((1, 2)), self.cfg.robot.b, self.waypoints)
         self._t0 = 0.0
@@ -106,11 +125,13 @@ class Episode:
         heading_rad: float | None = None,
         constant_heading: bool = False,
         start_rest_m: np.ndarray | None = None,
+        face: int | None = None,
     ) -> Step:
         """Randomised reset (deformation, orientation, location), settled; clock back to 0.
 
         ``constant_heading`` gives a straight waypoint line (the hardware-style task) along
-        ``heading_rad`` (random if None); otherwise a meandering path.
+        ``heading_rad`` (random if None); otherwise a meandering path. ``face`` puts the robot
+        down on that face (random yaw) instead of in a random orientation -- a person placing it.
         """
         rng = np.random.default_rng(seed)
         self.rng = rng
@@ -121,7 +142,8 @@ class Episode:
         else:
             target = np.asarray(start_rest_m, dtype=np.float64)
         target = np.clip(target, lo, hi)
-        q = neutral_nodes(b) @ random_rotation(rng).T
+        rot = random_rotation(rng) if face is None else face_down_rotation(face, b, rng)
+        q = neutral_nodes(b) @ rot.T
         if self.terrain.kind == "ascent":
             xy = np.array(
                 [self.resets.ascent_start_x_m, rng.uniform(-1, 1) * self.resets.ascent_half_width_m]

@@ -156,6 +156,7 @@ def run_hil(
     calibration: str = "",
     spools: SpoolParams | None = None,
     motor_tau_s: np.ndarray | float = MOTOR_TAU_S,
+    mount_error: np.ndarray | None = None,
     out_dir: str | Path = "out/hil",
     silent: set[int] | None = None,
     log_level: str = "WARNING",
@@ -165,11 +166,15 @@ def run_hil(
     realtime: bool = False,
 ) -> HilResult:
     """Run the service against the simulated robot; ``on_period(robot)`` is called before every
-    20 ms period (fault injection in tests); ``extra_toml`` is appended to the service config."""
+    20 ms period (fault injection in tests); ``extra_toml`` is appended to the service config.
+    ``spools``, ``motor_tau_s`` and ``mount_error`` describe a robot that differs from the
+    design (calibration tests)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = SimConfig(system=system(system_name))
-    ep = Episode(cfg, terrains.flat(), spools=spools or SpoolParams.nominal())
+    ep = Episode(
+        cfg, terrains.flat(), spools=spools or SpoolParams.nominal(), mount_error=mount_error
+    )
     ep.reset(seed, constant_heading=True, heading_rad=0.0)
     heading_world = _world_heading(ep, heading_deg)
     start = ep.last.truth.com_m[:2].copy()  # type: ignore[union-attr]

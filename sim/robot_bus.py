@@ -9,7 +9,9 @@ when the heartbeat has been missing for 250 ms and latches off on ESTOP.
 
 ``bench=True`` emulates the modules on the bench (or with every cable unhooked from its far
 end, the calibration wizard's set-up): the spools turn freely, no physics is stepped, the
-encoder reads the spool's own angle. ``motor_tau_s`` may differ per module (calibration tests).
+encoder reads the spool's own angle. ``motor_tau_s`` may differ per module (calibration tests). ``place_on_face`` ends the bench
+set-up: the cables are hooked back and the robot is put down by hand on a face (physics from then
+on); ``call_soon`` runs such a change on the robot's own thread between two periods.
 
 Lock-step (default): after publishing a period's frames the robot waits for the onboard service's
 six MOTOR_CMD frames before simulating the next 20 ms, so tests run faster than real time and
@@ -19,6 +21,7 @@ deterministically. ``realtime=True`` paces simulated time to the wall clock inst
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -80,9 +83,45 @@ class RobotOnBus:
             self.spools.angle(np.full(N_MODULES, lo)),
         )
 
+        self._pending: list[tuple[float, Callable[[RobotOnBus], None], threading.Event]] = []
+        self._pending_lock = threading.Lock()
+
     @property
     def time_s(self) -> float:
         return self.period * PERIOD_S
+
+    def call_soon(self, fn: Callable[[RobotOnBus], None], delay_s: float = 0.0) -> threading.Event:
+        """Run ``fn(self)`` between two periods, the first one at least ``delay_s`` of robot time
+        from now (callable from another thread); the event is set when it has run."""
+        done = threading.Event()
+        with self._pending_lock:
+            self._pending.append((self.time_s + delay_s, fn, done))
+        return done
+
+    def nudge(self, rad_s: float) -> None:
+        """Someone pushes the robot: the whole robot is given an angular velocity of ``rad_s``
+        about a horizontal axis through its centre of mass."""
+        ph = self.episode.physics
+        _, gvel = ph.generalized()
+        x, _ = ph.nodes()
+        com = x.mean(axis=0)
+        omega = np.array([rad_s, 0.0, 0.0])
+        rot = ph.bar_rotations()
+        g = gvel.reshape(6, 6).copy()
+        for k in range(6):  # FreeJoint velocities are in each bar's body frame
+            centre = 0.5 * (x[2 * k] + x[2 * k + 1])
+            g[k, :3] += rot[k].T @ omega
+            g[k, 3:] += rot[k].T @ np.cross(omega, centre - com)
+        ph.skeleton.setVelocities(g.reshape(36))  # not set_state: that restarts the clock
+
+    def place_on_face(self, face: int, seed: int = 0) -> None:
+        """Hook the cables back at the spools' current lengths and put the robot down on
+        ``face`` (settled); physics is stepped from now on."""
+        ep = self.episode
+        self.bench = False
+        ep.reset(seed, face=face, start_rest_m=self.spools.rest_length(self.theta))
+        self.theta = self.spools.angle(ep.physics.rest_m)
+        self.omega[:] = 0.0
 
     def start(self, wait_for_master_s: float = 30.0) -> None:
         """Zero the clock and, in lock-step use, wait for the service's first heartbeat."""
@@ -206,6 +245,12 @@ class RobotOnBus:
         for _ in range(round(seconds / PERIOD_S)):
             if stop is not None and stop.is_set():
                 break
+            with self._pending_lock:
+                due = [p for p in self._pending if p[0] <= self.time_s]
+                self._pending = [p for p in self._pending if p[0] > self.time_s]
+            for _, fn, done in due:
+                fn(self)
+                done.set()
             if before_period is not None:
                 before_period(self)
             self.publish()

@@ -55,6 +55,26 @@ class SensorFrame:
     gyro_rad_s: np.ndarray
 
 
+def mount_errors(rng: np.random.Generator, clocking_deg: float, tilt_deg: float) -> np.ndarray:
+    """``[24, 3, 3]`` per-module mounting errors (module-as-mounted in module-as-designed): a
+    turn about the bar axis (module z) uniform in +-``clocking_deg`` -- how far an end cap's
+    module can be clocked at assembly -- then a tilt of up to ``tilt_deg`` about a random
+    horizontal axis."""
+    out = np.zeros((24, 3, 3))
+    for m in range(24):
+        a = np.radians(rng.uniform(-clocking_deg, clocking_deg))
+        rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0, 0, 1.0]])
+        axis = np.array([*rng.normal(size=2), 0.0])
+        axis /= np.linalg.norm(axis)
+        out[m] = rz @ _axis_angle(axis, np.radians(rng.uniform(0.0, tilt_deg)))
+    return out
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+
+
 def module_mounts() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(bar ``[24]``, end sign ``[24]`` (-1 first node, +1 second), module-in-body rotation
     ``[24, 3, 3]``): the mounting the onboard fusion assumes (``onboard.sensing.module_mounts``)."""
@@ -66,11 +86,19 @@ def module_mounts() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class SensorModel:
     """Turns the simulator's state into module readings."""
 
-    def __init__(self, spools: SpoolParams, noise: NoiseParams, gravity_m_s2: float) -> None:
+    def __init__(
+        self,
+        spools: SpoolParams,
+        noise: NoiseParams,
+        gravity_m_s2: float,
+        mount_error: np.ndarray | None = None,
+    ) -> None:
         self.spools = spools
         self.noise = noise
         self.gravity = np.array([0.0, 0.0, -gravity_m_s2])
         self.bar, self.sign, self.mount = module_mounts()
+        if mount_error is not None:  # this robot's modules as actually mounted
+            self.mount = self.mount @ np.asarray(mount_error, dtype=np.float64)
         self.accel_bias = np.zeros((24, 3))
         self.gyro_bias = np.zeros((24, 3))
 

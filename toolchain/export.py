@@ -124,6 +124,25 @@ def knn_onnx(model: Any, method: str = "matmul") -> bytes:
     return m.SerializeToString()
 
 
+def knn_rows(blob: bytes) -> tuple[np.ndarray, np.ndarray, int]:
+    """The training rows ``[n, 72]``, their labels ``[n]`` and k of a classifier written by
+    ``knn_onnx(..., "matmul")`` (the calibration wizard retrains from them)."""
+    import onnx
+    from onnx import numpy_helper
+
+    try:
+        graph = onnx.load_from_string(blob).graph
+        t = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+        train = (-0.5 * t["minus_two_t"]).T.astype(np.float32)
+        labels = t["classes"][np.argmax(t["one_hot"], axis=1)].astype(np.int64)
+        k = int(t["k"][0])
+    except Exception as err:  # noqa: BLE001 - any unreadable graph gets the same message
+        raise ValueError(f"not a MatMul kNN classifier (toolchain.export.knn_onnx): {err}") from err
+    if train.shape[1] != N_FEATURES or len(labels) != len(train):
+        raise ValueError(f"kNN rows of shape {train.shape} with {len(labels)} labels")
+    return train, labels, k
+
+
 def run_onnx(blob: bytes, x: np.ndarray) -> np.ndarray:
     """First output of an ONNX model on ``x`` (float32), one thread."""
     s = inference_session(blob)

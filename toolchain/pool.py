@@ -23,15 +23,27 @@ class WorldSpec:
     terrain: str = "flat"
     terrain_seed: int = 0
     slope_deg: float = 25.0
+    # a robot whose IMUs are not mounted as designed (sim.sensors.mount_errors); None: as designed
+    imu_mount_seed: int | None = None
+    imu_clocking_deg: float = 20.0
+    imu_tilt_deg: float = 3.0
 
     def build(self) -> Any:
+        import numpy as np
+
         from sim import terrain as terrains
         from sim.episode import Episode
         from sim.params import SimConfig, system
+        from sim.sensors import mount_errors
 
+        mount = None
+        if self.imu_mount_seed is not None:
+            rng = np.random.default_rng(self.imu_mount_seed)
+            mount = mount_errors(rng, self.imu_clocking_deg, self.imu_tilt_deg)
         return Episode(
             SimConfig(system=system(self.system)),
             terrains.make(self.terrain, self.terrain_seed, self.slope_deg),
+            mount_error=mount,
         )
 
 

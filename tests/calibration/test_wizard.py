@@ -4,7 +4,9 @@ with every spool perturbed, answered by the simulated technician."""
 import numpy as np
 import pytest
 
-from calibration.technician import perturbed_robot, run_wizard
+from calibration.faces import face_order
+from calibration.technician import perturbed_imus, perturbed_robot, run_wizard
+from onboard.bundle import load_bundle
 from onboard.calibration_file import load_calibration
 
 
@@ -19,9 +21,30 @@ def _errors(cal_path, truth):
 def test_wizard_calibrates_a_perturbed_robot_and_re_asks_bad_answers(tmp_path):
     spools, tau = perturbed_robot(7)
     mistakes = {"length.p0.r0.m03": ["abc", "99999"], "ready": ["maybe"]}
-    rc, tech = run_wizard(tmp_path, spools, tau, repeats=2, mistakes=mistakes)
+    order = face_order(7)
+    rc, tech = run_wizard(
+        tmp_path,
+        spools,
+        tau,
+        repeats=2,
+        mistakes=mistakes,
+        faces=7,
+        mount_error=perturbed_imus(7),
+        technician={"disturb": {order[1]}, "skip_faces": {order[2]}},
+    )
     text = "\n".join(tech.transcript)
     assert rc == 0, text[-2000:]
+    # step 6: a bumped recording is retaken, a skipped face is left out, the bundle is valid
+    assert "the robot moved while recording" in text
+    assert text.count(f"(id face.{order[1]:02d})") == 2  # asked again, recorded again
+    assert f"face {order[2]} skipped" in text
+    manifest = load_bundle(tmp_path / "bundle").manifest
+    rep = manifest["classifier_report"]
+    assert rep["faces_recorded"] == sorted(set(order) - {order[2]})
+    assert rep["turned_rows_accuracy_on_recorded"] >= 0.95
+    # the modules are clocked by any angle: the mounting found is far from the design
+    assert max(rep["mount_angle_deg"]) > 90
+    assert "## Bottom-triangle data" in (tmp_path / "report" / "report.md").read_text()
     assert "'abc' is not a number" in text and "outside the plausible" in text
     assert "'maybe' is not yes or no" in text
     err = _errors(tmp_path / "calibration.toml", spools)
@@ -31,6 +54,25 @@ def test_wizard_calibrates_a_perturbed_robot_and_re_asks_bad_answers(tmp_path):
     assert (tmp_path / "report" / "report.md").exists()
     assert (tmp_path / "report" / "spool_fits.png").exists()
     assert not (tmp_path / "calibration.toml.state.json").exists()  # done: no resume pending
+
+
+def test_a_robot_on_the_wrong_face_is_refused_with_the_face(tmp_path):
+    spools, tau = perturbed_robot(7)
+    order = face_order(5)
+    rc, tech = run_wizard(
+        tmp_path,
+        spools,
+        tau,
+        repeats=2,
+        faces=5,
+        mount_error=perturbed_imus(7),
+        technician={"wrong_faces": {order[3]: order[4]}},  # puts it on the next face too soon
+    )
+    text = "\n".join(tech.transcript)
+    assert rc == 4, text[-2000:]
+    assert f"face {order[3]}: the readings do not match the face" in text
+    assert (tmp_path / "calibration.toml").exists()  # steps 2-5 stand
+    assert not (tmp_path / "bundle").exists()
 
 
 def test_missing_module_stops_the_bus_check_with_a_clear_message(tmp_path):

@@ -25,3 +25,41 @@ def test_wizard_file_tracks_better_and_rolls_like_the_unperturbed_robot(tmp_path
     # measured 10.45 vs 32.4 mm (3.1x; docs/calibration.md)
     assert nom.rest_rms_error_m >= 3.0 * wiz.rest_rms_error_m
     assert abs(wiz.speed_cm_s - ref.speed_cm_s) <= 0.1 * ref.speed_cm_s
+
+
+@pytest.mark.slow
+def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
+    """Step 6 on a robot whose 24 IMUs are clocked about their bars by any angle: the shipped
+    classifier fails on it, the wizard's retrained one does not (held-out rollouts of the
+    QuickStep controller, the knn CLI's held-out seeds), and the unchanged service rolls with it."""
+    import json
+
+    import numpy as np
+
+    from calibration.technician import perturbed_imus
+    from onboard.bundle import load_bundle
+    from toolchain import knn
+    from toolchain.pool import WorldSpec
+
+    spools, tau = perturbed_robot(7)
+    mounts = perturbed_imus(7)
+    rc, tech = run_wizard(tmp_path / "w", spools, tau, repeats=2, faces=20, mount_error=mounts)
+    assert rc == 0, "\n".join(tech.transcript)[-2000:]
+    u = np.asarray(json.loads(open("results/quickstep/normal.json").read())["u_bar_b"])
+    spec = WorldSpec(imu_mount_seed=7, imu_clocking_deg=180.0, imu_tilt_deg=3.0)
+    x, y = knn.collect_samples(spec, u, list(range(3_000_000, 3_000_016)), 600)
+    shipped = float(np.mean(load_bundle("models/quickstep-flat-normal").classify(x) == y))
+    wizard = float(np.mean(load_bundle(tmp_path / "w" / "bundle").classify(x) == y))
+    a = run_hil(seconds=60, mount_error=mounts, out_dir=tmp_path / "a")
+    b = run_hil(
+        seconds=60,
+        mount_error=mounts,
+        bundle=str(tmp_path / "w" / "bundle"),
+        out_dir=tmp_path / "b",
+    )
+    print(
+        f"accuracy shipped {shipped:.3f} wizard {wizard:.3f}; speed {a.speed_cm_s:.1f} {b.speed_cm_s:.1f}"
+    )
+    # measured: 42.9 % -> 93.0 % (robot as designed, shipped: 93.5 %); -5.9 -> 16.9 cm/s
+    assert shipped < 0.6 and wizard > 0.9
+    assert b.speed_cm_s >= 10.0 > a.speed_cm_s

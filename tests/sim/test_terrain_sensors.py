@@ -81,3 +81,25 @@ def test_spool_model_round_trip_and_layering():
     assert r[-1] > r[0] * 1.1, "layering should raise the effective radius"
     with pytest.raises(ValueError):
         SpoolParams(np.zeros(24), np.zeros(24), np.ones(24))
+
+
+@pytest.mark.parametrize("face", [0, 7, 13])
+def test_a_robot_put_down_on_a_face_rests_on_it(face):
+    ep = Episode(SimConfig(), T.flat())
+    neutral = np.full(24, ep.cfg.robot.neutral_rest_length_m)
+    s = ep.reset(seed=face, face=face, start_rest_m=neutral)
+    assert s.truth.bottom_face == face
+
+
+def test_mounting_errors_turn_each_module_reading_by_its_own_rotation():
+    from sim.sensors import mount_errors
+
+    err = mount_errors(np.random.default_rng(2), 180.0, 3.0)
+    angles = np.degrees(np.arccos(np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert angles.max() > 90 and np.allclose(np.einsum("mij,mkj->mik", err, err), np.eye(3))
+    a = Episode(SimConfig(), T.flat(), noise=NoiseParams.none())
+    b = Episode(SimConfig(), T.flat(), noise=NoiseParams.none(), mount_error=err)
+    fa, fb = a.reset(seed=3).sensors, b.reset(seed=3).sensors
+    # the module as mounted reads the designed frame's vector turned by err^T
+    assert np.allclose(fb.accel_m_s2, np.einsum("mji,mj->mi", err, fa.accel_m_s2), atol=1e-9)
+    assert np.allclose(fb.encoder_rad, fa.encoder_rad)

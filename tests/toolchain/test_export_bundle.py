@@ -9,7 +9,14 @@ import pytest
 from onboard.bundle import load_bundle
 from onboard.errors import BundleError
 from onboard.features import classifier_features
-from toolchain.export import knn_onnx, linear_policy_onnx, quickstep_onnx, run_onnx, write_bundle
+from toolchain.export import (
+    knn_onnx,
+    knn_rows,
+    linear_policy_onnx,
+    quickstep_onnx,
+    run_onnx,
+    write_bundle,
+)
 
 pytest.importorskip("sklearn")
 
@@ -49,6 +56,21 @@ def test_knn_onnx_keeps_class_labels_that_are_not_0_to_n():
     sparse = KNeighborsClassifier(5).fit(model._fit_X, 3 * model._y + 1)  # labels 1, 4, 7, ...
     pred = run_onnx(knn_onnx(sparse), xt).reshape(-1)
     assert np.array_equal(pred, sparse.predict(xt))
+
+
+def test_knn_rows_give_back_the_training_rows_labels_and_k():
+    from sklearn.neighbors import KNeighborsClassifier
+
+    model, _, _ = _knn()
+    sparse = KNeighborsClassifier(7).fit(model._fit_X, 3 * model._y + 1)
+    x, y, k = knn_rows(knn_onnx(sparse))
+    assert k == 7
+    assert np.allclose(x, sparse._fit_X, atol=1e-6)
+    assert np.array_equal(y, 3 * model._y + 1)
+    with pytest.raises(ValueError, match="not a MatMul kNN"):
+        knn_rows(quickstep_onnx(np.full(24, 0.5)))
+    with pytest.raises(ValueError, match="not a MatMul kNN"):
+        knn_rows(b"not onnx at all")
 
 
 def test_knn_onnx_refuses_distance_weights():
