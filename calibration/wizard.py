@@ -163,9 +163,9 @@ def measure_spools(link: Any, ui: Prompter, state: State, repeats: int) -> None:
         ui.say(
             f"\n  Position {i + 1}/{len(steps)}: turning the spools (nominal {POSITIONS_M[p]:.2f} m) ..."
         )
-        target = (
-            nominal.angle(np.full(N_SPOOLS, POSITIONS_M[p])) + 0.7 * r
-        )  # a fresh spot each repeat
+        # a fresh spot each repeat, at most 2.45 rad from the position (the travel's margin)
+        shift = 0.7 * (r % 4) + 0.35 * ((r // 4) % 2)
+        target = nominal.angle(np.full(N_SPOOLS, POSITIONS_M[p])) + shift
         reached = link.move_to(target)
         for m in range(N_SPOOLS):
             if (p, r, m) in done:
