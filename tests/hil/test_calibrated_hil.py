@@ -31,7 +31,8 @@ def test_wizard_file_tracks_better_and_rolls_like_the_unperturbed_robot(tmp_path
 def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
     """Step 6 on a robot whose 24 IMUs are clocked about their bars by any angle: the shipped
     classifier fails on it, the wizard's retrained one does not (held-out rollouts of the
-    QuickStep controller, the knn CLI's held-out seeds), and the unchanged service rolls with it."""
+    QuickStep controller, the knn CLI's held-out seeds); with spools and motors perturbed too,
+    the unchanged service with the wizard's file and bundle rolls like the unperturbed robot."""
     import json
 
     import numpy as np
@@ -43,23 +44,27 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
 
     spools, tau = perturbed_robot(7)
     mounts = perturbed_imus(7)
-    rc, tech = run_wizard(tmp_path / "w", spools, tau, repeats=2, faces=20, mount_error=mounts)
+    rc, tech = run_wizard(tmp_path / "w", spools, tau, repeats=4, faces=20, mount_error=mounts)
     assert rc == 0, "\n".join(tech.transcript)[-2000:]
     u = np.asarray(json.loads(open("results/quickstep/normal.json").read())["u_bar_b"])
     spec = WorldSpec(imu_mount_seed=7, imu_clocking_deg=180.0, imu_tilt_deg=3.0)
     x, y = knn.collect_samples(spec, u, list(range(3_000_000, 3_000_016)), 600)
     shipped = float(np.mean(load_bundle("models/quickstep-flat-normal").classify(x) == y))
     wizard = float(np.mean(load_bundle(tmp_path / "w" / "bundle").classify(x) == y))
-    a = run_hil(seconds=60, mount_error=mounts, out_dir=tmp_path / "a")
+    # the whole robot differs from the design (spools, motors, IMUs): shipped files vs the wizard's
+    robot = {"spools": spools, "motor_tau_s": tau, "mount_error": mounts}
+    a = run_hil(seconds=60, out_dir=tmp_path / "a", **robot)
     b = run_hil(
         seconds=60,
-        mount_error=mounts,
+        calibration=str(tmp_path / "w" / "calibration.toml"),
         bundle=str(tmp_path / "w" / "bundle"),
         out_dir=tmp_path / "b",
+        **robot,
     )
     print(
         f"accuracy shipped {shipped:.3f} wizard {wizard:.3f}; speed {a.speed_cm_s:.1f} {b.speed_cm_s:.1f}"
     )
-    # measured: 42.9 % -> 93.0 % (robot as designed, shipped: 93.5 %); -5.9 -> 16.9 cm/s
+    # measured: 42.9 % -> 93.0 % (robot as designed, shipped: 93.5 %); -0.4 -> 17.0 cm/s
+    # (unperturbed robot, shipped files: 16.8 cm/s)
     assert shipped < 0.6 and wizard > 0.9
-    assert b.speed_cm_s >= 10.0 > a.speed_cm_s
+    assert b.speed_cm_s >= 15.1 and a.speed_cm_s < 10.0
