@@ -104,6 +104,11 @@ class MountFit:
     angle_deg: np.ndarray
     residual_deg: np.ndarray
 
+    def bad_faces(self) -> list[int]:
+        """Faces whose recording does not fit the others (the robot was elsewhere)."""
+        med = np.median(self.residual_deg, axis=1)
+        return [f for f, m in zip(self.faces, med, strict=True) if m > MAX_FACE_RESIDUAL_DEG]
+
     def problems(self) -> list[str]:
         out = []
         for f, r in zip(self.faces, self.residual_deg, strict=True):
@@ -114,7 +119,8 @@ class MountFit:
                     f"{med:.0f} deg > {MAX_FACE_RESIDUAL_DEG:.0f}); was the robot resting on "
                     f"face {f}?"
                 )
-        rms = np.sqrt(np.mean(self.residual_deg**2, axis=0))
+        good = [i for i, f in enumerate(self.faces) if f not in self.bad_faces()]
+        rms = np.sqrt(np.mean(self.residual_deg[good] ** 2, axis=0))
         for m in np.flatnonzero(rms > MAX_MODULE_RESIDUAL_DEG):
             out.append(
                 f"module {m}: its accelerometer does not follow the robot (RMS residual "
@@ -125,30 +131,50 @@ class MountFit:
 
 def fit_mounts(base_x: np.ndarray, base_y: np.ndarray, recorded: dict[int, np.ndarray]) -> MountFit:
     """Each module's mounting rotation from the training rows (``base_x`` ``[n, 72]`` in designed
-    frames, labels ``base_y``) and the rows recorded on known faces (face -> ``[k, 72]``)."""
+    frames, labels ``base_y``) and the rows recorded on known faces (face -> ``[k, 72]``).
+
+    Robust to a face recorded while the robot was on another one: while the worst face's median
+    residual is above ``MAX_FACE_RESIDUAL_DEG`` (and more than three faces are left), it is left
+    out and the rest are fitted again; the residuals are then those of every face against the
+    final fit, so the left-out faces are the ones ``problems`` names."""
     faces = sorted(recorded)
     missing = [f for f in faces if not np.any(base_y == f)]
     if missing:
         raise ValueError(f"the shipped classifier has no rows for faces {missing}")
     base = {f: _modules(base_x[base_y == f]) for f in faces}
     rec = {f: _modules(recorded[f]) for f in faces}
-    src = np.stack([_unit(base[f].mean(axis=0)) for f in faces])
-    dst = np.stack([_unit(rec[f].mean(axis=0)) for f in faces])
-    rot = _wahba(src, dst)
-    for _ in range(REFINE_ITERATIONS):
-        pairs_s, pairs_d = [], []
-        for f in faces:
-            turned = np.einsum("mij,nmj->nmi", rot, base[f]).reshape(len(base[f]), -1)
-            r = rec[f].reshape(len(rec[f]), -1)
-            d2 = (r**2).sum(1)[:, None] - 2 * r @ turned.T + (turned**2).sum(1)[None, :]
-            nearest = np.argmin(d2, axis=1)
-            pairs_s.append(base[f][nearest])
-            pairs_d.append(rec[f])
-        rot = _wahba(np.concatenate(pairs_s), np.concatenate(pairs_d))
-    expected = _unit(np.einsum("mij,fmj->fmi", rot, src))
-    cos = np.clip(np.einsum("fmi,fmi->fm", expected, dst), -1.0, 1.0)
+    src = {f: _unit(base[f].mean(axis=0)) for f in faces}
+    dst = {f: _unit(rec[f].mean(axis=0)) for f in faces}
+
+    def fit(use: list[int]) -> np.ndarray:
+        rot = _wahba(np.stack([src[f] for f in use]), np.stack([dst[f] for f in use]))
+        for _ in range(REFINE_ITERATIONS):
+            pairs_s, pairs_d = [], []
+            for f in use:
+                turned = np.einsum("mij,nmj->nmi", rot, base[f]).reshape(len(base[f]), -1)
+                r = rec[f].reshape(len(rec[f]), -1)
+                d2 = (r**2).sum(1)[:, None] - 2 * r @ turned.T + (turned**2).sum(1)[None, :]
+                pairs_s.append(base[f][np.argmin(d2, axis=1)])
+                pairs_d.append(rec[f])
+            rot = _wahba(np.concatenate(pairs_s), np.concatenate(pairs_d))
+        return rot
+
+    def residuals(rot: np.ndarray) -> np.ndarray:
+        expected = _unit(np.einsum("mij,fmj->fmi", rot, np.stack([src[f] for f in faces])))
+        cos = np.einsum("fmi,fmi->fm", expected, np.stack([dst[f] for f in faces]))
+        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+    use = list(faces)
+    while True:
+        rot = fit(use)
+        res = residuals(rot)
+        med = {f: float(np.median(res[faces.index(f)])) for f in use}
+        worst = max(use, key=med.__getitem__)
+        if med[worst] <= MAX_FACE_RESIDUAL_DEG or len(use) <= 3:
+            break
+        use.remove(worst)
     angle = np.degrees(np.arccos(np.clip((np.trace(rot, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    return MountFit(faces, rot, angle, np.degrees(np.arccos(cos)))
+    return MountFit(faces, rot, angle, res)
 
 
 def retrained_rows(

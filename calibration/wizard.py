@@ -57,6 +57,7 @@ STATUS_ESTOP, STATUS_HB_LOST = 1 << 4, 1 << 5
 LENGTH_RANGE_MM = (200.0, 2500.0)
 WAVE_AMPLITUDE_M, WAVE_PERIOD_S = 0.05, 8.0  # tracking test
 STILL_GYRO_RAD_S = 0.2  # a face recording with any module turning faster is retaken
+FACES_SECTION = "## Bottom-triangle data"  # report.md heading of step 6
 MIN_TURNED_ACCURACY = 0.9  # of the recorded samples, by the shipped rows turned alone
 
 
@@ -311,6 +312,7 @@ def retrain_bundle(
     except (BundleError, ValueError) as err:
         return [f"base bundle {base_dir}: {err}"], {}
     problems = fit.problems()
+    report: dict[str, Any] = {"bad_faces": fit.bad_faces()}
     rec_x = np.concatenate([recorded[f] for f in fit.faces])
     rec_y = np.concatenate([np.full(len(recorded[f]), f) for f in fit.faces])
     turned = knn.train(fc.retrained_rows(bx, by, {}, fit)[0], by, k)
@@ -321,7 +323,7 @@ def retrain_bundle(
             f"the shipped rows turned into this robot's frames recognise {100 * turned_acc:.0f} % "
             f"of the recorded samples (< {100 * MIN_TURNED_ACCURACY:.0f} %)"
         )
-    report = {
+    report |= {
         "source": "calibration wizard (python -m calibration, step 6)",
         "robot": robot,
         "base_bundle": str(base_dir),
@@ -365,7 +367,7 @@ def retrain_bundle(
 
 def faces_report(report: dict[str, Any], problems: list[str], out: Path | None) -> str:
     """The report.md section of step 6."""
-    lines = ["", "## Bottom-triangle data", ""]
+    lines = ["", FACES_SECTION, ""]
     if report:
         lines += [
             f"Faces recorded: {len(report['faces_recorded'])} "
@@ -615,15 +617,32 @@ def _faces_step(
 ) -> int:
     """Step 6 (or nothing with ``--faces 0``); the run is complete when it returns EXIT_OK."""
     if a.faces:
-        recorded = record_faces(link, ui, state, face_order(a.faces), a.face_seconds)
         base = Path(a.bundle or cfg.files.bundle)
         out = Path(a.out)
+        order = face_order(a.faces)
+        if any(str(f) not in state.data.get("faces", {}) for f in order):
+            # one known shape for every recording: each cable at the middle of its range
+            from onboard.bundle import load_bundle
+            from onboard.errors import BundleError
+            from onboard.robot.layout import REST_MAX_B, REST_MIN_B
+
+            try:
+                b = load_bundle(base).bar_length_m
+            except BundleError as err:
+                ui.say(f"  STOP: {err}")
+                return EXIT_USAGE
+            rest = 0.5 * (REST_MIN_B + REST_MAX_B) * b
+            spools = parse_calibration(out.read_text(), str(out)).spools
+            ui.say(f"  setting every cable to {rest:.3f} m (the middle of its range) ...")
+            link.move_to(spools.angle(np.full(N_SPOOLS, rest)))
+        recorded = record_faces(link, ui, state, order, a.face_seconds)
         dest = Path(a.bundle_out) if a.bundle_out else out.with_name(out.stem + "-bundle")
         ui.say(f"  retraining the classifier of {base} ...")
         problems, rep = retrain_bundle(base, dest, recorded, state.data.get("robot", ""))
         report = Path(state.data["steps"].get("report", Path(a.report) / "report.md"))
-        if report.is_file():
-            report.write_text(report.read_text() + faces_report(rep, problems, dest))
+        if report.is_file():  # (re)place the step's section
+            before = report.read_text().split(FACES_SECTION)[0].rstrip("\n") + "\n"
+            report.write_text(before + faces_report(rep, problems, dest))
         if rep:
             ui.say(
                 f"  module mounting found: {min(rep['mount_angle_deg']):.0f}-"
@@ -635,6 +654,12 @@ def _faces_step(
             ui.say("  REFUSED to write a bundle (the calibration file is written):")
             for pr in problems:
                 ui.say(f"    - {pr}")
+            bad = rep.get("bad_faces", [])
+            for f in bad:  # recorded elsewhere: asked again when the wizard is run again
+                state.data["faces"].pop(str(f), None)
+            state.save()
+            if bad:
+                ui.say(f"  run the wizard again to record faces {_module_list(bad)} again")
             return EXIT_REFUSED
         ui.say(f"  wrote {dest}: point the service's [files] bundle at it")
     state.path.unlink(missing_ok=True)  # done: a new run starts afresh

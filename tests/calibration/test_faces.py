@@ -60,8 +60,10 @@ def test_a_recording_on_the_wrong_face_is_named(rows):
     order = fc.face_order(8)
     rec = _recorded(x, y, order, truth, rng)
     rec[order[5]] = rec.pop(order[6])  # the robot was on the next face when face 5 was recorded
-    problems = fc.fit_mounts(x, y, rec).problems()
-    assert any(p.startswith(f"face {order[5]}: the readings do not match") for p in problems)
+    fit = fc.fit_mounts(x, y, rec)
+    assert fit.bad_faces() == [order[5]]  # only the wrong one is blamed
+    problems = fit.problems()
+    assert len(problems) == 1 and problems[0].startswith(f"face {order[5]}: the readings do not")
 
 
 def test_a_dead_accelerometer_is_named(rows):

@@ -73,6 +73,14 @@ def test_a_robot_on_the_wrong_face_is_refused_with_the_face(tmp_path):
     assert f"face {order[3]}: the readings do not match the face" in text
     assert (tmp_path / "calibration.toml").exists()  # steps 2-5 stand
     assert not (tmp_path / "bundle").exists()
+    # run again: it resumes at step 6, asks only for the face recorded elsewhere, then writes
+    rc, tech = run_wizard(tmp_path, spools, tau, repeats=2, faces=5, mount_error=perturbed_imus(7))
+    text = "\n".join(tech.transcript)
+    assert rc == 0, text[-2000:]
+    assert "steps 2-5 done before" in text and tech.answered == 0
+    assert [q for q in tech.placed] == [order[3]]
+    assert load_bundle(tmp_path / "bundle").manifest["classifier_report"]["bad_faces"] == []
+    assert (tmp_path / "report" / "report.md").read_text().count("## Bottom-triangle data") == 1
 
 
 def test_missing_module_stops_the_bus_check_with_a_clear_message(tmp_path):
