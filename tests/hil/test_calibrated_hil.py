@@ -64,7 +64,7 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
     print(
         f"accuracy shipped {shipped:.3f} wizard {wizard:.3f}; speed {a.speed_cm_s:.1f} {b.speed_cm_s:.1f}"
     )
-    # measured: 42.9 % -> 93.0 % (robot as designed, shipped: 93.5 %); -0.4 -> 16.9-17.0 cm/s
+    # measured: 42.9 % -> 93.3 % (robot as designed, shipped: 93.5 %); -0.4 -> 16.5 cm/s
     # (unperturbed robot, shipped files: 16.8 cm/s)
     assert shipped < 0.6 and wizard > 0.9
     assert b.speed_cm_s >= 15.1 and a.speed_cm_s < 10.0
