@@ -16,6 +16,7 @@ import os
 import pty
 import re
 import select
+import signal
 import subprocess
 import sys
 import threading
@@ -28,8 +29,10 @@ import numpy as np
 
 from onboard.spool import SpoolParams
 
+STOP_GRACE_S = 20.0  # wall time a wizard gets to stop after Ctrl-C
 DEFAULT_BUNDLE = Path(__file__).resolve().parent.parent / "models" / "quickstep-flat-normal"
 PROMPT = re.compile(r"\(id ([\w.]+)\): $")
+PROMPT_IN_LINE = re.compile(r"\(id ([\w.]+)\): (?=\S)")  # a prompt with other output after it
 LENGTH_ID = re.compile(r"length\.p\d+\.r\d+\.m(\d+)")
 
 
@@ -162,8 +165,21 @@ def run_wizard(
     os.close(slave)
     buf = ""
     deadline = time.monotonic() + timeout_s
+    interrupted: float | None = None  # when Ctrl-C was sent
+    dumped = False
     try:
         while proc.poll() is None and time.monotonic() < deadline:
+            if interrupted is not None:
+                waited = time.monotonic() - interrupted
+                if waited > STOP_GRACE_S and not dumped:
+                    # still running after Ctrl-C: have it print every thread's stack, then stop
+                    tech.transcript.append(
+                        f"technician: wizard still running {waited:.0f} s after Ctrl-C"
+                    )
+                    proc.send_signal(signal.SIGUSR1)
+                    dumped = True
+                elif waited > 2 * STOP_GRACE_S:
+                    break
             r, _, _ = select.select([master], [], [], 0.5)
             if not r:
                 continue
@@ -176,14 +192,21 @@ def run_wizard(
             buf += chunk
             *lines, buf = buf.split("\n")
             tech.transcript += lines
+            # a prompt is normally the unfinished last line; another thread's log line written
+            # right after it ends that line, so a finished line can hold an unanswered prompt too
+            # (an answered prompt's line was consumed when it was answered)
+            asked = [m.group(1) for line in lines if (m := PROMPT_IN_LINE.search(line))]
             m = PROMPT.search(buf)
             if m:
                 tech.transcript.append(buf)
-                reply = tech.answer(m.group(1))
+                asked.append(m.group(1))
                 buf = ""
+            for qid in asked:
+                reply = tech.answer(qid)
                 if reply is None:  # walk away: interrupt the wizard like Ctrl-C
-                    proc.send_signal(2)
-                    continue
+                    proc.send_signal(signal.SIGINT)
+                    interrupted = time.monotonic() if interrupted is None else interrupted
+                    break
                 os.write(master, (reply + "\n").encode())
         try:
             rest = os.read(master, 65536).decode(errors="replace")
