@@ -10,6 +10,7 @@ returns ``None``; ``run`` starts one and blocks until it ends.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -95,7 +96,11 @@ class RobotLink:
         self._error = None
         with self._lock:
             self._motion = motion
-        if not self._done.wait(timeout_s):
+        # in slices: a Ctrl-C taken by another thread is handled at the next slice
+        end = time.monotonic() + timeout_s
+        while not self._done.wait(0.2) and time.monotonic() < end:
+            pass
+        if not self._done.is_set():
             with self._lock:
                 self._motion = None
             raise LinkError(f"motion did not finish within {timeout_s:.0f} s (wall clock)")

@@ -9,6 +9,7 @@ answers; a question the file does not answer stops the run with a message naming
 from __future__ import annotations
 
 import json
+import select
 import sys
 import tomllib
 from collections.abc import Callable
@@ -66,7 +67,7 @@ class Prompter:
             else:
                 self.out.write(f"{shown} (id {qid}): ")
                 self.out.flush()
-                line = self.stdin.readline()
+                line = _readline(self.stdin)
                 if not line:
                     raise EOFError(f"input ended while asking {qid!r}")
                 raw = line.strip() or (default or "")
@@ -80,6 +81,22 @@ class Prompter:
 
     def yes(self, qid: str, text: str, default: bool = True) -> bool:
         return self.ask(qid, text + " (y/n)", parse_yes, "y" if default else "n")
+
+
+def _readline(stream: TextIO) -> str:
+    """``stream.readline()``, waiting in short slices when the stream is a real file.
+
+    Ctrl-C (SIGINT) may be delivered to any thread of the process -- the bus thread, a BLAS
+    thread -- and then does not interrupt the main thread's blocking read, so a wizard waiting
+    at a prompt would not stop. Waking every 0.2 s lets the main thread run Python's handler
+    (KeyboardInterrupt) whichever thread took the signal."""
+    try:
+        fd = stream.fileno()
+    except (AttributeError, OSError, ValueError):  # StringIO and friends: nothing to wait for
+        return stream.readline()
+    while not select.select([fd], [], [], 0.2)[0]:
+        pass
+    return stream.readline()
 
 
 def parse_yes(raw: str) -> bool:

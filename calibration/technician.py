@@ -166,20 +166,13 @@ def run_wizard(
     buf = ""
     deadline = time.monotonic() + timeout_s
     interrupted: float | None = None  # when Ctrl-C was sent
-    dumped = False
     try:
         while proc.poll() is None and time.monotonic() < deadline:
-            if interrupted is not None:
-                waited = time.monotonic() - interrupted
-                if waited > STOP_GRACE_S and not dumped:
-                    # still running after Ctrl-C: have it print every thread's stack, then stop
-                    tech.transcript.append(
-                        f"technician: wizard still running {waited:.0f} s after Ctrl-C"
-                    )
-                    proc.send_signal(signal.SIGUSR1)
-                    dumped = True
-                elif waited > 2 * STOP_GRACE_S:
-                    break
+            if interrupted is not None and time.monotonic() - interrupted > STOP_GRACE_S:
+                tech.transcript.append(
+                    f"technician: the wizard was still running {STOP_GRACE_S:.0f} s after Ctrl-C"
+                )
+                break  # killed below
             r, _, _ = select.select([master], [], [], 0.5)
             if not r:
                 continue

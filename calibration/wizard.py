@@ -23,11 +23,9 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import faulthandler
 import json
 import logging
 import math
-import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -488,8 +486,6 @@ def main(argv: list[str] | None = None) -> int:
     if a.faces and not 3 <= a.faces <= 20:
         p.error("--faces must be 0 (skip) or 3..20")
     logging.basicConfig(level=a.log_level, format="%(levelname)s %(name)s: %(message)s")
-    if hasattr(signal, "SIGUSR1"):  # kill -USR1 <pid>: every thread's stack, for a stuck run
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
     try:
         ui = Prompter(load_answers(a.answers) if a.answers else None)
         return _run(a, ui)

@@ -36,3 +36,33 @@ def test_input_ending_is_an_interruption_not_a_crash():
     ui = Prompter(stdin=io.StringIO(""), stdout=io.StringIO())
     with pytest.raises(EOFError):
         ui.ask("a", "A", parse_number(0, 100, "mm"))
+
+
+def test_ctrl_c_taken_by_another_thread_still_stops_a_prompt():
+    """SIGINT can land on any thread (the bus thread, a BLAS thread); a prompt waiting for input
+    must still raise KeyboardInterrupt. (Seen in CI: the wizard sat at a prompt after Ctrl-C.)"""
+    import os
+    import signal
+    import threading
+    import time
+
+    from calibration.prompts import _readline
+
+    r, w = os.pipe()
+    stdin = os.fdopen(r)
+
+    def other_thread():
+        time.sleep(0.3)
+        signal.pthread_kill(threading.get_ident(), signal.SIGINT)  # to this thread, not main
+        time.sleep(3.0)
+        os.write(w, b"too late\n")  # an uninterruptible read would return this instead
+
+    t = threading.Thread(target=other_thread, daemon=True)
+    t.start()
+    start = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        _readline(stdin)
+    assert time.monotonic() - start < 2.0
+    t.join()
+    stdin.close()
+    os.close(w)
