@@ -161,7 +161,16 @@ def run_wizard(
         "--bundle", str(bundle),
         "--bundle-out", str(work / "bundle"),
     ]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdin=slave, stdout=slave, stderr=slave, close_fds=True)
+    proc = subprocess.Popen(
+        cmd,
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        close_fds=True,
+        # the technician's Ctrl-C must reach the wizard even when these tests run from a shell
+        # that started them with SIGINT ignored (a background job), which children inherit
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     os.close(slave)
     buf = ""
     deadline = time.monotonic() + timeout_s

@@ -57,12 +57,17 @@ def test_ctrl_c_taken_by_another_thread_still_stops_a_prompt():
         time.sleep(3.0)
         os.write(w, b"too late\n")  # an uninterruptible read would return this instead
 
-    t = threading.Thread(target=other_thread, daemon=True)
-    t.start()
-    start = time.monotonic()
-    with pytest.raises(KeyboardInterrupt):
-        _readline(stdin)
-    assert time.monotonic() - start < 2.0
-    t.join()
-    stdin.close()
-    os.close(w)
+    # Python's own Ctrl-C handler, whatever this test process inherited (SIG_IGN in a background job)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        t = threading.Thread(target=other_thread, daemon=True)
+        t.start()
+        start = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            _readline(stdin)
+        assert time.monotonic() - start < 2.0
+        t.join()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        stdin.close()
+        os.close(w)
