@@ -5,7 +5,7 @@ The shipped classifier was trained in simulation on modules mounted exactly as d
 (``onboard.sensing.module_mounts``). A real robot's modules sit on their end caps turned by
 whatever angle they were clamped at, so their accelerometer axes differ from the design by a
 rotation per module -- and a kNN on raw module-frame readings degrades quickly with it (measured:
-93 % held out at design mounting, 84 % with +-90 degrees of clocking, 45 % with any clocking).
+93.5 % held out at design mounting, 84 % with +-90 degrees of clocking, 43 % with any clocking).
 
 Recording the robot at rest on known faces gives, for every module, pairs of (designed-frame,
 actual-frame) directions of "up". Per module the rotation between the two frames is the

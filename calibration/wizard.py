@@ -654,12 +654,19 @@ def _faces_step(
             ui.say("  REFUSED to write a bundle (the calibration file is written):")
             for pr in problems:
                 ui.say(f"    - {pr}")
-            bad = rep.get("bad_faces", [])
-            for f in bad:  # recorded elsewhere: asked again when the wizard is run again
-                state.data["faces"].pop(str(f), None)
+            # what to record again when the wizard is run again: the faces recorded elsewhere;
+            # every face when the fit blames a module or the data as a whole (fix it first); the
+            # skipped ones when too few were recorded; nothing when the fit did not run
+            faces = state.data.setdefault("faces", {})
+            if rep:
+                again = rep.get("bad_faces") or [int(f) for f in faces]
+            else:
+                again = [int(f) for f, v in faces.items() if v is None]
+            for f in again:
+                faces.pop(str(f), None)
             state.save()
-            if bad:
-                ui.say(f"  run the wizard again to record faces {_module_list(bad)} again")
+            if again:
+                ui.say(f"  run the wizard again to record faces {_module_list(sorted(again))}")
             return EXIT_REFUSED
         ui.say(f"  wrote {dest}: point the service's [files] bundle at it")
     state.path.unlink(missing_ok=True)  # done: a new run starts afresh
