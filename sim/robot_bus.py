@@ -9,9 +9,10 @@ when the heartbeat has been missing for 250 ms and latches off on ESTOP.
 
 ``bench=True`` emulates the modules on the bench (or with every cable unhooked from its far
 end, the calibration wizard's set-up): the spools turn freely, no physics is stepped, the
-encoder reads the spool's own angle. ``motor_tau_s`` may differ per module (calibration tests). ``place_on_face`` ends the bench
-set-up: the cables are hooked back and the robot is put down by hand on a face (physics from then
-on); ``call_soon`` runs such a change on the robot's own thread between two periods.
+encoder reads the spool's own angle. ``motor_tau_s`` may differ per module (calibration tests).
+``place_on_face`` ends the bench set-up: the cables are hooked back and the robot is put down by
+hand on a face (physics from then on); ``call_soon`` runs such a change on the robot's own
+thread between two periods.
 
 Lock-step (default): after publishing a period's frames the robot waits for the onboard service's
 six MOTOR_CMD frames before simulating the next 20 ms, so tests run faster than real time and
