@@ -68,16 +68,20 @@ def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
     if a.quickstep:
         return ("quickstep-json", str(a.quickstep))
     if a.run:
-        policy, cfg = _run_policy(a.run)
+        policy, cfg = _run_policy(a.run, a.iteration)
         return ("onnx" if cfg.get("symmetry", True) else "onnx-nosym", policy)
     raise SystemExit("give --bundle DIR, --quickstep JSON or --run DIR")
 
 
-def _run_policy(run: Path) -> tuple[bytes, dict[str, object]]:
-    """A training run's latest policy ONNX and its config (``docs/training.md``)."""
+def _run_policy(run: Path, iteration: int | None = None) -> tuple[bytes, dict[str, object]]:
+    """A training run's latest policy ONNX (or iteration ``iteration``'s, ``policy-NNN.onnx``)
+    and its config (``docs/training.md``)."""
     import tomllib
 
-    return (run / "policy.onnx").read_bytes(), tomllib.loads((run / "config.toml").read_text())
+    name = "policy.onnx" if iteration is None else f"policy-{iteration:03d}.onnx"
+    if not (run / name).is_file():
+        raise SystemExit(f"{run} has no {name}")
+    return (run / name).read_bytes(), tomllib.loads((run / "config.toml").read_text())
 
 
 def _eval_trial(
@@ -241,7 +245,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
             raise SystemExit("QuickStep ONNX does not reproduce the shape")
         controller, system, terrain = "quickstep", q["system"], q["terrain"]
     else:
-        policy, run_cfg = _run_policy(a.run)
+        policy, run_cfg = _run_policy(a.run, a.iteration)
         controller = "gps-sync"
         system, terrain = str(run_cfg.get("system", "normal")), str(run_cfg.get("terrain", "flat"))
     evaluation = json.loads(a.evaluation.read_text())["summary"] if a.evaluation else {}
@@ -306,6 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--quickstep", type=Path, help="QuickStep JSON from `quickstep`")
     e.add_argument(
         "--run", type=Path, help="training run directory (its policy.onnx; symmetry-off runs too)"
+    )
+    e.add_argument(
+        "--iteration", type=int, default=None, help="with --run: that iteration's policy-NNN.onnx"
     )
     e.add_argument("--name", default=None, help="name in the table")
     e.add_argument("--system", default="normal")
@@ -372,6 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--quickstep", type=Path, help="QuickStep JSON from `quickstep`")
     src.add_argument(
         "--run", type=Path, help="training run directory from `train` (its policy.onnx)"
+    )
+    b.add_argument(
+        "--iteration", type=int, default=None, help="with --run: that iteration's policy-NNN.onnx"
     )
     b.add_argument("--classifier", type=Path, required=True, help="classifier.onnx from `knn`")
     b.add_argument("--evaluation", type=Path, default=None, help="results.json from `eval`")

@@ -121,3 +121,17 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
     b = load_bundle(bundle)
     assert np.allclose(b.policy(np.zeros(45)), json.loads(qs.read_text())["u_bar_b"], atol=1e-6)
     assert "eval: trials=2" in capsys.readouterr().out
+
+
+def test_run_policy_picks_an_iteration_and_names_a_missing_one(tmp_path):
+    import pytest
+
+    from toolchain.cli import _run_policy
+
+    (tmp_path / "config.toml").write_text('system = "fast"\n')
+    (tmp_path / "policy.onnx").write_bytes(b"latest")
+    (tmp_path / "policy-003.onnx").write_bytes(b"third")
+    assert _run_policy(tmp_path) == (b"latest", {"system": "fast"})
+    assert _run_policy(tmp_path, 3)[0] == b"third"
+    with pytest.raises(SystemExit, match="has no policy-004.onnx"):
+        _run_policy(tmp_path, 4)
