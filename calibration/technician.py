@@ -71,9 +71,10 @@ class Technician:
             face = int(qid.split(".")[1])
             if face in self.skip_faces:
                 return "n"
-            if self.placed.get(face, 0) == 0 or face in self.disturb:
-                # roll the robot onto the face (again, after a disturbed recording)
-                self.placed[face] = self.placed.get(face, 0) + 1
+            if (
+                self.placed.get(face, 0) == 0
+            ):  # asked again (after a bumped recording): it lies there
+                self.placed[face] = 1
                 wrong = self.wrong_faces.get(face)
                 put = face if wrong is None else wrong
                 seed = 1000 + 10 * face + self.placed[face]
