@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.features import N_FEATURES
+from onboard.features import N_FEATURES, classifier_features
 from onboard.robot.topology import face_adjacency_matrix, topology
 
 N_MODULES = N_FEATURES // 3
@@ -111,15 +111,15 @@ class MountFit:
 
     def problems(self) -> list[str]:
         out = []
-        for f, r in zip(self.faces, self.residual_deg, strict=True):
-            med = float(np.median(r))
-            if med > MAX_FACE_RESIDUAL_DEG:
-                out.append(
-                    f"face {f}: the readings do not match the face (median module residual "
-                    f"{med:.0f} deg > {MAX_FACE_RESIDUAL_DEG:.0f}); was the robot resting on "
-                    f"face {f}?"
-                )
-        good = [i for i, f in enumerate(self.faces) if f not in self.bad_faces()]
+        bad = self.bad_faces()
+        for f in bad:
+            med = float(np.median(self.residual_deg[self.faces.index(f)]))
+            out.append(
+                f"face {f}: the readings do not match the face (median module residual "
+                f"{med:.0f} deg > {MAX_FACE_RESIDUAL_DEG:.0f}); was the robot resting on "
+                f"face {f}?"
+            )
+        good = [i for i, f in enumerate(self.faces) if f not in bad]
         rms = np.sqrt(np.mean(self.residual_deg[good] ** 2, axis=0))
         for m in np.flatnonzero(rms > MAX_MODULE_RESIDUAL_DEG):
             out.append(
@@ -185,5 +185,6 @@ def retrained_rows(
     faces = sorted(recorded)
     xs = [rotate_rows(base_x, fit.rotation)] + [recorded[f] for f in faces]
     ys = [np.asarray(base_y)] + [np.full(len(recorded[f]), f) for f in faces]
-    x = _unit(np.concatenate(xs).reshape(-1, N_MODULES, 3)).reshape(-1, N_FEATURES)
-    return x.astype(np.float32), np.concatenate(ys).astype(np.int64)
+    # the same features the service computes (unit directions), from the turned rows
+    x = classifier_features(np.concatenate(xs).reshape(-1, N_MODULES, 3))
+    return x, np.concatenate(ys).astype(np.int64)

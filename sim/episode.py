@@ -19,7 +19,7 @@ from sim.params import SimConfig
 from sim.sensors import NoiseParams, SensorFrame, SensorModel
 from sim.terrain import Terrain
 from sim.waypoints import WaypointConfig, WaypointTracker, meandering_path, straight_path
-from sim.world import Physics, generalized_from_nodes
+from sim.world import Physics, generalized_from_nodes, rotvecs_to_matrices
 
 IMU_WINDOW_STEPS = 10
 SETTLE_RATE_M_S = 0.5  # rest lengths move this fast toward the random start shape during reset
@@ -68,10 +68,10 @@ def face_down_rotation(face: int, b: float, rng: np.random.Generator) -> np.ndar
     n = tri.mean(axis=0) - q.mean(axis=0)
     n /= np.linalg.norm(n)
     down = np.array([0.0, 0.0, -1.0])
-    v, c = np.cross(n, down), float(n @ down)
-    k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    r = np.eye(3) + k + k @ k / (1.0 + c)  # n -> down (c > -1: n is never straight up here)
-    return rot_z(rng.uniform(-np.pi, np.pi)) @ r
+    v = np.cross(n, down)  # axis * sin(angle) of the turn taking n to down
+    s = float(np.linalg.norm(v))
+    rv = v / max(s, 1e-12) * np.arctan2(s, float(n @ down))
+    return rot_z(rng.uniform(-np.pi, np.pi)) @ rotvecs_to_matrices(rv[None])[0]
 
 
 @dataclass(frozen=True, eq=False)

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.robot.orientation import rot_z
 from onboard.robot.topology import topology
 from onboard.sensing import module_mounts as onboard_mounts
 from onboard.spool import SpoolParams
@@ -60,19 +61,16 @@ def mount_errors(rng: np.random.Generator, clocking_deg: float, tilt_deg: float)
     turn about the bar axis (module z) uniform in +-``clocking_deg`` -- how far an end cap's
     module can be clocked at assembly -- then a tilt of up to ``tilt_deg`` about a random
     horizontal axis."""
+    from sim.world import rotvecs_to_matrices
+
     out = np.zeros((24, 3, 3))
     for m in range(24):
         a = np.radians(rng.uniform(-clocking_deg, clocking_deg))
-        rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0, 0, 1.0]])
         axis = np.array([*rng.normal(size=2), 0.0])
         axis /= np.linalg.norm(axis)
-        out[m] = rz @ _axis_angle(axis, np.radians(rng.uniform(0.0, tilt_deg)))
+        tilt = axis * np.radians(rng.uniform(0.0, tilt_deg))
+        out[m] = rot_z(a) @ rotvecs_to_matrices(tilt[None])[0]
     return out
-
-
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
 
 
 def module_mounts() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
