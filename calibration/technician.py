@@ -46,7 +46,7 @@ class Technician:
     stop_after: int | None = None  # answer this many lengths, then "walk away" (interrupt)
     answered: int = 0
     transcript: list[str] = field(default_factory=list)
-    placed: dict[int, int] = field(default_factory=dict)  # face -> times put on it
+    placed: list[int] = field(default_factory=list)  # faces put on, in order
     skip_faces: set[int] = field(default_factory=set)  # answered "n"
     wrong_faces: dict[int, int] = field(default_factory=dict)  # asked face -> face it is put on
     disturb: set[int] = field(default_factory=set)  # faces whose first recording is bumped
@@ -71,13 +71,12 @@ class Technician:
             face = int(qid.split(".")[1])
             if face in self.skip_faces:
                 return "n"
-            if (
-                self.placed.get(face, 0) == 0
-            ):  # asked again (after a bumped recording): it lies there
-                self.placed[face] = 1
+            # asked again (after a bumped recording), the robot still lies there
+            if face not in self.placed:
+                self.placed.append(face)
                 wrong = self.wrong_faces.get(face)
                 put = face if wrong is None else wrong
-                seed = 1000 + 10 * face + self.placed[face]
+                seed = 1000 + 10 * face + 1
                 done = self.robot.call_soon(lambda r: r.place_on_face(put, seed))
                 if not done.wait(60.0):
                     raise RuntimeError("the robot thread did not take the face placement")

@@ -315,7 +315,8 @@ def retrain_bundle(
     report: dict[str, Any] = {"bad_faces": fit.bad_faces()}
     rec_x = np.concatenate([recorded[f] for f in fit.faces])
     rec_y = np.concatenate([np.full(len(recorded[f]), f) for f in fit.faces])
-    turned = knn.train(fc.retrained_rows(bx, by, {}, fit)[0], by, k)
+    x, y = fc.retrained_rows(bx, by, recorded, fit)  # the turned shipped rows come first
+    turned = knn.train(x[: len(by)], by, k)
     turned_acc = float(np.mean(turned.predict(rec_x) == rec_y))
     base_acc = float(np.mean(run_onnx(blob, rec_x) == rec_y))
     if turned_acc < MIN_TURNED_ACCURACY:
@@ -339,7 +340,6 @@ def retrain_bundle(
     }
     if problems:
         return problems, report
-    x, y = fc.retrained_rows(bx, by, recorded, fit)
     model = knn.train(x, y, k)
     new_blob = knn_onnx(model)
     equal = int(np.sum(run_onnx(new_blob, rec_x) == model.predict(rec_x)))

@@ -78,7 +78,7 @@ def test_a_robot_on_the_wrong_face_is_refused_with_the_face(tmp_path):
     text = "\n".join(tech.transcript)
     assert rc == 0, text[-2000:]
     assert "steps 2-5 done before" in text and tech.answered == 0
-    assert [q for q in tech.placed] == [order[3]]
+    assert tech.placed == [order[3]]
     assert load_bundle(tmp_path / "bundle").manifest["classifier_report"]["bad_faces"] == []
     assert (tmp_path / "report" / "report.md").read_text().count("## Bottom-triangle data") == 1
 
