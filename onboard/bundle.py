@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,13 @@ class Bundle:
     manifest: dict[str, Any]
     _policy: Any
     _classifier: Any
+    _policy_input: str = field(init=False, default="")
+    _classifier_input: str = field(init=False, default="")
+
+    def __post_init__(self) -> None:
+        # the input names, looked up once (``get_inputs()`` builds new objects on every call)
+        object.__setattr__(self, "_policy_input", self._policy.get_inputs()[0].name)
+        object.__setattr__(self, "_classifier_input", self._classifier.get_inputs()[0].name)
 
     @property
     def bar_length_m(self) -> float:
@@ -49,16 +56,14 @@ class Bundle:
         """Observation ``[45]`` or ``[n, 45]`` -> reduced action ``[24]`` / ``[n, 24]`` (units of b)."""
         y = np.asarray(y, dtype=np.float32)
         single = y.ndim == 1
-        out = self._policy.run(None, {self._policy.get_inputs()[0].name: y.reshape(-1, OBS_DIM)})[0]
+        out = self._policy.run(None, {self._policy_input: y.reshape(-1, OBS_DIM)})[0]
         return out[0] if single else out
 
     def classify(self, features: np.ndarray) -> np.ndarray:
         """Features ``[72]`` or ``[n, 72]`` -> bottom face id(s)."""
         x = np.asarray(features, dtype=np.float32)
         single = x.ndim == 1
-        out = self._classifier.run(
-            None, {self._classifier.get_inputs()[0].name: x.reshape(-1, N_FEATURES)}
-        )[0]
+        out = self._classifier.run(None, {self._classifier_input: x.reshape(-1, N_FEATURES)})[0]
         out = np.asarray(out).astype(np.int64).reshape(-1)
         return out[0] if single else out
 

@@ -104,16 +104,15 @@ class Fusion:
     def __init__(self, spools: SpoolParams) -> None:
         self.spools = spools
         self.bar, self.mount = module_mounts()
+        self._sum = np.zeros((6, N))  # [bar, module] = 1 where the module sits on the bar
+        self._sum[self.bar, np.arange(N)] = 1.0
 
     def fuse(self, s: SensorTable) -> Fused:
         rest = self.spools.rest_length(s.encoder_rad)
         a_body = np.einsum("mij,mj->mi", self.mount, s.accel)
         w_body = np.einsum("mij,mj->mi", self.mount, s.gyro)
-        up = np.zeros((6, 3))
-        om = np.zeros((6, 3))
-        np.add.at(up, self.bar, a_body)
-        np.add.at(om, self.bar, w_body)
-        om /= 4.0  # four modules per bar
+        up = self._sum @ a_body  # sum over each bar's four modules
+        om = self._sum @ w_body / 4.0
         n = np.linalg.norm(up, axis=1, keepdims=True)
         up = np.divide(up, n, out=np.zeros_like(up), where=n > 1e-9)
         return Fused(rest, up, om, classifier_features(s.accel))

@@ -153,6 +153,8 @@ class Service:
         self.compute_s: deque[float] = deque(maxlen=100_000)
         self.control_compute_s: deque[float] = deque(maxlen=20_000)
         self.control_cpu_s: deque[float] = deque(maxlen=20_000)  # CPU time of the same ticks
+        # wall time of each part of the control ticks, summed (the benchmark prints the means)
+        self.section_s = dict.fromkeys(("checks", "policy", "pid", "send", "report"), 0.0)
         self._estop_announced = False
         self.skipped_ticks = 0
         self._load_files()
@@ -209,6 +211,7 @@ class Service:
                 faults.append(f"deadline({1000 * late:.0f} ms late)")
         measured = self.calib.spools.rest_length(self.table.encoder_rad) if self.calib else None
         control = self.ticks % self.control_every == 0
+        t_checks = time.perf_counter()
         sensors_ok = not any(f.split(":")[0] in ("stale", "imu_stale", "invalid") for f in faults)
         if control and sensors_ok and self.policy is not None and self.fusion is not None:
             res = self.policy.step(self.fusion.fuse(self.table))
@@ -217,6 +220,7 @@ class Service:
                 faults.append(res.fault)
             elif res.targets_m is not None:
                 self.targets_m = res.targets_m
+        t_policy = time.perf_counter()
         hold = self.watchdog.update(faults)
         if faults:
             self.rl.warning(
@@ -225,6 +229,7 @@ class Service:
                 "; ".join(faults),
             )
         sent_ok = True
+        t_pid: float | None = None
         if hold or measured is None or self.pid is None or self.calib is None:
             if measured is not None:
                 self.setpoint_m = measured.copy()
@@ -244,9 +249,11 @@ class Service:
                 )
             theta_target = self.calib.spools.angle(self.setpoint_m)
             vel = self.pid.update(theta_target, self.table.encoder_rad, self.period)
+            t_pid = time.perf_counter()
             sent_ok = self.io.send(codec.encode_motor_cmds(vel, np.zeros(24, bool)), t)
         if not sent_ok:
             self.rl.warning("send", "bus: commands not sent")
+        t_send = time.perf_counter()
         if control:
             state = (
                 STATE_ESTOP
@@ -269,6 +276,13 @@ class Service:
         if control:
             self.control_compute_s.append(spent)
             self.control_cpu_s.append(time.thread_time() - start_cpu)
+            sec = self.section_s
+            sec["checks"] += t_checks - start
+            sec["policy"] += t_policy - t_checks
+            if t_pid is not None:
+                sec["pid"] += t_pid - t_policy
+                sec["send"] += t_send - t_pid
+            sec["report"] += start + spent - t_send
         if spent > self.period:
             self.overruns += 1
 
@@ -371,6 +385,10 @@ class Service:
             "control_tick_cpu_p99_ms": pct(self.control_cpu_s, 0.99),
             "peak_rss_mib": peak_rss_mib(),
             **self._stage_means(),
+            **{
+                f"section_{k}_ms": 1000 * v / max(1, self.control_ticks)
+                for k, v in self.section_s.items()
+            },
         }
 
     def _stage_means(self) -> dict[str, float]:

@@ -94,6 +94,8 @@ def _print(name: str, s: dict[str, float]) -> None:
     )
     stages = {k[len("stage_") : -3]: v for k, v in s.items() if k.startswith("stage_")}
     print(f"  policy-step stages, mean ms: {' '.join(f'{k}={v:.3f}' for k, v in stages.items())}")
+    parts = {k[len("section_") : -3]: v for k, v in s.items() if k.startswith("section_")}
+    print(f"  control-tick sections, mean ms: {' '.join(f'{k}={v:.3f}' for k, v in parts.items())}")
     print(
         f"onboard-{name}: control_tick_p50_ms={s['control_tick_p50_ms']:.3f} "
         f"control_tick_p99_ms={s['control_tick_p99_ms']:.3f} pid_tick_p50_ms={s['pid_tick_p50_ms']:.3f} "

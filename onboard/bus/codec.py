@@ -110,8 +110,56 @@ def _clip(x: float, lo: float, hi: float) -> float:
 # --- onboard side ----------------------------------------------------------------------------
 
 
+@cache
+def _motor_cmd_scale() -> float | None:
+    """The MOTOR_CMD slots' scale when the DBC lays them out as four little-endian int16 at bits
+    0, 16, 32, 48 with offset 0 (it does; checked here, so the DBC stays the one definition);
+    None means "encode through cantools"."""
+    scales = set()
+    for g in range(N_MODULES // CMD_GROUP):
+        msg = _by_id()[ID_MOTOR_CMD + g][2]
+        if msg.length != 2 * CMD_GROUP or len(msg.signals) != CMD_GROUP:
+            return None
+        for k in range(CMD_GROUP):
+            sig = msg.get_signal_by_name(f"velocity_{g * CMD_GROUP + k:02d}")
+            ok = (sig.start, sig.length, sig.byte_order, sig.is_signed, sig.offset) == (
+                16 * k,
+                16,
+                "little_endian",
+                True,
+                0,
+            )
+            if not ok:
+                return None
+            scales.add(float(sig.scale))
+    return scales.pop() if len(scales) == 1 else None
+
+
 def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray) -> list[Any]:
-    """24 spool velocity commands (``hold`` True: motor off) -> 6 MOTOR_CMD frames."""
+    """24 spool velocity commands (``hold`` True: motor off) -> 6 MOTOR_CMD frames.
+
+    Non-finite velocities are sent as 0 and others are clipped to the slot's range. The frames
+    are packed with numpy (four int16 per frame, layout checked against the DBC by
+    ``_motor_cmd_scale``): this runs on every 50 Hz tick and cantools' ``encode`` took about
+    50 us of it (hot; about 4x that within the tick). ``encode_motor_cmds_cantools`` is the
+    reference it is tested against.
+    """
+    scale = _motor_cmd_scale()
+    if scale is None:
+        return encode_motor_cmds_cantools(velocity_rad_s, hold)
+    v = np.asarray(velocity_rad_s, dtype=np.float64)
+    v = np.where(np.isfinite(v), v, 0.0)
+    raw = np.rint(np.clip(v, -327.67, 327.67) / scale)
+    raw = np.where(np.asarray(hold, dtype=bool), round(HOLD_VELOCITY / scale), raw)
+    data = raw.astype("<i2").tobytes()
+    n = 2 * CMD_GROUP
+    return [
+        _frame(ID_MOTOR_CMD + g, data[n * g : n * g + n]) for g in range(N_MODULES // CMD_GROUP)
+    ]
+
+
+def encode_motor_cmds_cantools(velocity_rad_s: np.ndarray, hold: np.ndarray) -> list[Any]:
+    """``encode_motor_cmds`` through cantools' encoder (the reference; slower)."""
     frames = []
     table = _by_id()
     for g in range(N_MODULES // CMD_GROUP):

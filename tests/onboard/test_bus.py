@@ -55,6 +55,30 @@ def test_out_of_range_and_nan_values_are_clipped_not_raised():
     assert all(isinstance(codec.decode(f), codec.Decoded) for f in frames)
 
 
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.one_of(
+            st.floats(allow_nan=True, allow_infinity=True),
+            st.floats(-400.0, 400.0),
+            st.integers(-33000, 33000).map(lambda r: r * 0.01),  # on and next to the grid
+            st.integers(-66000, 66000).map(lambda r: r * 0.005),  # halfway between raw values
+        ),
+        min_size=24,
+        max_size=24,
+    ),
+    st.lists(st.booleans(), min_size=24, max_size=24),
+)
+def test_packed_motor_cmds_equal_cantools_encoding(velocity, hold):
+    v, h = np.array(velocity), np.array(hold)
+    fast = codec.encode_motor_cmds(v, h)
+    ref = codec.encode_motor_cmds_cantools(v, h)
+    assert codec._motor_cmd_scale() == 0.01  # the packed path is the one under test
+    assert [(f.arbitration_id, bytes(f.data), f.is_extended_id) for f in fast] == [
+        (f.arbitration_id, bytes(f.data), f.is_extended_id) for f in ref
+    ]
+
+
 def test_bad_frames_come_back_as_reasons():
     cases = [
         (
