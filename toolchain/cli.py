@@ -67,21 +67,48 @@ def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
         return ("bundle", str(a.bundle))
     if a.quickstep:
         return ("quickstep-json", str(a.quickstep))
+    if getattr(a, "policy", None):
+        if not a.policy.is_file():
+            raise SystemExit(f"no policy file {a.policy}")
+        return ("onnx", a.policy.read_bytes())
     if a.run:
-        policy, cfg = _run_policy(a.run, a.iteration)
+        policy, cfg = _run_policy(a.run, a.iteration, a.average)
         return ("onnx" if cfg.get("symmetry", True) else "onnx-nosym", policy)
-    raise SystemExit("give --bundle DIR, --quickstep JSON or --run DIR")
+    raise SystemExit("give --bundle DIR, --quickstep JSON, --run DIR or --policy ONNX")
 
 
-def _run_policy(run: Path, iteration: int | None = None) -> tuple[bytes, dict[str, object]]:
+def _run_policy(
+    run: Path, iteration: int | None = None, average: int | None = None
+) -> tuple[bytes, dict[str, object]]:
     """A training run's latest policy ONNX (or iteration ``iteration``'s, ``policy-NNN.onnx``)
-    and its config (``docs/training.md``)."""
+    and its config (``docs/training.md``). ``average``: the weight average of that many
+    iterations' policies, ending at ``iteration`` (default: the last one)."""
     import tomllib
 
-    name = "policy.onnx" if iteration is None else f"policy-{iteration:03d}.onnx"
-    if not (run / name).is_file():
-        raise SystemExit(f"{run} has no {name}")
-    return (run / name).read_bytes(), tomllib.loads((run / "config.toml").read_text())
+    cfg = tomllib.loads((run / "config.toml").read_text())
+    if average is None:
+        name = "policy.onnx" if iteration is None else f"policy-{iteration:03d}.onnx"
+        if not (run / name).is_file():
+            raise SystemExit(f"{run} has no {name}")
+        return (run / name).read_bytes(), cfg
+    from toolchain.export import average_policies
+
+    done = sorted(int(p.stem.split("-")[1]) for p in run.glob("policy-[0-9][0-9][0-9].onnx"))
+    last = done[-1] if done and iteration is None else iteration
+    if last is None or average < 1:
+        raise SystemExit(f"{run}: nothing to average (iterations found: {len(done)})")
+    wanted = list(range(last - average + 1, last + 1))
+    missing = [i for i in wanted if i not in done]
+    if missing:
+        raise SystemExit(
+            f"{run}: --average {average} ending at iteration {last} needs policy-NNN.onnx for "
+            f"iterations {wanted[0]}..{last}; missing {missing[:5]}"
+        )
+    try:
+        blob = average_policies([(run / f"policy-{i:03d}.onnx").read_bytes() for i in wanted])
+    except ValueError as err:
+        raise SystemExit(f"{run}: cannot average its policies: {err}") from err
+    return blob, cfg
 
 
 def _eval_trial(
@@ -107,7 +134,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     world = WorldSpec(
         system=a.system, terrain=a.terrain, terrain_seed=a.terrain_seed, slope_deg=a.slope
     )
-    seeds = eval_seeds(a.trials)
+    seeds = eval_seeds(a.trials, a.seed_base)
     rng = np.random.default_rng(0)
     headings = rng.uniform(-np.pi, np.pi, a.trials)
     t0 = time.perf_counter()
@@ -125,9 +152,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
             bar.update(1)
     wall = time.perf_counter() - t0
     s = summarise(results)
-    name = a.name or (
-        Path(a.bundle).name if a.bundle else Path(a.run).name if a.run else Path(a.quickstep).stem
-    )
+    source = a.bundle or a.run or a.policy or a.quickstep
+    name = a.name or (Path(source).name if a.bundle or a.run else Path(source).stem)
     row = table_row(name, f"{a.train_system or '?'}→{a.system}", s)
     a.out.mkdir(parents=True, exist_ok=True)
     task = "constant heading" if a.constant_heading else "waypoints"
@@ -245,7 +271,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
             raise SystemExit("QuickStep ONNX does not reproduce the shape")
         controller, system, terrain = "quickstep", q["system"], q["terrain"]
     else:
-        policy, run_cfg = _run_policy(a.run, a.iteration)
+        policy, run_cfg = _run_policy(a.run, a.iteration, a.average)
         controller = "gps-sync"
         system, terrain = str(run_cfg.get("system", "normal")), str(run_cfg.get("terrain", "flat"))
     evaluation = json.loads(a.evaluation.read_text())["summary"] if a.evaluation else {}
@@ -313,6 +339,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument(
         "--iteration", type=int, default=None, help="with --run: that iteration's policy-NNN.onnx"
+    )
+    e.add_argument(
+        "--average",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --run: the weight average of the last N iterations' policies (ending at "
+        "--iteration, default the last one; docs/training.md)",
+    )
+    e.add_argument(
+        "--seed-base",
+        type=int,
+        default=None,
+        help="trial i resets with seed BASE + i (default 1,000,000: the seeds every result in "
+        "results/ uses; pick another base for a validation set)",
+    )
+    e.add_argument(
+        "--policy",
+        type=Path,
+        help="a policy ONNX file (input y [n, 45], output u [n, 24], with symmetry reduction)",
     )
     e.add_argument("--name", default=None, help="name in the table")
     e.add_argument("--system", default="normal")
@@ -382,6 +428,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument(
         "--iteration", type=int, default=None, help="with --run: that iteration's policy-NNN.onnx"
+    )
+    b.add_argument(
+        "--average",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --run: the weight average of the last N iterations' policies (ending at "
+        "--iteration, default the last one; docs/training.md)",
     )
     b.add_argument("--classifier", type=Path, required=True, help="classifier.onnx from `knn`")
     b.add_argument("--evaluation", type=Path, default=None, help="results.json from `eval`")

@@ -142,8 +142,8 @@ def summarise(results: list[TrialResult]) -> dict[str, dict[str, float]]:
 EVAL_SEED_BASE = 1_000_000  # trial i of every evaluation uses reset seed EVAL_SEED_BASE + i
 
 
-def eval_seeds(trials: int) -> list[int]:
-    return [EVAL_SEED_BASE + i for i in range(trials)]
+def eval_seeds(trials: int, base: int | None = None) -> list[int]:
+    return [(EVAL_SEED_BASE if base is None else base) + i for i in range(trials)]
 
 
 def table_row(name: str, train_test: str, s: dict[str, dict[str, float]]) -> str:

@@ -5,6 +5,8 @@
 * ``knn_onnx``: a fitted scikit-learn kNN as a seven-node ONNX graph (MatMul distances, TopK,
   vote, ArgMax; ``docs/bundle.md``), 2.6x faster than skl2onnx's ``optim="cdist"`` graph at the
   same answers; ``method="skl2onnx"`` gives the converter's graph (REFERENCE.md section 4).
+* ``average_policies``: the weight average of several networks of one architecture (the
+  iterations of a training run, ``docs/training.md``).
 * ``write_bundle``: the directory format that ``onboard.bundle.load_bundle`` verifies.
 """
 
@@ -141,6 +143,42 @@ def knn_rows(blob: bytes) -> tuple[np.ndarray, np.ndarray, int]:
     if train.shape[1] != N_FEATURES or len(labels) != len(train):
         raise ValueError(f"kNN rows of shape {train.shape} with {len(labels)} labels")
     return train, labels, k
+
+
+FIXED_INITIALIZERS = ("obs_mean", "obs_std")  # input normalisation: equal, never averaged
+
+
+def average_policies(blobs: list[bytes]) -> bytes:
+    """One ONNX policy whose weights are the mean of ``blobs``' (Polyak averaging of a training
+    run's iterations). The graphs must be the same apart from the weights: the same nodes, the
+    same initializer names and shapes, and the same input normalisation (``FIXED_INITIALIZERS``);
+    otherwise ``ValueError`` says what differs."""
+    import onnx
+    from onnx import numpy_helper
+
+    if not blobs:
+        raise ValueError("no policies to average")
+    models = [onnx.load_from_string(b) for b in blobs]
+    base = models[0]
+    ops = [(n.op_type, tuple(n.input), tuple(n.output)) for n in base.graph.node]
+    weights = [{i.name: numpy_helper.to_array(i) for i in m.graph.initializer} for m in models]
+    for k, (m, w) in enumerate(zip(models, weights, strict=True)):
+        if [(n.op_type, tuple(n.input), tuple(n.output)) for n in m.graph.node] != ops:
+            raise ValueError(f"policy {k} has another graph than policy 0")
+        if {n: a.shape for n, a in w.items()} != {n: a.shape for n, a in weights[0].items()}:
+            raise ValueError(f"policy {k} has other weights (names or shapes) than policy 0")
+        for name in FIXED_INITIALIZERS:
+            if name in w and not np.array_equal(w[name], weights[0][name]):
+                raise ValueError(f"policy {k} normalises its input differently ({name})")
+    out = onnx.ModelProto()
+    out.CopyFrom(base)
+    for init in out.graph.initializer:
+        arrays = [w[init.name] for w in weights]
+        if init.name not in FIXED_INITIALIZERS and np.issubdtype(arrays[0].dtype, np.floating):
+            mean = np.mean(np.stack(arrays).astype(np.float64), axis=0).astype(arrays[0].dtype)
+            init.CopyFrom(numpy_helper.from_array(mean, init.name))
+    onnx.checker.check_model(out)
+    return out.SerializeToString()
 
 
 def run_onnx(blob: bytes, x: np.ndarray) -> np.ndarray:

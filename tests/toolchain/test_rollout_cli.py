@@ -135,3 +135,68 @@ def test_run_policy_picks_an_iteration_and_names_a_missing_one(tmp_path):
     assert _run_policy(tmp_path, 3)[0] == b"third"
     with pytest.raises(SystemExit, match="has no policy-004.onnx"):
         _run_policy(tmp_path, 4)
+
+
+def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path):
+    import onnx
+    import pytest
+    import torch
+    from onnx import numpy_helper
+
+    from toolchain.cli import _run_policy
+    from toolchain.export import average_policies, run_onnx
+    from toolchain.gps.policy_net import PolicyNet, export_onnx
+
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(200, 45))
+    nets = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        net = PolicyNet()
+        net.set_normalisation(obs)
+        nets.append(net)
+    blobs = [export_onnx(n) for n in nets]
+    (tmp_path / "config.toml").write_text('system = "fast"\n')
+    for i, b in enumerate(blobs):
+        (tmp_path / f"policy-{i:03d}.onnx").write_bytes(b)
+
+    # the average net, built in torch, answers like the averaged ONNX graph
+    mean_net = PolicyNet()
+    with torch.no_grad():
+        for name, p in mean_net.state_dict().items():
+            p.copy_(torch.stack([n.state_dict()[name] for n in nets]).mean(0))
+    y = obs[:16].astype(np.float32)
+    avg = average_policies(blobs)
+    assert np.allclose(run_onnx(avg, y), run_onnx(export_onnx(mean_net), y), atol=1e-5)
+    assert not np.allclose(run_onnx(avg, y), run_onnx(blobs[2], y), atol=1e-3)
+    # --average 2 ending at the last iteration is iterations 1 and 2
+    two, cfg = _run_policy(tmp_path, None, 2)
+    assert cfg == {"system": "fast"}
+    assert np.allclose(run_onnx(two, y), run_onnx(average_policies(blobs[1:]), y), atol=1e-6)
+    with pytest.raises(SystemExit, match="missing"):
+        _run_policy(tmp_path, 1, 3)  # would need iteration -1
+    # another input normalisation cannot be averaged
+    other = PolicyNet()
+    other.set_normalisation(obs * 2.0)
+    with pytest.raises(ValueError, match="normalises its input differently"):
+        average_policies([blobs[0], export_onnx(other)])
+    m = onnx.load_from_string(blobs[0])
+    w = next(i for i in m.graph.initializer if i.name not in ("obs_mean", "obs_std"))
+    w.CopyFrom(numpy_helper.from_array(np.zeros((3, 3), np.float32), w.name))
+    with pytest.raises(ValueError, match="other weights"):
+        average_policies([blobs[0], m.SerializeToString()])
+
+
+def test_eval_takes_a_policy_file(tmp_path, capsys):
+    import pytest
+
+    from toolchain.gps.policy_net import PolicyNet, export_onnx
+
+    (tmp_path / "p.onnx").write_bytes(export_onnx(PolicyNet()))
+    out = tmp_path / "eval"
+    args = ["eval", "--policy", str(tmp_path / "p.onnx"), "--trials", "1", "--seconds", "2"]
+    assert main([*args, "--workers", "1", "--no-progress", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["controller"] == "p" and len(res["per_trial"]) == 1
+    with pytest.raises(SystemExit, match="no policy file"):
+        main(["eval", "--policy", str(tmp_path / "missing.onnx"), "--out", str(out)])
