@@ -298,7 +298,7 @@ def retrain_bundle(
 
     try:
         from toolchain import knn
-        from toolchain.export import knn_onnx, knn_rows, run_onnx, write_bundle
+        from toolchain.export import knn_onnx, knn_rows, run_onnx, run_onnx_each, write_bundle
     except ImportError as err:
         return [f"retraining the classifier needs the toolchain extra ({err})"], {}
     if len(recorded) < 3:
@@ -342,7 +342,7 @@ def retrain_bundle(
         return problems, report
     model = knn.train(x, y, k)
     new_blob = knn_onnx(model)
-    equal = int(np.sum(run_onnx(new_blob, rec_x) == model.predict(rec_x)))
+    equal = int(np.sum(run_onnx_each(new_blob, rec_x) == model.predict(rec_x)))
     if equal != len(rec_y):
         return [
             f"the exported classifier differs from scikit-learn on {len(rec_y) - equal} samples"

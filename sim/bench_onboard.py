@@ -113,15 +113,36 @@ def main(argv: list[str] | None = None) -> int:
         "--seconds", type=float, default=120.0, help="simulated seconds (10 control ticks each)"
     )
     p.add_argument("--bundle", default="models/quickstep-flat-normal")
+    p.add_argument(
+        "--compare",
+        default=None,
+        metavar="BUNDLE",
+        help="also replay the same recording to a service with this bundle, alternating with "
+        "--bundle (three replays each), and print the ratio of their control-tick p50s",
+    )
     a = p.parse_args(argv)
+    rate = system("normal").rate_m_s
     with tempfile.TemporaryDirectory() as tmp:
         res = run_hil(seconds=a.seconds, bundle=a.bundle, transport="tcp", out_dir=tmp)
         _print("closed-loop", res.service)
         periods = recorded_periods(Path(tmp) / "telemetry" / "bus.log")
-        with tempfile.TemporaryDirectory() as tmp2:
-            s = replay(periods, a.bundle, Path(tmp2), rate_m_s=system("normal").rate_m_s)
         print(f"replay: {len(periods)} recorded periods")
-        _print("replay", s)
+        if a.compare is None:
+            with tempfile.TemporaryDirectory() as tmp2:
+                _print("replay", replay(periods, a.bundle, Path(tmp2), rate_m_s=rate))
+            return 0
+        p50: dict[str, list[float]] = {a.bundle: [], a.compare: []}
+        for _ in range(3):  # alternate, so a slow spell of this shared machine hits both
+            for bundle in p50:
+                with tempfile.TemporaryDirectory() as tmp2:
+                    s = replay(periods, bundle, Path(tmp2), rate_m_s=rate)
+                _print(f"replay[{bundle}]", s)
+                p50[bundle].append(s["control_tick_p50_ms"])
+        mine, other = (sorted(v)[1] for v in p50.values())
+        print(
+            f"compare: control-tick p50, median of 3 replays: {a.bundle} {mine:.3f} ms, "
+            f"{a.compare} {other:.3f} ms, ratio {mine / other:.2f}"
+        )
     return 0
 
 

@@ -196,7 +196,7 @@ def _cmd_knn(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from toolchain import knn
-    from toolchain.export import knn_onnx, run_onnx
+    from toolchain.export import knn_onnx, run_onnx_each
     from toolchain.pool import WorldSpec
 
     u = np.asarray(json.loads(a.quickstep.read_text())["u_bar_b"])
@@ -219,8 +219,8 @@ def _cmd_knn(a: argparse.Namespace) -> int:
     x, y = x[:: a.subsample], y[:: a.subsample]
     model = knn.train(x, y, a.k, a.weights)
     rep = knn.report(model, xt, yt)
-    blob = knn_onnx(model, "matmul" if a.weights == "uniform" else "skl2onnx")
-    onnx_pred = run_onnx(blob, xt).reshape(-1)
+    blob = knn_onnx(model, "pruned" if a.weights == "uniform" else "skl2onnx")
+    onnx_pred = run_onnx_each(blob, xt).reshape(-1)  # one at a time, as on the robot
     skl_pred = model.predict(xt)
     rep["onnx_equals_sklearn"] = int(np.sum(onnx_pred == skl_pred))
     rep["train_samples"] = int(len(y))

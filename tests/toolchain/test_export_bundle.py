@@ -15,6 +15,7 @@ from toolchain.export import (
     linear_policy_onnx,
     quickstep_onnx,
     run_onnx,
+    run_onnx_each,
     write_bundle,
 )
 
@@ -42,11 +43,29 @@ def test_linear_and_quickstep_policies_match_python():
     assert np.allclose(run_onnx(quickstep_onnx(u), y), np.broadcast_to(u, (100, 24)), atol=1e-7)
 
 
-@pytest.mark.parametrize("method", ["matmul", "skl2onnx"])
+@pytest.mark.parametrize("method", ["pruned", "matmul", "skl2onnx"])
 def test_knn_onnx_equals_sklearn_on_every_sample(method):
     model, xt, _ = _knn()
-    pred = run_onnx(knn_onnx(model, method), xt).reshape(-1)
-    assert np.array_equal(pred, model.predict(xt))
+    blob = knn_onnx(model, method)
+    assert np.array_equal(run_onnx(blob, xt).reshape(-1), model.predict(xt))
+    assert np.array_equal(run_onnx_each(blob, xt[:200]).reshape(-1), model.predict(xt[:200]))
+
+
+def test_pruned_knn_falls_back_to_the_full_search_when_the_candidates_may_miss(monkeypatch):
+    import toolchain.export as export
+
+    model, xt, _ = _knn()
+    rng = np.random.default_rng(5)
+    # queries far from every row (random directions): the 64 candidates by the 18-component
+    # bound often miss a true neighbour there
+    far = classifier_features(rng.normal(size=(300, 24, 3)))
+    x = np.concatenate([xt[:200], far])
+    expected = model.predict(x)
+    assert np.array_equal(run_onnx_each(knn_onnx(model), x), expected)
+    monkeypatch.setattr(export, "KNN_PRUNE_MARGIN", -1e9)  # never take the full search
+    unchecked = run_onnx_each(knn_onnx(model), x)
+    assert np.array_equal(unchecked[:200], expected[:200])  # near the rows the candidates suffice
+    assert np.sum(unchecked[200:] != expected[200:]) > 0  # far from them the check is needed
 
 
 def test_knn_onnx_keeps_class_labels_that_are_not_0_to_n():
@@ -67,10 +86,37 @@ def test_knn_rows_give_back_the_training_rows_labels_and_k():
     assert k == 7
     assert np.allclose(x, sparse._fit_X, atol=1e-6)
     assert np.array_equal(y, 3 * model._y + 1)
+    x, y, k = knn_rows(knn_onnx(sparse, "matmul"))
+    assert k == 7 and np.allclose(x, sparse._fit_X, atol=1e-6)
+    legacy = _legacy_knn_graph(sparse._fit_X, 3 * model._y + 1, 7)  # bundles written before
+    x, y, k = knn_rows(legacy)
+    assert k == 7 and np.allclose(x, sparse._fit_X, atol=1e-6)
+    assert np.array_equal(y, 3 * model._y + 1)
     with pytest.raises(ValueError, match="not a MatMul kNN"):
         knn_rows(quickstep_onnx(np.full(24, 0.5)))
     with pytest.raises(ValueError, match="not a MatMul kNN"):
         knn_rows(b"not onnx at all")
+
+
+def _legacy_knn_graph(rows, labels, k):
+    """The initializers the first MatMul kNN graph stored (-2 rows^T, one-hot, classes, k)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    classes = np.unique(labels)
+    inits = {
+        "minus_two_t": np.ascontiguousarray(-2.0 * np.asarray(rows, np.float32).T),
+        "one_hot": np.eye(len(classes), dtype=np.float32)[np.searchsorted(classes, labels)],
+        "classes": classes.astype(np.int64),
+        "k": np.array([k], dtype=np.int64),
+    }
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "minus_two_t"], ["d"])],
+        "legacy",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, 72])],
+        [helper.make_tensor_value_info("d", TensorProto.FLOAT, [None, None])],
+        [numpy_helper.from_array(v, n) for n, v in inits.items()],
+    )
+    return helper.make_model(graph).SerializeToString()
 
 
 def test_knn_onnx_refuses_distance_weights():
