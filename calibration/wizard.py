@@ -42,10 +42,12 @@ from onboard.calibration_file import (
     dump_calibration,
     parse_calibration,
     pid_arrays,
+    with_imu_rotation,
 )
 from onboard.config import load_config
 from onboard.features import classifier_features
 from onboard.pid import SpoolPid
+from onboard.robot.orientation import matrix_to_rotvec, rotvecs_to_matrices
 from onboard.spool import N_SPOOLS, SpoolParams
 
 log = logging.getLogger("calibration")
@@ -333,6 +335,7 @@ def retrain_bundle(
         "samples_recorded": int(len(rec_y)),
         "k": k,
         "mount_angle_deg": [round(float(x), 2) for x in fit.angle_deg],
+        "imu_rotvec_rad": [[round(float(v), 6) for v in matrix_to_rotvec(r)] for r in fit.rotation],
         "face_residual_deg_median": round(float(np.median(fit.residual_deg)), 2),
         "base_accuracy_on_recorded": round(base_acc, 4),
         "turned_rows_accuracy_on_recorded": round(turned_acc, 4),
@@ -668,7 +671,14 @@ def _faces_step(
             if again:
                 ui.say(f"  run the wizard again to record faces {_module_list(sorted(again))}")
             return EXIT_REFUSED
+        # the mountings also go into the calibration file: the service's fusion (per-bar gravity
+        # and angular velocity for the policy's observation) reads the modules as mounted
+        rot = rotvecs_to_matrices(np.array(rep["imu_rotvec_rad"]))
+        text = with_imu_rotation(out.read_text(), rot)
+        parse_calibration(text, str(out))
+        out.write_text(text)
         ui.say(f"  wrote {dest}: point the service's [files] bundle at it")
+        ui.say(f"  added each module's IMU mounting to {out}")
     state.path.unlink(missing_ok=True)  # done: a new run starts afresh
     return EXIT_OK
 

@@ -1,8 +1,11 @@
 """The calibration file the onboard service loads (format in ``docs/calibration.md``).
 
 TOML, versioned and dated, one ``[[spool]]`` table per module in module order (module id = cable
-id), each with the spool model (``onboard.spool``), the PID gains and the fit residuals. The
-nominal file ``onboard/data/calibration-nominal.toml`` is the shipped default.
+id), each with the spool model (``onboard.spool``), the PID gains and the fit residuals, and
+optionally (written by the wizard's step 6; on every module or on none) the module's IMU
+mounting: ``imu_rotvec_rad``, the rotation R from the designed mounting (reading = R @ the
+designed module's reading) as a rotation vector. The nominal file
+``onboard/data/calibration-nominal.toml`` is the shipped default.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from onboard.errors import CalibrationFileError
+from onboard.robot.orientation import matrix_to_rotvec, rotvecs_to_matrices
 from onboard.spool import N_SPOOLS, SpoolParams
 
 CALIBRATION_FORMAT_VERSION = 1
@@ -50,6 +54,8 @@ class Calibration:
     pid: tuple[PidGains, ...]  # [24]
     residual_m: np.ndarray  # [24] RMS fit residual of each spool model (NaN: not fitted)
     source: str
+    # [24, 3, 3] IMU mounting (reading = R @ designed reading); None: as designed
+    imu_rotation: np.ndarray | None = None
 
     def pid_arrays(self) -> dict[str, np.ndarray]:
         return pid_arrays(self.pid)
@@ -87,7 +93,7 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
         raise CalibrationFileError(
             f"{source}: needs exactly {N_SPOOLS} [[spool]] tables, found {len(spools) if isinstance(spools, list) else 0}"
         )
-    r, k, l0, res, pid = [], [], [], [], []
+    r, k, l0, res, pid, imu = [], [], [], [], [], []
     for i, s in enumerate(spools):
         where = f"{source}: spool {i}"
         if not isinstance(s, dict) or s.get("module") != i:
@@ -104,6 +110,8 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
             raise CalibrationFileError(f"{where}: layer_m_per_rad {k[-1]} is implausible")
         if not 0.5 < l0[-1] < 3.0:
             raise CalibrationFileError(f"{where}: length_at_zero_m {l0[-1]} is implausible")
+        if "imu_rotvec_rad" in s:
+            imu.append(_rotvec(s["imu_rotvec_rad"], where))
         pid.append(
             PidGains(
                 _num(s, "kp", where),
@@ -111,6 +119,10 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
                 _num(s, "kd", where),
                 _num(s, "max_velocity_rad_s", where),
             )
+        )
+    if imu and len(imu) != N_SPOOLS:
+        raise CalibrationFileError(
+            f"{source}: imu_rotvec_rad is given for {len(imu)} of {N_SPOOLS} modules (all or none)"
         )
     try:
         params = SpoolParams(np.array(r), np.array(k), np.array(l0))
@@ -124,7 +136,23 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
         tuple(pid),
         np.array(res),
         source,
+        rotvecs_to_matrices(np.array(imu)) if imu else None,
     )
+
+
+def _rotvec(v: Any, where: str) -> np.ndarray:
+    ok = (
+        isinstance(v, list)
+        and len(v) == 3
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+    )
+    a = np.array(v, dtype=np.float64) if ok else np.full(3, np.nan)
+    if not np.all(np.isfinite(a)) or np.linalg.norm(a) > math.pi + 1e-4:  # 6-decimal rounding
+        raise CalibrationFileError(
+            f"{where}: imu_rotvec_rad must be three finite numbers, a rotation of at most pi "
+            f"rad, got {v!r}"
+        )
+    return a
 
 
 def load_calibration(path: str | Path | None = None) -> Calibration:
@@ -148,6 +176,7 @@ def dump_calibration(
     robot: str,
     residual_m: np.ndarray | None = None,
     comment: str = "",
+    imu_rotation: np.ndarray | None = None,
 ) -> str:
     """The TOML text of a calibration (the wizard writes it; the nominal file was made by it)."""
     lines = [f"# {line}" for line in comment.splitlines()] if comment else []
@@ -169,6 +198,8 @@ def dump_calibration(
         ]
         if np.isfinite(res[i]):
             lines.append(f"residual_m = {res[i]:.3g}")
+        if imu_rotation is not None:
+            lines.append(_imu_line(imu_rotation[i]))
         lines += [
             f"kp = {g.kp:.6g}",
             f"ki = {g.ki:.6g}",
@@ -177,6 +208,25 @@ def dump_calibration(
             "",
         ]
     return "\n".join(lines)
+
+
+def _imu_line(rotation: np.ndarray) -> str:
+    v = matrix_to_rotvec(np.asarray(rotation, dtype=np.float64))
+    return "imu_rotvec_rad = [" + ", ".join(f"{x:.6f}" for x in v) + "]"
+
+
+def with_imu_rotation(text: str, imu_rotation: np.ndarray) -> str:
+    """Calibration TOML ``text`` with every module's ``imu_rotvec_rad`` set (added after its
+    ``module = i`` line, or replaced); the rest of the text, comments included, is kept."""
+    out: list[str] = []
+    for line in text.splitlines():
+        if line.startswith("imu_rotvec_rad"):
+            continue
+        out.append(line)
+        key, _, value = line.partition("=")
+        if key.strip() == "module" and value.strip().isdigit() and int(value) < len(imu_rotation):
+            out.append(_imu_line(imu_rotation[int(value)]))
+    return "\n".join(out) + "\n"
 
 
 NOMINAL_PID = PidGains(kp=8.0, ki=1.0, kd=0.0, max_velocity_rad_s=34.0)

@@ -99,11 +99,15 @@ class Fused:
 
 
 class Fusion:
-    """Sensor fusion with a fixed calibration."""
+    """Sensor fusion with a fixed calibration: the spool models and, when the calibration file
+    has them, the modules' IMU mountings (``imu_rotation`` ``[24, 3, 3]``, reading = R @ the
+    designed module's reading; ``docs/calibration.md``)."""
 
-    def __init__(self, spools: SpoolParams) -> None:
+    def __init__(self, spools: SpoolParams, imu_rotation: np.ndarray | None = None) -> None:
         self.spools = spools
         self.bar, self.mount = module_mounts()
+        if imu_rotation is not None:  # module reading -> designed module frame -> bar body
+            self.mount = self.mount @ np.transpose(np.asarray(imu_rotation, float), (0, 2, 1))
         self._sum = np.zeros((6, N))  # [bar, module] = 1 where the module sits on the bar
         self._sum[self.bar, np.arange(N)] = 1.0
 

@@ -166,7 +166,7 @@ class Service:
         if self.calib is None:
             try:
                 self.calib = load_calibration(self.cfg.files.calibration or None)
-                self.fusion = Fusion(self.calib.spools)
+                self.fusion = Fusion(self.calib.spools, self.calib.imu_rotation)
                 self.pid = SpoolPid(**self.calib.pid_arrays())
                 log.info("calibration: loaded %s", self.calib.source)
             except CalibrationFileError as err:

@@ -6,6 +6,8 @@ the results are unit-free) and are pure.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from onboard.robot.topology import DELTA, FloatArray, topology
@@ -113,3 +115,31 @@ def random_rotation(rng: np.random.Generator) -> FloatArray:
     if np.linalg.det(qm) < 0:
         qm[:, 0] = -qm[:, 0]
     return qm
+
+
+def rotvecs_to_matrices(rv: np.ndarray) -> np.ndarray:
+    """Rotation vectors ``[n, 3]`` -> ``[n, 3, 3]`` (vectorised Rodrigues)."""
+    th = np.linalg.norm(rv, axis=1)
+    safe = np.where(th > 1e-12, th, 1.0)
+    k = rv / safe[:, None]
+    kx = np.zeros((len(rv), 3, 3))
+    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    kx -= kx.transpose(0, 2, 1)
+    s, c = np.sin(th)[:, None, None], (1.0 - np.cos(th))[:, None, None]
+    return np.eye(3) + s * kx + c * (kx @ kx)
+
+
+def matrix_to_rotvec(r: np.ndarray) -> np.ndarray:
+    """``[3, 3]`` rotation -> rotation vector ``[3]`` (log map, robust near pi)."""
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = math.acos(cos)
+    if angle < 1e-9:
+        return np.zeros(3)
+    if angle > math.pi - 1e-6:
+        # axis from the symmetric part: R = 2 a a^T - I
+        m = (r + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(m)))
+        axis = m[:, k] / math.sqrt(max(m[k, k], 1e-300))
+        return axis / np.linalg.norm(axis) * angle
+    w = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return w / (2.0 * math.sin(angle)) * angle

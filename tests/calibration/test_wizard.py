@@ -45,6 +45,17 @@ def test_wizard_calibrates_a_perturbed_robot_and_re_asks_bad_answers(tmp_path):
     # the modules are clocked by any angle: the mounting found is far from the design
     assert max(rep["mount_angle_deg"]) > 90
     assert "## Bottom-triangle data" in (tmp_path / "report" / "report.md").read_text()
+    # ... and written into the calibration file, for the service's fusion: R ~ err^T per module
+    rot = load_calibration(tmp_path / "calibration.toml").imu_rotation
+    left = np.einsum("mij,mjk->mik", rot, perturbed_imus(7))  # identity where the fit is exact
+    off = np.degrees(np.arccos(np.clip((np.trace(left, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    # (about 4 deg: the fit's reference is the shipped rows' per-face mean, taken while rolling)
+    assert np.median(off) < 6 and off.max() < 10, off.round(1)
+    designed = np.degrees(
+        np.arccos(np.clip((np.trace(perturbed_imus(7), axis1=1, axis2=2) - 1) / 2, -1, 1))
+    )
+    assert np.median(designed) > 30  # reading the modules as designed would be far off
+    assert "added each module's IMU mounting" in text
     assert "'abc' is not a number" in text and "outside the plausible" in text
     assert "'maybe' is not yes or no" in text
     err = _errors(tmp_path / "calibration.toml", spools)

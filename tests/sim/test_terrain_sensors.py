@@ -103,3 +103,26 @@ def test_mounting_errors_turn_each_module_reading_by_its_own_rotation():
     # the module as mounted reads the designed frame's vector turned by err^T
     assert np.allclose(fb.accel_m_s2, np.einsum("mji,mj->mi", err, fa.accel_m_s2), atol=1e-9)
     assert np.allclose(fb.encoder_rad, fa.encoder_rad)
+
+
+def test_fusion_with_the_imu_mountings_reads_the_bars_as_designed():
+    from onboard.sensing import Fusion, SensorTable
+    from sim.sensors import mount_errors
+
+    err = mount_errors(np.random.default_rng(2), 180.0, 3.0)
+    a = Episode(SimConfig(), T.flat(), noise=NoiseParams.none())
+    b = Episode(SimConfig(), T.flat(), noise=NoiseParams.none(), mount_error=err)
+    fa, fb = a.reset(seed=3).sensors, b.reset(seed=3).sensors
+
+    def fused(frame, fusion):
+        t = SensorTable()
+        t.accel[:], t.gyro[:] = frame.accel_m_s2, frame.gyro_rad_s
+        return fusion.fuse(t)
+
+    spools = SpoolParams.nominal()
+    truth = fused(fa, Fusion(spools)).bar_up_body  # designed mounting, read as designed
+    wrong = fused(fb, Fusion(spools)).bar_up_body  # as mounted, read as designed
+    right = fused(fb, Fusion(spools, np.transpose(err, (0, 2, 1)))).bar_up_body
+    ang = lambda u, v: np.degrees(np.arccos(np.clip(np.sum(u * v, axis=1), -1, 1)))  # noqa: E731
+    assert ang(right, truth).max() < 1e-6
+    assert ang(wrong, truth).max() > 30
