@@ -85,6 +85,8 @@ def _run_policy(
     iterations' policies, ending at ``iteration`` (default: the last one)."""
     import tomllib
 
+    if not (run / "config.toml").is_file():
+        raise SystemExit(f"{run} is not a training run directory (no config.toml)")
     cfg = tomllib.loads((run / "config.toml").read_text())
     if average is None:
         name = "policy.onnx" if iteration is None else f"policy-{iteration:03d}.onnx"
