@@ -229,7 +229,7 @@ class Service:
                 "; ".join(faults),
             )
         sent_ok = True
-        t_pid: float | None = None
+        t_pid = t_policy  # replaced just before the commands are sent
         if hold or measured is None or self.pid is None or self.calib is None:
             if measured is not None:
                 self.setpoint_m = measured.copy()
@@ -238,6 +238,7 @@ class Service:
                 self.pid.reset()
             if self.policy is not None and faults:
                 self.policy.reset()
+            t_pid = time.perf_counter()
             sent_ok = self.io.send(codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool)), t)
         else:
             if self.setpoint_m is None:
@@ -279,9 +280,8 @@ class Service:
             sec = self.section_s
             sec["checks"] += t_checks - start
             sec["policy"] += t_policy - t_checks
-            if t_pid is not None:
-                sec["pid"] += t_pid - t_policy
-                sec["send"] += t_send - t_pid
+            sec["pid"] += t_pid - t_policy
+            sec["send"] += t_send - t_pid
             sec["report"] += start + spent - t_send
         if spent > self.period:
             self.overruns += 1
