@@ -91,6 +91,8 @@ class Telemetry:
 
     def _write_loop(self) -> None:
         while (record := self._queue.get()) is not None:
+            if isinstance(record.get("obs"), np.ndarray):
+                record["obs"] = obs_summary(record["obs"])
             try:
                 self.ticks.write(json.dumps(_jsonable(record), separators=(",", ":")) + "\n")
             except Exception as err:  # a full disk must not stop the robot
@@ -104,6 +106,16 @@ class Telemetry:
         self.ticks.close()
         if self.bus is not None:
             self.bus.stop()
+
+
+def obs_summary(y: np.ndarray) -> dict[str, Any]:
+    """The telemetry's summary of an observation (``docs/layout.md``): rest-length range in
+    units of b, the largest bar angular velocity, the reduced waypoint direction in degrees."""
+    return {
+        "rest_b": [float(y[1:25].min()), float(y[1:25].max())],
+        "omega_max": float(np.abs(y[25:43]).max()),
+        "nu_deg": math.degrees(math.atan2(float(y[44]), float(y[43]))),
+    }
 
 
 def _jsonable(x: Any) -> Any:
@@ -308,20 +320,17 @@ class Service:
                 rec["face_type"] = "delta" if r.remap.face_type == DELTA else "lambda"
                 rec["reflect"] = r.remap.reflect
             if r.observation is not None:
-                y = r.observation
-                rec["obs"] = {
-                    "rest_b": [float(y[1:25].min()), float(y[1:25].max())],
-                    "omega_max": float(np.abs(y[25:43]).max()),
-                    "nu_deg": math.degrees(math.atan2(float(y[44]), float(y[43]))),
-                }
+                rec["obs"] = r.observation  # summarised by the writer thread (obs_summary)
         if self.policy is not None and self.policy.tracker is not None:
             rec["edge_crossings"] = self.policy.tracker.crossings
+        # the arrays are handed over, not copied: the service only ever rebinds these names to
+        # new arrays (setpoint + step, measured.copy(), a new result), never writes into them
         if self.setpoint_m is not None:
-            rec["setpoint_m"] = self.setpoint_m.copy()
+            rec["setpoint_m"] = self.setpoint_m
         if self.targets_m is not None:
-            rec["targets_m"] = self.targets_m.copy()
+            rec["targets_m"] = self.targets_m
         if measured is not None:
-            rec["measured_m"] = measured.copy()
+            rec["measured_m"] = measured
         self.telemetry.line(rec)
 
     # --- loop ------------------------------------------------------------------------------------

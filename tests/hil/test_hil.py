@@ -25,6 +25,11 @@ def test_hil_60s_constant_heading(tmp_path, transport):
     assert res.ticks >= 599
     ticks = _ticks(tmp_path)
     assert [t["tick"] for t in ticks] == list(range(len(ticks))), "no telemetry line lost"
+    running = [t for t in ticks if "obs" in t]
+    assert len(running) > 500
+    obs = running[-1]["obs"]  # the writer thread's summary of the observation
+    assert 0.25 <= obs["rest_b"][0] <= obs["rest_b"][1] <= 0.75 and obs["omega_max"] >= 0
+    assert len(running[-1]["setpoint_m"]) == 24 and len(running[-1]["measured_m"]) == 24
     assert (tmp_path / "ground_track.png").stat().st_size > 5000
     import can
 
