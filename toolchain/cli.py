@@ -301,6 +301,21 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
     return 0
 
 
+def _add_run_policy_options(p: argparse.ArgumentParser) -> None:
+    """``--iteration`` and ``--average``, which pick the policy of a ``--run`` (``_run_policy``)."""
+    p.add_argument(
+        "--iteration", type=int, default=None, help="with --run: that iteration's policy-NNN.onnx"
+    )
+    p.add_argument(
+        "--average",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --run: the weight average of the last N iterations' policies (ending at "
+        "--iteration, default the last one; docs/training.md)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m toolchain",
@@ -339,17 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--run", type=Path, help="training run directory (its policy.onnx; symmetry-off runs too)"
     )
-    e.add_argument(
-        "--iteration", type=int, default=None, help="with --run: that iteration's policy-NNN.onnx"
-    )
-    e.add_argument(
-        "--average",
-        type=int,
-        default=None,
-        metavar="N",
-        help="with --run: the weight average of the last N iterations' policies (ending at "
-        "--iteration, default the last one; docs/training.md)",
-    )
+    _add_run_policy_options(e)
     e.add_argument(
         "--seed-base",
         type=int,
@@ -428,17 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument(
         "--run", type=Path, help="training run directory from `train` (its policy.onnx)"
     )
-    b.add_argument(
-        "--iteration", type=int, default=None, help="with --run: that iteration's policy-NNN.onnx"
-    )
-    b.add_argument(
-        "--average",
-        type=int,
-        default=None,
-        metavar="N",
-        help="with --run: the weight average of the last N iterations' policies (ending at "
-        "--iteration, default the last one; docs/training.md)",
-    )
+    _add_run_policy_options(b)
     b.add_argument("--classifier", type=Path, required=True, help="classifier.onnx from `knn`")
     b.add_argument("--evaluation", type=Path, default=None, help="results.json from `eval`")
     b.add_argument("--out", type=Path, required=True)
