@@ -31,6 +31,10 @@ class SpoolFit:
         return not self.problems
 
 
+def _design(th: np.ndarray) -> np.ndarray:
+    return np.stack([np.ones_like(th), -th, -0.5 * th * th], axis=1)
+
+
 def fit_spool(theta_rad: np.ndarray, length_m: np.ndarray) -> SpoolFit:
     """Least squares of L = L_zero - r0 theta - kappa theta^2 / 2 (``onboard.spool``) to
     (encoder angle, measured rest length) pairs; the plausibility problems, if any, say why."""
@@ -45,7 +49,7 @@ def fit_spool(theta_rad: np.ndarray, length_m: np.ndarray) -> SpoolFit:
         return SpoolFit(math.nan, math.nan, math.nan, math.nan, len(th), ("fewer than 4 points",))
     if np.ptp(th) < MIN_SPAN_RAD:
         problems.append(f"the points span {np.ptp(th):.0f} rad, need >= {MIN_SPAN_RAD:.0f}")
-    x = np.stack([np.ones_like(th), -th, -0.5 * th * th], axis=1)
+    x = _design(th)
     coef, *_ = np.linalg.lstsq(x, y, rcond=None)
     l0, r0, kappa = (float(c) for c in coef)
     resid = float(np.sqrt(np.mean((x @ coef - y) ** 2)))
@@ -66,6 +70,44 @@ def fit_spool(theta_rad: np.ndarray, length_m: np.ndarray) -> SpoolFit:
             f"RMS residual {1000 * resid:.1f} mm > {1000 * MAX_RESIDUAL_M:.0f} mm (a misread length?)"
         )
     return SpoolFit(l0, r0, kappa, resid, len(th), tuple(problems))
+
+
+# the layering term is known "to within the tolerance" when this many standard errors fit in it
+LAYER_SIGMAS = 3.0
+LAYER_FLOOR_M_PER_RAD = 1e-6  # relative errors are taken against at least this much layering
+
+
+def layer_precision(
+    thetas: list[np.ndarray], lengths: list[np.ndarray]
+) -> tuple[float, np.ndarray]:
+    """How well the spool fits know their layering term: the measurement sigma pooled over every
+    spool's residuals (one rule, one technician), and per spool the 1-sigma standard error of
+    kappa relative to the fitted kappa (``sigma sqrt((X'X)^-1)_kk / kappa``, inf below 4 points).
+    The wizard measures more rounds until ``LAYER_SIGMAS`` of it fit in its tolerance."""
+    rss, dof = 0.0, 0
+    per: list[tuple[float, float] | None] = []
+    for th_in, y_in in zip(thetas, lengths, strict=True):
+        th, y = np.asarray(th_in, dtype=np.float64), np.asarray(y_in, dtype=np.float64)
+        ok = np.isfinite(th) & np.isfinite(y)
+        th, y = th[ok], y[ok]
+        if len(th) < 4:
+            per.append(None)
+            continue
+        x = _design(th)
+        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+        rss += float(np.sum((x @ coef - y) ** 2))
+        dof += len(th) - 3
+        per.append((float(np.linalg.pinv(x.T @ x)[2, 2]), float(coef[2])))
+    sigma = math.sqrt(rss / dof) if dof else math.nan
+    rel = np.array(
+        [
+            math.inf
+            if v is None or not dof
+            else sigma * math.sqrt(max(v[0], 0.0)) / max(abs(v[1]), LAYER_FLOOR_M_PER_RAD)
+            for v in per
+        ]
+    )
+    return sigma, rel
 
 
 @dataclass(frozen=True)

@@ -114,6 +114,8 @@ def run_wizard(
     tau_s: np.ndarray,
     *,
     repeats: int = 4,
+    layer_tolerance: float = 0.0,
+    max_repeats: int = 48,
     silent: set[int] | None = None,
     mistakes: dict[str, list[str]] | None = None,
     stop_after: int | None = None,
@@ -126,7 +128,8 @@ def run_wizard(
     technician: dict[str, Any] | None = None,
 ) -> tuple[int, Technician]:
     """The wizard in a pseudo-terminal against the bench robot; returns its exit code and the
-    technician (with the transcript). ``faces`` > 0 runs step 6 too (``--faces``), retraining
+    technician (with the transcript). ``layer_tolerance`` 0 (the default here, not the wizard's)
+    measures exactly ``repeats`` rounds. ``faces`` > 0 runs step 6 too (``--faces``), retraining
     ``bundle``'s classifier into ``work/bundle``; ``technician`` sets ``Technician`` fields
     (``skip_faces``, ``wrong_faces``, ``disturb``)."""
     from onboard.bus.tcphub import Hub, TcpHubBus
@@ -157,6 +160,8 @@ def run_wizard(
         "--out", str(work / "calibration.toml"),
         "--report", str(work / "report"),
         "--repeats", str(repeats),
+        "--layer-tolerance", str(layer_tolerance),
+        "--max-repeats", str(max_repeats),
         "--faces", str(faces),
         "--bundle", str(bundle),
         "--bundle-out", str(work / "bundle"),
@@ -247,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m calibration.technician", description=__doc__)
     p.add_argument("--out", default="out/calibration-sim")
     p.add_argument("--repeats", type=int, default=4)
+    p.add_argument("--layer-tolerance", type=float, default=0.02)
+    p.add_argument("--max-repeats", type=int, default=48)
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--faces", type=int, default=20, help="faces for step 6 (0 skips it)")
     a = p.parse_args(argv)
@@ -256,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
         spools,
         tau,
         repeats=a.repeats,
+        layer_tolerance=a.layer_tolerance,
+        max_repeats=a.max_repeats,
         echo=True,
         faces=a.faces,
         mount_error=perturbed_imus(a.seed),

@@ -7,6 +7,8 @@ onboard service. Steps (``docs/calibration.md``):
 1. bus check: all 24 modules answer, no faults, each module's encoder follows its own commands;
 2. spool model: the wizard turns every spool to a few positions, the technician measures the
    cable lengths; L = L_zero - r0 theta - kappa theta^2 / 2 is fitted per spool (layering);
+   after ``--repeats`` rounds it offers more rounds of the spools whose layering term is not yet
+   known to ``--layer-tolerance``, and asks only those;
 3. motor response: a velocity step per spool gives the time constant; PID gains by the rule in
    ``calibration.fit.pid_gains``;
 4. tracking test: the new gains and models follow a commanded rest-length wave;
@@ -33,7 +35,15 @@ from typing import Any
 import numpy as np
 
 from calibration.faces import face_nodes, face_order
-from calibration.fit import MotorFit, SpoolFit, fit_motor, fit_spool, pid_gains
+from calibration.fit import (
+    LAYER_SIGMAS,
+    MotorFit,
+    SpoolFit,
+    fit_motor,
+    fit_spool,
+    layer_precision,
+    pid_gains,
+)
 from calibration.link import PERIOD_S, LinkError, RobotLink
 from calibration.prompts import NoAnswer, Prompter, load_answers, parse_number, parse_text
 from onboard.calibration_file import (
@@ -63,13 +73,11 @@ FACES_SECTION = "## Bottom-triangle data"  # report.md heading of step 6
 MIN_TURNED_ACCURACY = 0.9  # of the recorded samples, by the shipped rows turned alone
 
 
-def plan(repeats: int) -> list[tuple[int, int]]:
-    """(position, repeat) in the order measured: back and forth so repeats are independent."""
-    out = []
-    for r in range(repeats):
-        order = range(len(POSITIONS_M)) if r % 2 == 0 else reversed(range(len(POSITIONS_M)))
-        out += [(p, r) for p in order]
-    return out
+def round_positions(r: int) -> list[int]:
+    """The positions of round ``r`` in the order measured: back and forth, so repeats are
+    independent."""
+    order = list(range(len(POSITIONS_M)))
+    return order if r % 2 == 0 else order[::-1]
 
 
 class State:
@@ -150,8 +158,25 @@ class BusProblem(RuntimeError):
     pass
 
 
-def measure_spools(link: Any, ui: Prompter, state: State, repeats: int) -> None:
-    """Step 2: turn the spools to each position, ask the 24 lengths."""
+def _spool_points(state: State, before_round: int | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    rows = [x for x in state.measurements if before_round is None or x["repeat"] < before_round]
+    th = [np.array([x["theta_rad"] for x in rows if x["module"] == m]) for m in range(N_SPOOLS)]
+    y = [np.array([x["length_m"] for x in rows if x["module"] == m]) for m in range(N_SPOOLS)]
+    return th, y
+
+
+def measure_spools(
+    link: Any,
+    ui: Prompter,
+    state: State,
+    repeats: int,
+    tolerance: float = 0.0,
+    max_repeats: int = 0,
+) -> None:
+    """Step 2: turn the spools to each position, ask the 24 lengths; ``repeats`` rounds, then
+    (``tolerance`` > 0) more rounds of the spools whose layering term is not yet known to within
+    ``tolerance`` (``LAYER_SIGMAS`` standard errors, ``calibration.fit.layer_precision``), up to
+    ``max_repeats`` rounds in all; the technician may stop after the first ``repeats``."""
     ui.say("\n== Step 2/6: spool model ==")
     ui.say(
         "  At each position, measure every cable from the mark at its spool exit to the centre "
@@ -159,47 +184,84 @@ def measure_spools(link: Any, ui: Prompter, state: State, repeats: int) -> None:
     )
     nominal = SpoolParams.nominal()
     done = {(m["position"], m["repeat"], m["module"]) for m in state.measurements}
-    steps = plan(repeats)
-    for i, (p, r) in enumerate(steps):
-        if all((p, r, m) in done for m in range(N_SPOOLS)):
-            continue
-        ui.say(
-            f"\n  Position {i + 1}/{len(steps)}: turning the spools (nominal {POSITIONS_M[p]:.2f} m) ..."
-        )
-        # a fresh spot each repeat, at most 2.45 rad from the position (the travel's margin)
-        shift = 0.7 * (r % 4) + 0.35 * ((r // 4) % 2)
-        target = nominal.angle(np.full(N_SPOOLS, POSITIONS_M[p])) + shift
-        reached = link.move_to(target)
-        for m in range(N_SPOOLS):
-            if (p, r, m) in done:
+    steps = state.data["steps"]
+    r = 0
+    while r < max(repeats, max_repeats if tolerance > 0 else 0):
+        modules = list(range(N_SPOOLS))
+        if r >= repeats:
+            sigma, rel = layer_precision(*_spool_points(state, before_round=r))
+            spread = LAYER_SIGMAS * rel
+            modules = [int(m) for m in np.flatnonzero(spread > tolerance)]
+            worst = int(np.argmax(spread))
+            if not modules:
+                ui.say(
+                    f"\n  layering known to within {100 * spread.max():.1f} % on every spool "
+                    f"({LAYER_SIGMAS:.0f} standard errors; measurements scatter "
+                    f"{1000 * sigma:.2f} mm): enough"
+                )
+                break
+            if "more_rounds" not in steps:
+                # rounds each spool needs: the standard error falls as 1/sqrt(rounds)
+                need = np.minimum(np.ceil(r * (spread / tolerance) ** 2), max_repeats) - r
+                more = int(need.max())
+                lengths = int(len(POSITIONS_M) * need[need > 0].sum())
+                ui.say(
+                    f"\n  After {r} rounds the layering term is known to within "
+                    f"{100 * spread.max():.1f} % (module {worst:02d}; {LAYER_SIGMAS:.0f} standard "
+                    f"errors, measurements scatter {1000 * sigma:.2f} mm); {len(modules)} spools "
+                    f"are above the {100 * tolerance:.1f} % tolerance. About {more} more rounds "
+                    f"of those spools (~{lengths} lengths) would bring every spool within it. "
+                    "The other parameters are already known far better; without more rounds "
+                    "the calibration is still usable."
+                )
+                steps["more_rounds"] = ui.yes("more", "Measure the layering further?")
+                state.save()
+            if not steps["more_rounds"]:
+                break
+            ui.say(
+                f"\n  Round {r + 1}: {len(modules)} spools above {100 * tolerance:.1f} % "
+                f"(worst {100 * spread.max():.1f} %, module {worst:02d})"
+            )
+        for k, p in enumerate(round_positions(r)):
+            ask = [m for m in modules if (p, r, m) not in done]
+            if not ask:
                 continue
-            mm = ui.ask(
-                f"length.p{p}.r{r}.m{m:02d}",
-                f"    cable of module {m:02d}: length in mm",
-                parse_number(*LENGTH_RANGE_MM, "mm"),
+            ui.say(
+                f"\n  Round {r + 1}, position {k + 1}/{len(POSITIONS_M)}: turning the spools "
+                f"(nominal {POSITIONS_M[p]:.2f} m) ..."
             )
-            state.measurements.append(
-                {
-                    "position": p,
-                    "repeat": r,
-                    "module": m,
-                    "theta_rad": float(reached[m]),
-                    "length_m": mm / 1000.0,
-                }
+            # a fresh spot each repeat, at most 2.45 rad from the position (the travel's margin)
+            shift = 0.7 * (r % 4) + 0.35 * ((r // 4) % 2)
+            target = nominal.angle(np.full(N_SPOOLS, POSITIONS_M[p])) + shift
+            reached = link.move_to(target)
+            for m in ask:
+                mm = ui.ask(
+                    f"length.p{p}.r{r}.m{m:02d}",
+                    f"    cable of module {m:02d}: length in mm",
+                    parse_number(*LENGTH_RANGE_MM, "mm"),
+                )
+                state.measurements.append(
+                    {
+                        "position": p,
+                        "repeat": r,
+                        "module": m,
+                        "theta_rad": float(reached[m]),
+                        "length_m": mm / 1000.0,
+                    }
+                )
+                state.save()
+        r += 1
+    else:
+        if tolerance > 0 and r > repeats:
+            _, rel = layer_precision(*_spool_points(state))
+            ui.say(
+                f"\n  stopped after {r} rounds (--max-repeats): layering known to within "
+                f"{100 * LAYER_SIGMAS * rel.max():.1f} %"
             )
-            state.save()
 
 
 def fit_all(state: State) -> list[SpoolFit]:
-    fits = []
-    for m in range(N_SPOOLS):
-        rows = [x for x in state.measurements if x["module"] == m]
-        fits.append(
-            fit_spool(
-                np.array([x["theta_rad"] for x in rows]), np.array([x["length_m"] for x in rows])
-            )
-        )
-    return fits
+    return [fit_spool(th, y) for th, y in zip(*_spool_points(state), strict=True)]
 
 
 def motor_response(link: Any, ui: Prompter) -> tuple[list[MotorFit], np.ndarray, np.ndarray]:
@@ -403,13 +465,16 @@ def write_report(
     """``report.md`` and ``spool_fits.png`` in ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = [
-        "| module | L_zero m | r0 mm | kappa m/rad^2 | residual mm | tau ms | kp | ki | tracking RMS mm |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| module | L_zero m | r0 mm | kappa m/rad^2 | kappa +- % | residual mm | tau ms | kp | ki "
+        "| tracking RMS mm |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    sigma, rel = layer_precision(*_spool_points(state))
     for m in range(N_SPOOLS):
         f, mo, g = fits[m], motors[m] if motors else None, gains[m] if gains else None
         rows.append(
             f"| {m} | {f.length_at_zero_m:.4f} | {1000 * f.radius_m:.3f} | {f.layer_m_per_rad:.3e} | "
+            f"{100 * LAYER_SIGMAS * rel[m]:.1f} | "
             f"{1000 * f.residual_m:.2f} | {1000 * mo.tau_s if mo else math.nan:.0f} | "
             f"{g.kp if g else math.nan:.2f} | {g.ki if g else math.nan:.2f} | "
             f"{1000 * track_rms[m] if track_rms is not None else math.nan:.2f} |"
@@ -421,7 +486,9 @@ def write_report(
         [
             "# Calibration report",
             "",
-            f"Date: {dt.date.today().isoformat()}. Measurements: {len(state.measurements)}.",
+            f"Date: {dt.date.today().isoformat()}. Measurements: {len(state.measurements)}. "
+            f"Lengths scatter {1000 * sigma:.2f} mm about the fits (pooled); kappa +- is "
+            f"{LAYER_SIGMAS:.0f} standard errors of the layering term, relative.",
             "",
             verdict,
             "",
@@ -470,7 +537,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--report", default="calibration-report", help="directory for the report")
     p.add_argument("--state", help="progress file (default: <out>.state.json)")
     p.add_argument("--answers", help="answers file (TOML or JSON, question id -> answer)")
-    p.add_argument("--repeats", type=int, default=4, help="measurements per position")
+    p.add_argument(
+        "--repeats", type=int, default=4, help="rounds of measurements (3 positions) at least"
+    )
+    p.add_argument(
+        "--layer-tolerance",
+        type=float,
+        default=0.02,
+        help="then more rounds of the spools whose layering term is not known to within this "
+        f"fraction ({LAYER_SIGMAS:.0f} standard errors); you are asked first; 0: no more rounds",
+    )
+    p.add_argument("--max-repeats", type=int, default=48, help="rounds at most")
     p.add_argument(
         "--faces",
         type=int,
@@ -507,7 +584,14 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
     ui.say(
         "It will: check the bus and the module numbering; turn every spool to "
         f"{len(POSITIONS_M)} positions {a.repeats} times and ask you the 24 cable lengths each "
-        f"time ({len(POSITIONS_M) * a.repeats * N_SPOOLS} lengths); step-test the motors; "
+        f"time ({len(POSITIONS_M) * a.repeats * N_SPOOLS} lengths)"
+        + (
+            f", then offer more rounds of the spools whose layering term is not yet known to "
+            f"within {100 * a.layer_tolerance:g} % (up to {a.max_repeats} rounds)"
+            if a.layer_tolerance > 0 and a.max_repeats > a.repeats
+            else ""
+        )
+        + "; step-test the motors; "
         "compute PID gains; run a tracking test; write the calibration file and a report"
         + (
             f"; then, with the cables hooked back, record the accelerometers on {a.faces} "
@@ -544,7 +628,7 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
             if written and Path(written).is_file():
                 ui.say(f"\n  steps 2-5 done before: {written}")
                 return _faces_step(a, ui, link, state, cfg)
-            measure_spools(link, ui, state, a.repeats)
+            measure_spools(link, ui, state, a.repeats, a.layer_tolerance, a.max_repeats)
         except (BusProblem, LinkError) as err:
             ui.say(f"\n  STOP: {err}")
             return EXIT_BUS

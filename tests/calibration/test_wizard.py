@@ -1,6 +1,8 @@
 """The wizard end to end through its real prompts in a pseudo-terminal, against the bench robot
 with every spool perturbed, answered by the simulated technician."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -129,15 +131,46 @@ def test_implausible_measurements_are_refused_with_the_reason(tmp_path):
     assert "Refused" in (tmp_path / "report" / "report.md").read_text()
 
 
+def test_more_rounds_measure_only_the_imprecise_spools_until_the_tolerance(tmp_path):
+    """Smoke version of the slow test below: a loose tolerance is reached in a few rounds."""
+    spools, tau = perturbed_robot(7)
+    rc, tech = run_wizard(tmp_path, spools, tau, repeats=2, layer_tolerance=0.08)
+    text = "\n".join(tech.transcript)
+    assert rc == 0, text[-2000:]
+    assert "After 2 rounds the layering term is known to within" in text
+    assert "(id more)" in text
+    assert "on every spool (3 standard errors" in text and ": enough" in text
+    # the third round asked only the spools above the tolerance, not all 24 again
+    third = set(re.findall(r"\(id length\.p\d\.r2\.m(\d\d)\)", text))
+    assert 0 < len(third) < 24, third
+    assert tech.answered > 144
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "kappa +- %" in report
+    err = _errors(tmp_path / "calibration.toml", spools)
+    assert err["layer_m_per_rad"].max() < 0.08
+
+
+def test_the_technician_may_decline_more_rounds(tmp_path):
+    spools, tau = perturbed_robot(7)
+    rc, tech = run_wizard(
+        tmp_path, spools, tau, repeats=2, layer_tolerance=0.02, mistakes={"more": ["n"]}
+    )
+    text = "\n".join(tech.transcript)
+    assert rc == 0, text[-2000:]
+    assert "above the 2.0 % tolerance. About" in text
+    assert tech.answered == 144  # nothing more asked
+    assert (tmp_path / "calibration.toml").exists()
+
+
 @pytest.mark.slow
 def test_full_wizard_recovers_every_spool_within_2_percent(tmp_path):
-    """The issue's target: 4 repeats x 3 positions = 12 lengths per spool."""
+    """The issue's target, with the wizard's defaults: 4 rounds, then more rounds of the spools
+    whose layering is not yet known to 2 % (3 standard errors)."""
     spools, tau = perturbed_robot(7)
-    rc, tech = run_wizard(tmp_path, spools, tau, repeats=4)
+    rc, tech = run_wizard(tmp_path, spools, tau, repeats=4, layer_tolerance=0.02)
     assert rc == 0
     err = _errors(tmp_path / "calibration.toml", spools)
     assert err["radius_m"].max() < 0.02
     assert err["length_at_zero_m"].max() < 0.02
-    # layering: measured 1.5 % mean, 4.9 % worst (docs/calibration.md); the 2 % target for
-    # every spool needs better length measurements than a steel rule's
-    assert err["layer_m_per_rad"].mean() < 0.02
+    # measured: 1.76 % worst, 0.50 % mean, 2,604 lengths (docs/calibration.md)
+    assert err["layer_m_per_rad"].max() < 0.02
