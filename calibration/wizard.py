@@ -158,7 +158,9 @@ class BusProblem(RuntimeError):
     pass
 
 
-def _spool_points(state: State, before_round: int | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _spool_points(
+    state: State, before_round: int | None = None
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
     rows = [x for x in state.measurements if before_round is None or x["repeat"] < before_round]
     th = [np.array([x["theta_rad"] for x in rows if x["module"] == m]) for m in range(N_SPOOLS)]
     y = [np.array([x["length_m"] for x in rows if x["module"] == m]) for m in range(N_SPOOLS)]
