@@ -21,8 +21,12 @@ class ControlConfig:
     clock: str = "monotonic"  # "monotonic" (robot) or "bus" (lock-step with a simulated robot)
     heading_deg: float = 0.0  # commanded direction in the first bottom triangle's frame
     debounce: int = 3
+    # PM QoS wake-up latency held while running (onboard.latency): -1 off, 0 keeps CPUs polling
+    cpu_dma_latency_us: int = -1
 
     def __post_init__(self) -> None:
+        if not -1 <= self.cpu_dma_latency_us <= 1_000_000:
+            raise ValueError("control.cpu_dma_latency_us must be -1 (off) or 0..1000000")
         if self.clock not in ("monotonic", "bus"):
             raise ValueError("control.clock must be 'monotonic' or 'bus'")
         if not (0 < self.rate_hz <= self.pid_rate_hz <= 1000):

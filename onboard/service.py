@@ -35,6 +35,7 @@ from onboard.clock import BusClock, MonotonicClock
 from onboard.config import ServiceConfig, load_config
 from onboard.control import ControlResult, PolicyStep
 from onboard.errors import BundleError, CalibrationFileError
+from onboard.latency import LatencyRequest
 from onboard.pid import SpoolPid
 from onboard.robot.topology import DELTA
 from onboard.sensing import Fusion, SensorTable
@@ -158,6 +159,7 @@ class Service:
         self.setpoint_m: np.ndarray | None = None
         self.targets_m: np.ndarray | None = None
         self.last_result: ControlResult | None = None
+        self.latency = LatencyRequest(-1)  # held by run()
         self.ticks = 0
         self.control_ticks = 0
         self.overruns = 0
@@ -345,6 +347,7 @@ class Service:
             self.io.poll(0.01)
 
     def run(self) -> int:
+        self.latency = LatencyRequest(self.cfg.control.cpu_dma_latency_us)
         sd_notify("READY=1")
         k = 0
         try:
@@ -372,6 +375,7 @@ class Service:
             self.io.send(codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool)), self.clock.now())
             self.io.close()
             self.telemetry.close()
+            self.latency.release()
         return 0
 
     def summary(self) -> dict[str, float]:
@@ -393,6 +397,7 @@ class Service:
             "control_tick_cpu_p50_ms": pct(self.control_cpu_s, 0.5),
             "control_tick_cpu_p99_ms": pct(self.control_cpu_s, 0.99),
             "peak_rss_mib": peak_rss_mib(),
+            "cpu_dma_latency_us": self.latency.us if self.latency.held else -1,
             **self._stage_means(),
             **{
                 f"section_{k}_ms": 1000 * v / max(1, self.control_ticks)

@@ -27,7 +27,7 @@ from onboard.bus import codec
 from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
 from sim.hil import run_hil, service_toml, start_service_process, stop_service_process
 from sim.params import system
-from sim.robot_bus import wait_for_heartbeat
+from sim.robot_bus import PERIOD_S, wait_for_heartbeat
 
 ROBOT_KINDS = ("state", "accel", "gyro")
 
@@ -51,9 +51,17 @@ def recorded_periods(bus_log: Path) -> list[list[Any]]:
     return [[m for m in p if m is not None] for p in periods if p and p[-1] is None]
 
 
-def replay(periods: list[list[Any]], bundle: str, out: Path, rate_m_s: float) -> dict[str, float]:
+def replay(
+    periods: list[list[Any]],
+    bundle: str,
+    out: Path,
+    rate_m_s: float,
+    latency_us: int = -1,
+    realtime: bool = False,
+) -> dict[str, float]:
     """Play ``periods`` to a fresh service process over the TCP hub, waiting for its six
-    MOTOR_CMD frames after each period; returns the service's summary."""
+    MOTOR_CMD frames after each period (``realtime``: and for the period's wall-clock start, so
+    the service idles between ticks as on the robot); returns the service's summary."""
     from onboard.bus.tcphub import Hub, TcpHubBus
 
     hub = Hub().start()
@@ -65,13 +73,17 @@ def replay(periods: list[list[Any]], bundle: str, out: Path, rate_m_s: float) ->
         heading_deg=0.0,
         telemetry_dir=str(out / "telemetry"),
         rate_m_s=rate_m_s,
+        cpu_dma_latency_us=latency_us,
     )
     (out / "service.toml").write_text(toml)
     proc = start_service_process(out / "service.toml")
     bus = TcpHubBus(channel=hub.port)
     try:
         wait_for_heartbeat(bus, 30.0)
-        for frames in periods:
+        start = time.monotonic()
+        for i, frames in enumerate(periods):
+            if realtime:
+                time.sleep(max(0.0, start + i * PERIOD_S - time.monotonic()))
             for msg in frames:
                 bus.send(msg)
             got, limit = 0, time.monotonic() + 5.0
@@ -114,35 +126,73 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--bundle", default="models/quickstep-flat-normal")
     p.add_argument(
+        "--cpu-dma-latency",
+        type=int,
+        default=-1,
+        metavar="US",
+        help="the services hold this CPU wake-up latency request ([control] "
+        "cpu_dma_latency_us; -1: none, the default; 0: CPUs poll instead of idling)",
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="replay each 20 ms period at its wall-clock time, so the service idles between "
+        "ticks as on the robot (1000 control ticks take 100 s per replay)",
+    )
+    p.add_argument(
         "--compare",
         default=None,
         metavar="BUNDLE",
         help="also replay the same recording to a service with this bundle, alternating with "
         "--bundle (three replays each), and print the ratio of their control-tick p50s",
     )
+    p.add_argument(
+        "--compare-latency",
+        type=int,
+        default=None,
+        metavar="US",
+        help="also replay to a service holding this latency request instead of "
+        "--cpu-dma-latency's, alternating (three replays each), and print the ratio",
+    )
     a = p.parse_args(argv)
     rate = system("normal").rate_m_s
+    variants = [(a.bundle, a.cpu_dma_latency)]
+    if a.compare is not None:
+        variants.append((a.compare, a.cpu_dma_latency))
+    if a.compare_latency is not None:
+        variants.append((a.bundle, a.compare_latency))
+
+    def label(v: tuple[str, int]) -> str:
+        return f"{v[0]}, cpu_dma_latency_us={v[1]}"
+
     with tempfile.TemporaryDirectory() as tmp:
-        res = run_hil(seconds=a.seconds, bundle=a.bundle, transport="tcp", out_dir=tmp)
+        res = run_hil(
+            seconds=a.seconds,
+            bundle=a.bundle,
+            transport="tcp",
+            out_dir=tmp,
+            cpu_dma_latency_us=a.cpu_dma_latency,
+        )
         _print("closed-loop", res.service)
         periods = recorded_periods(Path(tmp) / "telemetry" / "bus.log")
-        print(f"replay: {len(periods)} recorded periods")
-        if a.compare is None:
-            with tempfile.TemporaryDirectory() as tmp2:
-                _print("replay", replay(periods, a.bundle, Path(tmp2), rate_m_s=rate))
-            return 0
-        p50: dict[str, list[float]] = {a.bundle: [], a.compare: []}
-        for _ in range(3):  # alternate, so a slow spell of this shared machine hits both
-            for bundle in p50:
+        mode = "real-time" if a.realtime else "lock-step"
+        print(f"replay ({mode}): {len(periods)} recorded periods")
+        rounds = 3 if len(variants) > 1 else 1
+        p50: dict[tuple[str, int], list[float]] = {v: [] for v in variants}
+        for _ in range(rounds):  # alternate, so a slow spell of this shared machine hits all
+            for v in variants:
                 with tempfile.TemporaryDirectory() as tmp2:
-                    s = replay(periods, bundle, Path(tmp2), rate_m_s=rate)
-                _print(f"replay[{bundle}]", s)
-                p50[bundle].append(s["control_tick_p50_ms"])
-        mine, other = (sorted(v)[1] for v in p50.values())
-        print(
-            f"compare: control-tick p50, median of 3 replays: {a.bundle} {mine:.3f} ms, "
-            f"{a.compare} {other:.3f} ms, ratio {mine / other:.2f}"
-        )
+                    s = replay(periods, v[0], Path(tmp2), rate, v[1], a.realtime)
+                _print("replay" if rounds == 1 else f"replay[{label(v)}]", s)
+                p50[v].append(s["control_tick_p50_ms"])
+        if rounds > 1:
+            base = sorted(p50[variants[0]])[1]
+            for v in variants[1:]:
+                other = sorted(p50[v])[1]
+                print(
+                    f"compare: control-tick p50, median of 3 replays: {label(variants[0])} "
+                    f"{base:.3f} ms, {label(v)} {other:.3f} ms, ratio {base / other:.2f}"
+                )
     return 0
 
 

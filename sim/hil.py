@@ -69,6 +69,7 @@ def service_toml(
     rate_m_s: float,
     retry_s: float = 5.0,
     clock: str = "bus",
+    cpu_dma_latency_us: int = -1,
 ) -> str:
     return (
         "\n".join(
@@ -80,6 +81,7 @@ def service_toml(
                 "[control]",
                 f'clock = "{clock}"',
                 f"heading_deg = {heading_deg}",
+                f"cpu_dma_latency_us = {cpu_dma_latency_us}",
                 "",
                 "[limits]",
                 f"rate_m_s = {rate_m_s}",
@@ -164,6 +166,7 @@ def run_hil(
     extra_toml: str = "",
     retry_s: float = 5.0,
     realtime: bool = False,
+    cpu_dma_latency_us: int = -1,
 ) -> HilResult:
     """Run the service against the simulated robot; ``on_period(robot)`` is called before every
     20 ms period (fault injection in tests); ``extra_toml`` is appended to the service config.
@@ -191,6 +194,7 @@ def run_hil(
             rate_m_s=cfg.system.rate_m_s,
             retry_s=retry_s,
             clock="monotonic" if realtime else "bus",
+            cpu_dma_latency_us=cpu_dma_latency_us,
         )
         + extra_toml
     )
