@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.bus.codec import Decoded
-from onboard.features import classifier_features
+from onboard.features import GravityFilter
 from onboard.spool import SpoolParams
 
 N = 24
@@ -110,6 +110,11 @@ class Fusion:
             self.mount = self.mount @ np.transpose(np.asarray(imu_rotation, float), (0, 2, 1))
         self._sum = np.zeros((6, N))  # [bar, module] = 1 where the module sits on the bar
         self._sum[self.bar, np.arange(N)] = 1.0
+        self.gravity = GravityFilter()  # the classifier's features, updated every PID tick
+
+    def track(self, s: SensorTable, dt_s: float) -> None:
+        """Every sensor (PID) period: advance the classifier's gravity filter."""
+        self.gravity.update(s.accel, s.gyro, dt_s)
 
     def fuse(self, s: SensorTable) -> Fused:
         rest = self.spools.rest_length(s.encoder_rad)
@@ -119,4 +124,4 @@ class Fusion:
         om = self._sum @ w_body / 4.0
         n = np.linalg.norm(up, axis=1, keepdims=True)
         up = np.divide(up, n, out=np.zeros_like(up), where=n > 1e-9)
-        return Fused(rest, up, om, classifier_features(s.accel))
+        return Fused(rest, up, om, self.gravity.features)

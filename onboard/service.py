@@ -227,6 +227,11 @@ class Service:
         control = self.ticks % self.control_every == 0
         t_checks = time.perf_counter()
         sensors_ok = not any(f.split(":")[0] in ("stale", "imu_stale", "invalid") for f in faults)
+        if self.fusion is not None:
+            if sensors_ok:
+                self.fusion.track(self.table, self.period)
+            else:  # start again from the accelerometers when the data is healthy again
+                self.fusion.gravity.reset()
         if control and sensors_ok and self.policy is not None and self.fusion is not None:
             res = self.policy.step(self.fusion.fuse(self.table))
             self.last_result = res

@@ -15,13 +15,13 @@ import numpy as np
 from onboard.robot.topology import topology
 from toolchain.controllers import quickstep
 from toolchain.pool import WorldSpec, run_parallel
-from toolchain.rollout import collect
+from toolchain.rollout import SENSE_SUBSTEPS, collect
 
 DEFAULT_K = 5  # the CLI's default and the shipped classifier's
 
 
 def _samples(ep: Any, u_bar: np.ndarray, seed: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    r = collect(ep, quickstep(u_bar, ep.cfg.robot.b), seed, steps)
+    r = collect(ep, quickstep(u_bar, ep.cfg.robot.b), seed, steps, sense_substeps=SENSE_SUBSTEPS)
     return r.features, r.face
 
 

@@ -13,13 +13,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.features import classifier_features
+from onboard.features import FILTER_RATE_HZ, GravityFilter
 from onboard.robot.layout import action_to_rest_lengths
 from sim.episode import Episode
 from sim.errors import SimulationDiverged
 from toolchain.controllers import ReducedController
 
 NOISE_AMPLITUDE_B = 0.08
+SENSE_SUBSTEPS = round(FILTER_RATE_HZ / 10.0)  # sensor readings per 10 Hz control period
 
 
 def smooth_noise(
@@ -50,7 +51,9 @@ class Rollout:
     bar_omega: np.ndarray  # [T + 1, 6, 3]
     rest: np.ndarray  # [T + 1, 24]
     goal: np.ndarray  # [T, 2] commanded direction
-    features: np.ndarray  # [T + 1, 72] classifier features from the accelerometers
+    # [T + 1, 72] classifier features (onboard.features.GravityFilter over the readings taken
+    # every control period / sense_substeps; the service's rate is sense_substeps=SENSE_SUBSTEPS)
+    features: np.ndarray
     hits: int
     misses: int
     diverged: bool
@@ -61,23 +64,40 @@ class Rollout:
 
 
 def collect(
-    ep: Episode, ctrl: ReducedController, seed: int, steps: int, noise_b: float = NOISE_AMPLITUDE_B
+    ep: Episode,
+    ctrl: ReducedController,
+    seed: int,
+    steps: int,
+    noise_b: float = NOISE_AMPLITUDE_B,
+    sense_substeps: int = 1,
 ) -> Rollout:
-    """Reset with ``seed`` and run ``steps`` control steps of ``ctrl`` plus smooth noise."""
+    """Reset with ``seed`` and run ``steps`` control steps of ``ctrl`` plus smooth noise.
+    ``sense_substeps`` > 1 reads the sensors that many times per control period (the physics
+    is the same) and runs the classifier's filter on every reading, as the service does at its
+    PID rate (``SENSE_SUBSTEPS``; the kNN's training data)."""
     rng = np.random.default_rng([seed, 7])
     scale = float(rng.uniform())
     noise = scale * smooth_noise(rng, steps, 24, noise_b)
     step = ep.reset(seed)
     b = ep.cfg.robot.b
+    if ep.cfg.substeps % sense_substeps:
+        raise ValueError(f"{ep.cfg.substeps} physics steps do not split into {sense_substeps}")
+    chunk = ep.cfg.substeps // sense_substeps
+    sense_dt = chunk * ep.cfg.physics_dt_s
+    grav = GravityFilter()
     obs, act, js, goal = [], [], [], []
-    truths, feats = [step.truth], [classifier_features(step.sensors.accel_m_s2)]
+    truths = [step.truth]
+    feats = [grav.update(step.sensors.accel_m_s2, step.sensors.gyro_rad_s, sense_dt).ravel()]
     diverged = False
     for t in range(steps):
         g = ep.goal_direction()
         d = ctrl.decide(step, g)
         u = np.clip(d.reduced_action + noise[t], 0.25, 0.75)
+        target = action_to_rest_lengths(u, d.remap, b)
         try:
-            step = ep.step(action_to_rest_lengths(u, d.remap, b))
+            for _ in range(sense_substeps):
+                step = ep.step(target, physics_steps=chunk if sense_substeps > 1 else None)
+                up = grav.update(step.sensors.accel_m_s2, step.sensors.gyro_rad_s, sense_dt)
         except SimulationDiverged:
             diverged = True
             break
@@ -86,7 +106,7 @@ def collect(
         js.append(d.remap.j)
         goal.append(g)
         truths.append(step.truth)
-        feats.append(classifier_features(step.sensors.accel_m_s2))
+        feats.append(up.ravel())
     return Rollout(
         seed=seed,
         noise_scale=scale,
@@ -99,7 +119,7 @@ def collect(
         bar_omega=np.array([t.bar_omega_rad_s for t in truths]),
         rest=np.array([t.rest_length_m for t in truths]),
         goal=np.array(goal).reshape(-1, 2),
-        features=np.array(feats),
+        features=np.array(feats, dtype=np.float32),
         hits=ep.tracker.hits,
         misses=ep.tracker.misses,
         diverged=diverged,
