@@ -1,5 +1,5 @@
 """Classifier input: what the bottom-triangle kNN sees (paper Sec. 8.1), shared by training and
-the robot (``docs/layout.md``, "Classifier features").
+the robot (``docs/bundle.md``, ``features_version``).
 
 Features, version 2: the 24 modules' estimated gravity ("up") directions, unit vectors in module
 frames, module-major: ``[72]`` float32. Each module runs a complementary filter
@@ -7,7 +7,7 @@ frames, module-major: ``[72]`` float32. Each module runs a complementary filter
 period, nudged toward the accelerometer's direction by ``FILTER_GAIN``. The paper's classifier
 reads the 72 accelerometer values directly (version 1, ``classifier_features``); while the robot
 tips over an edge those carry the bars' own accelerations, and the gyro-propagated direction
-does not (held-out accuracy 93.0 % -> 95.3 % on the same rollouts, ``results/README.md``). At
+does not (held-out accuracy 93.5 % -> 95.2 % on the same rollouts, ``results/README.md``). At
 rest the filter settles on the accelerometer's direction, so a static recording is
 ``classifier_features`` of its accelerometer readings. A module reading exactly zero (dead
 sensor) gives zeros and starts again from its accelerometer when it reads again.
@@ -20,9 +20,8 @@ import numpy as np
 FEATURES_VERSION = 2
 N_FEATURES = 72
 N_MODULES = 24
-FILTER_GAIN = (
-    0.005  # per update at FILTER_RATE_HZ (time constant 4 s); chosen on validation rollouts
-)
+# per update at FILTER_RATE_HZ (time constant 4 s); chosen on validation rollouts
+FILTER_GAIN = 0.005
 FILTER_RATE_HZ = 50.0  # the PID rate: training rollouts sense every 20 ms too
 
 

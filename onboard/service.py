@@ -35,6 +35,7 @@ from onboard.clock import BusClock, MonotonicClock
 from onboard.config import ServiceConfig, load_config
 from onboard.control import ControlResult, PolicyStep
 from onboard.errors import BundleError, CalibrationFileError
+from onboard.features import FILTER_RATE_HZ
 from onboard.latency import LatencyRequest
 from onboard.pid import SpoolPid
 from onboard.robot.topology import DELTA
@@ -160,6 +161,13 @@ class Service:
         self.targets_m: np.ndarray | None = None
         self.last_result: ControlResult | None = None
         self.latency = LatencyRequest(-1)  # held by run()
+        if abs(cfg.control.pid_rate_hz - FILTER_RATE_HZ) > 1e-9:
+            log.warning(
+                "control.pid_rate_hz %.0f: the classifier's gravity filter was trained at %.0f Hz "
+                "(onboard.features); expect a less accurate bottom-triangle estimate",
+                cfg.control.pid_rate_hz,
+                FILTER_RATE_HZ,
+            )
         self.ticks = 0
         self.control_ticks = 0
         self.overruns = 0

@@ -64,7 +64,8 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
     print(
         f"accuracy shipped {shipped:.3f} wizard {wizard:.3f}; speed {a.speed_cm_s:.1f} {b.speed_cm_s:.1f}"
     )
-    # measured: 42.9 % -> 93.3 % (robot as designed, shipped: 93.5 %); -0.4 -> 16.5 cm/s
-    # (unperturbed robot, shipped files: 16.8 cm/s)
-    assert shipped < 0.6 and wizard > 0.9
+    # measured with features v2 (the gravity filter): 64.2 % -> 94.9 % (robot as designed,
+    # shipped: 95.2 %); 5.5 -> 16.6 cm/s (unperturbed robot, shipped files: 16.6 cm/s); with
+    # v1 it was 42.9 % -> 93.3 %, -0.4 -> 16.5 cm/s
+    assert shipped < 0.75 and wizard > 0.9 and wizard - shipped > 0.2
     assert b.speed_cm_s >= 15.1 and a.speed_cm_s < 10.0
