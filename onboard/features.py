@@ -25,6 +25,12 @@ FILTER_GAIN = 0.005
 FILTER_RATE_HZ = 50.0  # the PID rate: training rollouts sense every 20 ms too
 
 
+# k x g = (k g^T).ravel() @ _CROSS (Levi-Civita; np.cross costs 4x as much for 24 rows)
+_CROSS = np.zeros((9, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _CROSS[3 * _j + _k, _i], _CROSS[3 * _k + _j, _i] = 1.0, -1.0
+
+
 def classifier_features(accel_m_s2: np.ndarray) -> np.ndarray:
     """``[..., 24, 3]`` accelerometer readings -> ``[..., 72]`` float32 unit directions (the
     features of a robot at rest; version 1's features)."""
@@ -69,7 +75,8 @@ class GravityFilter:
         k = np.divide(th, ang, out=np.zeros_like(th), where=ang > 1e-12)
         c, s = np.cos(ang), np.sin(ang)
         g = self.g
-        pred = g * c + np.cross(k, g) * s + k * np.einsum("ij,ij->i", k, g)[:, None] * (1.0 - c)
+        cross = (k[:, :, None] * g[:, None, :]).reshape(N_MODULES, 9) @ _CROSS  # k x g
+        pred = g * c + cross * s + k * np.einsum("ij,ij->i", k, g)[:, None] * (1.0 - c)
         fresh = np.einsum("ij,ij->i", g, g)[:, None] < 0.25  # no estimate yet: start from accel
         mix = np.where(fresh, a_unit, (1.0 - self.gain) * pred + self.gain * a_unit)
         n = np.sqrt(np.einsum("ij,ij->i", mix, mix))[:, None]
