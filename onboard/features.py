@@ -20,7 +20,7 @@ import numpy as np
 FEATURES_VERSION = 2
 N_FEATURES = 72
 N_MODULES = 24
-# per update at FILTER_RATE_HZ (time constant 4 s); chosen on validation rollouts
+# per update at FILTER_RATE_HZ (time constant 4 s); chosen on validation rollouts (results/README.md)
 FILTER_GAIN = 0.005
 FILTER_RATE_HZ = 50.0  # the PID rate: training rollouts sense every 20 ms too
 
