@@ -547,7 +547,8 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=0.02,
         help="then more rounds of the spools whose layering term is not known to within this "
-        f"fraction ({LAYER_SIGMAS:.0f} standard errors); you are asked first; 0: no more rounds",
+        f"fraction ({LAYER_SIGMAS:.0f} standard errors); you are asked first (question id "
+        "'more'); 0: no more rounds",
     )
     p.add_argument("--max-repeats", type=int, default=48, help="rounds at most")
     p.add_argument(
