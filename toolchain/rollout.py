@@ -96,7 +96,7 @@ def collect(
         target = action_to_rest_lengths(u, d.remap, b)
         try:
             for _ in range(sense_substeps):
-                step = ep.step(target, physics_steps=chunk if sense_substeps > 1 else None)
+                step = ep.step(target, physics_steps=chunk)
                 up = grav.update(step.sensors.accel_m_s2, step.sensors.gyro_rad_s, sense_dt)
         except SimulationDiverged:
             diverged = True
