@@ -116,8 +116,10 @@ class Fusion:
         """Every sensor (PID) period: advance the classifier's gravity filter."""
         self.gravity.update(s.accel, s.gyro, dt_s)
 
-    def fuse(self, s: SensorTable) -> Fused:
-        rest = self.spools.rest_length(s.encoder_rad)
+    def fuse(self, s: SensorTable, rest_m: np.ndarray | None = None) -> Fused:
+        """``rest_m``: the rest lengths of ``s``'s encoders through ``self.spools`` when the
+        caller has them already (the service computes them every tick)."""
+        rest = self.spools.rest_length(s.encoder_rad) if rest_m is None else rest_m
         a_body = np.einsum("mij,mj->mi", self.mount, s.accel)
         w_body = np.einsum("mij,mj->mi", self.mount, s.gyro)
         up = self._sum @ a_body  # sum over each bar's four modules

@@ -241,7 +241,7 @@ class Service:
             else:  # start again from the accelerometers when the data is healthy again
                 self.fusion.gravity.reset()
         if control and sensors_ok and self.policy is not None and self.fusion is not None:
-            res = self.policy.step(self.fusion.fuse(self.table))
+            res = self.policy.step(self.fusion.fuse(self.table, measured))
             self.last_result = res
             if res.fault:
                 faults.append(res.fault)
