@@ -427,6 +427,7 @@ def retrain_bundle(
         evaluation=base.manifest.get("evaluation", {}),
         classifier_report=report,
         command=f"python -m calibration --bundle {base_dir} --bundle-out {out_dir}",
+        selection=base.manifest.get("selection"),  # the policy's frame rule goes with it
     )
     load_bundle(out_dir)  # the service must accept what we wrote
     return [], report

@@ -18,6 +18,7 @@ import numpy as np
 from onboard.errors import BundleError
 from onboard.features import FEATURES_VERSION, N_FEATURES
 from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM
+from onboard.robot.selection import SelectionRule
 
 BUNDLE_FORMAT = "superball-bundle"
 BUNDLE_FORMAT_VERSION = 1
@@ -51,6 +52,12 @@ class Bundle:
     @property
     def bar_length_m(self) -> float:
         return float(self.manifest["bar_length_m"])
+
+    @property
+    def selection(self) -> SelectionRule:
+        """The frame rule the policy was made for (``selection`` in the manifest; absent: Eq. 10).
+        ``load_bundle`` has already checked it."""
+        return SelectionRule.from_dict(self.manifest.get("selection"))
 
     def policy(self, y: np.ndarray) -> np.ndarray:
         """Observation ``[45]`` or ``[n, 45]`` -> reduced action ``[24]`` / ``[n, 24]`` (units of b)."""
@@ -129,6 +136,10 @@ def load_bundle(path: str | Path) -> Bundle:
         isinstance(b, int | float) and 0.5 < float(b) < 5.0,
         f"bundle {root}: implausible bar_length_m {b!r}",
     )
+    try:
+        SelectionRule.from_dict(manifest.get("selection"))
+    except ValueError as err:
+        raise BundleError(f"bundle {root}: bad selection rule: {err}") from err
     files = manifest.get("files")
     _require(
         isinstance(files, dict) and {"policy", "classifier"} <= set(files),

@@ -123,6 +123,22 @@ class BusIO:
         if not self.ensure_open():
             return False
         ok = True
+        many = getattr(self.bus, "send_many", None)
+        if many is not None and len(msgs) > 1:  # the TCP hub: one write for the batch
+            for m in msgs:
+                m.timestamp = timestamp
+            try:
+                many(msgs)
+            except Exception as err:
+                self.send_errors += len(msgs)
+                self.last_error = f"bus send failed: {err}"
+                self.rl.warning("send", "bus: send failed: %s", err)
+                return False
+            self.frames_out += len(msgs)
+            if self.logger is not None:
+                for m in msgs:
+                    self.logger(m)
+            return True
         for m in msgs:
             m.timestamp = timestamp
             try:

@@ -11,7 +11,8 @@ import numpy as np
 
 from onboard.bundle import Bundle
 from onboard.robot.layout import build_observation
-from onboard.robot.remap import Remap, candidates, restore_cables, select_among
+from onboard.robot.remap import Remap, candidates, restore_cables
+from onboard.robot.selection import Selector
 from onboard.sensing import Fused
 from onboard.tracking import Debouncer, HeadingTracker, bar_rotations, estimated_nodes
 
@@ -40,6 +41,7 @@ class PolicyStep:
         self.stage_s = {"classify": 0.0, "select": 0.0, "observe": 0.0, "policy": 0.0}
         self.stage_n = 0  # steps that ran the whole pipeline
         self._options: dict[int, tuple[Remap, ...]] = {}
+        self.selector = Selector(bundle.selection)  # Eq. 10 unless the bundle says otherwise
 
     def _candidates(self, face: int) -> tuple[Remap, ...]:
         """J_mu for the estimated (neutral) shape on ``face``: a function of the face only."""
@@ -51,6 +53,7 @@ class PolicyStep:
     def reset(self) -> None:
         """After a safe hold: re-acquire the bottom triangle (the heading is kept)."""
         self.debouncer.reset()
+        self.selector.reset()
         self._rot = None
 
     def step(self, fused: Fused) -> ControlResult:
@@ -70,7 +73,7 @@ class PolicyStep:
             self.tracker = HeadingTracker(face, self.heading_rad)
         self.tracker.on_face(face)
         goal = self.tracker.goal_world()
-        h = select_among(self._candidates(face), goal)
+        h = self.selector.choose(self._candidates(face), goal)
         t2 = time.perf_counter()
         self._rot = bar_rotations(face, fused.bar_up_body, self._rot)
         omega = np.einsum("kij,kj->ki", self._rot, fused.bar_omega_body)

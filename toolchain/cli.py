@@ -2,6 +2,7 @@
 
 Subcommands:
   quickstep  search the QuickStep baseline shape (cross-entropy method) and write it as JSON
+  steer      choose the frame rule (Delta track offset, hysteresis) that steers a QuickStep shape
   eval       evaluate a controller (bundle or QuickStep JSON) with the paper's metrics
   knn        train and export the bottom-triangle classifier from simulated rollouts
   bundle     package a policy and a classifier as a verified bundle for the onboard service
@@ -60,6 +61,79 @@ def _cmd_quickstep(a: argparse.Namespace) -> int:
         f"quickstep: wrote {a.out} (best {100 * max(h['best_m_s'] for h in history):.1f} cm/s on the search trials)"
     )
     return 0
+
+
+def _cmd_steer(a: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from toolchain.pool import WorldSpec
+    from toolchain.steer import grid_search
+
+    if not a.quickstep.is_file():
+        raise SystemExit(f"no QuickStep JSON {a.quickstep}")
+    q = json.loads(a.quickstep.read_text())
+    t0 = time.perf_counter()
+
+    def progress(it: object, total: int) -> object:
+        return tqdm(it, total=total, desc="steer", unit="trial", disable=a.no_progress)
+
+    try:
+        rule, points = grid_search(
+            WorldSpec(system=a.system or q["system"], terrain=q.get("terrain", "flat")),
+            np.asarray(q["u_bar_b"]),
+            a.offsets,
+            a.hysteresis,
+            a.trials,
+            a.seconds,
+            seed_base=a.seed_base,
+            workers=a.workers,
+            progress=progress,  # type: ignore[arg-type]
+        )
+    except ValueError as err:
+        raise SystemExit(f"steer: {err}") from err
+    wall = time.perf_counter() - t0
+    print("| Delta track (deg) | hysteresis (deg) | hits | misses | forward (cm/s) |")
+    print("|---|---|---|---|---|")
+    for p in points:
+        print(
+            f"| {p.delta_track_deg:g} | {p.hysteresis_deg:g} | {p.hits:.2f} | {p.misses:.2f} | "
+            f"{p.forward_cm_s:.1f} |"
+        )
+    q["selection"] = rule.as_dict()
+    q["steer"] = {
+        "trials": a.trials,
+        "seconds": a.seconds,
+        "seed_base": a.seed_base,
+        "grid": [p.as_dict() for p in points],
+        "wall_s": round(wall, 1),
+        "command": "python -m toolchain " + " ".join(sys.argv[1:]),
+    }
+    out = a.out or a.quickstep
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(q, indent=1) + "\n")
+    d = rule.as_dict()
+    print(
+        f"steer: Delta track {d['delta_track_deg']:g} deg, hysteresis {d['hysteresis_deg']:g} deg "
+        f"-> {out} ({wall:.0f} s wall)"
+    )
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from err
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from err
 
 
 def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
@@ -262,6 +336,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
 
 def _cmd_bundle(a: argparse.Namespace) -> int:
     from onboard.bundle import load_bundle
+    from onboard.robot.selection import SelectionRule
     from toolchain.export import quickstep_onnx, run_onnx, write_bundle
 
     if a.quickstep:
@@ -272,7 +347,10 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         if not np.allclose(run_onnx(policy, y), u[None, :], atol=1e-6):
             raise SystemExit("QuickStep ONNX does not reproduce the shape")
         controller, system, terrain = "quickstep", q["system"], q["terrain"]
+        selection = q.get("selection")
+        SelectionRule.from_dict(selection)  # refuse a bad rule before writing anything
     else:
+        selection = None
         policy, run_cfg = _run_policy(a.run, a.iteration, a.average)
         controller = "gps-sync"
         system, terrain = str(run_cfg.get("system", "normal")), str(run_cfg.get("terrain", "flat"))
@@ -295,6 +373,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
             k: classifier_report.get(k) for k in ("accuracy", "samples", "k", "onnx_equals_sklearn")
         },
         command="python -m toolchain " + " ".join(sys.argv[1:]),
+        selection=selection,
     )
     load_bundle(out)
     print(f"bundle: wrote and verified {out}")
@@ -347,6 +426,37 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--init-std", type=float, default=0.05, help="spread around --init, units of b")
     q.add_argument("--out", type=Path, required=True, help="JSON file for the shape")
     q.set_defaults(fn=_cmd_quickstep)
+
+    st = sub.add_parser(
+        "steer",
+        help="choose the frame rule that steers a QuickStep shape (writes it into the JSON)",
+        description="Grid over the Delta track offset (the reduced direction a Delta frame is "
+        "chosen for; the shape's own direction of motion) and the hysteresis margin (keep the "
+        "last frame on the same face while it is this close to the best), scored by mean "
+        "waypoint hits on validation trials (not the evaluation seeds). The best rule goes into "
+        "the JSON's 'selection', the whole grid into 'steer'; eval and bundle then use it. "
+        "docs/symmetry.md explains the rule.",
+    )
+    st.add_argument("--quickstep", type=Path, required=True, help="QuickStep JSON to steer")
+    st.add_argument(
+        "--offsets", type=_floats, default=[-34.0, -26.0, -20.0, 0.0],
+        help="Delta track offsets to try, degrees, comma-separated; write --offsets=-34,-26 "
+        "(with =) when the list starts with a minus (default -34,-26,-20,0)",
+    )  # fmt: skip
+    st.add_argument(
+        "--hysteresis", type=_floats, default=[0.0, 30.0, 45.0],
+        help="hysteresis margins to try, degrees, comma-separated (default 0,30,45)",
+    )  # fmt: skip
+    st.add_argument(
+        "--trials", type=_positive_int, default=24, help="validation trials per setting"
+    )
+    st.add_argument("--seconds", type=float, default=100.0, help="length of each trial")
+    st.add_argument("--seed-base", type=int, default=4_000_000, help="first validation seed")
+    st.add_argument("--system", default=None, help="default: the JSON's system")
+    st.add_argument("--workers", type=int, default=None, help="default: one per core")
+    st.add_argument("--out", type=Path, default=None, help="default: rewrite --quickstep")
+    st.add_argument("--no-progress", action="store_true")
+    st.set_defaults(fn=_cmd_steer)
 
     e = sub.add_parser("eval", help="evaluate a controller with the paper's metrics")
     e.add_argument("--bundle", type=Path, help="bundle directory")

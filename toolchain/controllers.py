@@ -15,7 +15,8 @@ import numpy as np
 
 from onboard.robot.layout import ACT_DIM, action_to_rest_lengths, build_observation
 from onboard.robot.orientation import bottom_face
-from onboard.robot.remap import Remap, select
+from onboard.robot.remap import Remap, candidates, select
+from onboard.robot.selection import SelectionRule, Selector
 from onboard.robot.symmetry import symmetry_group
 from onboard.robot.topology import topology
 from sim.episode import Step
@@ -56,7 +57,9 @@ def frame(q: np.ndarray, goal_dir: np.ndarray, symmetry: bool = True) -> Remap:
 
 class ReducedController:
     """Runs a reduced-space policy ``y -> u`` on the simulator's state (ground-truth selection;
-    ``symmetry=False``: the unreduced frame of the ablation)."""
+    ``symmetry=False``: the unreduced frame of the ablation). ``selection``: the frame rule
+    (``onboard.robot.selection``; default Eq. 10). Call ``reset`` at the start of each episode
+    (the rule's hysteresis remembers the last frame)."""
 
     def __init__(
         self,
@@ -64,43 +67,68 @@ class ReducedController:
         bar_length_m: float,
         name: str = "policy",
         symmetry: bool = True,
+        selection: SelectionRule | None = None,
     ) -> None:
         self.policy = policy
         self.b = bar_length_m
         self.name = name
         self.symmetry = symmetry
+        self.selection = selection or SelectionRule()
+        self._selector = Selector(self.selection)
+
+    def reset(self) -> None:
+        self._selector.reset()
+
+    def _frame(self, q: np.ndarray, goal_dir: np.ndarray) -> Remap:
+        if not self.symmetry:
+            return unreduced_frame(q)
+        if self.selection.is_eq10:
+            return select(q, goal_dir)
+        return self._selector.choose(candidates(q), goal_dir)
 
     def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
         t = step.truth
-        h = frame(t.node_pos_m, goal_dir, self.symmetry)
+        h = self._frame(t.node_pos_m, goal_dir)
         y = build_observation(h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b)
         u = np.asarray(self.policy(y), dtype=np.float64).reshape(ACT_DIM)
         return Decision(h, y, u, action_to_rest_lengths(u, h, self.b))
 
 
-def quickstep(u_bar: np.ndarray, bar_length_m: float) -> ReducedController:
-    """QuickStep (paper Sec. 6.6): one constant reduced shape applied through H_j^-1 every tick."""
+def quickstep(
+    u_bar: np.ndarray, bar_length_m: float, selection: SelectionRule | None = None
+) -> ReducedController:
+    """QuickStep (paper Sec. 6.6): one constant reduced shape applied through H_j^-1 every tick,
+    the frame j chosen by ``selection`` (default Eq. 10)."""
     u = np.asarray(u_bar, dtype=np.float64).copy()
     if u.shape != (ACT_DIM,):
         raise ValueError(f"QuickStep shape must have {ACT_DIM} values, got {u.shape}")
-    return ReducedController(lambda y: u, bar_length_m, name="quickstep")
+    return ReducedController(lambda y: u, bar_length_m, name="quickstep", selection=selection)
+
+
+def load_quickstep(path: str, bar_length_m: float) -> ReducedController:
+    """A QuickStep JSON (``toolchain quickstep``) as a controller, with its ``selection`` rule
+    when it has one (``toolchain steer``)."""
+    import json
+    from pathlib import Path
+
+    q = json.loads(Path(path).read_text())
+    return quickstep(
+        np.asarray(q["u_bar_b"]), bar_length_m, SelectionRule.from_dict(q.get("selection"))
+    )
 
 
 def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedController:
     """Build a controller from a picklable spec (for worker processes).
 
-    ``("quickstep", u_bar)``, ``("quickstep-json", path)`` or ``("bundle", path)``.
+    ``("quickstep", u_bar)`` (Eq. 10 selection), ``("quickstep-json", path)`` (with the file's
+    selection rule), ``("onnx", bytes)``, ``("onnx-nosym", bytes)`` or ``("bundle", path)`` (with
+    the manifest's selection rule).
     """
     kind, payload = spec
     if kind == "quickstep":
         return quickstep(np.asarray(payload), bar_length_m)
     if kind == "quickstep-json":
-        import json
-        from pathlib import Path
-
-        return quickstep(
-            np.asarray(json.loads(Path(str(payload)).read_text())["u_bar_b"]), bar_length_m
-        )
+        return load_quickstep(str(payload), bar_length_m)
     if kind in ("onnx", "onnx-nosym"):  # policy ONNX bytes (training workers)
         from onboard.bundle import inference_session
 
@@ -115,6 +143,9 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
 
         bundle = load_bundle(str(payload))
         return ReducedController(
-            bundle.policy, bar_length_m, name=str(bundle.manifest.get("controller", "bundle"))
+            bundle.policy,
+            bar_length_m,
+            name=str(bundle.manifest.get("controller", "bundle")),
+            selection=bundle.selection,
         )
     raise ValueError(f"unknown controller kind {kind!r}")

@@ -63,6 +63,7 @@ def run_trial(
         heading_rad=heading_rad if constant_heading else None,
         constant_heading=constant_heading,
     )
+    ctrl.reset()
     start = step.truth.com_m[:2].copy()
     fwd, lat = [], []
     faces = [step.truth.bottom_face]

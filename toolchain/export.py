@@ -299,6 +299,7 @@ def write_bundle(
     evaluation: dict[str, Any] | None = None,
     classifier_report: dict[str, Any] | None = None,
     command: str = "",
+    selection: dict[str, float] | None = None,
 ) -> Path:
     """Write a bundle directory (replacing ``out`` atomically) and return its path."""
     out = Path(out)
@@ -317,6 +318,7 @@ def write_bundle(
         "rest_bounds_b": [REST_MIN_B, REST_MAX_B],
         "controller": controller,
         "training": {"system": system, "terrain": terrain},
+        **({"selection": selection} if selection else {}),
         "evaluation": evaluation or {},
         "classifier_report": classifier_report or {},
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),

@@ -79,6 +79,7 @@ def collect(
     scale = float(rng.uniform())
     noise = scale * smooth_noise(rng, steps, 24, noise_b)
     step = ep.reset(seed)
+    ctrl.reset()
     b = ep.cfg.robot.b
     if ep.cfg.substeps % sense_substeps:
         raise ValueError(f"{ep.cfg.substeps} physics steps do not split into {sense_substeps}")

@@ -156,6 +156,14 @@ class TcpHubBus(can.BusABC):
         except OSError as err:
             raise can.CanOperationError(f"CAN hub connection lost: {err}") from err
 
+    def send_many(self, msgs: list[can.Message]) -> None:
+        """Several frames in one write (one wake-up of the hub instead of one per frame); all
+        or, when the connection is lost, an error (the frames already written stay sent)."""
+        try:
+            self._sock.sendall(b"".join(pack(m) for m in msgs))
+        except OSError as err:
+            raise can.CanOperationError(f"CAN hub connection lost: {err}") from err
+
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if len(self._buf) >= FRAME.size:
             raw, self._buf = self._buf[: FRAME.size], self._buf[FRAME.size :]

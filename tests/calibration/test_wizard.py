@@ -41,6 +41,10 @@ def test_wizard_calibrates_a_perturbed_robot_and_re_asks_bad_answers(tmp_path):
     assert text.count(f"(id face.{order[1]:02d})") == 2  # asked again, recorded again
     assert f"face {order[2]} skipped" in text
     manifest = load_bundle(tmp_path / "bundle").manifest
+    from calibration.technician import DEFAULT_BUNDLE
+
+    base = load_bundle(DEFAULT_BUNDLE).manifest
+    assert "selection" in base and manifest["selection"] == base["selection"]  # rule kept
     rep = manifest["classifier_report"]
     assert rep["faces_recorded"] == sorted(set(order) - {order[2]})
     assert rep["turned_rows_accuracy_on_recorded"] >= 0.95

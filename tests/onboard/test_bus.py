@@ -109,8 +109,9 @@ def test_tcp_hub_relays_in_order_between_clients():
     try:
         a, b = TcpHubBus(channel=hub.port), TcpHubBus(channel=hub.port)
         time.sleep(0.05)
-        for i in range(200):
+        for i in range(100):
             a.send(codec.encode_state(i % 24, float(i), 0.0, 0, i))
+        a.send_many([codec.encode_state(i % 24, float(i), 0.0, 0, i) for i in range(100, 200)])
         got = [b.recv(1.0) for _ in range(200)]
         assert [codec.decode(m).values["encoder_angle"] for m in got] == [
             float(i) for i in range(200)
@@ -120,6 +121,33 @@ def test_tcp_hub_relays_in_order_between_clients():
         b.shutdown()
     finally:
         hub.close()
+
+
+def test_busio_sends_a_batch_in_one_write_and_counts_a_failed_batch():
+    from onboard.busio import BusIO
+
+    class Batching:
+        def __init__(self, fail):
+            self.fail, self.writes = fail, []
+
+        def send_many(self, msgs):
+            if self.fail:
+                raise can.CanOperationError("hub gone")
+            self.writes.append(list(msgs))
+
+    logged = []
+    from onboard.sensing import SensorTable
+
+    io = BusIO(BusConfig("virtual", "t-batch"), SensorTable(), bus_logger=logged.append)
+    msgs = [codec.encode_heartbeat(1, i, 0) for i in range(3)]
+    io.bus = Batching(fail=False)
+    assert io.send(msgs, 12.5)
+    assert io.bus.writes == [msgs] and io.frames_out == 3 and logged == msgs
+    assert all(m.timestamp == 12.5 for m in msgs)
+    io.bus = Batching(fail=True)
+    assert not io.send(msgs, 13.0)
+    assert io.send_errors == 3 and io.frames_out == 3 and "hub gone" in io.last_error
+    io.bus = None
 
 
 def test_virtual_transport_by_configuration():

@@ -181,6 +181,40 @@ def test_wrong_versions_are_refused(bundle, key, value, match):
         load_bundle(bundle)
 
 
+@pytest.mark.parametrize(
+    ("selection", "match"),
+    [
+        ({"delta_track_deg": 75}, "bad selection rule: delta_track_deg 75.0 is outside"),
+        (
+            {"hysteresis_deg": "lots"},
+            "bad selection rule: selection hysteresis_deg must be a number",
+        ),
+        ("left", "bad selection rule: selection must be a table"),
+    ],
+)
+def test_a_bad_selection_rule_is_refused(bundle, selection, match):
+    m = json.loads((bundle / "manifest.json").read_text())
+    m["selection"] = selection
+    (bundle / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match=match):
+        load_bundle(bundle)
+
+
+def test_the_selection_rule_travels_in_the_manifest(bundle, tmp_path):
+    from onboard.control import PolicyStep
+
+    assert load_bundle(bundle).selection.is_eq10  # no rule: Eq. 10
+    model, _, _ = _knn()
+    rule = {"delta_track_deg": -26.0, "hysteresis_deg": 30.0}
+    steered = write_bundle(
+        tmp_path / "s", quickstep_onnx(np.full(24, 0.5)), knn_onnx(model), bar_length_m=1.94,
+        controller="quickstep", system="Normal", terrain="flat", selection=rule,
+    )  # fmt: skip
+    b = load_bundle(steered)
+    assert b.selection.as_dict() == rule
+    assert PolicyStep(b, 0.0, 3, (0.5, 1.5)).selector.rule == b.selection
+
+
 def test_missing_or_garbled_manifest_and_directory(bundle, tmp_path):
     with pytest.raises(BundleError, match="does not exist"):
         load_bundle(tmp_path / "nope")

@@ -1,9 +1,10 @@
 import json
 
 import numpy as np
+import pytest
 
 from toolchain.cli import main
-from toolchain.controllers import quickstep
+from toolchain.controllers import from_spec, quickstep
 from toolchain.pool import WorldSpec
 from toolchain.rollout import collect, smooth_noise
 
@@ -52,6 +53,21 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
         == 0
     )
     assert len(json.loads(qs.read_text())["u_bar_b"]) == 24
+    shape = json.loads(qs.read_text())["u_bar_b"]
+    steer = ["steer", "--quickstep", str(qs), "--offsets=-26,0", "--hysteresis", "0,30"]
+    assert main([*steer, "--trials", "1", "--seconds", "2", "--workers", "1", "--no-progress"]) == 0
+    q = json.loads(qs.read_text())
+    assert q["u_bar_b"] == shape, "steer must not change the shape"
+    assert len(q["steer"]["grid"]) == 4 and q["steer"]["seed_base"] == 4_000_000
+    best = max(q["steer"]["grid"], key=lambda p: (p["hits"], p["forward_cm_s"]))
+    assert q["selection"] == {
+        "delta_track_deg": best["delta_track_deg"],
+        "hysteresis_deg": best["hysteresis_deg"],
+    }
+    q["selection"] = {"delta_track_deg": -26.0, "hysteresis_deg": 30.0}  # a rule that is not Eq. 10
+    qs.write_text(json.dumps(q))
+    with pytest.raises(SystemExit, match="outside"):
+        main([*steer[:3], "--offsets=-70", "--trials", "1", "--workers", "1", "--no-progress"])
     knn_dir = tmp_path / "knn"
     assert (
         main(
@@ -120,6 +136,9 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
 
     b = load_bundle(bundle)
     assert np.allclose(b.policy(np.zeros(45)), json.loads(qs.read_text())["u_bar_b"], atol=1e-6)
+    assert b.selection.as_dict() == {"delta_track_deg": -26.0, "hysteresis_deg": 30.0}
+    assert from_spec(("bundle", str(bundle)), 1.94).selection == b.selection
+    assert from_spec(("quickstep-json", str(qs)), 1.94).selection == b.selection
     assert "eval: trials=2" in capsys.readouterr().out
 
 

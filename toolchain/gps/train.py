@@ -4,8 +4,10 @@ supervised training of the MLP, warm-started."""
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -77,10 +79,13 @@ def iteration(
     t0 = time.perf_counter()
     spec: tuple[str, object]
     if net is None:
+        # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
+        # reduced in Eq. 10 frames and must match the frames the rollouts used
         spec = (
-            ("quickstep-json", cfg.init_quickstep)
+            "quickstep",
+            np.asarray(json.loads(Path(cfg.init_quickstep).read_text())["u_bar_b"])
             if cfg.init_quickstep
-            else ("quickstep", np.full(24, cfg.initial_shape_b))
+            else np.full(24, cfg.initial_shape_b),
         )
     else:
         spec = ("onnx" if cfg.symmetry else "onnx-nosym", export_onnx(net))
