@@ -12,6 +12,9 @@ control ticks' CPU time) and its peak resident memory:
    a fresh service process period by period, in lock-step, with nothing else running: what the
    service costs on a computer of this speed that runs only the service, as on the robot.
 
+Both run with the robot's CPU wake-up latency request (``--cpu-dma-latency``, default 0 as in
+``deploy/service.toml``; -1 runs without one). ``--realtime`` paces the replay to the wall clock.
+
 Targets on the dev machine: control-tick p50 <= 1 ms, RSS <= 150 MiB.
 """
 
@@ -128,10 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--cpu-dma-latency",
         type=int,
-        default=-1,
+        default=0,
         metavar="US",
         help="the services hold this CPU wake-up latency request ([control] "
-        "cpu_dma_latency_us; -1: none, the default; 0: CPUs poll instead of idling)",
+        "cpu_dma_latency_us): default 0 (CPUs poll instead of idling), the robot's setting in "
+        "deploy/service.toml; -1: none",
     )
     p.add_argument(
         "--realtime",

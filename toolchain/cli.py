@@ -275,7 +275,8 @@ def _cmd_knn(a: argparse.Namespace) -> int:
     from toolchain.export import knn_onnx, run_onnx_each
     from toolchain.pool import WorldSpec
 
-    u = np.asarray(json.loads(a.quickstep.read_text())["u_bar_b"])
+    q = json.loads(a.quickstep.read_text())
+    u, selection = np.asarray(q["u_bar_b"]), q.get("selection")  # the JSON's frame rule, if any
     world = WorldSpec(system=a.system, terrain=a.terrain)
     steps = round(a.seconds / 0.1)
     train_seeds = [2_000_000 + i for i in range(a.train_rollouts)]
@@ -287,8 +288,8 @@ def _cmd_knn(a: argparse.Namespace) -> int:
         unit="rollout",
         disable=a.no_progress,
     ) as bar:
-        x, y = knn.collect_samples(world, u, train_seeds, steps, a.workers, bar)
-        xt, yt = knn.collect_samples(world, u, test_seeds, steps, a.workers, bar)
+        x, y = knn.collect_samples(world, u, train_seeds, steps, a.workers, bar, selection)
+        xt, yt = knn.collect_samples(world, u, test_seeds, steps, a.workers, bar, selection)
     # consecutive control steps are strongly correlated: for a given number of rows (= bundle
     # size and onboard time), more rollouts sampled sparser win (flat/normal, 14,424 rows:
     # 48 rollouts every 2nd step 91.3 %, 144 rollouts every 6th 92.7 %)

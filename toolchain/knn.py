@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.robot.selection import SelectionRule
 from onboard.robot.topology import topology
 from toolchain.controllers import quickstep
 from toolchain.pool import WorldSpec, run_parallel
@@ -20,8 +21,11 @@ from toolchain.rollout import SENSE_SUBSTEPS, collect
 DEFAULT_K = 5  # the CLI's default and the shipped classifier's
 
 
-def _samples(ep: Any, u_bar: np.ndarray, seed: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    r = collect(ep, quickstep(u_bar, ep.cfg.robot.b), seed, steps, sense_substeps=SENSE_SUBSTEPS)
+def _samples(
+    ep: Any, u_bar: np.ndarray, seed: int, steps: int, selection: dict[str, float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    ctrl = quickstep(u_bar, ep.cfg.robot.b, SelectionRule.from_dict(selection))
+    r = collect(ep, ctrl, seed, steps, sense_substeps=SENSE_SUBSTEPS)
     return r.features, r.face
 
 
@@ -32,10 +36,13 @@ def collect_samples(
     steps: int,
     workers: int | None = None,
     progress: Any = None,
+    selection: dict[str, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Features ``[n, 72]`` and true faces ``[n]`` from rollouts with the given seeds."""
+    """Features ``[n, 72]`` and true faces ``[n]`` from rollouts with the given seeds
+    (``selection``: the QuickStep JSON's frame rule; None: Eq. 10)."""
     xs, ys = [], []
-    for x, y in run_parallel(spec, _samples, [(u_bar, s, steps) for s in seeds], workers):
+    args = [(u_bar, s, steps, selection) for s in seeds]
+    for x, y in run_parallel(spec, _samples, args, workers):
         xs.append(x)
         ys.append(y)
         if progress is not None:
