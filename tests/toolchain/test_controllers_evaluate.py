@@ -42,3 +42,26 @@ def test_parallel_rollouts_reproduce_serial_ones():
     serial = list(run_parallel(WorldSpec(), _trial, args, workers=1))
     parallel = list(run_parallel(WorldSpec(), _trial, args, workers=2))
     assert [r.track_xy for r in serial] == [r.track_xy for r in parallel]
+
+
+def _spec_trial(ep, spec, seed, seconds):
+    from toolchain.controllers import from_spec
+
+    return run_trial(ep, from_spec(spec, B), seed, seconds)
+
+
+def test_the_shipped_steering_rule_beats_eq10_on_the_shipped_shape():
+    # validation seeds (toolchain.steer), not the evaluation's; 8 x 40 s. Measured when written:
+    # steered 11.8 cm/s toward the waypoint and 4.75 hits per trial, Eq. 10 7.9 cm/s and 2.4
+    import json
+
+    bundle = "models/quickstep-flat-normal"
+    shape = np.asarray(json.loads(open("results/quickstep/normal.json").read())["u_bar_b"])
+    steered_spec, eq10_spec = ("bundle", bundle), ("quickstep", shape)
+    seeds = [4_000_000 + i for i in range(8)]
+    args = [(spec, s, 40.0) for spec in (steered_spec, eq10_spec) for s in seeds]
+    res = list(run_parallel(WorldSpec(), _spec_trial, args))
+    steered, eq10 = summarise(res[:8]), summarise(res[8:])
+    fwd_s, fwd_e = steered["forward_cm_s"]["mean"], eq10["forward_cm_s"]["mean"]
+    assert fwd_s > fwd_e + 1.5, (fwd_s, fwd_e)
+    assert steered["hits"]["mean"] > eq10["hits"]["mean"], (steered["hits"], eq10["hits"])
