@@ -82,9 +82,7 @@ class ReducedController:
     def _frame(self, q: np.ndarray, goal_dir: np.ndarray) -> Remap:
         if not self.symmetry:
             return unreduced_frame(q)
-        if self.selection.is_eq10:
-            return select(q, goal_dir)
-        return self._selector.choose(candidates(q), goal_dir)
+        return self._selector.choose(candidates(q), goal_dir)  # Eq. 10 by default
 
     def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
         t = step.truth
