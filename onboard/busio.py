@@ -122,32 +122,23 @@ class BusIO:
     def send(self, msgs: list[Any], timestamp: float) -> bool:
         if not self.ensure_open():
             return False
-        ok = True
-        many = getattr(self.bus, "send_many", None)
-        if many is not None and len(msgs) > 1:  # the TCP hub: one write for the batch
-            for m in msgs:
-                m.timestamp = timestamp
-            try:
-                many(msgs)
-            except Exception as err:
-                self.send_errors += len(msgs)
-                self.last_error = f"bus send failed: {err}"
-                self.rl.warning("send", "bus: send failed: %s", err)
-                return False
-            self.frames_out += len(msgs)
-            if self.logger is not None:
-                for m in msgs:
-                    self.logger(m)
-            return True
         for m in msgs:
             m.timestamp = timestamp
+        many = getattr(self.bus, "send_many", None)
+        if many is not None and len(msgs) > 1:  # the TCP hub: one write for the batch
+            send, batches = many, [msgs]
+        else:
+            send, batches = (lambda b: self.bus.send(b[0])), [[m] for m in msgs]
+        ok = True
+        for batch in batches:
             try:
-                self.bus.send(m)
-                self.frames_out += 1
+                send(batch)
+                self.frames_out += len(batch)
                 if self.logger is not None:
-                    self.logger(m)
+                    for m in batch:
+                        self.logger(m)
             except Exception as err:
-                self.send_errors += 1
+                self.send_errors += len(batch)
                 ok = False
                 self.last_error = f"bus send failed: {err}"
                 self.rl.warning("send", "bus: send failed: %s", err)
