@@ -35,22 +35,32 @@ def _design(th: np.ndarray) -> np.ndarray:
     return np.stack([np.ones_like(th), -th, -0.5 * th * th], axis=1)
 
 
+def _finite_points(theta_rad: object, length_m: object) -> tuple[np.ndarray, np.ndarray]:
+    th = np.asarray(theta_rad, dtype=np.float64)
+    y = np.asarray(length_m, dtype=np.float64)
+    ok = np.isfinite(th) & np.isfinite(y)
+    return th[ok], y[ok]
+
+
+def _solve(th: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The spool model's design matrix and least-squares coefficients (L_zero, r0, kappa)."""
+    x = _design(th)
+    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    return x, coef
+
+
 def fit_spool(theta_rad: np.ndarray, length_m: np.ndarray) -> SpoolFit:
     """Least squares of L = L_zero - r0 theta - kappa theta^2 / 2 (``onboard.spool``) to
     (encoder angle, measured rest length) pairs; the plausibility problems, if any, say why."""
-    th = np.asarray(theta_rad, dtype=np.float64)
-    y = np.asarray(length_m, dtype=np.float64)
-    problems: list[str] = []
-    if th.shape != y.shape or th.ndim != 1:
+    if np.shape(theta_rad) != np.shape(length_m) or np.ndim(theta_rad) != 1:
         raise ValueError("theta and length must be 1-D and of one length")
-    ok = np.isfinite(th) & np.isfinite(y)
-    th, y = th[ok], y[ok]
+    problems: list[str] = []
+    th, y = _finite_points(theta_rad, length_m)
     if len(th) < 4:
         return SpoolFit(math.nan, math.nan, math.nan, math.nan, len(th), ("fewer than 4 points",))
     if np.ptp(th) < MIN_SPAN_RAD:
         problems.append(f"the points span {np.ptp(th):.0f} rad, need >= {MIN_SPAN_RAD:.0f}")
-    x = _design(th)
-    coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+    x, coef = _solve(th, y)
     l0, r0, kappa = (float(c) for c in coef)
     resid = float(np.sqrt(np.mean((x @ coef - y) ** 2)))
     if not RADIUS_RANGE_M[0] <= r0 <= RADIUS_RANGE_M[1]:
@@ -87,14 +97,11 @@ def layer_precision(
     rss, dof = 0.0, 0
     per: list[tuple[float, float] | None] = []
     for th_in, y_in in zip(thetas, lengths, strict=True):
-        th, y = np.asarray(th_in, dtype=np.float64), np.asarray(y_in, dtype=np.float64)
-        ok = np.isfinite(th) & np.isfinite(y)
-        th, y = th[ok], y[ok]
+        th, y = _finite_points(th_in, y_in)
         if len(th) < 4:
             per.append(None)
             continue
-        x = _design(th)
-        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+        x, coef = _solve(th, y)
         rss += float(np.sum((x @ coef - y) ** 2))
         dof += len(th) - 3
         per.append((float(np.linalg.pinv(x.T @ x)[2, 2]), float(coef[2])))
