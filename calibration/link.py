@@ -85,7 +85,7 @@ class RobotLink:
                 else:
                     vel, hold_now = out
                     state = STATE_RUN
-            frames = codec.encode_motor_cmds(vel, hold_now)
+            frames = codec.encode_motor_cmds(vel, hold_now, self.ticks)
             frames.append(codec.encode_heartbeat(state, self.ticks, 0))
             self.io.send(frames, t)
             self.ticks += 1

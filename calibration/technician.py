@@ -11,7 +11,6 @@ re-ask.
 
 from __future__ import annotations
 
-import argparse
 import os
 import pty
 import re
@@ -27,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard import cli
 from onboard.spool import SpoolParams
 
 STOP_GRACE_S = 20.0  # wall time a wizard gets to stop after Ctrl-C
@@ -249,14 +249,18 @@ def perturbed_imus(seed: int = 7, clocking_deg: float = 180.0, tilt_deg: float =
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m calibration.technician", description=__doc__)
+    p = cli.ArgumentParser(prog="python -m calibration.technician", description=__doc__)
     p.add_argument("--out", default="out/calibration-sim")
-    p.add_argument("--repeats", type=int, default=4)
-    p.add_argument("--layer-tolerance", type=float, default=0.02)
-    p.add_argument("--max-repeats", type=int, default=48)
-    p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--faces", type=int, default=20, help="faces for step 6 (0 skips it)")
+    p.add_argument("--repeats", type=cli.integer(1, 100), default=4)
+    p.add_argument("--layer-tolerance", type=cli.number(0.0, 1.0), default=0.02)
+    p.add_argument("--max-repeats", type=cli.integer(1, 1000), default=48)
+    p.add_argument("--seed", type=cli.integer(0, 2**32 - 1), default=7)
+    p.add_argument(
+        "--faces", type=cli.integer(0, 20), default=20, help="faces for step 6 (0 skips it)"
+    )
     a = p.parse_args(argv)
+    if a.faces and a.faces < 3:
+        p.error("--faces must be 0 (skip) or 3..20")
     spools, tau = perturbed_robot(a.seed)
     rc, _ = run_wizard(
         Path(a.out),

@@ -46,6 +46,7 @@ from calibration.fit import (
 )
 from calibration.link import PERIOD_S, LinkError, RobotLink
 from calibration.prompts import NoAnswer, Prompter, load_answers, parse_number, parse_text
+from onboard import cli
 from onboard.calibration_file import (
     NOMINAL_PID,
     PidGains,
@@ -530,45 +531,66 @@ def write_report(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m calibration",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--config", help="service TOML (its [bus] and [control].clock are used)")
+    p.add_argument(
+        "--config",
+        type=cli.existing_file,
+        help="service TOML (its [bus] and [control].clock are used)",
+    )
     p.add_argument("--out", default="calibration.toml", help="calibration file to write")
     p.add_argument("--report", default="calibration-report", help="directory for the report")
     p.add_argument("--state", help="progress file (default: <out>.state.json)")
-    p.add_argument("--answers", help="answers file (TOML or JSON, question id -> answer)")
     p.add_argument(
-        "--repeats", type=int, default=4, help="rounds of measurements (3 positions) at least"
+        "--answers",
+        type=cli.existing_file,
+        help="answers file (TOML or JSON, question id -> answer)",
+    )
+    p.add_argument(
+        "--repeats",
+        type=cli.integer(1, 100),
+        default=4,
+        help="rounds of measurements (3 positions) at least",
     )
     p.add_argument(
         "--layer-tolerance",
-        type=float,
+        type=cli.number(0.0, 1.0),
         default=0.02,
         help="then more rounds of the spools whose layering term is not known to within this "
         f"fraction ({LAYER_SIGMAS:.0f} standard errors); you are asked first (question id "
         "'more'); 0: no more rounds",
     )
-    p.add_argument("--max-repeats", type=int, default=48, help="rounds at most")
+    p.add_argument("--max-repeats", type=cli.integer(1, 1000), default=48, help="rounds at most")
     p.add_argument(
         "--faces",
-        type=int,
+        type=cli.integer(0, 20),
         default=20,
         help="faces to record in step 6 (bottom-triangle data), 3..20; 0 skips the step",
     )
-    p.add_argument("--face-seconds", type=float, default=2.0, help="recording per face, s")
     p.add_argument(
-        "--bundle", help="bundle whose classifier step 6 retrains (default: the config's)"
+        "--face-seconds", type=cli.number(0.1, 600.0), default=2.0, help="recording per face, s"
+    )
+    p.add_argument(
+        "--bundle",
+        type=cli.existing_dir,
+        help="bundle whose classifier step 6 retrains (default: the config's)",
     )
     p.add_argument(
         "--bundle-out", help="where step 6 writes the new bundle (default: <out>-bundle)"
     )
-    p.add_argument("--log-level", default="WARNING")
+    p.add_argument("--log-level", type=cli.log_level, default="WARNING")
     a = p.parse_args(argv)
     if a.faces and not 3 <= a.faces <= 20:
         p.error("--faces must be 0 (skip) or 3..20")
+    if a.max_repeats < a.repeats:
+        p.error("--max-repeats must be at least --repeats")
+    try:
+        load_config(a.config)
+    except (OSError, ValueError) as err:
+        p.error(f"--config {a.config}: {cli.one_line(err)}")
     logging.basicConfig(level=a.log_level, format="%(levelname)s %(name)s: %(message)s")
     try:
         ui = Prompter(load_answers(a.answers) if a.answers else None)

@@ -1,14 +1,16 @@
 """Policy/classifier bundles: a directory with ``manifest.json``, ``policy.onnx`` and
 ``classifier.onnx`` (format in ``docs/bundle.md``). ``load_bundle`` verifies everything before the
 service may use it and refuses, with a message that says what is wrong, a bundle that is missing a
-file, has a file whose sha256 differs from the manifest, or was made for another format, layout
-or feature version.
+file, has a file whose sha256 differs from the manifest, names a file outside its directory, or
+was made for another format, layout, feature version or (given the robot's) bar length.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +25,10 @@ from onboard.robot.selection import SelectionRule
 BUNDLE_FORMAT = "superball-bundle"
 BUNDLE_FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+MAX_MANIFEST_BYTES = 1 << 20
+BAR_LENGTH_TOLERANCE_M = 1e-3  # a bundle for another bar length than the robot's is refused
+_FILE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
 def sha256_file(path: Path) -> str:
@@ -99,8 +105,29 @@ def _require(cond: bool, msg: str) -> None:
         raise BundleError(msg)
 
 
-def load_bundle(path: str | Path) -> Bundle:
-    """Load and verify a bundle directory.
+def _inside(root: Path, name: Any, role: str) -> Path:
+    """The path of a file the manifest names: a plain file name in the bundle's own directory
+    (no directories, no ``..``, no link that leads out of it)."""
+    _require(
+        isinstance(name, str) and _FILE_NAME.fullmatch(name) is not None,
+        f"bundle {root}: files.{role}.name {name!r} is not a plain file name inside the bundle "
+        "(a name that leads outside the bundle is refused)",
+    )
+    fpath = root / name
+    try:
+        real, base = fpath.resolve(strict=True), root.resolve(strict=True)
+    except (OSError, RuntimeError) as err:  # missing, or a link loop
+        raise BundleError(f"bundle {root}: {role} file {name} is missing ({err})") from err
+    _require(
+        real.parent == base,
+        f"bundle {root}: {role} file {name} is a link to {real}, outside the bundle",
+    )
+    return fpath
+
+
+def load_bundle(path: str | Path, bar_length_m: float | None = None) -> Bundle:
+    """Load and verify a bundle directory; ``bar_length_m``: the robot's b, which the bundle's
+    must equal (within 1 mm).
 
     Raises:
         BundleError: with a message naming what is wrong.
@@ -110,8 +137,11 @@ def load_bundle(path: str | Path) -> Bundle:
     mpath = root / MANIFEST
     _require(mpath.is_file(), f"bundle {root} has no {MANIFEST}")
     try:
-        manifest = json.loads(mpath.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        with open(mpath, "rb") as fh:
+            raw = fh.read(MAX_MANIFEST_BYTES + 1)
+        _require(len(raw) <= MAX_MANIFEST_BYTES, f"bundle {root}: {MANIFEST} is over 1 MiB")
+        manifest = json.loads(raw.decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError, MemoryError) as err:
         raise BundleError(f"bundle {root}: {MANIFEST} is not valid JSON ({err})") from err
     _require(isinstance(manifest, dict), f"bundle {root}: {MANIFEST} must hold a JSON object")
     _require(
@@ -133,12 +163,29 @@ def load_bundle(path: str | Path) -> Bundle:
     )
     b = manifest.get("bar_length_m")
     _require(
-        isinstance(b, int | float) and 0.5 < float(b) < 5.0,
+        isinstance(b, int | float)
+        and not isinstance(b, bool)
+        and math.isfinite(b)
+        and 0.3 <= float(b) <= 5.0,
         f"bundle {root}: implausible bar_length_m {b!r}",
+    )
+    if bar_length_m is not None:
+        _require(
+            abs(float(b) - bar_length_m) <= BAR_LENGTH_TOLERANCE_M,
+            f"bundle {root} was made for bar_length_m {b} m; this robot's is {bar_length_m:g} m "
+            "([robot] bar_length_m)",
+        )
+    bounds = manifest.get("rest_bounds_b", [0.25, 0.75])
+    _require(
+        isinstance(bounds, list)
+        and len(bounds) == 2
+        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in bounds)
+        and 0.0 < bounds[0] < bounds[1] < 1.5,
+        f"bundle {root}: rest_bounds_b must be [min, max] in units of b, got {bounds!r}",
     )
     try:
         SelectionRule.from_dict(manifest.get("selection"))
-    except ValueError as err:
+    except (ValueError, TypeError) as err:
         raise BundleError(f"bundle {root}: bad selection rule: {err}") from err
     files = manifest.get("files")
     _require(
@@ -149,12 +196,18 @@ def load_bundle(path: str | Path) -> Bundle:
     for role in ("policy", "classifier"):
         entry = files[role]
         _require(
-            isinstance(entry, dict) and "name" in entry and "sha256" in entry,
-            f"bundle {root}: files.{role} needs name and sha256",
+            isinstance(entry, dict)
+            and "name" in entry
+            and isinstance(entry.get("sha256"), str)
+            and _SHA256.fullmatch(entry["sha256"]) is not None,
+            f"bundle {root}: files.{role} needs name and a sha256 of 64 hex digits",
         )
-        fpath = root / str(entry["name"])
+        fpath = _inside(root, entry["name"], role)
         _require(fpath.is_file(), f"bundle {root}: {role} file {entry['name']} is missing")
-        digest = sha256_file(fpath)
+        try:
+            digest = sha256_file(fpath)
+        except OSError as err:
+            raise BundleError(f"bundle {root}: cannot read {role} file: {err}") from err
         _require(
             digest == entry["sha256"],
             f"bundle {root}: {role} file {entry['name']} is corrupt (sha256 {digest[:12]}... != manifest {str(entry['sha256'])[:12]}...)",

@@ -1,6 +1,11 @@
 """Bus I/O for the service: open (and reopen) the configured bus, drain and decode every frame
 into the ``SensorTable``, send commands, count and (rate-limited) log everything that goes wrong,
-and mirror all traffic into the raw bus log. Never raises on the control path."""
+and mirror all traffic into the raw bus log. Never raises on the control path.
+
+Reading is bounded: ``drain`` stops at its time budget, whatever is still arriving, so a flood
+cannot starve the control tick (what it leaves waits in the transport's queue). A frame on an
+identifier only the service sends (MOTOR_CMD, HEARTBEAT, or an ESTOP naming the service's
+source) is counted as foreign in the table: someone else is commanding the robot."""
 
 from __future__ import annotations
 
@@ -9,11 +14,15 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from onboard.bus import codec
+from onboard.bus import codec, e2e
 from onboard.bus.transport import BusConfig, open_bus
 from onboard.sensing import SensorTable
 
 log = logging.getLogger(__name__)
+
+# the raw bus log: (timestamp, identifier, data, flags (1 extended, 2 remote, 4 error), received)
+FrameLogger = Callable[[float, int, bytes, int, bool], None]
+SEND_TIMEOUT_S = 0.005  # a transmit queue that stays full this long is a send error, not a stall
 
 
 class RateLimitedLog:
@@ -24,14 +33,20 @@ class RateLimitedLog:
         self.last: dict[str, float] = {}
         self.suppressed: dict[str, int] = {}
 
-    def warning(self, key: str, msg: str, *args: Any) -> None:
+    def log(self, level: int, key: str, msg: str, *args: Any) -> None:
         now = time.monotonic()
         if now - self.last.get(key, -1e9) >= self.every:
             n = self.suppressed.pop(key, 0)
-            self.logger.warning(msg + (f" (+{n} similar)" if n else ""), *args)
+            self.logger.log(level, msg + (f" (+{n} similar)" if n else ""), *args)
             self.last[key] = now
         else:
             self.suppressed[key] = self.suppressed.get(key, 0) + 1
+
+    def warning(self, key: str, msg: str, *args: Any) -> None:
+        self.log(logging.WARNING, key, msg, *args)
+
+    def error(self, key: str, msg: str, *args: Any) -> None:
+        self.log(logging.ERROR, key, msg, *args)
 
 
 class BusIO:
@@ -39,11 +54,16 @@ class BusIO:
         self,
         cfg: BusConfig,
         table: SensorTable,
-        bus_logger: Any = None,
+        bus_logger: FrameLogger | None = None,
         stamp: Callable[[codec.Decoded], float] | None = None,
+        now: Callable[[], float] | None = None,
     ) -> None:
+        """``stamp``: the time base of a received frame's data (the clock's); ``now``: the
+        time stamped on the raw bus log's lines (the clock's time, for every frame in and out,
+        so the log has one time base)."""
         self.cfg = cfg
         self.stamp = stamp or (lambda d: time.monotonic())
+        self.now = now or time.monotonic
         self.table = table
         self.bus: Any = None
         self.logger = bus_logger
@@ -78,12 +98,27 @@ class BusIO:
             self._next_open = time.monotonic() + 1.0
             return False
 
-    def _handle(self, msg: Any) -> None:
+    def _log(self, msg: Any, rx: bool) -> None:
+        if self.logger is None:
+            return
+        try:
+            flags = (
+                (1 if msg.is_extended_id else 0)
+                | (2 if msg.is_remote_frame else 0)
+                | (4 if msg.is_error_frame else 0)
+            )
+            self.logger(self.now(), int(msg.arbitration_id), bytes(msg.data), flags, rx)
+        except Exception:  # noqa: BLE001 - a frame that cannot be logged is still handled
+            pass
+
+    def handle(self, msg: Any) -> None:
+        """Process one received frame (decode, sensor table, foreign commands, e-stops)."""
         self.frames_in += 1
-        if self.logger is not None:
-            self.logger(msg)
+        self._log(msg, True)
         d = codec.decode(msg)
         if isinstance(d, codec.BadFrame):
+            if d.arbitration_id in codec.COMMAND_IDS and not getattr(msg, "is_extended_id", False):
+                self.table.note_foreign(d.arbitration_id)  # even malformed: not ours
             self.bad_frames += 1
             self.rl.warning(
                 "bad:" + d.reason.split(":")[0],
@@ -91,6 +126,20 @@ class BusIO:
                 d.arbitration_id,
                 d.reason,
             )
+            return
+        if d.kind in ("motor_cmd", "heartbeat"):
+            self.table.note_foreign(int(msg.arbitration_id))
+            self.rl.warning(
+                "foreign:" + d.kind,
+                "bus: a %s frame 0x%03X the service did not send",
+                d.kind,
+                int(msg.arbitration_id),
+            )
+            return
+        if d.kind == "estop":
+            v = d.values
+            valid = e2e.check(int(msg.arbitration_id), bytes(msg.data))
+            self.table.estop(int(v["source"]), bool(v["active"]), bool(v["release_all"]), valid)
             return
         reason = self.table.update(d, self.stamp(d))
         if reason is not None:
@@ -110,13 +159,18 @@ class BusIO:
             self._reopen()
             return None
         if msg is not None:
-            self._handle(msg)
+            self.handle(msg)
         return msg
 
-    def drain(self, max_frames: int = 100_000) -> int:
+    def drain(self, budget_s: float = 0.002, max_frames: int = 5000) -> int:
+        """Process the frames already waiting, for at most ``budget_s`` of wall time (and
+        ``max_frames``): a flood leaves the rest in the transport's queue."""
+        end = time.monotonic() + budget_s
         n = 0
         while n < max_frames and self.poll(0.0) is not None:
             n += 1
+            if n % 16 == 0 and time.monotonic() >= end:
+                break
         return n
 
     def send(self, msgs: list[Any], timestamp: float) -> bool:
@@ -128,15 +182,14 @@ class BusIO:
         if many is not None and len(msgs) > 1:  # the TCP hub: one write for the batch
             send, batches = many, [msgs]
         else:
-            send, batches = (lambda b: self.bus.send(b[0])), [[m] for m in msgs]
+            send, batches = (lambda b: self.bus.send(b[0], SEND_TIMEOUT_S)), [[m] for m in msgs]
         ok = True
         for batch in batches:
             try:
                 send(batch)
                 self.frames_out += len(batch)
-                if self.logger is not None:
-                    for m in batch:
-                        self.logger(m)
+                for m in batch:
+                    self._log(m, False)
             except Exception as err:
                 self.send_errors += len(batch)
                 ok = False

@@ -27,6 +27,17 @@ CALIBRATION_FORMAT_VERSION = 1
 NOMINAL = "calibration-nominal.toml"
 
 
+# Ranges of the PID gains: an order of magnitude around what the wizard computes for SBv2's
+# motors (kp about 8, ki about 1, kd 0; docs/calibration.md); a motor's top speed is about
+# 34 rad/s (30 cm/s on a 8.9 mm spool, Fast). Outside them a value is a typo, not a tuning.
+PID_RANGES = {
+    "kp": (0.0, 100.0),  # (0, 100]
+    "ki": (0.0, 100.0),
+    "kd": (0.0, 10.0),
+    "max_velocity_rad_s": (0.0, 100.0),  # (0, 100]
+}
+
+
 @dataclass(frozen=True)
 class PidGains:
     kp: float  # (rad/s) per rad of spool-angle error
@@ -35,11 +46,12 @@ class PidGains:
     max_velocity_rad_s: float
 
     def __post_init__(self) -> None:
-        for name in ("kp", "ki", "kd", "max_velocity_rad_s"):
+        for name, (lo, hi) in PID_RANGES.items():
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            if not (ok and lo <= v <= hi):
                 raise CalibrationFileError(
-                    f"PID gain {name} must be a finite number >= 0, got {v!r}"
+                    f"PID gain {name} must be a finite number in [{lo:g}, {hi:g}], got {v!r}"
                 )
         if self.max_velocity_rad_s <= 0 or self.kp <= 0:
             raise CalibrationFileError("PID kp and max_velocity_rad_s must be > 0")
@@ -82,9 +94,10 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
     """Parse and validate calibration TOML; ``CalibrationFileError`` says what is wrong."""
     try:
         doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
+    except (tomllib.TOMLDecodeError, RecursionError) as err:
         raise CalibrationFileError(f"{source}: not valid TOML ({err})") from err
-    if doc.get("format_version") != CALIBRATION_FORMAT_VERSION:
+    version = doc.get("format_version")
+    if isinstance(version, bool) or version != CALIBRATION_FORMAT_VERSION:
         raise CalibrationFileError(
             f"{source}: format_version {doc.get('format_version')!r}, this software reads {CALIBRATION_FORMAT_VERSION}"
         )
@@ -96,12 +109,15 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
     r, k, l0, res, pid, imu = [], [], [], [], [], []
     for i, s in enumerate(spools):
         where = f"{source}: spool {i}"
-        if not isinstance(s, dict) or s.get("module") != i:
+        module = s.get("module") if isinstance(s, dict) else None
+        if isinstance(module, bool) or module != i:
             raise CalibrationFileError(f"{where}: tables must be in module order with module = {i}")
         r.append(_num(s, "radius_m", where))
         k.append(_num(s, "layer_m_per_rad", where))
         l0.append(_num(s, "length_at_zero_m", where))
-        res.append(float(s.get("residual_m", float("nan"))))
+        res.append(_num(s, "residual_m", where) if "residual_m" in s else float("nan"))
+        if res[-1] < 0:
+            raise CalibrationFileError(f"{where}: residual_m must be >= 0, got {res[-1]}")
         if not 0.003 < r[-1] < 0.03:
             raise CalibrationFileError(
                 f"{where}: radius_m {r[-1]} is implausible (expected 3-30 mm)"
@@ -112,14 +128,17 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
             raise CalibrationFileError(f"{where}: length_at_zero_m {l0[-1]} is implausible")
         if "imu_rotvec_rad" in s:
             imu.append(_rotvec(s["imu_rotvec_rad"], where))
-        pid.append(
-            PidGains(
-                _num(s, "kp", where),
-                _num(s, "ki", where),
-                _num(s, "kd", where),
-                _num(s, "max_velocity_rad_s", where),
+        try:
+            pid.append(
+                PidGains(
+                    _num(s, "kp", where),
+                    _num(s, "ki", where),
+                    _num(s, "kd", where),
+                    _num(s, "max_velocity_rad_s", where),
+                )
             )
-        )
+        except CalibrationFileError as err:
+            raise CalibrationFileError(f"{where}: {err}") from None
     if imu and len(imu) != N_SPOOLS:
         raise CalibrationFileError(
             f"{source}: imu_rotvec_rad is given for {len(imu)} of {N_SPOOLS} modules (all or none)"
@@ -128,6 +147,9 @@ def parse_calibration(text: str, source: str = "<string>") -> Calibration:
         params = SpoolParams(np.array(r), np.array(k), np.array(l0))
     except ValueError as err:
         raise CalibrationFileError(f"{source}: {err}") from err
+    for key in ("date", "robot"):
+        if not isinstance(doc.get(key, ""), str):
+            raise CalibrationFileError(f"{source}: {key} must be a string, got {doc[key]!r}")
     return Calibration(
         int(doc["format_version"]),
         str(doc.get("date", "")),
@@ -234,10 +256,11 @@ NOMINAL_PID = PidGains(kp=8.0, ki=1.0, kd=0.0, max_velocity_rad_s=34.0)
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m onboard.calibration_file --nominal``: print the nominal calibration file."""
-    import argparse
     import sys
 
-    p = argparse.ArgumentParser(prog="python -m onboard.calibration_file", description=main.__doc__)
+    from onboard import cli
+
+    p = cli.ArgumentParser(prog="python -m onboard.calibration_file", description=main.__doc__)
     p.add_argument("--nominal", action="store_true", help="print the shipped nominal file")
     p.add_argument("--check", metavar="FILE", help="validate a calibration file")
     a = p.parse_args(argv)
@@ -245,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             c = load_calibration(a.check)
         except CalibrationFileError as err:
-            print(f"invalid: {err}")
+            print(f"{p.prog}: invalid: {cli.one_line(err)}", file=sys.stderr)
             return 1
         print(f"ok: {c.source}, {c.robot}, {c.date}")
         return 0

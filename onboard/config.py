@@ -1,6 +1,10 @@
 """The onboard service's configuration: frozen dataclasses loaded from TOML and validated.
 
-See ``onboard/data/service-default.toml`` for every key with its default and meaning.
+Every key is checked for type, finiteness and range on construction; the ``ValueError`` names the
+key (``[section] key``). ``deploy/service.toml`` lists every key with its meaning; the ranges are
+below, each with why. The rest-length bounds may narrow, never widen, the robot's physical range
+(paper Table 1: 0.25..0.75 b); ``[robot] bar_length_m`` is b, the one the bounds scale with and
+the one a bundle must have been made for.
 """
 
 from __future__ import annotations
@@ -12,6 +16,31 @@ from pathlib import Path
 from typing import Any
 
 from onboard.bus.transport import BusConfig
+from onboard.robot.layout import REST_MAX_B, REST_MIN_B
+
+BAR_LENGTH_M = 1.94  # SBv2 (paper Table 1)
+
+
+def check_range(
+    where: str, value: float, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False
+) -> None:
+    """``ValueError`` naming ``where`` unless ``value`` is a finite number in the range."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if ok:
+        ok = (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
+    if not ok:
+        left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+        raise ValueError(
+            f"{where} must be a finite number in {left}{lo:g}, {hi:g}{right}, got {value!r}"
+        )
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    bar_length_m: float = BAR_LENGTH_M  # b
+
+    def __post_init__(self) -> None:
+        check_range("[robot] bar_length_m", self.bar_length_m, 0.3, 5.0)
 
 
 @dataclass(frozen=True)
@@ -25,33 +54,44 @@ class ControlConfig:
     cpu_dma_latency_us: int = -1
 
     def __post_init__(self) -> None:
-        if not -1 <= self.cpu_dma_latency_us <= 1_000_000:
-            raise ValueError("control.cpu_dma_latency_us must be -1 (off) or 0..1000000")
+        check_range("[control] cpu_dma_latency_us", self.cpu_dma_latency_us, -1, 1_000_000)
         if self.clock not in ("monotonic", "bus"):
-            raise ValueError("control.clock must be 'monotonic' or 'bus'")
-        if not (0 < self.rate_hz <= self.pid_rate_hz <= 1000):
-            raise ValueError("need 0 < control.rate_hz <= control.pid_rate_hz <= 1000")
+            raise ValueError("[control] clock must be 'monotonic' or 'bus'")
+        check_range("[control] rate_hz", self.rate_hz, 0.0, 100.0, lo_open=True)
+        check_range("[control] pid_rate_hz", self.pid_rate_hz, 1.0, 1000.0)
+        if self.rate_hz > self.pid_rate_hz:
+            raise ValueError("[control] rate_hz must be <= pid_rate_hz")
         ratio = self.pid_rate_hz / self.rate_hz
         if abs(ratio - round(ratio)) > 1e-9:
-            raise ValueError("control.pid_rate_hz must be a whole multiple of control.rate_hz")
-        if self.debounce < 1 or not math.isfinite(self.heading_deg):
-            raise ValueError("control.debounce must be >= 1 and heading_deg finite")
+            raise ValueError("[control] pid_rate_hz must be a whole multiple of rate_hz")
+        check_range("[control] heading_deg", self.heading_deg, -360.0, 360.0)
+        check_range("[control] debounce", self.debounce, 1, 50)
 
 
 @dataclass(frozen=True)
 class LimitsConfig:
-    rest_min_b: float = 0.25
-    rest_max_b: float = 0.75
+    rest_min_b: float = REST_MIN_B
+    rest_max_b: float = REST_MAX_B
     rate_m_s: float = 0.08  # commanded rest lengths move at most this fast
     stale_s: float = 0.1  # a module silent for longer puts the robot in safe hold
     resume_ticks: int = 5  # healthy PID ticks before leaving safe hold
     deadline_miss_periods: float = 2.0  # a tick later than this many periods is a fault
+    # a measured rest length further than this outside the bounds is an invalid reading
+    reading_margin_b: float = 0.05
 
     def __post_init__(self) -> None:
-        if not 0 < self.rest_min_b < self.rest_max_b < 1.5:
-            raise ValueError("need 0 < limits.rest_min_b < limits.rest_max_b")
-        if self.rate_m_s <= 0 or self.stale_s <= 0 or self.resume_ticks < 1:
-            raise ValueError("limits.rate_m_s, stale_s and resume_ticks must be positive")
+        # the bounds may narrow the robot's physical range, never widen it
+        check_range("[limits] rest_min_b", self.rest_min_b, REST_MIN_B, REST_MAX_B)
+        check_range("[limits] rest_max_b", self.rest_max_b, REST_MIN_B, REST_MAX_B)
+        if not self.rest_min_b < self.rest_max_b:
+            raise ValueError("[limits] rest_min_b must be < rest_max_b")
+        # Fast's actuators move 0.30 m/s (paper Sec. 6); nothing on SBv2 moves faster
+        check_range("[limits] rate_m_s", self.rate_m_s, 0.0, 0.5, lo_open=True)
+        # the modules send STATE at 50 Hz: less than one period is always stale
+        check_range("[limits] stale_s", self.stale_s, 0.02, 1.0)
+        check_range("[limits] resume_ticks", self.resume_ticks, 1, 500)
+        check_range("[limits] deadline_miss_periods", self.deadline_miss_periods, 1.0, 50.0)
+        check_range("[limits] reading_margin_b", self.reading_margin_b, 0.0, 0.25)
 
 
 @dataclass(frozen=True)
@@ -60,25 +100,39 @@ class FilesConfig:
     calibration: str = ""  # empty: the shipped nominal calibration
     retry_s: float = 5.0  # how often a missing/corrupt bundle or calibration is retried
 
+    def __post_init__(self) -> None:
+        if not self.bundle:
+            raise ValueError("[files] bundle must name a bundle directory")
+        check_range("[files] retry_s", self.retry_s, 0.01, 3600.0)
+
 
 @dataclass(frozen=True)
 class TelemetryConfig:
-    dir: str = "out/telemetry"
+    dir: str = "out/telemetry"  # one run-NNNN directory per run under it
     bus_log: bool = True  # raw bus log (candump .log, replayable with python-can)
+
+    def __post_init__(self) -> None:
+        if not self.dir:
+            raise ValueError("[telemetry] dir must name a directory")
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
     bus: BusConfig = field(default_factory=BusConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     files: FilesConfig = field(default_factory=FilesConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     duration_s: float = 0.0  # 0: run until SIGTERM
 
+    def __post_init__(self) -> None:
+        check_range("duration_s", self.duration_s, 0.0, 1e7)  # 0: forever; else < 4 months
+
 
 _SECTIONS = {
     "bus": BusConfig,
+    "robot": RobotConfig,
     "control": ControlConfig,
     "limits": LimitsConfig,
     "files": FilesConfig,
@@ -101,23 +155,37 @@ def _section(cls: Any, data: Any, name: str) -> Any:
         if type(v) is not type(default):
             raise ValueError(f"[{name}] {k} must be {type(default).__name__}, got {v!r}")
         kwargs[k] = v
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as err:
+        msg = str(err)
+        raise ValueError(msg if msg.startswith("[") else f"[{name}] {msg}") from None
 
 
 def parse_config(text: str) -> ServiceConfig:
     """Parse service TOML; ``ValueError`` names the bad key."""
-    doc = tomllib.loads(text)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"not valid TOML: {err}") from err
     unknown = set(doc) - set(_SECTIONS) - {"duration_s"}
     if unknown:
         raise ValueError(f"unknown configuration sections {sorted(unknown)}")
     parts = {name: _section(cls, doc.get(name, {}), name) for name, cls in _SECTIONS.items()}
-    duration = float(doc.get("duration_s", 0.0))
-    if duration < 0:
-        raise ValueError("duration_s must be >= 0")
+    duration = doc.get("duration_s", 0.0)
+    if isinstance(duration, int) and not isinstance(duration, bool):
+        duration = float(duration)
+    if not isinstance(duration, float):
+        raise ValueError(f"duration_s must be a number, got {duration!r}")
     return ServiceConfig(duration_s=duration, **parts)
 
 
 def load_config(path: str | Path | None) -> ServiceConfig:
+    """``ValueError`` (naming the file and the key) or ``OSError`` when it cannot be read."""
     if path is None:
         return ServiceConfig()
-    return parse_config(Path(path).read_text())
+    text = Path(path).read_text()
+    try:
+        return parse_config(text)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None

@@ -1,7 +1,9 @@
 """Per-module sensor state from decoded frames, and sensor fusion for the controller.
 
 ``SensorTable`` keeps the latest value and bus timestamp of every module's encoder, motor
-velocity, status, accelerometer and gyro, rejecting implausible values (counted, never raised).
+velocity, status, accelerometer and gyro, rejecting implausible values (counted, never raised);
+the e-stop latches of the bus's nodes (per source: only the node that latched one releases it,
+or the operator, ``docs/safety.md``); and the commanding frames the service did not send.
 ``fuse`` turns it into what the policy path needs: rest lengths through the calibrated spool model,
 per-bar "up" direction and angular velocity in each bar's body frame, and classifier features.
 """
@@ -13,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.bus.codec import Decoded
+from onboard.bus.dbc_gen import ONBOARD_SOURCE
 from onboard.features import GravityFilter
 from onboard.spool import SpoolParams
 
@@ -54,11 +57,38 @@ class SensorTable:
     gyro_time: np.ndarray = field(default_factory=lambda: np.full(N, -np.inf))
     invalid: np.ndarray = field(default_factory=lambda: np.zeros(N, dtype=np.int64))
     invalid_now: np.ndarray = field(default_factory=lambda: np.zeros(N, dtype=bool))
-    estop_active: bool = False
+    estop_sources: set[int] = field(default_factory=set)  # nodes whose e-stop is latched
+    foreign_frames: int = 0  # commanding frames (MOTOR_CMD, HEARTBEAT, our ESTOP) not ours
+    foreign_ids: set[int] = field(default_factory=set)
+
+    @property
+    def estop_active(self) -> bool:
+        return bool(self.estop_sources)
+
+    def note_foreign(self, arbitration_id: int) -> None:
+        """A frame on an identifier only the service sends (or an ESTOP claiming its source)."""
+        self.foreign_frames += 1
+        if len(self.foreign_ids) < 64:
+            self.foreign_ids.add(arbitration_id)
+
+    def estop(self, source: int, active: bool, release_all: bool, valid: bool) -> None:
+        """An ESTOP frame from ``source``: an activation always latches; a release (``valid``:
+        its CRC holds) clears only that source. ``release_all`` is for the service itself to
+        send (the operator's release); from the bus it is a foreign frame."""
+        if source == ONBOARD_SOURCE:
+            self.note_foreign(0x010)
+            if active:
+                self.estop_sources.add(source)
+            return
+        if active:
+            self.estop_sources.add(source)
+        elif valid:
+            self.estop_sources.discard(source)
 
     def update(self, d: Decoded, t: float) -> str | None:
         """Take one decoded frame received at time ``t`` (the clock's time base); returns a reason
-        string when its values are rejected."""
+        string when its values are rejected. ESTOP frames go through ``estop`` (the caller has
+        the raw bytes for their CRC)."""
         m, v = d.module, d.values
         if d.kind == "state":
             ang = v["encoder_angle"]
@@ -85,8 +115,6 @@ class SensorTable:
                 return f"module {m}: gyro saturated"
             self.gyro[m] = w
             self.gyro_time[m] = t
-        elif d.kind == "estop":
-            self.estop_active = bool(v["active"])
         return None
 
 

@@ -4,47 +4,52 @@
 Every PID tick (50 Hz): wait for the tick's deadline while draining the bus, check health
 (watchdog), run the 10 Hz policy step every fifth tick, ramp the commanded rest lengths at the rate
 limit, run the spool PIDs and send the motor commands; in safe hold, send hold commands instead.
-The control path never raises: faults become log lines (rate-limited), a safe hold and telemetry.
-SIGTERM stops it cleanly (motors to hold, logs closed); SIGUSR1 latches an e-stop, SIGUSR2
-releases it.
+The tick is read -> update -> write (``onboard.controller``, ``docs/safety.md``): reading the
+bus is bounded by the tick's deadline, the update returns commands and a typed status, the write
+sends them. The control path never raises: faults become log lines (rate-limited), a safe hold
+and telemetry. SIGTERM stops it cleanly within 2 s (motors to hold, logs closed); SIGUSR1 latches
+the service's e-stop, SIGUSR2 is the operator's release of every e-stop latch.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import os
-import queue
 import signal
 import socket
+import sys
 import threading
 import time
 from collections import deque
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from onboard import cli
 from onboard.bundle import Bundle, load_bundle
 from onboard.bus import codec
+from onboard.bus.dbc_gen import ONBOARD_SOURCE
 from onboard.busio import BusIO, RateLimitedLog
 from onboard.calibration_file import Calibration, load_calibration
 from onboard.clock import BusClock, MonotonicClock
 from onboard.config import ServiceConfig, load_config
-from onboard.control import ControlResult, PolicyStep
+from onboard.control import PolicyStep
+from onboard.controller import STATE_INIT, Controller, TickInput, TickOutput
 from onboard.errors import BundleError, CalibrationFileError
 from onboard.features import FILTER_RATE_HZ
 from onboard.latency import LatencyRequest
-from onboard.pid import SpoolPid
 from onboard.robot.topology import DELTA
-from onboard.sensing import Fusion, SensorTable
+from onboard.safety import Bounds, Fault, FaultKind
+from onboard.sensing import SensorTable
+from onboard.telemetry import Telemetry
 from onboard.watchdog import Watchdog
 
 log = logging.getLogger("onboard.service")
 
-STATE_INIT, STATE_RUN, STATE_HOLD, STATE_ESTOP = 0, 1, 2, 3
 RESYNC_PERIODS = 5  # further behind than this, the scheduler skips ticks rather than bursting
 
 
@@ -63,103 +68,50 @@ def sd_notify(message: str) -> None:
         pass
 
 
-class Telemetry:
-    """One JSON line per control tick and the raw bus log.
-
-    The control tick only hands a record (numbers and numpy arrays) to a queue; a writer thread
-    rounds, serialises and writes it (flushed every line), so file I/O stays off the control
-    path. ``close`` drains the queue before returning: nothing is lost on shutdown.
-    """
-
-    def __init__(self, directory: Path, bus_log: bool) -> None:
-        directory.mkdir(parents=True, exist_ok=True)
-        self.ticks = open(directory / "ticks.jsonl", "w", buffering=1)  # noqa: SIM115 - closed in close()
-        self.bus: Any = None
-        if bus_log:
-            import can
-
-            self.bus = can.Logger(str(directory / "bus.log"))
-        self._queue: queue.SimpleQueue[dict[str, Any] | None] = queue.SimpleQueue()
-        self.write_errors = 0
-        self._writer = threading.Thread(target=self._write_loop, name="telemetry", daemon=True)
-        self._writer.start()
-
-    def frame(self, msg: Any) -> None:
-        if self.bus is not None:
-            self.bus.on_message_received(msg)
-
-    def line(self, record: dict[str, Any]) -> None:
-        self._queue.put(record)
-
-    def _write_loop(self) -> None:
-        while (record := self._queue.get()) is not None:
-            if isinstance(record.get("obs"), np.ndarray):
-                record["obs"] = obs_summary(record["obs"])
-            try:
-                self.ticks.write(json.dumps(_jsonable(record), separators=(",", ":")) + "\n")
-            except Exception as err:  # a full disk must not stop the robot
-                self.write_errors += 1
-                if self.write_errors == 1:
-                    log.error("telemetry: cannot write %s: %s", self.ticks.name, err)
-
-    def close(self) -> None:
-        self._queue.put(None)
-        self._writer.join()
-        self.ticks.close()
-        if self.bus is not None:
-            self.bus.stop()
-
-
-def obs_summary(y: np.ndarray) -> dict[str, Any]:
-    """The telemetry's summary of an observation (``docs/layout.md``): rest-length range in
-    units of b, the largest bar angular velocity, the reduced waypoint direction in degrees."""
-    return {
-        "rest_b": [float(y[1:25].min()), float(y[1:25].max())],
-        "omega_max": float(np.abs(y[25:43]).max()),
-        "nu_deg": math.degrees(math.atan2(float(y[44]), float(y[43]))),
-    }
-
-
-def _jsonable(x: Any) -> Any:
-    """Telemetry values for JSON: arrays to lists, floats rounded to 0.1 mm / 0.1 ms."""
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, np.ndarray):
-        return [round(float(v), 4) for v in x.ravel()]
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float | np.floating):
-        return round(float(x), 4)
-    if isinstance(x, np.integer | np.bool_):
-        return x.item()
-    return x
-
-
 class Service:
+    """The onboard service: file loading, the tick loop (read -> update -> write), telemetry."""
+
     def __init__(self, cfg: ServiceConfig) -> None:
         self.cfg = cfg
         self.period = 1.0 / cfg.control.pid_rate_hz
         self.control_every = round(cfg.control.pid_rate_hz / cfg.control.rate_hz)
-        self.telemetry = Telemetry(Path(cfg.telemetry.dir), cfg.telemetry.bus_log)
         self.table = SensorTable()
         self.clock: BusClock | MonotonicClock = (
             BusClock(period_s=self.period) if cfg.control.clock == "bus" else MonotonicClock()
         )
-        self.io = BusIO(cfg.bus, self.table, self.telemetry.frame, self.clock.stamp)
-        self.watchdog = Watchdog(cfg.limits.stale_s, cfg.limits.resume_ticks)
+        bus = cfg.bus
+        self.telemetry = Telemetry(
+            Path(cfg.telemetry.dir),
+            cfg.telemetry.bus_log,
+            channel=bus.channel if bus.interface == "socketcan" and bus.channel else bus.interface,
+            run_info={"config": asdict(cfg)},
+            retry_s=cfg.files.retry_s,
+        )
+        self.io = BusIO(cfg.bus, self.table, self.telemetry.frame, self.clock.stamp, self.clock.now)
+        lim = cfg.limits
+        self.bounds = Bounds.for_robot(
+            cfg.robot.bar_length_m, lim.rest_min_b, lim.rest_max_b, lim.reading_margin_b
+        )
+        self.controller = Controller(
+            self.bounds,
+            self.period,
+            rate_m_s=lim.rate_m_s,
+            stale_s=lim.stale_s,
+            resume_ticks=lim.resume_ticks,
+            deadline_miss_periods=lim.deadline_miss_periods,
+            heading_rad=math.radians(cfg.control.heading_deg),
+            debounce=cfg.control.debounce,
+        )
         self.rl = RateLimitedLog(log)
         self.stop = threading.Event()
         self.local_estop = False
+        self._release_pending = False  # SIGUSR2, taken by the next tick
+        self._release_announce = False
         self.bundle: Bundle | None = None
         self.calib: Calibration | None = None
-        self.file_faults: list[str] = []
+        self.file_faults: tuple[Fault, ...] = ()
         self._next_load = 0.0
-        self.policy: PolicyStep | None = None
-        self.fusion: Fusion | None = None
-        self.pid: SpoolPid | None = None
-        self.setpoint_m: np.ndarray | None = None
-        self.targets_m: np.ndarray | None = None
-        self.last_result: ControlResult | None = None
+        self.last: TickOutput | None = None
         self.latency = LatencyRequest(-1)  # held by run()
         if abs(cfg.control.pid_rate_hz - FILTER_RATE_HZ) > 1e-9:
             log.warning(
@@ -171,131 +123,150 @@ class Service:
         self.ticks = 0
         self.control_ticks = 0
         self.overruns = 0
+        self.late_ticks = 0  # started more than half a period after their deadline
+        self.send_failures = 0
+        self._sent_ok = True
+        self._hb_count = 0
+        self._estop_count = 0
         # bounded: the service runs for days; percentiles come from the last 100k ticks
         self.compute_s: deque[float] = deque(maxlen=100_000)
         self.control_compute_s: deque[float] = deque(maxlen=20_000)
         self.control_cpu_s: deque[float] = deque(maxlen=20_000)  # CPU time of the same ticks
-        # wall time of each part of the control ticks, summed (the benchmark prints the means)
-        self.section_s = dict.fromkeys(("checks", "policy", "pid", "send", "report"), 0.0)
-        self._estop_announced = False
+        self.section_s = {"send": 0.0, "report": 0.0}  # the controller times the rest
         self.skipped_ticks = 0
+        self.telemetry_closed = True
         self._load_files()
+
+    @property
+    def watchdog(self) -> Watchdog:
+        return self.controller.watchdog
+
+    @property
+    def policy(self) -> PolicyStep | None:
+        return self.controller.policy
 
     # --- files ---------------------------------------------------------------------------------
 
     def _load_files(self) -> None:
+        """Load what is missing; any failure is a file fault (hold) and is retried every
+        ``files.retry_s``, never an exception on the control path."""
         faults = []
         if self.calib is None:
             try:
-                self.calib = load_calibration(self.cfg.files.calibration or None)
-                self.fusion = Fusion(self.calib.spools, self.calib.imu_rotation)
-                self.pid = SpoolPid(**self.calib.pid_arrays())
-                log.info("calibration: loaded %s", self.calib.source)
-            except CalibrationFileError as err:
-                faults.append("calibration")
-                log.error("calibration: %s; holding until it is fixed", err)
+                calib = load_calibration(self.cfg.files.calibration or None)
+                self.controller.set_calibration(calib)
+                self.calib = calib
+                log.info("calibration: loaded %s", calib.source)
+            except Exception as err:  # CalibrationFileError, or anything a bad file provokes
+                why = str(err) if isinstance(err, CalibrationFileError) else _describe(err)
+                faults.append(Fault(FaultKind.CALIBRATION, detail=why))
+                self.rl.error("calibration", "calibration: %s; holding until it is fixed", why)
         if self.bundle is None:
             try:
-                self.bundle = load_bundle(self.cfg.files.bundle)
-                b = self.bundle.bar_length_m
-                lim = self.cfg.limits
-                self.policy = PolicyStep(
-                    self.bundle,
-                    math.radians(self.cfg.control.heading_deg),
-                    self.cfg.control.debounce,
-                    (lim.rest_min_b * b, lim.rest_max_b * b),
-                )
+                bundle = load_bundle(self.cfg.files.bundle, self.cfg.robot.bar_length_m)
+                self.controller.set_bundle(bundle)
+                self.bundle = bundle
                 log.info(
                     "bundle: loaded %s (%s)",
                     self.cfg.files.bundle,
-                    self.bundle.manifest.get("controller"),
+                    bundle.manifest.get("controller"),
                 )
-            except BundleError as err:
-                faults.append("bundle")
-                log.error("bundle: %s; holding until it is fixed", err)
-        self.file_faults = faults
+            except Exception as err:  # BundleError, or anything a bad file provokes
+                why = str(err) if isinstance(err, BundleError) else _describe(err)
+                faults.append(Fault(FaultKind.BUNDLE, detail=why))
+                self.rl.error("bundle", "bundle: %s; holding until it is fixed", why)
+        self.file_faults = tuple(faults)
         self._next_load = time.monotonic() + self.cfg.files.retry_s
 
-    # --- one PID tick ----------------------------------------------------------------------------
+    # --- operator ------------------------------------------------------------------------------
+
+    def latch_estop(self) -> None:
+        """SIGUSR1: the service's own e-stop (hold, and ESTOP on the bus until released)."""
+        self.local_estop = True
+        log.warning("e-stop latched (local)")
+
+    def operator_release(self) -> None:
+        """SIGUSR2: the operator's release of every e-stop latch — the service's own, the
+        foreign-command latch and every bus node's — sent to the modules as ``release_all``."""
+        self.local_estop = False
+        self._release_pending = True
+        log.warning("e-stop: operator release of every latch")
+
+    # --- one PID tick: read (done by the clock's wait) -> update -> write ------------------------
 
     def tick(self, t: float) -> None:
         start = time.perf_counter()
         start_cpu = time.thread_time()
         if self.file_faults and time.monotonic() >= self._next_load:
             self._load_files()
-        faults = list(self.file_faults)
-        faults += self.watchdog.sensor_faults(self.table, t)
-        if self.local_estop:
-            faults.append("estop(local)")
-        if isinstance(self.clock, MonotonicClock):
-            late = self.clock.now() - t
-            if late > self.cfg.limits.deadline_miss_periods * self.period:
-                faults.append(f"deadline({1000 * late:.0f} ms late)")
-        measured = self.calib.spools.rest_length(self.table.encoder_rad) if self.calib else None
         control = self.ticks % self.control_every == 0
-        t_checks = time.perf_counter()
-        sensors_ok = not any(f.split(":")[0] in ("stale", "imu_stale", "invalid") for f in faults)
-        if self.fusion is not None:
-            if sensors_ok:
-                self.fusion.track(self.table, self.period)
-            else:  # start again from the accelerometers when the data is healthy again
-                self.fusion.gravity.reset()
-        if control and sensors_ok and self.policy is not None and self.fusion is not None:
-            res = self.policy.step(self.fusion.fuse(self.table, measured))
-            self.last_result = res
-            if res.fault:
-                faults.append(res.fault)
-            elif res.targets_m is not None:
-                self.targets_m = res.targets_m
-        t_policy = time.perf_counter()
-        hold = self.watchdog.update(faults)
-        if faults:
+        release = self._release_pending
+        if release:
+            self._release_pending = False
+            self.table.estop_sources.clear()
+            self._release_announce = True
+        report = []
+        why = self.telemetry.fault()
+        if why:
+            report.append(Fault(FaultKind.TELEMETRY, detail=why))
+        if not self._sent_ok:
+            report.append(Fault(FaultKind.BUS, detail=self.io.last_error))
+        late = self.clock.now() - t if isinstance(self.clock, MonotonicClock) else 0.0
+        if late > 0.5 * self.period:
+            self.late_ticks += 1
+        out = self.controller.update(
+            TickInput(
+                t=t,
+                control=control,
+                late_s=late,
+                file_faults=self.file_faults,
+                report_faults=tuple(report),
+                local_estop=self.local_estop,
+                operator_release=release,
+            ),
+            self.table,
+        )
+        self.last = out
+        holding = [f for f in out.faults if f.holds]
+        if holding:
             self.rl.warning(
-                "faults:" + ",".join(f.split(":")[0] for f in faults),
+                "faults:" + ",".join(f.kind.value for f in holding),
                 "safe hold: %s",
-                "; ".join(faults),
+                "; ".join(str(f) + (f" ({f.detail})" if f.detail else "") for f in holding),
             )
-        sent_ok = True
-        t_pid = t_policy  # replaced just before the commands are sent
-        if hold or measured is None or self.pid is None or self.calib is None:
-            if measured is not None:
-                self.setpoint_m = measured.copy()
-                self.targets_m = None
-            if self.pid is not None:
-                self.pid.reset()
-            if self.policy is not None and faults:
-                self.policy.reset()
-            t_pid = time.perf_counter()
-            sent_ok = self.io.send(codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool)), t)
-        else:
-            if self.setpoint_m is None:
-                self.setpoint_m = measured.copy()
-            if self.targets_m is not None:
-                step = self.cfg.limits.rate_m_s * self.period
-                self.setpoint_m = self.setpoint_m + np.clip(
-                    self.targets_m - self.setpoint_m, -step, step
-                )
-            theta_target = self.calib.spools.angle(self.setpoint_m)
-            vel = self.pid.update(theta_target, self.table.encoder_rad, self.period)
-            t_pid = time.perf_counter()
-            sent_ok = self.io.send(codec.encode_motor_cmds(vel, np.zeros(24, bool)), t)
-        if not sent_ok:
+        t_write = time.perf_counter()
+        self._sent_ok = self.io.send(
+            codec.encode_motor_cmds(out.velocity_rad_s, np.full(24, out.hold), self.ticks), t
+        )
+        if not self._sent_ok:
+            self.send_failures += 1
             self.rl.warning("send", "bus: commands not sent")
         t_send = time.perf_counter()
         if control:
-            state = (
-                STATE_ESTOP
-                if (self.local_estop or self.table.estop_active)
-                else STATE_HOLD
-                if hold
-                else STATE_RUN
+            self.io.send(
+                [
+                    codec.encode_heartbeat(
+                        out.state, self.control_ticks, len(out.faults), self._hb_count
+                    )
+                ],
+                t,
             )
-            self.io.send([codec.encode_heartbeat(state, self.control_ticks, len(faults))], t)
-            if self.local_estop or self._estop_announced:
-                # while latched, repeat it at 10 Hz; on release, tell the modules once
-                self.io.send([codec.encode_estop(self.local_estop, 1)], t)
-                self._estop_announced = self.local_estop
-            self._telemetry(t, hold, faults, measured)
+            self._hb_count += 1
+            if out.estop:  # repeated at 10 Hz while latched
+                self.io.send([codec.encode_estop(True, ONBOARD_SOURCE, self._estop_count)], t)
+                self._estop_count += 1
+            elif self._release_announce:  # the operator's release, told to the modules once
+                self.io.send(
+                    [
+                        codec.encode_estop(
+                            False, ONBOARD_SOURCE, self._estop_count, release_all=True
+                        )
+                    ],
+                    t,
+                )
+                self._estop_count += 1
+                self._release_announce = False
+            self._telemetry(t, out, late)
             self.control_ticks += 1
             sd_notify("WATCHDOG=1")
         self.ticks += 1
@@ -304,29 +275,32 @@ class Service:
         if control:
             self.control_compute_s.append(spent)
             self.control_cpu_s.append(time.thread_time() - start_cpu)
-            sec = self.section_s
-            sec["checks"] += t_checks - start
-            sec["policy"] += t_policy - t_checks
-            sec["pid"] += t_pid - t_policy
-            sec["send"] += t_send - t_pid
-            sec["report"] += start + spent - t_send
+            self.section_s["send"] += t_send - t_write
+            self.section_s["report"] += start + spent - t_send
         if spent > self.period:
             self.overruns += 1
 
-    def _telemetry(
-        self, t: float, hold: bool, faults: list[str], measured: np.ndarray | None
-    ) -> None:
-        r = self.last_result
+    def _telemetry(self, t: float, out: TickOutput, late_s: float) -> None:
+        r = self.controller.last_result
+        tel = self.telemetry
         rec: dict[str, Any] = {
             "t": round(t, 4),
             "tick": self.control_ticks,
-            "hold": hold,
-            "faults": faults,
+            "hold": out.hold,
+            "state": out.state,
+            "late_ms": round(1000 * late_s, 2),
+            "faults": [str(f) for f in out.faults],
             "overruns": self.overruns,
+            "late_ticks": self.late_ticks,
             "bad_frames": self.io.bad_frames,
             "rejected_values": self.io.rejected_values,
+            "foreign_frames": self.table.foreign_frames,
             "send_errors": self.io.send_errors,
+            "telemetry_dropped": tel.dropped_records + tel.dropped_frames,
         }
+        details = {str(f): f.detail for f in out.faults if f.detail}
+        if details:
+            rec["fault_detail"] = details
         if r is not None:
             rec["mu_raw"] = r.raw_face
             rec["mu"] = r.face
@@ -336,17 +310,18 @@ class Service:
                 rec["reflect"] = r.remap.reflect
             if r.observation is not None:
                 rec["obs"] = r.observation  # summarised by the writer thread (obs_summary)
-        if self.policy is not None and self.policy.tracker is not None:
-            rec["edge_crossings"] = self.policy.tracker.crossings
-        # the arrays are handed over, not copied: the service only ever rebinds these names to
-        # new arrays (setpoint + step, measured.copy(), a new result), never writes into them
-        if self.setpoint_m is not None:
-            rec["setpoint_m"] = self.setpoint_m
-        if self.targets_m is not None:
-            rec["targets_m"] = self.targets_m
-        if measured is not None:
-            rec["measured_m"] = measured
-        self.telemetry.line(rec)
+        policy = self.controller.policy
+        if policy is not None and policy.tracker is not None:
+            rec["edge_crossings"] = policy.tracker.crossings
+        # the arrays are handed over, not copied: the controller only ever rebinds these to new
+        # arrays (clip, setpoint + step, a new result), never writes into them
+        if out.setpoint_m is not None:
+            rec["setpoint_m"] = out.setpoint_m
+        if out.targets_m is not None:
+            rec["targets_m"] = out.targets_m
+        if out.measured_m is not None:
+            rec["measured_m"] = out.measured_m
+        tel.line(rec)
 
     # --- loop ------------------------------------------------------------------------------------
 
@@ -355,7 +330,8 @@ class Service:
         next_hb = 0.0
         while not self.stop.is_set() and not np.isfinite(self.table.state_time).any():
             if time.monotonic() >= next_hb:
-                self.io.send([codec.encode_heartbeat(STATE_INIT, 0, 0)], 0.0)
+                self.io.send([codec.encode_heartbeat(STATE_INIT, 0, 0, self._hb_count)], 0.0)
+                self._hb_count += 1
                 next_hb = time.monotonic() + 0.2
             self.io.poll(0.01)
 
@@ -385,9 +361,12 @@ class Service:
                         k += behind
         finally:
             sd_notify("STOPPING=1")
-            self.io.send(codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool)), self.clock.now())
+            self.io.send(
+                codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool), self.ticks),
+                self.clock.now(),
+            )
             self.io.close()
-            self.telemetry.close()
+            self.telemetry_closed = self.telemetry.close(timeout_s=1.0)
             self.latency.release()
         return 0
 
@@ -396,13 +375,19 @@ class Service:
             x = sorted(values) or [0.0]
             return 1000 * x[min(len(x) - 1, int(q * (len(x) - 1)))]
 
+        sec = self.controller.sections
+        n = max(1, self.control_ticks)
         return {
             "ticks": self.ticks,
             "control_ticks": self.control_ticks,
             "overruns": self.overruns,
+            "late_ticks": self.late_ticks,
             "skipped_ticks": self.skipped_ticks,
             "holds": self.watchdog.hold_events,
             "bad_frames": self.io.bad_frames,
+            "foreign_frames": self.table.foreign_frames,
+            "frames_in": self.io.frames_in,
+            "telemetry_faults": self.telemetry.faults,
             "pid_tick_p50_ms": pct(self.compute_s, 0.5),
             "pid_tick_p99_ms": pct(self.compute_s, 0.99),
             "control_tick_p50_ms": pct(self.control_compute_s, 0.5),
@@ -412,18 +397,22 @@ class Service:
             "peak_rss_mib": peak_rss_mib(),
             "cpu_dma_latency_us": self.latency.us if self.latency.held else -1,
             **self._stage_means(),
-            **{
-                f"section_{k}_ms": 1000 * v / max(1, self.control_ticks)
-                for k, v in self.section_s.items()
-            },
+            "section_checks_ms": 1000 * sec.checks / n,
+            "section_policy_ms": 1000 * sec.policy / n,
+            "section_pid_ms": 1000 * sec.pid / n,
+            **{f"section_{k}_ms": 1000 * v / n for k, v in self.section_s.items()},
         }
 
     def _stage_means(self) -> dict[str, float]:
         """Mean wall time of each policy-step stage, ms (classify, select, observe, policy)."""
-        p = self.policy
+        p = self.controller.policy
         if p is None or p.stage_n == 0:
             return {}
         return {f"stage_{k}_ms": 1000 * v / p.stage_n for k, v in p.stage_s.items()}
+
+
+def _describe(err: BaseException) -> str:
+    return f"unexpected {type(err).__name__}: {err}"[:500]
 
 
 def peak_rss_mib() -> float:
@@ -438,30 +427,32 @@ def peak_rss_mib() -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="superball-onboard",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "--config", type=Path, default=None, help="service TOML (default: built-in defaults)"
+        "--config",
+        type=cli.existing_file,
+        default=None,
+        help="service TOML (default: built-in defaults; the robot's: deploy/service.toml)",
     )
     p.add_argument(
-        "--duration", type=float, default=None, help="stop after this many seconds (0: never)"
+        "--duration",
+        type=cli.number(0.0, 1e7),
+        default=None,
+        help="stop after this many seconds (0: never)",
     )
-    p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-level", type=cli.log_level, default="INFO", help="DEBUG .. CRITICAL")
     a = p.parse_args(argv)
-    logging.basicConfig(
-        level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    logging.basicConfig(level=a.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         cfg = load_config(a.config)
     except (OSError, ValueError) as err:
-        log.error("configuration: %s", err)
-        return 2
+        print(f"superball-onboard: error: configuration: {cli.one_line(err)}", file=sys.stderr)
+        return cli.EXIT_USAGE
     if a.duration is not None:
-        from dataclasses import replace
-
         cfg = replace(cfg, duration_s=a.duration)
     svc = Service(cfg)
 
@@ -469,8 +460,10 @@ def main(argv: list[str] | None = None) -> int:
         svc.stop.set()
 
     def on_estop(signum: int, *_: Any) -> None:
-        svc.local_estop = signum == signal.SIGUSR1
-        log.warning("e-stop %s", "latched" if svc.local_estop else "released")
+        if signum == signal.SIGUSR1:
+            svc.latch_estop()
+        else:
+            svc.operator_release()
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
@@ -483,6 +476,10 @@ def main(argv: list[str] | None = None) -> int:
         + " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()),
         flush=True,
     )
+    if not svc.telemetry_closed:  # a stuck telemetry writer must not keep the process alive
+        logging.shutdown()
+        sys.stderr.flush()
+        os._exit(rc)
     return rc
 
 

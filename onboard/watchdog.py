@@ -1,18 +1,21 @@
 """Decides, every PID tick, whether the robot may move or must be in safe hold.
 
 Safe hold: every motor commanded to hold (motor off, brake on), the commanded lengths frozen at
-the measured ones. Faults: a module's data stale or invalid, module fault bits, e-stop, a missing
-or corrupt bundle or calibration, a failing bus, a policy failure, a badly missed deadline. The
-robot resumes after ``resume_ticks`` healthy ticks in a row (e-stop: only after it is released).
+the measured ones (within the bounds). Faults (``onboard.safety.FaultKind``): a module's data
+stale or invalid, module fault bits, an e-stop, a foreign command, a missing or corrupt bundle or
+calibration, a policy failure, a badly missed deadline. The robot resumes after
+``resume_ticks`` healthy ticks in a row (an e-stop: only after it is released). Report-only
+faults (telemetry, a failed send) never hold.
 """
 
 from __future__ import annotations
 
-import numpy as np
+from collections.abc import Sequence
 
+from onboard.safety import Fault, FaultKind, modules_where
 from onboard.sensing import SensorTable
 
-FAULT_BITS = 0b1110  # overcurrent, encoder, imu
+FAULT_BITS = 0b1110  # overcurrent, encoder, imu (docs/bus.md)
 
 
 class Watchdog:
@@ -21,33 +24,32 @@ class Watchdog:
         self.resume_ticks = resume_ticks
         self.healthy_run = 0
         self.holding = True  # start in hold until everything is healthy
-        self.faults: list[str] = []
+        self.faults: tuple[Fault, ...] = ()
         self.hold_events = 0
 
-    def sensor_faults(self, table: SensorTable, now: float) -> list[str]:
+    def sensor_faults(self, table: SensorTable, now: float) -> list[Fault]:
         f = []
-        stale = np.flatnonzero(now - table.state_time > self.stale_s)
-        if stale.size:
-            f.append("stale:" + ",".join(map(str, stale)))
-        imu_stale = np.flatnonzero(
-            (now - table.accel_time > 3 * self.stale_s) | (now - table.gyro_time > 3 * self.stale_s)
+        stale = now - table.state_time > self.stale_s
+        if stale.any():
+            f.append(Fault(FaultKind.STALE, modules_where(stale)))
+        imu_stale = (now - table.accel_time > 3 * self.stale_s) | (
+            now - table.gyro_time > 3 * self.stale_s
         )
-        if imu_stale.size:
-            f.append("imu_stale:" + ",".join(map(str, imu_stale)))
-        bad = np.flatnonzero(table.invalid_now)
-        if bad.size:
-            f.append("invalid:" + ",".join(map(str, bad)))
-        faulted = np.flatnonzero(table.status & FAULT_BITS)
-        if faulted.size:
-            f.append("module_fault:" + ",".join(map(str, faulted)))
-        if table.estop_active:
-            f.append("estop")
+        if imu_stale.any():
+            f.append(Fault(FaultKind.IMU_STALE, modules_where(imu_stale)))
+        if table.invalid_now.any():
+            f.append(Fault(FaultKind.INVALID, modules_where(table.invalid_now)))
+        faulted = (table.status & FAULT_BITS) != 0
+        if faulted.any():
+            f.append(Fault(FaultKind.MODULE_FAULT, modules_where(faulted)))
+        if table.estop_sources:
+            f.append(Fault(FaultKind.ESTOP, tuple(sorted(table.estop_sources))))
         return f
 
-    def update(self, faults: list[str]) -> bool:
+    def update(self, faults: Sequence[Fault]) -> bool:
         """Returns True when the robot must hold this tick."""
-        self.faults = faults
-        if faults:
+        self.faults = tuple(faults)
+        if any(f.holds for f in faults):
             if not self.holding:
                 self.hold_events += 1
             self.holding = True
@@ -57,3 +59,9 @@ class Watchdog:
         if self.holding and self.healthy_run >= self.resume_ticks:
             self.holding = False
         return self.holding
+
+
+def sensors_ok(faults: Sequence[Fault]) -> bool:
+    """No fault that makes the sensor data unusable for fusion."""
+    bad = (FaultKind.STALE, FaultKind.IMU_STALE, FaultKind.INVALID)
+    return not any(f.kind in bad for f in faults)

@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 
+from onboard import cli
 from sim.episode import Episode
 from sim.params import SimConfig
 from sim.terrain import flat
@@ -109,19 +110,22 @@ def _worker(args: tuple[int, float]) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m sim.bench",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
         "--steps",
-        type=int,
+        type=cli.integer(1, 1_000_000),
         default=300,
         help="control steps per run (default 300 = 30 s simulated)",
     )
     p.add_argument(
-        "--physics-dt", type=float, default=SimConfig().physics_dt_s, help="physics step, s"
+        "--physics-dt",
+        type=cli.number(1e-4, 0.01),
+        default=SimConfig().physics_dt_s,
+        help="physics step, s (0.0001..0.01)",
     )
     p.add_argument("--no-parallel", action="store_true", help="skip the two-process line")
     a = p.parse_args(argv)

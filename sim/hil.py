@@ -29,12 +29,17 @@ from typing import Any
 
 import numpy as np
 
+from onboard import cli
+from onboard.bundle import load_bundle
+from onboard.calibration_file import load_calibration
+from onboard.errors import BundleError, CalibrationFileError
 from onboard.robot.orientation import face_heading_angle
 from onboard.robot.topology import topology
 from onboard.spool import SpoolParams
+from onboard.telemetry import latest_run
 from sim import terrain as terrains
 from sim.episode import Episode
-from sim.params import SimConfig, system
+from sim.params import SYSTEMS, SimConfig, system
 from sim.robot_bus import MOTOR_TAU_S, PERIOD_S, RobotOnBus
 
 
@@ -100,8 +105,15 @@ def service_toml(
     )
 
 
-def start_service_process(config: Path, log_level: str = "WARNING") -> subprocess.Popen[str]:
-    """The unchanged onboard service as its own process (``python -m onboard.service``)."""
+def start_service_process(
+    config: Path,
+    log_level: str = "WARNING",
+    env: dict[str, str] | None = None,
+    stderr: Any = None,
+) -> subprocess.Popen[str]:
+    """The unchanged onboard service as its own process (``python -m onboard.service``);
+    ``env``: variables to set for it (``NOTIFY_SOCKET``, ...); ``stderr``: a file for its
+    stderr (default: ours)."""
     return subprocess.Popen(
         [
             sys.executable,
@@ -113,9 +125,9 @@ def start_service_process(config: Path, log_level: str = "WARNING") -> subproces
             log_level,
         ],
         stdout=subprocess.PIPE,
-        stderr=sys.stderr,
+        stderr=sys.stderr if stderr is None else stderr,
         text=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
     )
 
 
@@ -253,7 +265,7 @@ def run_hil(
         int(summary.get("overruns", 0)),
         track[::10],
         heading_world,
-        _setpoint_error(out / "telemetry" / "ticks.jsonl", truth_rest),
+        _setpoint_error(out / "telemetry", truth_rest),
         summary,
     )
     (out / "result.json").write_text(json.dumps(res.__dict__, indent=1) + "\n")
@@ -261,12 +273,13 @@ def run_hil(
     return res
 
 
-def _setpoint_error(ticks_jsonl: Path, truth_rest: dict[int, np.ndarray]) -> float:
+def _setpoint_error(telemetry_dir: Path, truth_rest: dict[int, np.ndarray]) -> float:
     """RMS of (the service's commanded rest length - the robot's true rest length) over every
-    control tick and cable: what a calibration error costs (``docs/calibration.md``)."""
+    control tick and cable of the newest run: what a calibration error costs
+    (``docs/calibration.md``)."""
     errs = []
     try:
-        lines = ticks_jsonl.read_text().splitlines()
+        lines = (latest_run(telemetry_dir) / "ticks.jsonl").read_text().splitlines()
     except OSError:
         return float("nan")
     for line in lines:
@@ -335,19 +348,22 @@ def plot_track(res: HilResult, start: np.ndarray, path: Path, title: str) -> Non
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m sim.hil",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--seconds", type=float, default=60.0, help="simulated seconds")
-    p.add_argument("--bundle", default="models/quickstep-flat-normal")
+    p.add_argument("--seconds", type=cli.seconds, default=60.0, help="simulated seconds")
+    p.add_argument("--bundle", type=cli.existing_dir, default="models/quickstep-flat-normal")
     p.add_argument("--transport", choices=["tcp", "virtual"], default="tcp")
-    p.add_argument("--system", default="normal")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--heading-deg", type=float, default=0.0)
+    p.add_argument("--system", type=str.lower, choices=sorted(SYSTEMS), default="normal")
+    p.add_argument("--seed", type=cli.integer(0, 2**32 - 1), default=0)
+    p.add_argument("--heading-deg", type=cli.number(-360.0, 360.0), default=0.0)
     p.add_argument(
-        "--calibration", default="", help="calibration file for the service (default nominal)"
+        "--calibration",
+        type=cli.existing_file,
+        default=None,
+        help="calibration file for the service (default nominal)",
     )
     p.add_argument("--out", default="out/demo")
     p.add_argument("--prefix", default="hil", help="name on the result line (make demo: demo)")
@@ -357,20 +373,27 @@ def main(argv: list[str] | None = None) -> int:
         help="pace simulated time to the wall clock; the service runs on its own monotonic clock",
     )
     a = p.parse_args(argv)
+    try:  # what the service would refuse, refused here with the reason (not a silent hold)
+        load_bundle(a.bundle)
+        if a.calibration is not None:
+            load_calibration(a.calibration)
+    except (BundleError, CalibrationFileError) as err:
+        p.error(cli.one_line(err))
     t0 = time.perf_counter()
     res = run_hil(
         seconds=a.seconds,
-        bundle=a.bundle,
+        bundle=str(a.bundle),
         transport=a.transport,
         system_name=a.system,
         seed=a.seed,
         heading_deg=a.heading_deg,
-        calibration=a.calibration,
+        calibration=str(a.calibration or ""),
         out_dir=a.out,
         realtime=a.realtime,
     )
     print(
-        f"ground track: {Path(a.out) / 'ground_track.png'}; telemetry: {Path(a.out) / 'telemetry'}; wall {time.perf_counter() - t0:.0f} s"
+        f"ground track: {Path(a.out) / 'ground_track.png'}; telemetry: "
+        f"{latest_run(Path(a.out) / 'telemetry')}; wall {time.perf_counter() - t0:.0f} s"
     )
     print(f"{a.prefix}: {res.line()}")
     return 0

@@ -145,21 +145,26 @@ def render(rec: Recording, out: Path, fps: int = 5) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from onboard import cli
     from sim import terrain as terrains
     from sim.episode import Episode
-    from sim.params import SimConfig, system
+    from sim.params import SYSTEMS, SimConfig, system
 
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m sim.render",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--terrain", default="flat", choices=["flat", "rough", "ascent"])
-    p.add_argument("--slope", type=float, default=25.0, help="ascent incline, degrees")
-    p.add_argument("--system", default="normal", help="hardware, normal, fast, lowgrav, lgfast")
-    p.add_argument("--seconds", type=float, default=10.0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--every", type=int, default=2, help="keep every n-th control step")
+    p.add_argument(
+        "--slope", type=cli.number(0.0, 45.0), default=25.0, help="ascent incline, degrees"
+    )
+    p.add_argument("--system", type=str.lower, choices=sorted(SYSTEMS), default="normal")
+    p.add_argument("--seconds", type=cli.number(0.0, 3600.0, lo_open=True), default=10.0)
+    p.add_argument("--seed", type=cli.integer(0, 2**32 - 1), default=0)
+    p.add_argument(
+        "--every", type=cli.integer(1, 1000), default=2, help="keep every n-th control step"
+    )
     p.add_argument("--out", type=Path, default=Path("out/rollout.gif"), help=".gif or .png")
     a = p.parse_args(argv)
     ep = Episode(SimConfig(system=system(a.system)), terrains.make(a.terrain, a.seed, a.slope))

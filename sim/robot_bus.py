@@ -4,8 +4,11 @@ Each module answers as the hardware would (``docs/bus.md``): STATE (encoder, mot
 status) at 50 Hz, ACCEL and GYRO at 25 Hz, stamped with simulated time. Motors are
 velocity-commanded with a first-order response (time constant 50 ms) and the system's rate limit
 (the cable moves at most ``rate_m_s``); the encoder is the true spool angle of the cable's actual
-rest length through that module's true spool model (layering included). A module stops its motor
-when the heartbeat has been missing for 250 ms and latches off on ESTOP.
+rest length through that module's true spool model (layering included). What a module does with
+the commanding frames is the firmware's reference behaviour, ``sim.module_firmware``: only
+end-to-end protected commands are taken, a module holds when none valid arrived for 100 ms,
+stops its motor when no valid heartbeat arrived for 250 ms, and latches off on ESTOP (per
+source).
 
 ``bench=True`` emulates the modules on the bench (or with every cable unhooked from its far
 end, the calibration wizard's set-up): the spools turn freely, no physics is stepped, the
@@ -33,14 +36,14 @@ import numpy as np
 from onboard.bus import codec
 from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
 from sim.episode import Episode
+from sim.module_firmware import ModuleFirmware
 
 log = logging.getLogger(__name__)
 
 PERIOD_S = 0.02
 IMU_EVERY = 2  # periods: 25 Hz
 MOTOR_TAU_S = 0.05
-HEARTBEAT_TIMEOUT_S = 0.25
-STATUS_MOTOR_ENABLED, STATUS_ESTOP, STATUS_HB_LOST = 1, 1 << 4, 1 << 5
+STATUS_MOTOR_ENABLED, STATUS_ESTOP, STATUS_HB_LOST, STATUS_REJECTED = 1, 1 << 4, 1 << 5, 1 << 6
 
 
 def wait_for_heartbeat(bus: Any, timeout_s: float) -> bool:
@@ -68,11 +71,8 @@ class RobotOnBus:
         self.spools = self.episode.spools
         self.rate = self.episode.cfg.system.rate_m_s
         self.omega = np.zeros(N_MODULES)
-        self.omega_cmd = np.zeros(N_MODULES)
-        self.hold = np.ones(N_MODULES, dtype=bool)
+        self.firmware = ModuleFirmware()
         self.theta = np.zeros(N_MODULES)
-        self.last_heartbeat = -np.inf
-        self.estop = False
         self.period = 0
         self.frames_sent = 0
         self.commands_received = 0
@@ -131,7 +131,7 @@ class RobotOnBus:
         if wait_for_master_s <= 0:
             return
         if wait_for_heartbeat(self.bus, wait_for_master_s):
-            self.last_heartbeat = 0.0
+            self.firmware.last_heartbeat = 0.0
         else:
             log.warning(
                 "robot: no heartbeat from the onboard service within %.0f s; starting anyway",
@@ -146,12 +146,14 @@ class RobotOnBus:
     def publish(self) -> None:
         s = self.episode.last
         assert s is not None
+        fw = self.firmware
         status = np.full(N_MODULES, 0)
-        status[~self.hold] |= STATUS_MOTOR_ENABLED
-        if self.estop:
+        status[~fw.stopped(self.time_s)] |= STATUS_MOTOR_ENABLED
+        if fw.estop:
             status |= STATUS_ESTOP
-        if self.time_s - self.last_heartbeat > HEARTBEAT_TIMEOUT_S:
+        if fw.heartbeat_lost(self.time_s):
             status |= STATUS_HB_LOST
+        status[fw.take_status()] |= STATUS_REJECTED
         c = self.period & 0xFF
         if self.period % IMU_EVERY == 0:
             for m in range(N_MODULES):
@@ -169,27 +171,13 @@ class RobotOnBus:
                     codec.encode_state(m, float(enc[m]), float(self.omega[m]), int(status[m]), c)
                 )
 
-    def _take(self, msg: Any) -> bool:
-        """Apply one received frame; True for a MOTOR_CMD."""
-        d = codec.decode(msg)
-        if isinstance(d, codec.BadFrame):
-            return False
-        if d.kind == "heartbeat":
-            self.last_heartbeat = self.time_s
-        elif d.kind == "estop":
-            self.estop = bool(d.values["active"])
-        elif d.kind == "motor_cmd":
-            for k in range(CMD_GROUP):
-                m = d.module * CMD_GROUP + k
-                v = d.values[f"velocity_{m:02d}"]
-                self.hold[m] = v <= codec.HOLD_VELOCITY + 1e-6
-                self.omega_cmd[m] = 0.0 if self.hold[m] else v
-            self.commands_received += 1
-            return True
-        return False
+    def take(self, msg: Any) -> bool:
+        """Apply one received frame (``sim.module_firmware``); True for an accepted MOTOR_CMD."""
+        return self.firmware.take(msg, self.time_s)
 
     def receive(self, lockstep: bool) -> None:
-        """Lock-step: block until six MOTOR_CMD frames arrived (or the timeout); else drain."""
+        """Lock-step: block until a period's accepted MOTOR_CMD frames arrived (or the timeout);
+        else drain."""
         need = N_MODULES // CMD_GROUP if lockstep else 0
         got = 0
         deadline = time.monotonic() + self.command_timeout_s
@@ -204,13 +192,13 @@ class RobotOnBus:
                         self.time_s,
                     )
                 return
-            if self._take(msg):
+            if self.take(msg):
                 got += 1
 
     def advance(self) -> None:
         """Motors and physics over one 20 ms period."""
-        stop = self.hold | self.estop | (self.time_s - self.last_heartbeat > HEARTBEAT_TIMEOUT_S)
-        target = np.where(stop, 0.0, self.omega_cmd)
+        stop = self.firmware.stopped(self.time_s)
+        target = np.where(stop, 0.0, self.firmware.omega_cmd)
         a = PERIOD_S / (self.tau + PERIOD_S)
         self.omega = np.where(stop, 0.0, self.omega + a * (target - self.omega))
         r_eff = self.spools.rate_m_per_rad(self.theta)

@@ -19,7 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
+from onboard import cli
+
 log = logging.getLogger("toolchain")
+TERRAINS = ("flat", "rough", "ascent")
+SYSTEM_NAMES = ("hardware", "normal", "fast", "lowgrav", "lgfast")  # sim.params.SYSTEMS
+POSITIVE = cli.integer(1, 1_000_000)
+WORKERS = cli.integer(1, 1024)
+SEED = cli.integer(0, 2**32 - 1)
 
 
 def _cmd_quickstep(a: argparse.Namespace) -> int:
@@ -70,7 +77,7 @@ def _cmd_steer(a: argparse.Namespace) -> int:
     from toolchain.steer import grid_search
 
     if not a.quickstep.is_file():
-        raise SystemExit(f"no QuickStep JSON {a.quickstep}")
+        raise cli.UsageError(f"no QuickStep JSON {a.quickstep}")
     q = json.loads(a.quickstep.read_text())
     t0 = time.perf_counter()
 
@@ -90,7 +97,7 @@ def _cmd_steer(a: argparse.Namespace) -> int:
             progress=progress,  # type: ignore[arg-type]
         )
     except ValueError as err:
-        raise SystemExit(f"steer: {err}") from err
+        raise cli.UsageError(f"steer: {err}") from err
     wall = time.perf_counter() - t0
     print("| Delta track (deg) | hysteresis (deg) | hits | misses | forward (cm/s) |")
     print("|---|---|---|---|---|")
@@ -119,21 +126,9 @@ def _cmd_steer(a: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from err
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
-    return n
-
-
 def _floats(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from err
+    parse = cli.number(-360.0, 360.0)
+    return [parse(x) for x in text.split(",") if x.strip()]
 
 
 def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
@@ -143,12 +138,12 @@ def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
         return ("quickstep-json", str(a.quickstep))
     if getattr(a, "policy", None):
         if not a.policy.is_file():
-            raise SystemExit(f"no policy file {a.policy}")
+            raise cli.UsageError(f"no policy file {a.policy}")
         return ("onnx", a.policy.read_bytes())
     if a.run:
         policy, cfg = _run_policy(a.run, a.iteration, a.average)
         return ("onnx" if cfg.get("symmetry", True) else "onnx-nosym", policy)
-    raise SystemExit("give --bundle DIR, --quickstep JSON, --run DIR or --policy ONNX")
+    raise cli.UsageError("give --bundle DIR, --quickstep JSON, --run DIR or --policy ONNX")
 
 
 def _run_policy(
@@ -160,30 +155,30 @@ def _run_policy(
     import tomllib
 
     if not (run / "config.toml").is_file():
-        raise SystemExit(f"{run} is not a training run directory (no config.toml)")
+        raise cli.UsageError(f"{run} is not a training run directory (no config.toml)")
     cfg = tomllib.loads((run / "config.toml").read_text())
     if average is None:
         name = "policy.onnx" if iteration is None else f"policy-{iteration:03d}.onnx"
         if not (run / name).is_file():
-            raise SystemExit(f"{run} has no {name}")
+            raise cli.UsageError(f"{run} has no {name}")
         return (run / name).read_bytes(), cfg
     from toolchain.export import average_policies
 
     done = sorted(int(p.stem.split("-")[1]) for p in run.glob("policy-[0-9][0-9][0-9].onnx"))
     last = done[-1] if done and iteration is None else iteration
     if last is None or average < 1:
-        raise SystemExit(f"{run}: nothing to average (iterations found: {len(done)})")
+        raise cli.UsageError(f"{run}: nothing to average (iterations found: {len(done)})")
     wanted = list(range(last - average + 1, last + 1))
     missing = [i for i in wanted if i not in done]
     if missing:
-        raise SystemExit(
+        raise cli.UsageError(
             f"{run}: --average {average} ending at iteration {last} needs policy-NNN.onnx for "
             f"iterations {wanted[0]}..{last}; missing {missing[:5]}"
         )
     try:
         blob = average_policies([(run / f"policy-{i:03d}.onnx").read_bytes() for i in wanted])
     except ValueError as err:
-        raise SystemExit(f"{run}: cannot average its policies: {err}") from err
+        raise cli.UsageError(f"{run}: cannot average its policies: {err}") from err
     return blob, cfg
 
 
@@ -346,7 +341,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         policy = quickstep_onnx(u)
         y = np.random.default_rng(0).normal(size=(64, 45)).astype(np.float32)
         if not np.allclose(run_onnx(policy, y), u[None, :], atol=1e-6):
-            raise SystemExit("QuickStep ONNX does not reproduce the shape")
+            raise cli.UsageError("QuickStep ONNX does not reproduce the shape")
         controller, system, terrain = "quickstep", q["system"], q["terrain"]
         selection = q.get("selection")
         SelectionRule.from_dict(selection)  # refuse a bad rule before writing anything
@@ -384,11 +379,14 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
 def _add_run_policy_options(p: argparse.ArgumentParser) -> None:
     """``--iteration`` and ``--average``, which pick the policy of a ``--run`` (``_run_policy``)."""
     p.add_argument(
-        "--iteration", type=int, default=None, help="with --run: that iteration's policy-NNN.onnx"
+        "--iteration",
+        type=cli.integer(0, 1_000_000),
+        default=None,
+        help="with --run: that iteration's policy-NNN.onnx",
     )
     p.add_argument(
         "--average",
-        type=int,
+        type=POSITIVE,
         default=None,
         metavar="N",
         help="with --run: the weight average of the last N iterations' policies (ending at "
@@ -397,34 +395,44 @@ def _add_run_policy_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = cli.ArgumentParser(
         prog="python -m toolchain",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument(
+        "-v", "--verbose", action="store_true", help="debug logging; tracebacks for errors"
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
 
     q = sub.add_parser("quickstep", help="search the QuickStep baseline shape")
-    q.add_argument("--system", default="normal")
-    q.add_argument("--terrain", default="flat")
-    q.add_argument("--iterations", type=int, default=10)
-    q.add_argument("--population", type=int, default=24)
-    q.add_argument("--elite", type=int, default=6)
-    q.add_argument("--trials", type=int, default=6, help="common trials per candidate")
-    q.add_argument("--trial-seconds", type=float, default=20.0)
-    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--system", type=str.lower, choices=SYSTEM_NAMES, default="normal")
+    q.add_argument("--terrain", choices=TERRAINS, default="flat")
+    q.add_argument("--iterations", type=POSITIVE, default=10)
+    q.add_argument("--population", type=POSITIVE, default=24)
+    q.add_argument("--elite", type=POSITIVE, default=6)
+    q.add_argument("--trials", type=POSITIVE, default=6, help="common trials per candidate")
+    q.add_argument("--trial-seconds", type=cli.seconds, default=20.0)
+    q.add_argument("--seed", type=SEED, default=0)
     q.add_argument(
         "--task",
         choices=["heading", "waypoints"],
         default="heading",
         help="score: progress along a constant heading, or forward speed on waypoints",
     )
-    q.add_argument("--workers", type=int, default=None, help="default: one per core")
+    q.add_argument("--workers", type=WORKERS, default=None, help="default: one per core")
     q.add_argument(
-        "--init", type=Path, default=None, help="continue from an earlier QuickStep JSON"
+        "--init",
+        type=cli.existing_file,
+        default=None,
+        help="continue from an earlier QuickStep JSON",
     )
-    q.add_argument("--init-std", type=float, default=0.05, help="spread around --init, units of b")
+    q.add_argument(
+        "--init-std",
+        type=cli.number(0.0, 1.0),
+        default=0.05,
+        help="spread around --init, units of b",
+    )
     q.add_argument("--out", type=Path, required=True, help="JSON file for the shape")
     q.set_defaults(fn=_cmd_quickstep)
 
@@ -438,7 +446,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the JSON's 'selection', the whole grid into 'steer'; eval and bundle then use it. "
         "docs/symmetry.md explains the rule.",
     )
-    st.add_argument("--quickstep", type=Path, required=True, help="QuickStep JSON to steer")
+    st.add_argument(
+        "--quickstep", type=cli.existing_file, required=True, help="QuickStep JSON to steer"
+    )
     st.add_argument(
         "--offsets", type=_floats, default=[-34.0, -26.0, -20.0, 0.0],
         help="Delta track offsets to try, degrees, comma-separated; write --offsets=-34,-26 "
@@ -448,46 +458,58 @@ def build_parser() -> argparse.ArgumentParser:
         "--hysteresis", type=_floats, default=[0.0, 30.0, 45.0],
         help="hysteresis margins to try, degrees, comma-separated (default 0,30,45)",
     )  # fmt: skip
+    st.add_argument("--trials", type=POSITIVE, default=24, help="validation trials per setting")
+    st.add_argument("--seconds", type=cli.seconds, default=100.0, help="length of each trial")
+    st.add_argument("--seed-base", type=SEED, default=4_000_000, help="first validation seed")
     st.add_argument(
-        "--trials", type=_positive_int, default=24, help="validation trials per setting"
+        "--system",
+        type=str.lower,
+        choices=SYSTEM_NAMES,
+        default=None,
+        help="default: the JSON's system",
     )
-    st.add_argument("--seconds", type=float, default=100.0, help="length of each trial")
-    st.add_argument("--seed-base", type=int, default=4_000_000, help="first validation seed")
-    st.add_argument("--system", default=None, help="default: the JSON's system")
-    st.add_argument("--workers", type=int, default=None, help="default: one per core")
+    st.add_argument("--workers", type=WORKERS, default=None, help="default: one per core")
     st.add_argument("--out", type=Path, default=None, help="default: rewrite --quickstep")
     st.add_argument("--no-progress", action="store_true")
     st.set_defaults(fn=_cmd_steer)
 
     e = sub.add_parser("eval", help="evaluate a controller with the paper's metrics")
-    e.add_argument("--bundle", type=Path, help="bundle directory")
-    e.add_argument("--quickstep", type=Path, help="QuickStep JSON from `quickstep`")
+    e.add_argument("--bundle", type=cli.existing_dir, help="bundle directory")
+    e.add_argument("--quickstep", type=cli.existing_file, help="QuickStep JSON from `quickstep`")
     e.add_argument(
-        "--run", type=Path, help="training run directory (its policy.onnx; symmetry-off runs too)"
+        "--run",
+        type=cli.existing_dir,
+        help="training run directory (its policy.onnx; symmetry-off runs too)",
     )
     _add_run_policy_options(e)
     e.add_argument(
         "--seed-base",
-        type=int,
+        type=SEED,
         default=None,
         help="trial i resets with seed BASE + i (default 1,000,000: the seeds every result in "
         "results/ uses; pick another base for a validation set)",
     )
     e.add_argument(
         "--policy",
-        type=Path,
+        type=cli.existing_file,
         help="a policy ONNX file (input y [n, 45], output u [n, 24], with symmetry reduction)",
     )
     e.add_argument("--name", default=None, help="name in the table")
-    e.add_argument("--system", default="normal")
-    e.add_argument("--train-system", default=None, help="for the table's train→test column")
-    e.add_argument("--terrain", default="flat")
-    e.add_argument("--terrain-seed", type=int, default=0)
-    e.add_argument("--slope", type=float, default=25.0)
-    e.add_argument("--trials", type=int, default=64)
-    e.add_argument("--seconds", type=float, default=100.0)
+    e.add_argument("--system", type=str.lower, choices=SYSTEM_NAMES, default="normal")
+    e.add_argument(
+        "--train-system",
+        type=str.lower,
+        choices=SYSTEM_NAMES,
+        default=None,
+        help="for the table's train→test column",
+    )
+    e.add_argument("--terrain", choices=TERRAINS, default="flat")
+    e.add_argument("--terrain-seed", type=SEED, default=0)
+    e.add_argument("--slope", type=cli.number(0.0, 45.0), default=25.0, help="ascent, degrees")
+    e.add_argument("--trials", type=POSITIVE, default=64)
+    e.add_argument("--seconds", type=cli.seconds, default=100.0)
     e.add_argument("--constant-heading", action="store_true", help="hardware-style task (Sec. 8.2)")
-    e.add_argument("--workers", type=int, default=None)
+    e.add_argument("--workers", type=WORKERS, default=None)
     e.add_argument("--no-progress", action="store_true")
     e.add_argument(
         "--out", type=Path, required=True, help="directory for table.md, results.json, tracks.png"
@@ -496,14 +518,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     k = sub.add_parser("knn", help="train the bottom-triangle kNN classifier and export it to ONNX")
     k.add_argument(
-        "--quickstep", type=Path, required=True, help="controller used to generate the rollouts"
+        "--quickstep",
+        type=cli.existing_file,
+        required=True,
+        help="controller used to generate the rollouts",
     )
-    k.add_argument("--system", default="normal")
-    k.add_argument("--terrain", default="flat")
-    k.add_argument("--train-rollouts", type=int, default=144)
-    k.add_argument("--test-rollouts", type=int, default=16)
-    k.add_argument("--seconds", type=float, default=60.0, help="per rollout")
-    k.add_argument("-k", type=int, default=5, help="neighbours")
+    k.add_argument("--system", type=str.lower, choices=SYSTEM_NAMES, default="normal")
+    k.add_argument("--terrain", choices=TERRAINS, default="flat")
+    k.add_argument("--train-rollouts", type=POSITIVE, default=144)
+    k.add_argument("--test-rollouts", type=POSITIVE, default=16)
+    k.add_argument("--seconds", type=cli.seconds, default=60.0, help="per rollout")
+    k.add_argument("-k", type=cli.integer(1, 100), default=5, help="neighbours")
     k.add_argument(
         "--weights",
         choices=["uniform", "distance"],
@@ -513,11 +538,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     k.add_argument(
         "--subsample",
-        type=int,
+        type=POSITIVE,
         default=4,
         help="keep every n-th training sample (more rollouts, sparser: better accuracy per row)",
     )
-    k.add_argument("--workers", type=int, default=None)
+    k.add_argument("--workers", type=WORKERS, default=None)
     k.add_argument("--no-progress", action="store_true")
     k.add_argument(
         "--out", type=Path, required=True, help="directory for classifier.onnx and report.json"
@@ -531,22 +556,26 @@ def build_parser() -> argparse.ArgumentParser:
         "Writes metrics.jsonl, checkpoint.pt, policy.onnx and curve.png to --out after every "
         "iteration; the same command after a kill resumes from the checkpoint.",
     )
-    t.add_argument("--config", type=Path, required=True, help="experiment TOML")
+    t.add_argument("--config", type=cli.existing_file, required=True, help="experiment TOML")
     t.add_argument("--out", type=Path, required=True, help="run directory")
     t.add_argument(
-        "--stop-after", type=int, default=None, help="run at most this many iterations now"
+        "--stop-after", type=POSITIVE, default=None, help="run at most this many iterations now"
     )
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(fn=_cmd_train)
     b = sub.add_parser("bundle", help="package policy + classifier as a verified bundle")
     src = b.add_mutually_exclusive_group(required=True)
-    src.add_argument("--quickstep", type=Path, help="QuickStep JSON from `quickstep`")
+    src.add_argument("--quickstep", type=cli.existing_file, help="QuickStep JSON from `quickstep`")
     src.add_argument(
-        "--run", type=Path, help="training run directory from `train` (its policy.onnx)"
+        "--run", type=cli.existing_dir, help="training run directory from `train` (its policy.onnx)"
     )
     _add_run_policy_options(b)
-    b.add_argument("--classifier", type=Path, required=True, help="classifier.onnx from `knn`")
-    b.add_argument("--evaluation", type=Path, default=None, help="results.json from `eval`")
+    b.add_argument(
+        "--classifier", type=cli.existing_file, required=True, help="classifier.onnx from `knn`"
+    )
+    b.add_argument(
+        "--evaluation", type=cli.existing_file, default=None, help="results.json from `eval`"
+    )
     b.add_argument("--out", type=Path, required=True)
     b.set_defaults(fn=_cmd_bundle)
     return p
@@ -558,8 +587,13 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if a.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
-    try:
+    if a.verbose:  # tracebacks for everything
         return int(a.fn(a))
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    from onboard.errors import OnboardError
+    from sim.errors import SimError
+
+    return cli.run_main(
+        "python -m toolchain",
+        lambda: int(a.fn(a)),
+        (OnboardError, SimError, OSError, ValueError, KeyError),
+    )

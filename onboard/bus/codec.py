@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.bus import e2e
 from onboard.bus.dbc_gen import (
     CMD_GROUP,
     ID_ACCEL,
@@ -61,7 +62,7 @@ def _by_id() -> dict[int, tuple[str, int, Any]]:
             table[fid] = ("estop", -1, msg)
         elif fid == ID_HEARTBEAT:
             table[fid] = ("heartbeat", -1, msg)
-        elif ID_MOTOR_CMD <= fid < ID_MOTOR_CMD + N_MODULES // CMD_GROUP:
+        elif ID_MOTOR_CMD <= fid < ID_MOTOR_CMD + N_MODULES // CMD_GROUP:  # N_MOTOR_FRAMES
             table[fid] = ("motor_cmd", fid - ID_MOTOR_CMD, msg)
         elif ID_STATE <= fid < ID_STATE + N_MODULES:
             table[fid] = ("state", fid - ID_STATE, msg)
@@ -110,15 +111,24 @@ def _clip(x: float, lo: float, hi: float) -> float:
 # --- onboard side ----------------------------------------------------------------------------
 
 
+N_MOTOR_FRAMES = N_MODULES // CMD_GROUP
+MOTOR_CMD_IDS = range(ID_MOTOR_CMD, ID_MOTOR_CMD + N_MOTOR_FRAMES)
+# identifiers only the onboard service transmits: one it did not send is a foreign command
+COMMAND_IDS = frozenset((ID_HEARTBEAT, *MOTOR_CMD_IDS))
+
+
 @cache
 def _motor_cmd_scale() -> float | None:
-    """The MOTOR_CMD slots' scale when the DBC lays them out as four little-endian int16 at bits
-    0, 16, 32, 48 with offset 0 (it does; checked here, so the DBC stays the one definition);
-    None means "encode through cantools"."""
+    """The MOTOR_CMD slots' scale when the DBC lays them out as ``CMD_GROUP`` little-endian int16
+    at bits 0, 16, 32 with offset 0, then the E2E counter (bits 48-51) and CRC (56-63) (it does;
+    checked here, so the DBC stays the one definition); None means "encode through cantools"."""
     scales = set()
-    for g in range(N_MODULES // CMD_GROUP):
+    for g in range(N_MOTOR_FRAMES):
         msg = _by_id()[ID_MOTOR_CMD + g][2]
-        if msg.length != 2 * CMD_GROUP or len(msg.signals) != CMD_GROUP:
+        if msg.length != 8 or len(msg.signals) != CMD_GROUP + 2:
+            return None
+        tail = (msg.get_signal_by_name("counter"), msg.get_signal_by_name("crc"))
+        if [(t.start, t.length) for t in tail] != [(48, 4), (56, 8)]:
             return None
         for k in range(CMD_GROUP):
             sig = msg.get_signal_by_name(f"velocity_{g * CMD_GROUP + k:02d}")
@@ -135,18 +145,20 @@ def _motor_cmd_scale() -> float | None:
     return scales.pop() if len(scales) == 1 else None
 
 
-def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray) -> list[Any]:
-    """24 spool velocity commands (``hold`` True: motor off) -> 6 MOTOR_CMD frames.
+def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray, counter: int) -> list[Any]:
+    """24 spool velocity commands (``hold`` True: motor off) -> 8 MOTOR_CMD frames, each with the
+    E2E ``counter`` (mod 16; the sender must advance it by one per period: modules reject a
+    repeated counter) and CRC (``e2e``).
 
     Non-finite velocities are sent as 0 and others are clipped to the slot's range. The frames
-    are packed with numpy (four int16 per frame, layout checked against the DBC by
+    are packed with numpy (three int16 per frame, layout checked against the DBC by
     ``_motor_cmd_scale``): this runs on every 50 Hz tick and cantools' ``encode`` took about
     50 us of it (hot; about 4x that within the tick). ``encode_motor_cmds_cantools`` is the
     reference it is tested against.
     """
     scale = _motor_cmd_scale()
     if scale is None:
-        return encode_motor_cmds_cantools(velocity_rad_s, hold)
+        return encode_motor_cmds_cantools(velocity_rad_s, hold, counter)
     v = np.asarray(velocity_rad_s, dtype=np.float64)
     v = np.where(np.isfinite(v), v, 0.0)
     raw = np.rint(np.clip(v, -327.67, 327.67) / scale)
@@ -154,37 +166,58 @@ def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray) -> list[Any]
     data = raw.astype("<i2").tobytes()
     n = 2 * CMD_GROUP
     return [
-        _frame(ID_MOTOR_CMD + g, data[n * g : n * g + n]) for g in range(N_MODULES // CMD_GROUP)
+        _frame(ID_MOTOR_CMD + g, e2e.protect(ID_MOTOR_CMD + g, data[n * g : n * g + n], counter))
+        for g in range(N_MOTOR_FRAMES)
     ]
 
 
-def encode_motor_cmds_cantools(velocity_rad_s: np.ndarray, hold: np.ndarray) -> list[Any]:
+def encode_motor_cmds_cantools(
+    velocity_rad_s: np.ndarray, hold: np.ndarray, counter: int
+) -> list[Any]:
     """``encode_motor_cmds`` through cantools' encoder (the reference; slower)."""
     frames = []
     table = _by_id()
-    for g in range(N_MODULES // CMD_GROUP):
+    for g in range(N_MOTOR_FRAMES):
         fid = ID_MOTOR_CMD + g
-        vals = {}
+        vals: dict[str, float] = {"counter": counter % e2e.COUNTER_MODULO, "crc": 0}
         for k in range(CMD_GROUP):
             m = g * CMD_GROUP + k
             v = HOLD_VELOCITY if hold[m] else _clip(float(velocity_rad_s[m]), -327.67, 327.67)
             vals[f"velocity_{m:02d}"] = v
-        frames.append(_frame(fid, table[fid][2].encode(vals, strict=False)))  # clipped above
+        frames.append(_frame(fid, _with_crc(fid, table[fid][2].encode(vals, strict=False))))
     return frames
 
 
-def encode_heartbeat(state: int, tick: int, faults: int) -> Any:
+def _with_crc(fid: int, data: bytes) -> bytes:
+    """``data`` (encoded with crc 0) with its E2E CRC byte filled in."""
+    return e2e.protect(fid, data[:-2], e2e.counter_of(data))
+
+
+def encode_heartbeat(state: int, tick: int, faults: int, counter: int | None = None) -> Any:
+    """The onboard heartbeat; the E2E counter defaults to ``tick`` mod 16 (one per heartbeat)."""
     msg = _by_id()[ID_HEARTBEAT][2]
-    return _frame(
-        ID_HEARTBEAT,
-        msg.encode({"state": state & 0xFF, "tick": tick & 0xFFFF, "faults": faults & 0xFF}),
-    )
+    c = tick if counter is None else counter
+    values = {
+        "state": state & 0xFF,
+        "tick": tick & 0xFFFF,
+        "faults": min(max(faults, 0), 255),
+        "counter": c % e2e.COUNTER_MODULO,
+        "crc": 0,
+    }
+    return _frame(ID_HEARTBEAT, _with_crc(ID_HEARTBEAT, msg.encode(values)))
 
 
-def encode_estop(active: bool, source: int = 0) -> Any:
-    return _frame(
-        ID_ESTOP, _by_id()[ID_ESTOP][2].encode({"active": int(active), "source": source & 0xFF})
-    )
+def encode_estop(active: bool, source: int = 0, counter: int = 0, release_all: bool = False) -> Any:
+    """An ESTOP frame from node ``source``: ``active`` latches, a release clears ``source``'s
+    latch only; ``release_all`` (from ``ONBOARD_SOURCE``, the operator's release) clears all."""
+    values = {
+        "active": int(active),
+        "release_all": int(release_all and not active),
+        "source": source & 0xFF,
+        "counter": counter % e2e.COUNTER_MODULO,
+        "crc": 0,
+    }
+    return _frame(ID_ESTOP, _with_crc(ID_ESTOP, _by_id()[ID_ESTOP][2].encode(values)))
 
 
 # --- module side (the simulated robot, bench tools) ---------------------------------------------

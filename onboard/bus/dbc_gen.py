@@ -10,7 +10,7 @@ from __future__ import annotations
 import sys
 
 N_MODULES = 24
-CMD_GROUP = 4  # modules per motor command frame
+CMD_GROUP = 3  # modules per motor command frame (three int16, then E2E counter and CRC)
 
 ID_ESTOP = 0x010
 ID_HEARTBEAT = 0x020
@@ -28,7 +28,9 @@ STATUS_BITS = {
     3: "fault_imu",
     4: "estop_latched",
     5: "heartbeat_lost",
+    6: "command_rejected",
 }
+ONBOARD_SOURCE = 1  # the onboard service's ESTOP source id; other nodes use other ids
 
 
 def _sg(
@@ -49,7 +51,7 @@ def _sg(
 def generate() -> str:
     mods = [f"MODULE_{m:02d}" for m in range(N_MODULES)]
     out = [
-        'VERSION "superball-bus-1"',
+        'VERSION "superball-bus-2"',
         "",
         "NS_ :",
         "",
@@ -60,39 +62,55 @@ def generate() -> str:
     ]
     cycle: dict[int, int] = {}
     comments: list[str] = []
+    e2e = ",".join(mods)
     out += [
-        f"BO_ {ID_ESTOP} ESTOP: 2 ONBOARD",
-        _sg("active", 0, 1, False, 1, 0, 1, "", ",".join(mods)),
-        _sg("source", 8, 8, False, 1, 0, 255, "", ",".join(mods)),
+        f"BO_ {ID_ESTOP} ESTOP: 4 ONBOARD",
+        _sg("active", 0, 1, False, 1, 0, 1, "", e2e),
+        _sg("release_all", 1, 1, False, 1, 0, 1, "", e2e),
+        _sg("source", 8, 8, False, 1, 0, 255, "", e2e),
+        _sg("counter", 16, 4, False, 1, 0, 15, "", e2e),
+        _sg("crc", 24, 8, False, 1, 0, 255, "", e2e),
         "",
     ]
     cycle[ID_ESTOP] = 1000 // RATE_HZ["ESTOP"]
     comments.append(
-        f'CM_ BO_ {ID_ESTOP} "Emergency stop: sent on change and repeated at 10 Hz while active; modules latch motors off.";'
+        f'CM_ BO_ {ID_ESTOP} "Emergency stop: sent on change and repeated at 10 Hz while active. '
+        "Modules latch motors off per source; a release (active 0) with a valid CRC clears only "
+        f"its own source; release_all from source {ONBOARD_SOURCE} (the onboard service, on the "
+        "operator's command) clears every source. E2E: counter, CRC-8 SAE J1850.\";"
     )
     out += [
-        f"BO_ {ID_HEARTBEAT} HEARTBEAT: 4 ONBOARD",
-        _sg("state", 0, 8, False, 1, 0, 255, "", ",".join(mods)),
-        _sg("tick", 8, 16, False, 1, 0, 65535, "", ",".join(mods)),
-        _sg("faults", 24, 8, False, 1, 0, 255, "", ",".join(mods)),
+        f"BO_ {ID_HEARTBEAT} HEARTBEAT: 6 ONBOARD",
+        _sg("state", 0, 8, False, 1, 0, 255, "", e2e),
+        _sg("tick", 8, 16, False, 1, 0, 65535, "", e2e),
+        _sg("faults", 24, 8, False, 1, 0, 255, "", e2e),
+        _sg("counter", 32, 4, False, 1, 0, 15, "", e2e),
+        _sg("crc", 40, 8, False, 1, 0, 255, "", e2e),
         "",
     ]
     cycle[ID_HEARTBEAT] = 1000 // RATE_HZ["HEARTBEAT"]
     comments.append(
-        f'CM_ BO_ {ID_HEARTBEAT} "Onboard heartbeat, 10 Hz; state 0 init, 1 run, 2 hold, 3 estop. Modules stop their motors when it is missing for 250 ms.";'
+        f'CM_ BO_ {ID_HEARTBEAT} "Onboard heartbeat, 10 Hz; state 0 init, 1 run, 2 hold, 3 estop. '
+        'Modules stop their motors when no valid one (CRC, counter advanced) arrived for 250 ms.";'
     )
     for g in range(N_MODULES // CMD_GROUP):
         fid = ID_MOTOR_CMD + g
         out.append(f"BO_ {fid} MOTOR_CMD_{g}: 8 ONBOARD")
+        rx = ",".join(mods[g * CMD_GROUP : (g + 1) * CMD_GROUP])
         for k in range(CMD_GROUP):
             m = g * CMD_GROUP + k
             out.append(
                 _sg(f"velocity_{m:02d}", 16 * k, 16, True, 0.01, -327.68, 327.67, "rad/s", mods[m])
             )
+        out.append(_sg("counter", 48, 4, False, 1, 0, 15, "", rx))
+        out.append(_sg("crc", 56, 8, False, 1, 0, 255, "", rx))
         out.append("")
         cycle[fid] = 1000 // RATE_HZ["MOTOR_CMD"]
+        first, last = CMD_GROUP * g, CMD_GROUP * g + CMD_GROUP - 1
         comments.append(
-            f'CM_ BO_ {fid} "Spool velocity commands for modules {4 * g}..{4 * g + 3}; 0x8000 in a slot means hold (motor off).";'
+            f'CM_ BO_ {fid} "Spool velocity commands for modules {first}..{last}; 0x8000 in a '
+            "slot means hold (motor off). E2E: counter, CRC-8 SAE J1850 over the id and bytes "
+            '0-6; modules hold when no valid one arrived for 100 ms.";'
         )
     for m in range(N_MODULES):
         out += [

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from typing import Any
 
 INTERFACES = ("socketcan", "slcan", "virtual", "tcp")
+# the classic CAN bit rates (CiA 301); the bus load budget in docs/bus.md assumes 1 Mbit/s
+BITRATES = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 
 
 @dataclass(frozen=True)
@@ -18,9 +20,13 @@ class BusConfig:
 
     def __post_init__(self) -> None:
         if self.interface not in INTERFACES:
-            raise ValueError(f"bus interface must be one of {INTERFACES}, got {self.interface!r}")
-        if self.bitrate <= 0:
-            raise ValueError("bitrate must be positive")
+            raise ValueError(f"interface must be one of {INTERFACES}, got {self.interface!r}")
+        if self.bitrate not in BITRATES:
+            raise ValueError(f"bitrate must be one of {BITRATES}, got {self.bitrate!r}")
+        if not isinstance(self.channel, str) or len(self.channel) > 200:
+            raise ValueError(
+                f"channel must be a string of at most 200 characters, got {self.channel!r}"
+            )
 
 
 def open_bus(cfg: BusConfig) -> Any:

@@ -12,6 +12,7 @@ import pytest
 
 from onboard.bus import codec
 from onboard.bus.dbc_gen import ID_STATE
+from onboard.telemetry import latest_run
 from sim.hil import run_hil
 
 BUNDLE = Path(__file__).resolve().parents[2] / "models" / "quickstep-flat-normal"
@@ -19,7 +20,8 @@ BUNDLE = Path(__file__).resolve().parents[2] / "models" / "quickstep-flat-normal
 
 def _ticks(out: Path) -> list[dict]:
     ticks = [
-        json.loads(line) for line in (out / "telemetry" / "ticks.jsonl").read_text().splitlines()
+        json.loads(line)
+        for line in (latest_run(out / "telemetry") / "ticks.jsonl").read_text().splitlines()
     ]
     assert [t["tick"] for t in ticks] == list(range(len(ticks))), "telemetry lines lost"
     return ticks
@@ -192,5 +194,5 @@ def test_estop_from_another_node_holds_until_released(tmp_path, caplog):
         _run(tmp_path, 10.0, inject)
     ticks = _ticks(tmp_path)
     held = _window(ticks, 4.1, 6.0)
-    assert held and all(t["hold"] and "estop" in t["faults"] for t in held)
+    assert held and all(t["hold"] and "estop:7" in t["faults"] for t in held)
     assert not any(t["hold"] for t in _window(ticks, 6.5, 10.0))

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from onboard.telemetry import latest_run
 from sim.hil import run_hil
 
 BUNDLE = str(Path(__file__).resolve().parents[2] / "models" / "quickstep-flat-normal")
@@ -13,7 +14,8 @@ BUNDLE = str(Path(__file__).resolve().parents[2] / "models" / "quickstep-flat-no
 
 def _ticks(out: Path) -> list[dict]:
     return [
-        json.loads(line) for line in (out / "telemetry" / "ticks.jsonl").read_text().splitlines()
+        json.loads(line)
+        for line in (latest_run(out / "telemetry") / "ticks.jsonl").read_text().splitlines()
     ]
 
 
@@ -33,6 +35,6 @@ def test_hil_60s_constant_heading(tmp_path, transport):
     assert (tmp_path / "ground_track.png").stat().st_size > 5000
     import can
 
-    frames = list(can.LogReader(str(tmp_path / "telemetry" / "bus.log")))
+    frames = list(can.LogReader(str(latest_run(tmp_path / "telemetry") / "bus.log")))
     assert len(frames) > 100_000, "the raw bus log replays with python-can"
     assert {f.arbitration_id for f in frames} >= {0x020, 0x080, 0x100, 0x140, 0x180}

@@ -19,7 +19,8 @@ def test_dbc_is_generated_and_in_sync():
     assert path.read_text() == generate(), (
         "run: python -m onboard.bus.dbc_gen > onboard/bus/superball.dbc"
     )
-    assert len(codec.database().messages) == 2 + 6 + 3 * 24
+    assert len(codec.database().messages) == 2 + codec.N_MOTOR_FRAMES + 3 * 24
+    assert codec.N_MOTOR_FRAMES == 8
 
 
 def test_worst_case_bus_load_is_under_half():
@@ -37,8 +38,8 @@ def test_round_trips():
     assert d.kind == "accel" and d.module == 23 and abs(d.values["ay"] + 9.8) < 0.002
     d = codec.decode(codec.encode_gyro(0, np.array([1.0, 2.0, -3.0]), 2))
     assert d.kind == "gyro" and abs(d.values["gz"] + 3.0) < 0.001
-    frames = codec.encode_motor_cmds(np.arange(24) * 0.1, np.arange(24) % 5 == 0)
-    assert len(frames) == 6
+    frames = codec.encode_motor_cmds(np.arange(24) * 0.1, np.arange(24) % 5 == 0, 3)
+    assert len(frames) == 8
     vals = {}
     for fr in frames:
         vals.update(codec.decode(fr).values)
@@ -51,7 +52,7 @@ def test_round_trips():
 def test_out_of_range_and_nan_values_are_clipped_not_raised():
     d = codec.decode(codec.encode_accel(1, np.array([np.nan, 1e9, -1e9]), 0))
     assert d.values["ax"] == 0.0 and d.values["ay"] > 65 and d.values["az"] < -65
-    frames = codec.encode_motor_cmds(np.full(24, np.inf), np.zeros(24, bool))
+    frames = codec.encode_motor_cmds(np.full(24, np.inf), np.zeros(24, bool), 0)
     assert all(isinstance(codec.decode(f), codec.Decoded) for f in frames)
 
 
@@ -68,11 +69,12 @@ def test_out_of_range_and_nan_values_are_clipped_not_raised():
         max_size=24,
     ),
     st.lists(st.booleans(), min_size=24, max_size=24),
+    st.integers(0, 1000),
 )
-def test_packed_motor_cmds_equal_cantools_encoding(velocity, hold):
+def test_packed_motor_cmds_equal_cantools_encoding(velocity, hold, counter):
     v, h = np.array(velocity), np.array(hold)
-    fast = codec.encode_motor_cmds(v, h)
-    ref = codec.encode_motor_cmds_cantools(v, h)
+    fast = codec.encode_motor_cmds(v, h, counter)
+    ref = codec.encode_motor_cmds_cantools(v, h, counter)
     assert codec._motor_cmd_scale() == 0.01  # the packed path is the one under test
     assert [(f.arbitration_id, bytes(f.data), f.is_extended_id) for f in fast] == [
         (f.arbitration_id, bytes(f.data), f.is_extended_id) for f in ref
@@ -138,11 +140,17 @@ def test_busio_sends_a_batch_in_one_write_and_counts_a_failed_batch():
     logged = []
     from onboard.sensing import SensorTable
 
-    io = BusIO(BusConfig("virtual", "t-batch"), SensorTable(), bus_logger=logged.append)
+    io = BusIO(
+        BusConfig("virtual", "t-batch"),
+        SensorTable(),
+        bus_logger=lambda *frame: logged.append(frame),
+        now=lambda: 7.0,
+    )
     msgs = [codec.encode_heartbeat(1, i, 0) for i in range(3)]
     io.bus = Batching(fail=False)
     assert io.send(msgs, 12.5)
-    assert io.bus.writes == [msgs] and io.frames_out == 3 and logged == msgs
+    assert io.bus.writes == [msgs] and io.frames_out == 3
+    assert logged == [(7.0, m.arbitration_id, bytes(m.data), 0, False) for m in msgs]
     assert all(m.timestamp == 12.5 for m in msgs)
     io.bus = Batching(fail=True)
     assert not io.send(msgs, 13.0)

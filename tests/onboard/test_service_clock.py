@@ -8,6 +8,7 @@ import numpy as np
 
 from onboard.config import parse_config
 from onboard.service import Service
+from onboard.telemetry import latest_run
 
 
 def _service(tmp_path, extra=""):
@@ -34,8 +35,8 @@ def test_runs_at_its_rate_and_holds_with_no_modules(tmp_path):
     assert not th.is_alive()
     s = svc.summary()
     assert 40 <= s["ticks"] <= 60, s  # 50 Hz for 1 s
-    assert svc.watchdog.holding and any(f.startswith("stale") for f in svc.watchdog.faults)
-    lines = (tmp_path / "tel" / "ticks.jsonl").read_text().splitlines()
+    assert svc.watchdog.holding and any(str(f).startswith("stale") for f in svc.watchdog.faults)
+    lines = (latest_run(tmp_path / "tel") / "ticks.jsonl").read_text().splitlines()
     assert 8 <= len(lines) <= 12
 
 

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from onboard.cli import UsageError
 from toolchain.cli import main
 from toolchain.controllers import from_spec, quickstep
 from toolchain.pool import WorldSpec
@@ -66,8 +67,8 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
     }
     q["selection"] = {"delta_track_deg": -26.0, "hysteresis_deg": 30.0}  # a rule that is not Eq. 10
     qs.write_text(json.dumps(q))
-    with pytest.raises(SystemExit, match="outside"):
-        main([*steer[:3], "--offsets=-70", "--trials", "1", "--workers", "1", "--no-progress"])
+    rc = main([*steer[:3], "--offsets=-70", "--trials", "1", "--workers", "1", "--no-progress"])
+    assert rc == 2 and "outside" in capsys.readouterr().err
     knn_dir = tmp_path / "knn"
     assert (
         main(
@@ -143,7 +144,6 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
 
 
 def test_run_policy_picks_an_iteration_and_names_a_missing_one(tmp_path):
-    import pytest
 
     from toolchain.cli import _run_policy
 
@@ -152,13 +152,12 @@ def test_run_policy_picks_an_iteration_and_names_a_missing_one(tmp_path):
     (tmp_path / "policy-003.onnx").write_bytes(b"third")
     assert _run_policy(tmp_path) == (b"latest", {"system": "fast"})
     assert _run_policy(tmp_path, 3)[0] == b"third"
-    with pytest.raises(SystemExit, match="has no policy-004.onnx"):
+    with pytest.raises(UsageError, match="has no policy-004.onnx"):
         _run_policy(tmp_path, 4)
 
 
 def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path):
     import onnx
-    import pytest
     import torch
     from onnx import numpy_helper
 
@@ -192,7 +191,7 @@ def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path)
     two, cfg = _run_policy(tmp_path, None, 2)
     assert cfg == {"system": "fast"}
     assert np.allclose(run_onnx(two, y), run_onnx(average_policies(blobs[1:]), y), atol=1e-6)
-    with pytest.raises(SystemExit, match="missing"):
+    with pytest.raises(UsageError, match="missing"):
         _run_policy(tmp_path, 1, 3)  # would need iteration -1
     # another input normalisation cannot be averaged
     other = PolicyNet()
@@ -207,7 +206,6 @@ def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path)
 
 
 def test_eval_takes_a_policy_file(tmp_path, capsys):
-    import pytest
 
     from toolchain.gps.policy_net import PolicyNet, export_onnx
 
@@ -217,5 +215,8 @@ def test_eval_takes_a_policy_file(tmp_path, capsys):
     assert main([*args, "--workers", "1", "--no-progress", "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["controller"] == "p" and len(res["per_trial"]) == 1
-    with pytest.raises(SystemExit, match="no policy file"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
         main(["eval", "--policy", str(tmp_path / "missing.onnx"), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and "no such file" in err and len(err.splitlines()) == 1

@@ -1,0 +1,106 @@
+"""What every command-line program of the product shares: a parser whose errors are one line on
+stderr and exit status 2, argument types that refuse non-finite and out-of-range numbers and
+missing paths with a message naming the option, and ``run_main`` which turns the programs' own
+errors into one line and status 1 instead of a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import NoReturn
+
+EXIT_ERROR, EXIT_USAGE = 1, 2
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose usage errors are a single line: ``prog: error: ...``."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+class UsageError(Exception):
+    """A bad argument found after parsing (a file that does not load, ...): one line, exit 2."""
+
+
+def number(
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    *,
+    lo_open: bool = False,
+    integer: bool = False,
+) -> Callable[[str], float]:
+    """An argparse type: a finite number in [lo, hi] (``lo_open``: lo excluded)."""
+
+    def parse(text: str) -> float:
+        try:
+            v: float = int(text) if integer else float(text)
+        except ValueError:
+            kind = "a whole number" if integer else "a number"
+            raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+        if v < lo or (lo_open and v == lo) or v > hi:
+            left = "(" if lo_open else "["
+            raise argparse.ArgumentTypeError(f"must be in {left}{lo:g}, {hi:g}], got {text!r}")
+        return v
+
+    parse.__name__ = "integer" if integer else "number"  # argparse names the type in errors
+    return parse
+
+
+def integer(lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse type: a whole number in [lo, hi]."""
+    f = number(lo, hi, integer=True)
+    return lambda text: int(f(text))
+
+
+SECONDS_MAX = 1e6  # about 11 days: longer runs are a typo
+seconds = number(0.0, SECONDS_MAX, lo_open=True)  # a positive duration
+
+
+def existing_file(text: str) -> Path:
+    p = Path(text)
+    if not p.is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return p
+
+
+def existing_dir(text: str) -> Path:
+    p = Path(text)
+    if not p.is_dir():
+        raise argparse.ArgumentTypeError(f"no such directory: {text}")
+    return p
+
+
+def log_level(text: str) -> str:
+    if text.upper() not in LOG_LEVELS:
+        raise argparse.ArgumentTypeError(f"must be one of {', '.join(LOG_LEVELS)}, got {text!r}")
+    return text.upper()
+
+
+def run_main(
+    prog: str, body: Callable[[], int], errors: tuple[type[BaseException], ...] = ()
+) -> int:
+    """Run a program's body: ``UsageError`` -> one line, status 2; ``errors`` (the program's own
+    failures: a file that does not load, ...) -> one line, status 1; Ctrl-C -> status 130."""
+    try:
+        return body()
+    except UsageError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except errors as err:
+        print(f"{prog}: error: {one_line(err)}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+def one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__

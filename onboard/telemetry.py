@@ -1,0 +1,256 @@
+"""The service's telemetry: one JSON line per control tick and the raw bus log, one directory per
+run (``docs/onboard.md``).
+
+Every run writes into a new directory ``<telemetry.dir>/run-NNNN`` (``run.json``, ``ticks.jsonl``,
+``bus.log``; ``latest`` links to the newest), so a restart never truncates an earlier run. All
+file work happens on a writer thread: the control path only puts records and frames on a bounded
+queue, never waits and never raises. A directory that cannot be created, a full or read-only
+disk, or a writer that stopped making progress is a telemetry fault (``onboard.safety``,
+report-only: control goes on) with what was dropped counted; the writer retries every
+``retry_s``. ``close`` waits at most ``timeout_s`` for the writer, so a stuck disk cannot hold up
+a shutdown.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from onboard.robot.layout import OBS_SLICES
+
+log = logging.getLogger(__name__)
+
+QUEUE_ITEMS = 50_000  # about 15 s of the bus's normal traffic
+STUCK_S = 2.0  # a writer with work that made no progress for this long is stuck
+
+
+def run_dirs(directory: str | Path) -> list[Path]:
+    """The run directories under a telemetry directory, oldest first."""
+    root = Path(directory)
+    runs = [p for p in root.glob("run-*") if p.is_dir() and p.name[4:].isdigit()]
+    return sorted(runs, key=lambda p: int(p.name[4:]))
+
+
+def latest_run(directory: str | Path) -> Path:
+    """The newest run directory (``FileNotFoundError`` when there is none)."""
+    runs = run_dirs(directory)
+    if not runs:
+        raise FileNotFoundError(f"no telemetry run under {directory}")
+    return runs[-1]
+
+
+def _new_run_dir(root: Path) -> Path:
+    root.mkdir(parents=True, exist_ok=True)
+    runs = run_dirs(root)
+    n = int(runs[-1].name[4:]) + 1 if runs else 1
+    for k in range(n, n + 1000):
+        path = root / f"run-{k:04d}"
+        try:
+            path.mkdir()  # exclusive: two services never share a run
+        except FileExistsError:
+            continue
+        link = root / "latest"
+        with contextlib.suppress(OSError):  # a convenience only
+            tmp = root / f".latest-{os.getpid()}"
+            tmp.unlink(missing_ok=True)
+            tmp.symlink_to(path.name)
+            tmp.replace(link)
+        return path
+    raise OSError(f"cannot create a new run directory under {root}")
+
+
+def obs_summary(y: np.ndarray) -> dict[str, Any]:
+    """The telemetry's summary of an observation (``docs/layout.md``): rest-length range in
+    units of b, the largest bar angular velocity, the reduced waypoint direction in degrees."""
+    rest = y[OBS_SLICES["rest_length_b"]]
+    omega = y[OBS_SLICES["bar_omega_rad_s"]]
+    goal = y[OBS_SLICES["waypoint_dir"]]
+    return {
+        "rest_b": [float(rest.min()), float(rest.max())],
+        "omega_max": float(np.abs(omega).max()),
+        "nu_deg": math.degrees(math.atan2(float(goal[1]), float(goal[0]))),
+    }
+
+
+def jsonable(x: Any) -> Any:
+    """Telemetry values for JSON: arrays to lists, floats rounded to 0.1 mm / 0.1 ms; NaN and
+    infinities (not JSON) become null."""
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray):
+        return [_num(float(v)) for v in x.ravel()]
+    if isinstance(x, list | tuple):
+        return [jsonable(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return _num(float(x))
+    if isinstance(x, np.integer | np.bool_):
+        return x.item()
+    return x
+
+
+def _num(v: float) -> float | None:
+    return round(v, 4) if math.isfinite(v) else None
+
+
+def candump_line(ts: float, channel: str, fid: int, data: bytes, flags: int, rx: bool) -> str:
+    """One frame in candump's log format (``can.LogReader`` reads it): extended ids as 8 hex
+    digits, remote frames as ``R``; ``R``/``T`` at the end for received/transmitted."""
+    ident = f"{fid:08X}" if flags & 1 else f"{fid:03X}"
+    body = "R" if flags & 2 else data.hex().upper()
+    return f"({ts:.6f}) {channel} {ident}#{body} {'R' if rx else 'T'}\n"
+
+
+class Telemetry:
+    def __init__(
+        self,
+        directory: Path,
+        bus_log: bool,
+        *,
+        channel: str = "can0",
+        run_info: dict[str, Any] | None = None,
+        retry_s: float = 5.0,
+    ) -> None:
+        self.root = Path(directory)
+        self.bus_log = bus_log
+        self.channel = channel
+        self.run_info = run_info or {}
+        self.retry_s = retry_s
+        self.run_dir: Path | None = None
+        self._queue: queue.Queue[tuple[Any, ...] | None] = queue.Queue(QUEUE_ITEMS)
+        self.dropped_records = 0  # tick lines that never reached the disk
+        self.dropped_frames = 0
+        self.write_errors = 0
+        self.error = ""  # the last error, while it lasts
+        self._progress = time.monotonic()
+        self._ticks: IO[str] | None = None
+        self._bus: IO[str] | None = None
+        self._writer = threading.Thread(target=self._write_loop, name="telemetry", daemon=True)
+        self._writer.start()
+
+    # --- control path: never blocks, never raises --------------------------------------------
+
+    def frame(self, ts: float, fid: int, data: bytes, flags: int, rx: bool) -> None:
+        if not self.bus_log:
+            return
+        try:
+            self._queue.put_nowait(("f", ts, fid, data, flags, rx))
+        except queue.Full:
+            self.dropped_frames += 1
+
+    def line(self, record: dict[str, Any]) -> None:
+        try:
+            self._queue.put_nowait(("t", record))
+        except queue.Full:
+            self.dropped_records += 1
+
+    def fault(self) -> str | None:
+        """Why telemetry is failing now, or None."""
+        if self.error:
+            return self.error
+        if not self._queue.empty() and time.monotonic() - self._progress > STUCK_S:
+            return f"writer stuck for {time.monotonic() - self._progress:.0f} s"
+        if self.dropped_records or self.dropped_frames:
+            return f"dropped {self.dropped_records} tick lines, {self.dropped_frames} frames"
+        return None
+
+    @property
+    def faults(self) -> int:
+        return self.write_errors + self.dropped_records + self.dropped_frames
+
+    # --- writer thread ------------------------------------------------------------------------
+
+    def _open(self) -> bool:
+        if self._ticks is not None:
+            return True
+        try:
+            if self.run_dir is None:
+                self.run_dir = _new_run_dir(self.root)
+                info = {
+                    **self.run_info,
+                    "started_unix_s": round(time.time(), 3),
+                    "pid": os.getpid(),
+                }
+                (self.run_dir / "run.json").write_text(json.dumps(info, indent=1) + "\n")
+            self._ticks = open(self.run_dir / "ticks.jsonl", "a", buffering=1)  # noqa: SIM115
+            if self.bus_log:
+                self._bus = open(self.run_dir / "bus.log", "a")  # noqa: SIM115
+            if self.error:
+                log.warning("telemetry: writing again to %s", self.run_dir)
+            self.error = ""
+            return True
+        except Exception as err:  # OSError, and whatever a broken filesystem raises
+            self._fail(f"cannot open telemetry in {self.root}: {err}")
+            self._close_files()
+            return False
+
+    def _fail(self, why: str) -> None:
+        self.write_errors += 1
+        if not self.error:
+            log.error("telemetry: %s; control goes on, retrying every %.0f s", why, self.retry_s)
+        self.error = why
+
+    def _close_files(self) -> None:
+        for f in (self._ticks, self._bus):
+            if f is not None:
+                with contextlib.suppress(Exception):
+                    f.close()
+        self._ticks = self._bus = None
+
+    def _write_loop(self) -> None:
+        next_try = 0.0
+        while True:
+            item = self._queue.get()
+            if item is None:
+                break
+            self._progress = time.monotonic()
+            if self._ticks is None and time.monotonic() >= next_try:
+                if not self._open():
+                    next_try = time.monotonic() + self.retry_s
+            if self._ticks is None:
+                if item[0] == "t":
+                    self.dropped_records += 1
+                else:
+                    self.dropped_frames += 1
+                continue
+            try:
+                if item[0] == "t":
+                    record = item[1]
+                    if isinstance(record.get("obs"), np.ndarray):
+                        record["obs"] = obs_summary(record["obs"])
+                    self._ticks.write(json.dumps(jsonable(record), separators=(",", ":")) + "\n")
+                elif self._bus is not None:
+                    _, ts, fid, data, flags, rx = item
+                    self._bus.write(candump_line(ts, self.channel, fid, data, flags, rx))
+            except Exception as err:  # a full disk must not stop the robot
+                self.dropped_records += item[0] == "t"
+                self.dropped_frames += item[0] == "f"
+                self._fail(f"cannot write to {self.run_dir}: {err}")
+                self._close_files()
+                next_try = time.monotonic() + self.retry_s
+        if self._bus is not None:
+            with contextlib.suppress(Exception):
+                self._bus.flush()
+        self._close_files()
+
+    def close(self, timeout_s: float = 1.0) -> bool:
+        """Let the writer finish what is queued; False when it did not within ``timeout_s``
+        (it is a daemon thread: the process can still exit)."""
+        try:
+            self._queue.put(None, timeout=timeout_s)
+        except queue.Full:
+            return False
+        self._writer.join(timeout_s)
+        if self._writer.is_alive():
+            log.error("telemetry: the writer did not finish within %.1f s; giving up", timeout_s)
+            return False
+        return True
