@@ -243,13 +243,14 @@ class Telemetry:
         self._close_files()
 
     def close(self, timeout_s: float = 1.0) -> bool:
-        """Let the writer finish what is queued; False when it did not within ``timeout_s``
-        (it is a daemon thread: the process can still exit)."""
+        """Let the writer finish what is queued; False when it did not within ``timeout_s`` in
+        all (it is a daemon thread: the process can still exit)."""
+        end = time.monotonic() + timeout_s
         try:
             self._queue.put(None, timeout=timeout_s)
         except queue.Full:
             return False
-        self._writer.join(timeout_s)
+        self._writer.join(max(0.0, end - time.monotonic()))
         if self._writer.is_alive():
             log.error("telemetry: the writer did not finish within %.1f s; giving up", timeout_s)
             return False

@@ -82,7 +82,7 @@ def replay(
     latency_us: int = -1,
     realtime: bool = False,
 ) -> dict[str, float]:
-    """Play ``periods`` to a fresh service process over the TCP hub, waiting for its six
+    """Play ``periods`` to a fresh service process over the TCP hub, waiting for its eight
     MOTOR_CMD frames after each period (``realtime``: and for the period's wall-clock start, so
     the service idles between ticks as on the robot); returns the service's summary."""
     from onboard.bus.tcphub import Hub, TcpHubBus

@@ -18,7 +18,7 @@ hand on a face (physics from then on); ``call_soon`` runs such a change on the r
 thread between two periods.
 
 Lock-step (default): after publishing a period's frames the robot waits for the onboard service's
-six MOTOR_CMD frames before simulating the next 20 ms, so tests run faster than real time and
+eight MOTOR_CMD frames before simulating the next 20 ms, so tests run faster than real time and
 deterministically. ``realtime=True`` paces simulated time to the wall clock instead.
 """
 

@@ -273,6 +273,11 @@ def bus_load(bitrate: int = 1_000_000) -> tuple[float, list[tuple[str, float, fl
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m onboard.bus.codec``: print the worst-case bus load from the DBC."""
+    from onboard import cli
+
+    cli.ArgumentParser(prog="python -m onboard.bus.codec", description=main.__doc__).parse_args(
+        argv
+    )
     load, rows = bus_load()
     kinds: dict[str, list[float]] = {}
     for name, rate, bits in rows:

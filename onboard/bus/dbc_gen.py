@@ -143,6 +143,12 @@ def generate() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m onboard.bus.dbc_gen > onboard/bus/superball.dbc``: write the DBC."""
+    from onboard import cli
+
+    cli.ArgumentParser(prog="python -m onboard.bus.dbc_gen", description=main.__doc__).parse_args(
+        argv
+    )
     sys.stdout.write(generate())
     return 0
 

@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 FRAME = struct.Struct("<IBd8s")
 EXT, RTR, ERR = 1 << 31, 1 << 30, 1 << 29
 DEFAULT_PORT = 29536
-SEND_TIMEOUT_S = 1.0
+SEND_TIMEOUT_S = 0.5  # a hub that takes nothing for this long: the send fails
 
 
 def pack(msg: can.Message) -> bytes:

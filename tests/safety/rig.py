@@ -13,12 +13,14 @@ from __future__ import annotations
 import json
 import threading
 import time
+from functools import cache
 from pathlib import Path
 from typing import Any
 
 import can
 import numpy as np
 
+from onboard.bundle import Bundle, load_bundle
 from onboard.bus import codec
 from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
 from onboard.config import parse_config
@@ -29,6 +31,12 @@ BUNDLE = Path(__file__).resolve().parents[2] / "models" / "quickstep-flat-normal
 B = 1.94
 MOTOR_FRAMES = N_MODULES // CMD_GROUP
 REST_M = 1.0  # every cable's rest length when the test says nothing else
+
+
+@cache
+def shipped_bundle() -> Bundle:
+    """The shipped QuickStep bundle, loaded once (its sessions hold no state between calls)."""
+    return load_bundle(BUNDLE, B)
 
 
 def nominal_encoders(rest_m: float | np.ndarray = REST_M) -> np.ndarray:

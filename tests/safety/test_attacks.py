@@ -691,6 +691,9 @@ CLI_CASES = [
     ("calibration.technician", ["--repeats", "-1"]),
     ("onboard.bus.tcphub", ["--port", "70000"]),
     ("onboard.calibration_file", ["--check", "/nonexistent.toml"]),
+    ("onboard.bus.codec", ["--bogus"]),
+    ("sim.fuzz", ["--frames", "0"]),
+    ("sim.bench_onboard", ["--flood", "-5"]),
 ]
 
 

@@ -6,14 +6,11 @@ update, with the shipped bundle and the nominal calibration; no bus, no simulato
 
 from __future__ import annotations
 
-from functools import cache
-
 import can
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.bundle import load_bundle
 from onboard.bus import codec
 from onboard.bus.dbc_gen import ID_MOTOR_CMD, ID_STATE
 from onboard.bus.transport import BusConfig
@@ -22,15 +19,10 @@ from onboard.calibration_file import load_calibration
 from onboard.controller import Controller, TickInput
 from onboard.safety import Bounds, FaultKind
 from onboard.sensing import SensorTable
-from tests.safety.rig import BUNDLE, B, nominal_encoders
+from tests.safety.rig import B, nominal_encoders, shipped_bundle
 
 BOUNDS = Bounds.for_robot(B, 0.25, 0.75, 0.05)
 VMAX = 34.0  # the nominal calibration's max_velocity_rad_s
-
-
-@cache
-def _bundle():
-    return load_bundle(BUNDLE, B)
 
 
 def _controller() -> Controller:
@@ -45,7 +37,7 @@ def _controller() -> Controller:
         debounce=3,
     )
     c.set_calibration(load_calibration(None))
-    c.set_bundle(_bundle())
+    c.set_bundle(shipped_bundle())
     return c
 
 
