@@ -269,6 +269,7 @@ class Service:
             self._telemetry(t, out, late)
             self.control_ticks += 1
             sd_notify("WATCHDOG=1")
+        self.telemetry.flush()
         self.ticks += 1
         spent = time.perf_counter() - start
         self.compute_s.append(spent)

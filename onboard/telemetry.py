@@ -30,7 +30,8 @@ from onboard.robot.layout import OBS_SLICES
 
 log = logging.getLogger(__name__)
 
-QUEUE_ITEMS = 50_000  # about 15 s of the bus's normal traffic
+QUEUE_ITEMS = 2_000  # tick lines and frame batches: 40 s at 50 batches/s
+BATCH_FRAMES = 20_000  # frames waiting for the next flush at most (a flood's excess is counted)
 STUCK_S = 2.0  # a writer with work that made no progress for this long is stuck
 
 
@@ -127,6 +128,7 @@ class Telemetry:
         self.retry_s = retry_s
         self.run_dir: Path | None = None
         self._queue: queue.Queue[tuple[Any, ...] | None] = queue.Queue(QUEUE_ITEMS)
+        self._frames: list[tuple[float, int, bytes, int, bool]] = []
         self.dropped_records = 0  # tick lines that never reached the disk
         self.dropped_frames = 0
         self.write_errors = 0
@@ -140,12 +142,24 @@ class Telemetry:
     # --- control path: never blocks, never raises --------------------------------------------
 
     def frame(self, ts: float, fid: int, data: bytes, flags: int, rx: bool) -> None:
+        """One frame for the raw bus log; collected, and queued as one batch by ``flush``
+        (the service's thread only: a queue operation per frame would wake the writer for each)."""
         if not self.bus_log:
             return
-        try:
-            self._queue.put_nowait(("f", ts, fid, data, flags, rx))
-        except queue.Full:
+        if len(self._frames) >= BATCH_FRAMES:
             self.dropped_frames += 1
+            return
+        self._frames.append((ts, fid, data, flags, rx))
+
+    def flush(self) -> None:
+        """Hand the frames collected since the last call to the writer (once per tick)."""
+        if not self._frames:
+            return
+        batch, self._frames = self._frames, []
+        try:
+            self._queue.put_nowait(("f", batch))
+        except queue.Full:
+            self.dropped_frames += len(batch)
 
     def line(self, record: dict[str, Any]) -> None:
         try:
@@ -220,7 +234,7 @@ class Telemetry:
                 if item[0] == "t":
                     self.dropped_records += 1
                 else:
-                    self.dropped_frames += 1
+                    self.dropped_frames += len(item[1])
                 continue
             try:
                 if item[0] == "t":
@@ -229,11 +243,11 @@ class Telemetry:
                         record["obs"] = obs_summary(record["obs"])
                     self._ticks.write(json.dumps(jsonable(record), separators=(",", ":")) + "\n")
                 elif self._bus is not None:
-                    _, ts, fid, data, flags, rx = item
-                    self._bus.write(candump_line(ts, self.channel, fid, data, flags, rx))
+                    ch = self.channel
+                    self._bus.write("".join(candump_line(*f[:1], ch, *f[1:]) for f in item[1]))
             except Exception as err:  # a full disk must not stop the robot
                 self.dropped_records += item[0] == "t"
-                self.dropped_frames += item[0] == "f"
+                self.dropped_frames += len(item[1]) if item[0] == "f" else 0
                 self._fail(f"cannot write to {self.run_dir}: {err}")
                 self._close_files()
                 next_try = time.monotonic() + self.retry_s
@@ -246,6 +260,7 @@ class Telemetry:
         """Let the writer finish what is queued; False when it did not within ``timeout_s`` in
         all (it is a daemon thread: the process can still exit)."""
         end = time.monotonic() + timeout_s
+        self.flush()
         try:
             self._queue.put(None, timeout=timeout_s)
         except queue.Full:

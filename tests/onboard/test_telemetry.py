@@ -17,6 +17,7 @@ def _write(root, n=3, bus_log=True):
     for k in range(n):
         t.frame(0.02 * k, 0x100 + k, bytes([k] * 8), 0, True)
         t.line({"t": 0.1 * k, "tick": k, "x": np.array([1.23456789, np.nan])})
+        t.flush()
     assert t.close(2.0)
     return t
 
@@ -53,6 +54,7 @@ def test_an_unusable_directory_is_a_fault_and_nothing_raises(tmp_path):
     for k in range(50):
         t.line({"tick": k})
         t.frame(0.0, 1, b"", 0, False)
+        t.flush()
     time.sleep(0.3)
     assert t.fault() and "cannot open" in t.fault()
     assert t.dropped_records > 0 and t.faults > 0
@@ -65,7 +67,8 @@ def test_a_stuck_writer_is_a_fault_the_queue_is_bounded_and_close_gives_up(tmp_p
     gate = threading.Event()
     t = Telemetry(tmp_path, True)
     monkeypatch.setattr(tel, "candump_line", lambda *a: gate.wait() and "")
-    t.frame(0.0, 1, b"", 0, True)  # the writer is now stuck in this frame
+    t.frame(0.0, 1, b"", 0, True)
+    t.flush()  # the writer is now stuck in this frame
     time.sleep(0.1)
     t0 = time.monotonic()
     for k in range(500):
