@@ -244,7 +244,12 @@ class Telemetry:
                     self._ticks.write(json.dumps(jsonable(record), separators=(",", ":")) + "\n")
                 elif self._bus is not None:
                     ch = self.channel
-                    self._bus.write("".join(candump_line(*f[:1], ch, *f[1:]) for f in item[1]))
+                    self._bus.write(
+                        "".join(
+                            candump_line(ts, ch, fid, data, flags, rx)
+                            for ts, fid, data, flags, rx in item[1]
+                        )
+                    )
             except Exception as err:  # a full disk must not stop the robot
                 self.dropped_records += item[0] == "t"
                 self.dropped_frames += len(item[1]) if item[0] == "f" else 0
