@@ -60,11 +60,15 @@ def fit_class_gmms(samples: Samples, cfg: CStepConfig = CStepConfig()) -> dict[i
         )
         return ClassGmm(g.weights_, g.means_, g.covariances_)
 
-    everything = one(s)
-    out = {}
+    out: dict[int, ClassGmm] = {}
+    everything: ClassGmm | None = None  # fitted only when a class needs it
     for xi in range(4):
         pts = s[samples.xi == xi]
-        out[xi] = one(pts) if len(pts) >= cfg.min_class_points else everything
+        if len(pts) >= cfg.min_class_points:
+            out[xi] = one(pts)
+        else:
+            everything = everything or one(s)
+            out[xi] = everything
     return out
 
 
@@ -85,9 +89,8 @@ def local_models(
             continue
         w = g.responsibilities(s[sel])
         mu[sel] = w @ g.means
-        second[sel] = np.einsum(
-            "nk,kij->nij", w, g.covs + np.einsum("ki,kj->kij", g.means, g.means)
-        )
+        moments = g.covs + np.einsum("ki,kj->kij", g.means, g.means)  # [K, D, D]
+        second[sel] = (w @ moments.reshape(len(moments), -1)).reshape(-1, dim, dim)
     cov = second - np.einsum("ni,nj->nij", mu, mu)
     F, f, dyn = condition(mu, cov, dx, du, reg)
     return F, f, dyn + reg * np.eye(dx)
@@ -101,61 +104,123 @@ def step_cost(x: np.ndarray, goal: np.ndarray, cfg: CStepConfig) -> np.ndarray:
     return e[:, 0] ** 2 + e[:, 1] ** 2 + cfg.w_vertical * e[:, 2] ** 2
 
 
+def sub_trajectory_starts(samples: Samples, t_sub: int) -> np.ndarray:
+    """Indices of the points that start a full sub-trajectory: ``t_sub`` consecutive steps of the
+    same rollout."""
+    n = len(samples.x)
+    i = np.arange(max(0, n - t_sub + 1))
+    last = i + t_sub - 1
+    ok = (samples.rollout[last] == samples.rollout[i]) & (
+        samples.step[last] == samples.step[i] + t_sub - 1
+    )
+    return i[ok]
+
+
+@dataclass(frozen=True, eq=False)
+class Chunk:
+    """One chunk of the C-step's LQG problems, compact (picklable: worker processes solve
+    chunks): the local models, goals and actions of the samples the chunk's sub-trajectories
+    use, once each, and for every sub-trajectory step the row it uses."""
+
+    F: np.ndarray  # [r, dx, dx + du] local models of the chunk's samples
+    f: np.ndarray  # [r, dx]
+    dyn: np.ndarray  # [r, dx, dx]
+    goal: np.ndarray  # [r, 2] reduced commanded direction
+    u: np.ndarray  # [r, du] the applied (sampling) action
+    rows: np.ndarray  # [m, T] row of each sub-trajectory step
+    mu0: np.ndarray  # [m, dx] the start states
+    cfg: CStepConfig
+    eta0: float
+
+
+def solve_chunk(ch: Chunk) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """(u* at each start ``[m, du]``, eta ``[m]``, kl ``[m]``, regularised count)."""
+    cfg = ch.cfg
+    F, f, dyn = ch.F[ch.rows], ch.f[ch.rows], ch.dyn[ch.rows]
+    m, T, dx, D = F.shape
+    du = D - dx
+    W = np.array([1.0, 1.0, cfg.w_vertical])
+    C0 = np.zeros((D, D))
+    C0[:3, :3] = 2.0 * np.diag(W)
+    C0[dx:, dx:] = 1e-6 * np.eye(du)
+    C = np.broadcast_to(C0, (m, T, D, D))  # the same for every point and step: never copied
+    g = ch.goal[ch.rows]
+    c = np.zeros((m, T, D))
+    c[..., :2] = -2.0 * W[:2] * cfg.v_star_m_s * g  # the target's vertical part is 0
+    K_bar = np.broadcast_to(np.zeros((du, dx)), (m, T, du, dx))
+    S_bar = np.broadcast_to(cfg.sampling_std_b**2 * np.eye(du), (m, T, du, du))
+    cov0 = np.broadcast_to(1e-6 * np.eye(dx), (m, dx, dx)).copy()
+    pol, eta, kl = solve_eta(
+        F, f, dyn, C, c, K_bar, ch.u[ch.rows], S_bar, ch.mu0, cov0, cfg.step_kl, eta0=ch.eta0
+    )
+    u_star = np.einsum("mij,mj->mi", pol.K[:, 0], ch.mu0) + pol.k[:, 0]
+    return u_star, eta, kl, pol.regularised
+
+
 def improve(
     samples: Samples,
     gmms: dict[int, ClassGmm],
     cfg: CStepConfig = CStepConfig(),
     max_points: int | None = None,
+    workers: int = 1,
+    chunk_points: int = 1000,
+    eta0: float = 0.03,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
     """Improved actions u* for every point that starts a full sub-trajectory (or a random
-    ``max_points`` of them, seeded by ``cfg.seed``: the LQG passes cost about 40 ms per point).
+    ``max_points`` of them, seeded by ``cfg.seed``).
+
+    The local models are computed once per sample (sub-trajectories overlap: with every point a
+    start, each sample is in ``t_sub`` of them), then the LQG problems are solved in chunks of
+    ``chunk_points``, on ``workers`` processes. ``eta0``: the KL weight the search starts from
+    (the last iteration's median is a good one).
 
     Returns (indices of those points, u* ``[m, 24]``, statistics).
     """
-    dx, du = samples.x.shape[1], samples.u.shape[1]
+    du = samples.u.shape[1]
     T = cfg.t_sub
-    n = len(samples.x)
-    # a start point needs T consecutive steps of the same rollout after it
-    ok = np.array(
-        [
-            i + T <= n
-            and samples.rollout[i + T - 1] == samples.rollout[i]
-            and samples.step[i + T - 1] == samples.step[i] + T - 1
-            for i in range(n)
-        ]
-    )
-    starts = np.flatnonzero(ok)
+    starts = sub_trajectory_starts(samples, T)
     if max_points is not None and starts.size > max_points:
         rng = np.random.default_rng(cfg.seed)
         starts = np.sort(rng.choice(starts, max_points, replace=False))
     if starts.size == 0:
         return starts, np.zeros((0, du)), {"points": 0.0}
     steps = starts[:, None] + np.arange(T)[None]  # [m, T]
-    F, f, dyn = local_models(samples, gmms, steps.ravel())
-    m = len(starts)
-    F, f, dyn = F.reshape(m, T, dx, dx + du), f.reshape(m, T, dx), dyn.reshape(m, T, dx, dx)
-    D = dx + du
-    W = np.diag([1.0, 1.0, cfg.w_vertical])
-    C = np.zeros((m, T, D, D))
-    C[:, :, :3, :3] = 2.0 * W
-    C[:, :, dx:, dx:] = 1e-6 * np.eye(du)
-    g = samples.goal[steps]  # [m, T, 2]
-    target = cfg.v_star_m_s * np.concatenate([g, np.zeros((m, T, 1))], axis=-1)
-    c = np.zeros((m, T, D))
-    c[:, :, :3] = -2.0 * np.einsum("ij,mtj->mti", W, target)
-    K_bar = np.zeros((m, T, du, dx))
-    k_bar = samples.u[steps]
-    S_bar = np.broadcast_to(cfg.sampling_std_b**2 * np.eye(du), (m, T, du, du)).copy()
-    mu0 = samples.x[starts]
-    cov0 = np.broadcast_to(1e-6 * np.eye(dx), (m, dx, dx)).copy()
-    pol, eta, kl = solve_eta(F, f, dyn, C, c, K_bar, k_bar, S_bar, mu0, cov0, cfg.step_kl)
-    u_star = np.einsum("mij,mj->mi", pol.K[:, 0], mu0) + pol.k[:, 0]
-    u_star = np.clip(u_star, 0.25, 0.75)
+    used = np.unique(steps)
+    F_u, f_u, dyn_u = local_models(samples, gmms, used)
+    chunks = []
+    for lo in range(0, len(starts), chunk_points):
+        st = steps[lo : lo + chunk_points]
+        mine = np.unique(st)
+        rows = np.searchsorted(used, mine)
+        chunks.append(
+            Chunk(
+                F_u[rows],
+                f_u[rows],
+                dyn_u[rows],
+                samples.goal[mine],
+                samples.u[mine],
+                np.searchsorted(mine, st),
+                samples.x[st[:, 0]],
+                cfg,
+                eta0,
+            )  # fmt: skip
+        )
+    if workers > 1 and len(chunks) > 1:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+            results = list(ex.map(solve_chunk, chunks))
+    else:
+        results = [solve_chunk(ch) for ch in chunks]
+    u_star = np.clip(np.concatenate([r[0] for r in results]), 0.25, 0.75)
+    eta = np.concatenate([r[1] for r in results])
+    kl = np.concatenate([r[2] for r in results])
     stats = {
-        "points": float(m),
+        "points": float(len(starts)),
         "eta_median": float(np.median(eta)),
         "kl_mean": float(kl.mean()),
-        "regularised": float(pol.regularised),
+        "regularised": float(sum(r[3] for r in results)),
         "mean_change_b": float(np.abs(u_star - samples.u[starts]).mean()),
     }
     return starts, u_star, stats

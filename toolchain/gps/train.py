@@ -35,7 +35,7 @@ class GpsConfig:
     seed: int = 0
     initial_shape_b: float = 0.55
     init_quickstep: str = ""  # QuickStep JSON to start from (the first rollouts), else the constant
-    max_points: int | None = 1500  # C-step start points per iteration (None: all)
+    max_points: int | None = 1500  # C-step start points per iteration (0 or None: all)
     lr: float = 1e-3
     cstep: CStepConfig = field(default_factory=CStepConfig)
 
@@ -74,8 +74,17 @@ def duplicates(
 
 
 def iteration(
-    world: WorldSpec, net: PolicyNet | None, it: int, cfg: GpsConfig, workers: int | None = None
+    world: WorldSpec,
+    net: PolicyNet | None,
+    it: int,
+    cfg: GpsConfig,
+    workers: int | None = None,
+    eta0: float = 0.03,
 ) -> tuple[PolicyNet, dict[str, float]]:
+    """One iteration; ``workers`` processes for the rollouts and the C-step's LQG problems;
+    ``eta0``: where the C-step's KL-weight search starts (the last iteration's median)."""
+    from toolchain.pool import default_workers
+
     t0 = time.perf_counter()
     spec: tuple[str, object]
     if net is None:
@@ -98,7 +107,15 @@ def iteration(
     )
     cost = float(step_cost(samples.x_next, samples.goal, cfg.cstep).mean())
     gmms = fit_class_gmms(samples, cfg.cstep)
-    idx, u_star, stats = improve(samples, gmms, cfg.cstep, max_points=cfg.max_points)
+    t_gmm = time.perf_counter()
+    idx, u_star, stats = improve(
+        samples,
+        gmms,
+        cfg.cstep,
+        max_points=cfg.max_points or None,
+        workers=workers or default_workers(),
+        eta0=eta0,
+    )
     t2 = time.perf_counter()
     y, u = samples.obs[idx], u_star
     if cfg.same_tri and cfg.symmetry and len(idx):
@@ -121,6 +138,7 @@ def iteration(
         "s_step_loss": losses[-1],
         "rollout_s": t1 - t0,
         "c_step_s": t2 - t1,
+        "c_step_gmm_s": t_gmm - t1,  # reduction, cost and the class GMMs; the rest is the LQG
         "s_step_s": t3 - t2,
         **stats,
     }
