@@ -46,3 +46,26 @@ def test_two_small_iterations_lower_the_sample_cost(tmp_path):
     assert len(m) == 2
     assert m[1]["sample_cost"] < m[0]["sample_cost"]
     assert m[1]["speed_to_goal_cm_s"] > m[0]["speed_to_goal_cm_s"]
+
+
+def test_the_paper_options_run_a_tiny_iteration_each():
+    """NeighborTri duplication, the precision-weighted S-step, the GMM surrogate of the sampling
+    policy and the adapted KL step (issue 16) on the tiny configuration: they run, give finite
+    numbers, and do what they say (more pairs; the step moves)."""
+    base = dict(rollouts=4, steps=40, epochs=3)
+    small = CStepConfig(t_sub=5, components=2, min_class_points=30)
+    plain = GpsConfig(**base, cstep=small)
+    net, m_plain = iteration(WorldSpec(), None, 0, plain, workers=1)
+    paper = GpsConfig(
+        **base,
+        neighbor_tri=True,
+        s_step_weighting="precision",
+        adapt_step=True,
+        cstep=CStepConfig(t_sub=5, components=2, min_class_points=30, sampling="gmm"),
+    )
+    net2, m0 = iteration(WorldSpec(), None, 0, paper, workers=1)
+    assert m0["pairs"] > m_plain["pairs"], "NeighborTri adds the neighbouring frames"
+    assert np.isfinite(m0["s_step_loss"]) and m0["points"] == m_plain["points"]
+    assert m0["predicted_cost_new"] < m0["predicted_cost_sampling"]
+    net2, m1 = iteration(WorldSpec(), net2, 1, paper, workers=1, prev=m0)
+    assert m1["step_kl"] != m0["step_kl"] and 0.25 <= m1["step_kl"] <= 16.0

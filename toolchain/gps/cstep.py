@@ -27,6 +27,14 @@ class CStepConfig:
     sampling_std_b: float = 0.04  # the sampling policy's action noise, units of b
     step_kl: float = 2.0
     seed: int = 0
+    # the sampling policy p_bar the KL is measured to: "fixed" = N(u_applied, sampling_std_b^2 I);
+    # "gmm" = the paper's surrogate (Eq. 13), u | x conditioned from each point's class mixture
+    sampling: str = "fixed"
+    gmm_max_iter: int = 100  # EM iterations of the class GMMs at most
+
+    def __post_init__(self) -> None:
+        if self.sampling not in ("fixed", "gmm"):
+            raise ValueError(f"cstep.sampling must be 'fixed' or 'gmm', got {self.sampling!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,9 +63,13 @@ def fit_class_gmms(samples: Samples, cfg: CStepConfig = CStepConfig()) -> dict[i
 
     def one(points: np.ndarray) -> ClassGmm:
         k = max(1, min(cfg.components, len(points) // 20))
-        g = GaussianMixture(k, covariance_type="full", reg_covar=1e-5, random_state=cfg.seed).fit(
-            points
-        )
+        g = GaussianMixture(
+            k,
+            covariance_type="full",
+            reg_covar=1e-5,
+            random_state=cfg.seed,
+            max_iter=cfg.gmm_max_iter,
+        ).fit(points)
         return ClassGmm(g.weights_, g.means_, g.covariances_)
 
     out: dict[int, ClassGmm] = {}
@@ -73,10 +85,16 @@ def fit_class_gmms(samples: Samples, cfg: CStepConfig = CStepConfig()) -> dict[i
 
 
 def local_models(
-    samples: Samples, gmms: dict[int, ClassGmm], idx: np.ndarray, reg: float = 1e-6
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    samples: Samples,
+    gmms: dict[int, ClassGmm],
+    idx: np.ndarray,
+    reg: float = 1e-6,
+    policy: bool = False,
+) -> tuple[np.ndarray, ...]:
     """Each point's model from its class GMM: the responsibility-weighted mixture moments,
-    conditioned. Returns F ``[m, dx, dx + du]``, f ``[m, dx]``, Sigma ``[m, dx, dx]``."""
+    conditioned. Returns F ``[m, dx, dx + du]``, f ``[m, dx]``, Sigma ``[m, dx, dx]``, and with
+    ``policy`` the sampling policy's surrogate u = K_bar x + k_bar + N(0, S_bar) from the same
+    moments (``[m, du, dx]``, ``[m, du]``, ``[m, du, du]``; paper Eq. 13)."""
     dx, du = samples.x.shape[1], samples.u.shape[1]
     s = np.concatenate([samples.x, samples.u, samples.x_next], axis=1)[idx]
     xi = samples.xi[idx]
@@ -93,7 +111,17 @@ def local_models(
         second[sel] = (w @ moments.reshape(len(moments), -1)).reshape(-1, dim, dim)
     cov = second - np.einsum("ni,nj->nij", mu, mu)
     F, f, dyn = condition(mu, cov, dx, du, reg)
-    return F, f, dyn + reg * np.eye(dx)
+    if not policy:
+        return F, f, dyn + reg * np.eye(dx)
+    # u | x from the joint [x, u] block: K_bar = S_ux S_xx^-1, k_bar = mu_u - K_bar mu_x,
+    # S_bar = S_uu - K_bar S_xx K_bar^T
+    iu = slice(dx, dx + du)
+    s_xx = cov[:, :dx, :dx] + reg * np.eye(dx)
+    K_bar = np.swapaxes(np.linalg.solve(s_xx, np.swapaxes(cov[:, iu, :dx], -1, -2)), -1, -2)
+    k_bar = mu[:, iu] - np.einsum("nij,nj->ni", K_bar, mu[:, :dx])
+    S_bar = cov[:, iu, iu] - K_bar @ s_xx @ np.swapaxes(K_bar, -1, -2)
+    S_bar = 0.5 * (S_bar + np.swapaxes(S_bar, -1, -2)) + 1e-6 * np.eye(du)
+    return F, f, dyn + reg * np.eye(dx), K_bar, k_bar, S_bar
 
 
 def step_cost(x: np.ndarray, goal: np.ndarray, cfg: CStepConfig) -> np.ndarray:
@@ -131,10 +159,37 @@ class Chunk:
     mu0: np.ndarray  # [m, dx] the start states
     cfg: CStepConfig
     eta0: float
+    K_bar: np.ndarray | None = None  # [r, du, dx] ("gmm" sampling policy)
+    k_bar: np.ndarray | None = None  # [r, du]
+    S_bar: np.ndarray | None = None  # [r, du, du]
 
 
-def solve_chunk(ch: Chunk) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """(u* at each start ``[m, du]``, eta ``[m]``, kl ``[m]``, regularised count)."""
+@dataclass(frozen=True, eq=False)
+class ChunkResult:
+    u_star: np.ndarray  # [m, du] the improved action at each start
+    precision: np.ndarray  # [m, du, du] Sigma_pi^-1 of the improved policy at the start
+    eta: np.ndarray  # [m]
+    kl: np.ndarray  # [m]
+    cost_sampling: np.ndarray  # [m] expected cost per step under the sampling policy (models)
+    cost_new: np.ndarray  # [m] ... under the improved policy
+    regularised: int
+
+
+def _expected_cost(
+    mus: np.ndarray, covs: np.ndarray, g: np.ndarray, cfg: CStepConfig
+) -> np.ndarray:
+    """Eq. 15's expectation under state means ``[m, T, dx]`` and covariances, mean over T."""
+    W = np.array([1.0, 1.0, cfg.w_vertical])
+    target = np.concatenate([cfg.v_star_m_s * g, np.zeros(g.shape[:2] + (1,))], axis=-1)
+    e = mus[..., :3] - target
+    var = np.diagonal(covs[..., :3, :3], axis1=-2, axis2=-1)
+    return ((e * e + var) * W).sum(axis=-1).mean(axis=1)
+
+
+def solve_chunk(ch: Chunk) -> ChunkResult:
+    """Solve one chunk's sub-trajectories (``solve_eta``) and take the improved actions."""
+    from toolchain.gps.lqg import Policy, forward
+
     cfg = ch.cfg
     F, f, dyn = ch.F[ch.rows], ch.f[ch.rows], ch.dyn[ch.rows]
     m, T, dx, D = F.shape
@@ -147,14 +202,40 @@ def solve_chunk(ch: Chunk) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     g = ch.goal[ch.rows]
     c = np.zeros((m, T, D))
     c[..., :2] = -2.0 * W[:2] * cfg.v_star_m_s * g  # the target's vertical part is 0
-    K_bar = np.broadcast_to(np.zeros((du, dx)), (m, T, du, dx))
-    S_bar = np.broadcast_to(cfg.sampling_std_b**2 * np.eye(du), (m, T, du, du))
+    if ch.K_bar is not None and ch.k_bar is not None and ch.S_bar is not None:
+        K_bar, k_bar, S_bar = ch.K_bar[ch.rows], ch.k_bar[ch.rows], ch.S_bar[ch.rows]
+    else:
+        K_bar = np.broadcast_to(np.zeros((du, dx)), (m, T, du, dx))
+        k_bar = ch.u[ch.rows]
+        S_bar = np.broadcast_to(cfg.sampling_std_b**2 * np.eye(du), (m, T, du, du))
     cov0 = np.broadcast_to(1e-6 * np.eye(dx), (m, dx, dx)).copy()
     pol, eta, kl = solve_eta(
-        F, f, dyn, C, c, K_bar, ch.u[ch.rows], S_bar, ch.mu0, cov0, cfg.step_kl, eta0=ch.eta0
+        F, f, dyn, C, c, K_bar, k_bar, S_bar, ch.mu0, cov0, cfg.step_kl, eta0=ch.eta0
     )
     u_star = np.einsum("mij,mj->mi", pol.K[:, 0], ch.mu0) + pol.k[:, 0]
-    return u_star, eta, kl, pol.regularised
+    precision = np.linalg.inv(pol.cov[:, 0])
+    mus, covs = forward(F, f, dyn, pol, ch.mu0, cov0)
+    bar = Policy(np.asarray(K_bar), np.asarray(k_bar), np.asarray(S_bar), 0)
+    mus_bar, covs_bar = forward(F, f, dyn, bar, ch.mu0, cov0)
+    return ChunkResult(
+        u_star,
+        precision,
+        eta,
+        kl,
+        _expected_cost(mus_bar, covs_bar, g, cfg),
+        _expected_cost(mus, covs, g, cfg),
+        pol.regularised,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Improvement:
+    """The C-step's output for the S-step (``improve``)."""
+
+    starts: np.ndarray  # [m] sample index of each start point
+    u_star: np.ndarray  # [m, 24] improved actions (reduced, units of b)
+    precision: np.ndarray  # [m, 24, 24] Sigma_pi^-1 at each start
+    stats: dict[str, float]
 
 
 def improve(
@@ -165,16 +246,16 @@ def improve(
     workers: int = 1,
     chunk_points: int = 1000,
     eta0: float = 0.03,
-) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+) -> Improvement:
     """Improved actions u* for every point that starts a full sub-trajectory (or a random
     ``max_points`` of them, seeded by ``cfg.seed``).
 
     The local models are computed once per sample (sub-trajectories overlap: with every point a
     start, each sample is in ``t_sub`` of them), then the LQG problems are solved in chunks of
     ``chunk_points``, on ``workers`` processes. ``eta0``: the KL weight the search starts from
-    (the last iteration's median is a good one).
-
-    Returns (indices of those points, u* ``[m, 24]``, statistics).
+    (the last iteration's median is a good one). The statistics include the expected cost per
+    step under the local models for the sampling and the improved policies (the predicted
+    improvement an adaptive step size compares with the next iteration's actual one).
     """
     du = samples.u.shape[1]
     T = cfg.t_sub
@@ -183,26 +264,28 @@ def improve(
         rng = np.random.default_rng(cfg.seed)
         starts = np.sort(rng.choice(starts, max_points, replace=False))
     if starts.size == 0:
-        return starts, np.zeros((0, du)), {"points": 0.0}
+        return Improvement(starts, np.zeros((0, du)), np.zeros((0, du, du)), {"points": 0.0})
     steps = starts[:, None] + np.arange(T)[None]  # [m, T]
     used = np.unique(steps)
-    F_u, f_u, dyn_u = local_models(samples, gmms, used)
+    models = local_models(samples, gmms, used, policy=cfg.sampling == "gmm")
     chunks = []
     for lo in range(0, len(starts), chunk_points):
         st = steps[lo : lo + chunk_points]
         mine = np.unique(st)
         rows = np.searchsorted(used, mine)
+        bar = [a[rows] for a in models[3:]] if len(models) > 3 else [None, None, None]
         chunks.append(
             Chunk(
-                F_u[rows],
-                f_u[rows],
-                dyn_u[rows],
+                models[0][rows],
+                models[1][rows],
+                models[2][rows],
                 samples.goal[mine],
                 samples.u[mine],
                 np.searchsorted(mine, st),
                 samples.x[st[:, 0]],
                 cfg,
                 eta0,
+                *bar,
             )  # fmt: skip
         )
     if workers > 1 and len(chunks) > 1:
@@ -213,14 +296,18 @@ def improve(
             results = list(ex.map(solve_chunk, chunks))
     else:
         results = [solve_chunk(ch) for ch in chunks]
-    u_star = np.clip(np.concatenate([r[0] for r in results]), 0.25, 0.75)
-    eta = np.concatenate([r[1] for r in results])
-    kl = np.concatenate([r[2] for r in results])
+    u_star = np.clip(np.concatenate([r.u_star for r in results]), 0.25, 0.75)
+    eta = np.concatenate([r.eta for r in results])
+    kl = np.concatenate([r.kl for r in results])
     stats = {
         "points": float(len(starts)),
         "eta_median": float(np.median(eta)),
         "kl_mean": float(kl.mean()),
-        "regularised": float(sum(r[3] for r in results)),
+        "regularised": float(sum(r.regularised for r in results)),
         "mean_change_b": float(np.abs(u_star - samples.u[starts]).mean()),
+        "predicted_cost_sampling": float(np.concatenate([r.cost_sampling for r in results]).mean()),
+        "predicted_cost_new": float(np.concatenate([r.cost_new for r in results]).mean()),
+        "step_kl": cfg.step_kl,
     }
-    return starts, u_star, stats
+    precision = np.concatenate([r.precision for r in results])
+    return Improvement(starts, u_star, precision, stats)

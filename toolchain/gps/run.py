@@ -172,8 +172,7 @@ def train_run(
         total=exp.iterations,
     ):
         t0 = time.perf_counter()
-        eta0 = float(metrics[-1].get("eta_median", 0.03)) if metrics else 0.03
-        net, m = iteration(world, net, it, exp.gps, exp.workers, eta0)
+        net, m = iteration(world, net, it, exp.gps, exp.workers, metrics[-1] if metrics else None)
         elapsed += time.perf_counter() - t0
         m["cumulative_samples"] = (metrics[-1]["cumulative_samples"] if metrics else 0.0) + m[
             "samples"

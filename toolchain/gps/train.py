@@ -4,6 +4,7 @@ supervised training of the MLP, warm-started."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -13,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from onboard.robot.layout import build_observation
-from onboard.robot.remap import reduce_cables, restore_cables, same_tri, select
+from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
 from toolchain.controllers import from_spec
 from toolchain.gps.cstep import CStepConfig, fit_class_gmms, improve, step_cost
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
@@ -37,7 +38,17 @@ class GpsConfig:
     init_quickstep: str = ""  # QuickStep JSON to start from (the first rollouts), else the constant
     max_points: int | None = 1500  # C-step start points per iteration (0 or None: all)
     lr: float = 1e-3
+    neighbor_tri: bool = False  # NeighborTri duplication too (Sec. 5.3, Eq. 14)
+    s_step_weighting: str = "none"  # "precision": the S-step loss weighted by Sigma_pi^-1
+    # adapt the C-step's KL step from iteration to iteration (predicted vs actual improvement)
+    adapt_step: bool = False
+    step_kl_min: float = 0.25
+    step_kl_max: float = 16.0
     cstep: CStepConfig = field(default_factory=CStepConfig)
+
+    def __post_init__(self) -> None:
+        if self.s_step_weighting not in ("none", "precision"):
+            raise ValueError("s_step_weighting must be 'none' or 'precision'")
 
 
 def _collect(ep: Any, spec: tuple[str, object], seed: int, steps: int) -> Rollout:
@@ -58,19 +69,49 @@ def speed_to_goal(rollouts: list[Rollout], dt_s: float = 0.1) -> float:
 
 
 def duplicates(
-    rollouts: list[Rollout], r_idx: np.ndarray, t_idx: np.ndarray, u_star: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """SameTri duplication (Eq. 14): each (y, u*) again in the other frames of the same triangle."""
-    ys, us = [], []
-    for r, t, u in zip(r_idx, t_idx, u_star, strict=True):
+    rollouts: list[Rollout],
+    r_idx: np.ndarray,
+    t_idx: np.ndarray,
+    u_star: np.ndarray,
+    precision: np.ndarray | None = None,
+    same: bool = True,
+    neighbor: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Each (y, u*) again in other frames (Eq. 14): SameTri (the other frames of the same
+    triangle) and/or NeighborTri (the frames of the neighbouring triangle nearest the CoM).
+    ``precision`` ``[m, 24, 24]`` is relabelled with its action. Returns (y, u, precision)."""
+    ys, us, ps = [], [], []
+    order = np.arange(24)
+    for i, (r, t, u) in enumerate(zip(r_idx, t_idx, u_star, strict=True)):
         ro = rollouts[int(r)]
         q, g = ro.node_pos[t], ro.goal[t]
         h = select(q, g)
-        phys = restore_cables(u, h)
-        for h2 in same_tri(q, h):
+        phys = restore_cables(order, h)  # physical cable of each reduced slot
+        frames = (same_tri(q, h) if same else ()) + (neighbor_tri(q, h) if neighbor else ())
+        for h2 in frames:
+            perm = reduce_cables(phys, h2)  # slot of u behind each slot of the duplicate
             ys.append(build_observation(h2, ro.rest[t], ro.bar_omega[t], g, B))
-            us.append(reduce_cables(phys, h2))
-    return np.array(ys, dtype=np.float32).reshape(-1, 45), np.array(us).reshape(-1, 24)
+            us.append(u[perm])
+            if precision is not None:
+                ps.append(precision[i][np.ix_(perm, perm)])
+    y = np.array(ys, dtype=np.float32).reshape(-1, 45)
+    return y, np.array(us).reshape(-1, 24), (np.array(ps).reshape(-1, 24, 24) if ps else None)
+
+
+def adapted_step(prev: dict[str, float] | None, cost: float, cfg: GpsConfig) -> float:
+    """The KL step for this iteration. Fixed, or adapted as guided policy search does (Levine
+    and Abbeel 2014): the last C-step predicted a relative improvement (its local models'
+    expected cost under the sampling and the improved policies); the rollouts of the improved
+    policy show the actual one; the step is multiplied by pred / (2 (pred - actual)), clipped to
+    [0.5, 2] per iteration and to [step_kl_min, step_kl_max]."""
+    base = cfg.cstep.step_kl
+    if not cfg.adapt_step or prev is None or "predicted_cost_sampling" not in prev:
+        return base
+    pcs, pcn = prev["predicted_cost_sampling"], prev["predicted_cost_new"]
+    pred = (pcs - pcn) / max(pcs, 1e-9)
+    actual = (prev["sample_cost"] - cost) / max(prev["sample_cost"], 1e-9)
+    mult = float(np.clip(pred / (2.0 * max(1e-4, pred - actual)), 0.5, 2.0))
+    return float(np.clip(prev.get("step_kl", base) * mult, cfg.step_kl_min, cfg.step_kl_max))
 
 
 def iteration(
@@ -79,10 +120,11 @@ def iteration(
     it: int,
     cfg: GpsConfig,
     workers: int | None = None,
-    eta0: float = 0.03,
+    prev: dict[str, float] | None = None,
 ) -> tuple[PolicyNet, dict[str, float]]:
     """One iteration; ``workers`` processes for the rollouts and the C-step's LQG problems;
-    ``eta0``: where the C-step's KL-weight search starts (the last iteration's median)."""
+    ``prev``: the last iteration's metrics (where the KL-weight search starts, and the adapted
+    KL step)."""
     from toolchain.pool import default_workers
 
     t0 = time.perf_counter()
@@ -106,28 +148,40 @@ def iteration(
         rollouts, cfg.subspace, cfg.symmetry, behaviour_symmetric=net is None or cfg.symmetry
     )
     cost = float(step_cost(samples.x_next, samples.goal, cfg.cstep).mean())
-    gmms = fit_class_gmms(samples, cfg.cstep)
+    ccfg = dataclasses.replace(cfg.cstep, step_kl=adapted_step(prev, cost, cfg))
+    gmms = fit_class_gmms(samples, ccfg)
     t_gmm = time.perf_counter()
-    idx, u_star, stats = improve(
+    imp = improve(
         samples,
         gmms,
-        cfg.cstep,
+        ccfg,
         max_points=cfg.max_points or None,
         workers=workers or default_workers(),
-        eta0=eta0,
+        eta0=float(prev.get("eta_median", 0.03)) if prev else 0.03,
     )
+    idx, u_star, stats = imp.starts, imp.u_star, imp.stats
     t2 = time.perf_counter()
     y, u = samples.obs[idx], u_star
-    if cfg.same_tri and cfg.symmetry and len(idx):
-        y2, u2 = duplicates(rollouts, samples.rollout[idx], samples.step[idx], u_star)
+    lam = None
+    if cfg.s_step_weighting == "precision":  # normalised: a mean eigenvalue of 1
+        lam = imp.precision / np.mean(np.trace(imp.precision, axis1=1, axis2=2) / 24.0)
+    if (cfg.same_tri or cfg.neighbor_tri) and cfg.symmetry and len(idx):
+        y2, u2, lam2 = duplicates(
+            rollouts, samples.rollout[idx], samples.step[idx], u_star, lam,
+            same=cfg.same_tri, neighbor=cfg.neighbor_tri,
+        )  # fmt: skip
         y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
+        if lam is not None and lam2 is not None:
+            lam = np.concatenate([lam, lam2])
     if net is None:
         import torch
 
         torch.manual_seed(cfg.seed)  # the initial weights: a resumed run repeats them
         net = PolicyNet()
         net.set_normalisation(y)
-    losses = train(net, y, u, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it))
+    losses = train(
+        net, y, u, lam, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it)
+    )
     t3 = time.perf_counter()
     metrics = {
         "iteration": it,
