@@ -94,24 +94,29 @@ def _load_checkpoint(path: Path) -> tuple[Any, int, float]:
 
 
 def plot_curve(metrics: list[dict[str, float]], out: Path, title: str) -> None:
+    """The learning curve as in the paper's Fig. 16: the average sample cost (Eq. 15) against
+    the samples used and against the wall time, and the mean speed toward the waypoint."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    it = [m["iteration"] for m in metrics]
-    ax[0].plot(it, [m["sample_cost"] for m in metrics], "o-")
-    ax[0].set_xlabel("iteration")
+    k = [m["cumulative_samples"] / 1000 for m in metrics]
+    minutes = [m["wall_s"] / 60 for m in metrics]
+    cost = [m["sample_cost"] for m in metrics]
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    ax[0].plot(k, cost, "o-")
+    ax[0].set_xlabel("samples, thousands")
     ax[0].set_ylabel("average sample cost (Eq. 15)")
-    ax[1].plot(
-        [m["cumulative_samples"] / 1000 for m in metrics],
-        [m["speed_to_goal_cm_s"] for m in metrics],
-        "o-",
-    )
-    ax[1].set_xlabel("samples, thousands")
-    ax[1].set_ylabel("mean speed toward the waypoint, cm/s")
-    fig.suptitle(title)
+    ax[1].plot(minutes, cost, "o-")
+    ax[1].set_xlabel("wall time, min (this machine)")
+    ax[1].set_ylabel("average sample cost (Eq. 15)")
+    ax[2].plot(k, [m["speed_to_goal_cm_s"] for m in metrics], "o-")
+    ax[2].set_xlabel("samples, thousands")
+    ax[2].set_ylabel("speed toward the waypoint, cm/s")
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.suptitle(title + " (rollouts with exploration noise)")
     fig.tight_layout()
     fig.savefig(out, dpi=90)
     plt.close(fig)
