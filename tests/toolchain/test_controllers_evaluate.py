@@ -65,3 +65,20 @@ def test_the_shipped_steering_rule_beats_eq10_on_the_shipped_shape():
     fwd_s, fwd_e = steered["forward_cm_s"]["mean"], eq10["forward_cm_s"]["mean"]
     assert fwd_s > fwd_e + 1.5, (fwd_s, fwd_e)
     assert steered["hits"]["mean"] > eq10["hits"]["mean"], (steered["hits"], eq10["hits"])
+
+
+def test_the_trained_normal_policy_beats_the_steered_quickstep():
+    """Issue 16's regression test: the committed GPS-SyNC Flat/Normal policy
+    (``results/train/gps-flat-normal-p2/policy.onnx``; 23.7 hits in 64 x 100 s) against the
+    shipped, steered QuickStep (10.7), on validation seeds, 6 x 40 s each. Measured when written
+    (2026-12-15): 8.67 hits, 0.0 misses against QuickStep's 5.0 hits, 1.17 misses; the floors
+    (1.5x QuickStep's hits, at least 7) fail for a policy no better than the shipped one."""
+    policy = open("results/train/gps-flat-normal-p2/policy.onnx", "rb").read()
+    seeds = [4_000_000 + i for i in range(6)]
+    specs = (("onnx", policy), ("bundle", "models/quickstep-flat-normal"))
+    args = [(spec, s, 40.0) for spec in specs for s in seeds]
+    res = list(run_parallel(WorldSpec(), _spec_trial, args))
+    gps, qs = summarise(res[:6]), summarise(res[6:])
+    h_gps, h_qs = gps["hits"]["mean"], qs["hits"]["mean"]
+    assert h_gps >= 1.5 * h_qs and h_gps >= 7.0, (h_gps, h_qs)
+    assert gps["misses"]["mean"] <= qs["misses"]["mean"], (gps["misses"], qs["misses"])
