@@ -1,6 +1,12 @@
 """The paper's evaluation (Sec. 6.1, 7): waypoint hits and misses, forward and lateral speed,
 Lambda->Lambda share of face transitions; a constant-heading task as in the hardware trials.
 
+A Lambda->Lambda transition is counted whenever the true bottom face changes between two Lambda
+faces. To tell a real traverse from face flicker during a tip (the paper's QuickStep has none by
+construction, Sec. 6.2), each trial also records how many control steps the robot stayed on the
+Lambda face each such transition entered, and how many of them were a flicker: a visit shorter than
+``FLICKER_STEPS`` that went back to the face it came from.
+
 Forward speed: the CoM's ground-plane velocity along the direction to the active waypoint;
 lateral: the component across it (signed, so its mean is ~0 and its spread shows weaving).
 Both in cm/s, averaged over the trial's control steps.
@@ -17,6 +23,8 @@ from onboard.robot.topology import LAMBDA, topology
 from sim.episode import Episode
 from sim.errors import SimulationDiverged
 from toolchain.controllers import ReducedController
+
+FLICKER_STEPS = 3  # control steps (0.3 s): a shorter visit that returns is a flicker, not a roll
 
 
 @dataclass(frozen=True)
@@ -37,6 +45,10 @@ class TrialResult:
     track_xy: list[list[float]]
     waypoints_hit: list[int]
     waypoints_missed: list[int]
+    # control steps on the Lambda face each Lambda->Lambda transition entered (the last visit of a
+    # trial is cut off by its end), and how many of those transitions were flickers
+    lambda_lambda_dwell_steps: list[int]
+    lambda_lambda_flicker: int
 
     @property
     def lambda_lambda_share(self) -> float:
@@ -46,6 +58,24 @@ class TrialResult:
         d = asdict(self)
         d["lambda_lambda_share"] = self.lambda_lambda_share
         return d
+
+
+def lambda_lambda_visits(
+    faces: list[int], entered: list[int], end: int, face_type: np.ndarray
+) -> tuple[int, list[int], int]:
+    """Of a trial's face sequence ``faces`` (visit i began at control step ``entered[i]``; the
+    trial ended at step ``end``): the number of Lambda->Lambda transitions, the steps spent on the
+    Lambda face each one entered, and how many were flickers (module docstring)."""
+    kinds = face_type[np.array(faces)]
+    is_ll = np.flatnonzero((kinds[1:] == LAMBDA) & (kinds[:-1] == LAMBDA))
+    visit = np.diff(np.append(entered, end))
+    dwell = [int(visit[i + 1]) for i in is_ll]
+    flicker = sum(
+        1
+        for i in is_ll
+        if i + 2 < len(faces) and faces[i + 2] == faces[i] and visit[i + 1] < FLICKER_STEPS
+    )
+    return len(is_ll), dwell, flicker
 
 
 def run_trial(
@@ -67,15 +97,25 @@ def run_trial(
     start = step.truth.com_m[:2].copy()
     fwd, lat = [], []
     faces = [step.truth.bottom_face]
+    entered = [0]  # control step each face visit began
     track = [start.tolist()]
     n = round(duration_s / ep.cfg.control_dt_s)
+    periods = int(getattr(ctrl, "sensor_periods", 1))
+    if ep.cfg.substeps % periods:
+        raise ValueError(f"{ep.cfg.substeps} physics steps do not split into {periods} periods")
     diverged = False
-    for _ in range(n):
+    for k in range(n):
         g = ep.goal_direction()
         if constant_heading:
             g = np.array([np.cos(heading_rad), np.sin(heading_rad)])
         try:
-            step = ep.step(ctrl.decide(step, g).target_rest_m)
+            target = ctrl.decide(step, g).target_rest_m
+            if periods == 1:
+                step = ep.step(target)
+            else:  # a controller with its own sensor rate (toolchain.onboard_eval)
+                for _ in range(periods):
+                    step = ep.step(target, physics_steps=ep.cfg.substeps // periods)
+                    ctrl.sense(step)  # type: ignore[attr-defined]
         except SimulationDiverged:
             diverged = True
             break
@@ -84,9 +124,9 @@ def run_trial(
         lat.append(float(v[0] * -g[1] + v[1] * g[0]))
         if step.truth.bottom_face != faces[-1]:
             faces.append(step.truth.bottom_face)
+            entered.append(k + 1)
         track.append(step.truth.com_m[:2].tolist())
-    kinds = topo.face_type[np.array(faces)]
-    ll = int(np.sum((kinds[1:] == LAMBDA) & (kinds[:-1] == LAMBDA)))
+    ll, dwell, flicker = lambda_lambda_visits(faces, entered, len(track) - 1, topo.face_type)
     end = np.array(track[-1])
     disp = end - start
     h = np.array([np.cos(heading_rad), np.sin(heading_rad)])
@@ -113,6 +153,8 @@ def run_trial(
         track_xy=track[::5],
         waypoints_hit=[i for _, i, e in ev if e == "hit"],
         waypoints_missed=[i for _, i, e in ev if e == "miss"],
+        lambda_lambda_dwell_steps=dwell,
+        lambda_lambda_flicker=flicker,
     )
 
 
@@ -136,6 +178,18 @@ def summarise(results: list[TrialResult]) -> dict[str, dict[str, float]]:
         "mean": sum(r.lambda_lambda for r in results) / tr if tr else 0.0,
         "std": 0.0,
     }
+    dwell = [d for r in results for d in r.lambda_lambda_dwell_steps]
+    ll = sum(r.lambda_lambda for r in results)
+    out["lambda_lambda_flicker_share"] = {
+        "mean": sum(r.lambda_lambda_flicker for r in results) / ll if ll else 0.0,
+        "std": 0.0,
+    }
+    # control steps on the Lambda face a Lambda->Lambda transition entered (single numbers)
+    out["lambda_lambda_dwell_median_steps"] = {
+        "mean": float(np.median(dwell)) if dwell else 0.0,
+        "std": 0.0,
+    }
+    out["lambda_lambda_dwell_min_steps"] = {"mean": float(min(dwell, default=0)), "std": 0.0}
     out["diverged"] = {"mean": float(sum(r.diverged for r in results)), "std": 0.0}
     return out
 

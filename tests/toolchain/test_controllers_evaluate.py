@@ -82,3 +82,30 @@ def test_the_trained_normal_policy_beats_the_steered_quickstep():
     h_gps, h_qs = gps["hits"]["mean"], qs["hits"]["mean"]
     assert h_gps >= 1.5 * h_qs and h_gps >= 7.0, (h_gps, h_qs)
     assert gps["misses"]["mean"] <= qs["misses"]["mean"], (gps["misses"], qs["misses"])
+
+
+def test_lambda_lambda_visits_tell_a_flicker_from_a_traverse():
+    from onboard.robot.topology import topology
+    from toolchain.evaluate import lambda_lambda_visits
+
+    ft = topology().face_type  # faces 0, 1, 4 are Lambda; 2, 3 Delta
+    # 0 -(LL)-> 1 for 2 steps -(LL)-> back to 0: a flicker; 0 -> 2 (Delta) -> 4 -(LL)-> 1 to the end
+    faces, entered = [0, 1, 0, 2, 4, 1], [0, 10, 12, 30, 40, 55]
+    ll, dwell, flicker = lambda_lambda_visits(faces, entered, 70, ft)
+    assert ll == 3 and dwell == [2, 18, 15] and flicker == 1
+    # the same sequence with a long stay on face 1: a traverse that happened to come back
+    ll, dwell, flicker = lambda_lambda_visits([0, 1, 0], [0, 10, 20], 30, ft)
+    assert ll == 2 and dwell == [10, 10] and flicker == 0
+
+
+def test_the_steered_quickstep_lambda_lambda_transitions_are_traverses_not_flicker():
+    """Issue 16: the paper's QuickStep has no Lambda->Lambda transitions by construction; ours has
+    6 % (results/README.md). Measured when written (4 validation trials x 40 s): 2 of 56
+    transitions were Lambda->Lambda, entering a Lambda face for 16 and 22 control steps; none a
+    flicker (the 64-trial numbers are in results/ablation/README.md)."""
+    args = [(("bundle", "models/quickstep-flat-normal"), 4_000_000 + i, 40.0) for i in range(4)]
+    res = list(run_parallel(WorldSpec(), _spec_trial, args))
+    s = summarise(res)
+    assert sum(r.lambda_lambda for r in res) > 0, "the shape no longer crosses Lambda edges"
+    assert s["lambda_lambda_flicker_share"]["mean"] == 0.0, s["lambda_lambda_flicker_share"]
+    assert s["lambda_lambda_dwell_min_steps"]["mean"] >= 5, s["lambda_lambda_dwell_min_steps"]
