@@ -5,6 +5,7 @@ comes back as a fault string and no targets)."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,7 +57,11 @@ class PolicyStep:
         self.selector.reset()
         self._rot = None
 
-    def step(self, fused: Fused) -> ControlResult:
+    def step(self, fused: Fused, heading_of: Callable[[int], float] | None = None) -> ControlResult:
+        """``heading_of``: the desired direction c_y from a higher layer of autonomy (paper
+        Sec. 3.2; the waypoint task), measured in the debounced bottom face's frame (0 = its heading h),
+        asked anew every tick; without it the commanded heading is dead-reckoned over face
+        changes from the configured one (``HeadingTracker``)."""
         t0 = time.perf_counter()
         try:
             raw = int(self.bundle.classify(fused.features))
@@ -69,7 +74,9 @@ class PolicyStep:
         face = self.debouncer.update(raw)
         if face is None:
             return ControlResult(raw, None, None, None, None, None)  # acquiring: hold the shape
-        if self.tracker is None:
+        if heading_of is not None:
+            self.tracker = HeadingTracker(face, heading_of(face))
+        elif self.tracker is None:
             self.tracker = HeadingTracker(face, self.heading_rad)
         self.tracker.on_face(face)
         goal = self.tracker.goal_world()

@@ -132,6 +132,10 @@ def _floats(text: str) -> list[float]:
 
 
 def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
+    if getattr(a, "onboard_sensing", False):
+        if not a.bundle:
+            raise cli.UsageError("--onboard-sensing needs --bundle (the service runs bundles)")
+        return ("onboard-bundle", str(a.bundle))
     if a.bundle:
         return ("bundle", str(a.bundle))
     if a.quickstep:
@@ -188,7 +192,12 @@ def _eval_trial(
     from toolchain.controllers import from_spec
     from toolchain.evaluate import run_trial
 
-    ctrl = from_spec(spec, ep.cfg.robot.b)  # type: ignore[attr-defined]
+    if spec[0] == "onboard-bundle":
+        from toolchain.onboard_eval import OnboardSensingController
+
+        ctrl = OnboardSensingController(str(spec[1]), ep.cfg.robot.rest_bounds_m)  # type: ignore[attr-defined]
+    else:
+        ctrl = from_spec(spec, ep.cfg.robot.b)  # type: ignore[attr-defined]
     r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)  # type: ignore[arg-type]
     return r, ep.tracker.points[
         : max(len(r.waypoints_hit) + len(r.waypoints_missed) + 2, 2)
@@ -228,6 +237,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     row = table_row(name, f"{a.train_system or '?'}→{a.system}", s)
     a.out.mkdir(parents=True, exist_ok=True)
     task = "constant heading" if a.constant_heading else "waypoints"
+    if a.onboard_sensing:
+        task += ", onboard sensing"
     (a.out / "table.md").write_text(
         f"{a.trials} trials × {a.seconds:g} s, {a.terrain}, {task}, seeds {seeds[0]}..{seeds[-1]}\n\n"
         f"{TABLE_HEADER}\n{row}\n\nwall time {wall:.0f} s; command: python -m toolchain {' '.join(sys.argv[1:])}\n"
@@ -509,6 +520,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--trials", type=POSITIVE, default=64)
     e.add_argument("--seconds", type=cli.seconds, default=100.0)
     e.add_argument("--constant-heading", action="store_true", help="hardware-style task (Sec. 8.2)")
+    e.add_argument(
+        "--onboard-sensing",
+        action="store_true",
+        help="with --bundle: run it through the service's estimation path (fusion of the "
+        "simulated sensors, kNN face, debouncer; toolchain/onboard_eval.py) instead of the "
+        "simulator's true state; the waypoint direction still comes from the task",
+    )
     e.add_argument("--workers", type=WORKERS, default=None)
     e.add_argument("--no-progress", action="store_true")
     e.add_argument(
