@@ -79,13 +79,14 @@ class OnboardSensingController:
     def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
         if not self._sensed:
             self.sense(step)
-        res = self.policy.step(self.fusion.fuse(self.table), self._heading_of(step, goal_dir))
+        fused = self.fusion.fuse(self.table)
+        res = self.policy.step(fused, self._heading_of(step, goal_dir))
         if res.face is not None:
             self.faces += 1
             self.wrong += int(res.face != step.truth.bottom_face)
         if res.targets_m is not None:
             self.targets = res.targets_m
         elif self.targets is None:
-            self.targets = step.truth.rest_length_m.copy()  # acquiring: hold the current shape
+            self.targets = fused.rest_length_m.copy()  # acquiring: hold the measured shape
         y = res.observation if res.observation is not None else np.zeros(45)
         return Decision(res.remap, y, np.zeros(24), self.targets)  # type: ignore[arg-type]
