@@ -33,9 +33,9 @@ lint: $(STAMP)
 	$(PY) -m mypy onboard
 
 ## make demo: the onboard service (its own process) drives the simulated robot over the
-## simulated CAN bus (TCP loopback hub), 60 s simulated, shipped bundle, constant heading.
+## simulated CAN bus (TCP loopback hub), 60 s simulated, the shipped GPS-SyNC bundle, constant heading.
 demo: $(STAMP)
-	$(PY) -m sim.hil --seconds 60 --transport tcp --bundle models/quickstep-flat-normal --out out/demo --prefix demo
+	$(PY) -m sim.hil --seconds 60 --transport tcp --bundle models/gps-sync-flat-normal --out out/demo --prefix demo
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
