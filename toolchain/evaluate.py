@@ -3,9 +3,9 @@ Lambda->Lambda share of face transitions; a constant-heading task as in the hard
 
 A Lambda->Lambda transition is counted whenever the true bottom face changes between two Lambda
 faces. To tell a real traverse from face flicker during a tip (the paper's QuickStep has none by
-construction, Sec. 6.2), each trial also records how many control steps the robot stayed on the
-Lambda face each such transition entered, and how many of them were a flicker: a visit shorter than
-``FLICKER_STEPS`` that went back to the face it came from.
+construction, Secs. 6.6 and 7.1), each trial also records how many control steps the robot
+stayed on the Lambda face each such transition entered, and how many of them were a flicker: a
+visit shorter than ``FLICKER_STEPS`` that went back to the face it came from.
 
 Forward speed: the CoM's ground-plane velocity along the direction to the active waypoint;
 lateral: the component across it (signed, so its mean is ~0 and its spread shows weaving).
