@@ -135,7 +135,7 @@ def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
     if getattr(a, "onboard_sensing", False):
         if not a.bundle:
             raise cli.UsageError("--onboard-sensing needs --bundle (the service runs bundles)")
-        return ("onboard-bundle", str(a.bundle))
+        return ("onboard-bundle", (str(a.bundle), a.debounce))
     if a.bundle:
         return ("bundle", str(a.bundle))
     if a.quickstep:
@@ -195,7 +195,8 @@ def _eval_trial(
     if spec[0] == "onboard-bundle":
         from toolchain.onboard_eval import OnboardSensingController
 
-        ctrl = OnboardSensingController(str(spec[1]), ep.cfg.robot.rest_bounds_m)  # type: ignore[attr-defined]
+        path, debounce = spec[1]  # type: ignore[misc]
+        ctrl = OnboardSensingController(path, ep.cfg.robot.rest_bounds_m, debounce)  # type: ignore[attr-defined]
     else:
         ctrl = from_spec(spec, ep.cfg.robot.b)  # type: ignore[attr-defined]
     r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)  # type: ignore[arg-type]
@@ -526,6 +527,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --bundle: run it through the service's estimation path (fusion of the "
         "simulated sensors, kNN face, debouncer; toolchain/onboard_eval.py) instead of the "
         "simulator's true state; the waypoint direction still comes from the task",
+    )
+    e.add_argument(
+        "--debounce",
+        type=cli.integer(1, 50),
+        default=3,
+        help="with --onboard-sensing: the debouncer's count (the service's [control] debounce, "
+        "default 3)",
     )
     e.add_argument("--workers", type=WORKERS, default=None)
     e.add_argument("--no-progress", action="store_true")

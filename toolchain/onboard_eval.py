@@ -41,8 +41,11 @@ class OnboardSensingController:
 
     sensor_periods = SENSOR_PERIODS
 
-    def __init__(self, bundle_dir: str, rest_bounds_m: tuple[float, float]) -> None:
+    def __init__(
+        self, bundle_dir: str, rest_bounds_m: tuple[float, float], debounce: int = DEBOUNCE
+    ) -> None:
         self.bundle = load_bundle(bundle_dir)
+        self.debounce = debounce
         self.name = str(self.bundle.manifest.get("controller", "bundle"))
         self.bounds = rest_bounds_m
         self.spools = SpoolParams.nominal()
@@ -52,7 +55,7 @@ class OnboardSensingController:
     def reset(self) -> None:
         self.table = SensorTable()
         self.fusion = Fusion(self.spools)
-        self.policy = PolicyStep(self.bundle, 0.0, DEBOUNCE, self.bounds)
+        self.policy = PolicyStep(self.bundle, 0.0, self.debounce, self.bounds)
         self.targets: np.ndarray | None = None
         self.faces = 0  # control ticks with a debounced face
         self.wrong = 0  # ... of which the debounced face was not the true bottom face

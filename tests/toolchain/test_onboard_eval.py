@@ -71,3 +71,11 @@ def test_onboard_sensing_needs_a_bundle(tmp_path, capsys):
     )  # fmt: skip
     assert code == 2
     assert "--onboard-sensing needs --bundle" in capsys.readouterr().err
+
+
+def test_the_debounce_count_reaches_the_service_step_and_survives_reset():
+    ctrl = OnboardSensingController(BUNDLE, (0.5, 1.5), debounce=1)
+    assert ctrl.policy.debouncer.k == 1
+    ctrl.reset()
+    assert ctrl.policy.debouncer.k == 1
+    assert OnboardSensingController(BUNDLE, (0.5, 1.5)).policy.debouncer.k == 3  # the service's
