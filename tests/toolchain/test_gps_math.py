@@ -149,6 +149,6 @@ def test_eta_bracketing_meets_the_kl_step_and_kl_falls_with_eta():
         mus, covs = forward(F, f, dyn, pol, mu0, cov0)
         kls.append(kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar))
     assert np.all(kls[0] > kls[1]) and np.all(kls[1] > kls[2]) and np.all(kls[2] >= -1e-9)
-    pol, eta, kl = solve_eta(F, f, dyn, C, c, K_bar, k_bar, S_bar, mu0, cov0, step_kl=0.5)
+    pol, eta, kl, _ = solve_eta(F, f, dyn, C, c, K_bar, k_bar, S_bar, mu0, cov0, step_kl=0.5)
     assert np.allclose(kl, 0.5, rtol=0.05), kl
     assert eta.shape == (n,)

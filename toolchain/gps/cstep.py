@@ -209,12 +209,11 @@ def solve_chunk(ch: Chunk) -> ChunkResult:
         k_bar = ch.u[ch.rows]
         S_bar = np.broadcast_to(cfg.sampling_std_b**2 * np.eye(du), (m, T, du, du))
     cov0 = np.broadcast_to(1e-6 * np.eye(dx), (m, dx, dx)).copy()
-    pol, eta, kl = solve_eta(
+    pol, eta, kl, (mus, covs) = solve_eta(
         F, f, dyn, C, c, K_bar, k_bar, S_bar, ch.mu0, cov0, cfg.step_kl, eta0=ch.eta0
     )
     u_star = np.einsum("mij,mj->mi", pol.K[:, 0], ch.mu0) + pol.k[:, 0]
     precision = np.linalg.inv(pol.cov[:, 0])
-    mus, covs = forward(F, f, dyn, pol, ch.mu0, cov0)
     bar = Policy(np.asarray(K_bar), np.asarray(k_bar), np.asarray(S_bar), 0)
     mus_bar, covs_bar = forward(F, f, dyn, bar, ch.mu0, cov0)
     return ChunkResult(

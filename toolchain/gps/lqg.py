@@ -248,31 +248,32 @@ def solve_eta(
     eta_range: tuple[float, float] = (1e-4, 1e8),
     rtol: float = 0.05,
     eta0: float | np.ndarray = 0.03,
-) -> tuple[Policy, np.ndarray, np.ndarray]:
+) -> tuple[Policy, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """Per sub-trajectory, the eta whose policy's KL to the sampling policy is within ``rtol`` of
     ``step_kl``. The KL falls as eta grows; the root of log KL - log step_kl over log eta is
     found from ``eta0`` (a warm start) by stepping a decade at a time until it is bracketed, then
     by the Illinois variant of regula falsi: 5-7 backward/forward passes instead of the 17 of
     bisection (``solve_eta_bisection``, the reference). Every pass evaluates all points; a point
     within tolerance keeps its eta. A point not converged after ``iterations`` takes the middle
-    of its bracket. Returns (policy, eta, kl)."""
+    of its bracket. Returns (policy, eta, kl, (state means, covariances) of the policy's forward
+    pass, ``[n, T, dx]`` and ``[n, T, dx, dx]``)."""
     n = F.shape[0]
     lo_x, hi_x = np.log(eta_range[0]), np.log(eta_range[1])
     sp = SamplingPolicy.of(K_bar, k_bar, S_bar)
     target = np.log(step_kl)
     tol = np.log1p(rtol)
 
-    def run(x: np.ndarray) -> tuple[Policy, np.ndarray]:
+    def run(x: np.ndarray) -> tuple[Policy, np.ndarray, tuple[np.ndarray, np.ndarray]]:
         pol = backward(F, f, C, c, K_bar, k_bar, S_bar, np.exp(x), sampling=sp)
         mus, covs = forward(F, f, dyn_cov, pol, mu0, cov0)
-        return pol, kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar, sampling=sp)
+        return pol, kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar, sampling=sp), (mus, covs)
 
     x = np.clip(np.log(np.broadcast_to(np.asarray(eta0, dtype=np.float64), (n,))), lo_x, hi_x)
     a, b = np.full(n, np.nan), np.full(n, np.nan)  # log eta with the KL above / below the step
     fa, fb = np.full(n, np.nan), np.full(n, np.nan)
     kept = np.zeros(n, dtype=np.int8)  # Illinois: +1 a kept last time, -1 b kept
     active = np.ones(n, dtype=bool)
-    pol, kl = run(x)
+    pol, kl, states = run(x)
     for _ in range(iterations):
         gx = np.log(np.maximum(kl, 1e-300)) - target
         active &= np.abs(gx) > tol
@@ -293,8 +294,8 @@ def solve_eta(
             secant = b - fb * (b - a) / (fb - fa)
         step = np.where(np.isnan(b), a + np.log(10.0), b - np.log(10.0))
         x = np.where(both, secant, np.where(active, np.clip(step, lo_x, hi_x), x))
-        pol, kl = run(x)
-    return pol, np.exp(x), kl
+        pol, kl, states = run(x)
+    return pol, np.exp(x), kl, states
 
 
 def solve_eta_bisection(
