@@ -2,7 +2,7 @@
 
 Called once per physics step (1 kHz by default), so it takes everything in as a few flat arrays to
 keep the call overhead small. Numba is used because the same code in numpy costs about 90 us per
-step against 1.5 us compiled (REFERENCE.md section 3) and the step budget is about 30 us.
+step against 1.5 us compiled (docs/platform-facts.md section 2) and the step budget is about 30 us.
 
 Generalised coordinates follow dartpy 6.20's FreeJoint: per bar ``[rotation vector, position]``,
 velocities ``[omega_world, v_world]``, forces ``[world torque about the bar centre, world force]``.

@@ -1,7 +1,7 @@
 """Physical parameters of SBv2 and the named systems of the paper's Table 2.
 
 The paper gives the bar length, the actuation bounds and rates and gravity; the rest is chosen from
-the public NTRT models of SUPERball (REFERENCE.md section 1), recorded in ``docs/sim.md``:
+the public NTRT models of SUPERball (docs/platform-facts.md section 1), recorded in ``docs/sim.md``:
 
 * bar: the NTRT SBv2 (2019-20) mass budget, about 6.2 kg per bar (two 2.4 kg motor blocks near the
   ends, two 0.2 kg end caps, 1.0 kg of tube), 37 kg in all.

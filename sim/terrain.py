@@ -2,7 +2,7 @@
 
 Rough and Ascent are height fields on a square grid, triangulated two triangles per cell and loaded
 into DART as a mesh (an OBJ file referenced from a URDF string: dartpy cannot build a MeshShape or
-a height field directly; REFERENCE.md section 3). Flat is a large box.
+a height field directly; docs/platform-facts.md section 2). Flat is a large box.
 
 * Rough: a seeded Gaussian random field (correlation length 0.4 m, plus a finer 0.25 m component
   at 30 %) on a 0.25 m grid, its amplitude solved by bisection so the mean per-facet maximal slope

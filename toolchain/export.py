@@ -4,7 +4,7 @@
 * ``mlp_policy_onnx``: a torch MLP (issue 6) through ``torch.onnx``.
 * ``knn_onnx``: a fitted scikit-learn kNN as a seven-node ONNX graph (MatMul distances, TopK,
   vote, ArgMax; ``docs/bundle.md``), 2.6x faster than skl2onnx's ``optim="cdist"`` graph at the
-  same answers; ``method="skl2onnx"`` gives the converter's graph (REFERENCE.md section 4).
+  same answers; ``method="skl2onnx"`` gives the converter's graph (docs/platform-facts.md section 4).
 * ``average_policies``: the weight average of several networks of one architecture (the
   iterations of a training run, ``docs/training.md``).
 * ``write_bundle``: the directory format that ``onboard.bundle.load_bundle`` verifies.

@@ -1,6 +1,6 @@
 """A loopback CAN hub over TCP on 127.0.0.1, for tests and demos across processes.
 
-There is no vcan on these machines (REFERENCE.md section 4). The hub relays every frame a client
+There is no vcan on these machines (docs/platform-facts.md section 3). The hub relays every frame a client
 sends to every other client, in order, like a bus without arbitration. Clients are python-can
 buses (``TcpHubBus``), so the service and the simulated robot use them exactly like SocketCAN.
 

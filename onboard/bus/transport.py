@@ -40,7 +40,7 @@ def open_bus(cfg: BusConfig) -> Any:
     if cfg.interface == "virtual":
         return can.Bus(interface="virtual", channel=cfg.channel, receive_own_messages=False)
     if cfg.interface == "slcan":
-        # channel: serial device, e.g. /dev/ttyACM0; sleep_after_open=0 (REFERENCE.md section 4)
+        # channel: serial device, e.g. /dev/ttyACM0; sleep_after_open=0 (docs/platform-facts.md section 3)
         return can.Bus(
             interface="slcan", channel=cfg.channel, bitrate=cfg.bitrate, sleep_after_open=0
         )

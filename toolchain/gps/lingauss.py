@@ -1,4 +1,4 @@
-"""Linear-Gaussian dynamics x' = F [x; u] + f + w, w ~ N(0, Sigma), from samples (REFERENCE.md §2).
+"""Linear-Gaussian dynamics x' = F [x; u] + f + w, w ~ N(0, Sigma), from samples (docs/platform-facts.md section 5).
 
 With a normal-inverse-Wishart prior (mu0, Phi, m, n0) taken from a GMM of the same kind of data,
 the sample covariance is pulled toward the prior before conditioning, which is what lets a few
@@ -32,7 +32,7 @@ class LinearGaussian:
 def gmm_prior(
     means: np.ndarray, covs: np.ndarray, resp: np.ndarray, strength: float = 1.0
 ) -> NiwPrior:
-    """NIW prior for a set of points from a fitted GMM (REFERENCE.md §2).
+    """NIW prior for a set of points from a fitted GMM (docs/platform-facts.md section 5).
 
     Args:
         means: ``[K, D]`` component means; covs: ``[K, D, D]``; resp: ``[N, K]`` responsibilities
