@@ -132,10 +132,12 @@ def _floats(text: str) -> list[float]:
 
 
 def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
+    if getattr(a, "oracle", None) and not getattr(a, "onboard_sensing", False):
+        raise cli.UsageError("--oracle needs --onboard-sensing")
     if getattr(a, "onboard_sensing", False):
         if not a.bundle:
             raise cli.UsageError("--onboard-sensing needs --bundle (the service runs bundles)")
-        return ("onboard-bundle", (str(a.bundle), a.debounce))
+        return ("onboard-bundle", (str(a.bundle), a.debounce, tuple(a.oracle or ())))
     if a.bundle:
         return ("bundle", str(a.bundle))
     if a.quickstep:
@@ -189,16 +191,10 @@ def _run_policy(
 def _eval_trial(
     ep: object, spec: tuple[str, object], seed: int, seconds: float, constant: bool, heading: float
 ) -> tuple[object, list[list[float]]]:
-    from toolchain.controllers import from_spec
     from toolchain.evaluate import run_trial
+    from toolchain.onboard_eval import controller_for
 
-    if spec[0] == "onboard-bundle":
-        from toolchain.onboard_eval import OnboardSensingController
-
-        path, debounce = spec[1]  # type: ignore[misc]
-        ctrl = OnboardSensingController(path, ep.cfg.robot.rest_bounds_m, debounce)  # type: ignore[attr-defined]
-    else:
-        ctrl = from_spec(spec, ep.cfg.robot.b)  # type: ignore[attr-defined]
+    ctrl = controller_for(spec, ep)
     r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)  # type: ignore[arg-type]
     return r, ep.tracker.points[
         : max(len(r.waypoints_hit) + len(r.waypoints_missed) + 2, 2)
@@ -240,6 +236,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     task = "constant heading" if a.constant_heading else "waypoints"
     if a.onboard_sensing:
         task += ", onboard sensing"
+        if a.oracle:
+            task += f" (true {' and '.join(a.oracle)})"
     (a.out / "table.md").write_text(
         f"{a.trials} trials × {a.seconds:g} s, {a.terrain}, {task}, seeds {seeds[0]}..{seeds[-1]}\n\n"
         f"{TABLE_HEADER}\n{row}\n\nwall time {wall:.0f} s; command: python -m toolchain {' '.join(sys.argv[1:])}\n"
@@ -534,6 +532,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=3,
         help="with --onboard-sensing: the debouncer's count (the service's [control] debounce, "
         "default 3)",
+    )
+    e.add_argument(
+        "--oracle",
+        action="append",
+        choices=("face", "rest"),
+        help="with --onboard-sensing, a diagnosis: replace the classifier's face (face) or the "
+        "fused rest lengths (rest) by the truth, to see how much of the onboard gap each causes "
+        "(repeatable)",
     )
     e.add_argument("--workers", type=WORKERS, default=None)
     e.add_argument("--no-progress", action="store_true")

@@ -32,6 +32,9 @@ class Decision:
     observation: np.ndarray  # [45]
     reduced_action: np.ndarray  # [24], units of b
     target_rest_m: np.ndarray  # [24], physical order
+    # whether the policy ran on an observation this tick (onboard sensing: not while the
+    # bottom face is still being acquired, when the shape is held)
+    observed: bool = True
 
 
 def unreduced_frame(q: np.ndarray) -> Remap:

@@ -15,15 +15,29 @@ still being debounced the last targets are kept, as the service holds its shape.
 Not modelled here (HIL, ``sim.hil``, covers them): the CAN bus, the spool PID and motor lag (the
 targets go to the simulator's rate-limited cables as in every other evaluation), the tick's
 command latency.
+
+Training uses the same controller (``policy_onnx``: the iteration's policy behind the bundle's
+classifier; ``docs/training.md``, "Training on onboard sensing"): the decision carries the
+policy's reduced action in the frame the service chose, so rollouts add their exploration noise
+there, and whether the tick had an observation at all (``Decision.observed``).
+
+``oracle`` replaces parts of the estimate by the truth, to find where the onboard gap comes
+from: ``"face"`` (the classifier answers the true bottom face; the debouncer still runs),
+``"rest"`` (the observation's rest lengths are the true ones instead of the fused encoders).
 """
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import numpy as np
 
-from onboard.bundle import load_bundle
+from onboard.bundle import Bundle, inference_session, load_bundle
 from onboard.control import PolicyStep
+from onboard.robot.layout import OBS_SLICES
 from onboard.robot.orientation import face_heading_angle, horizontal_angle
+from onboard.robot.remap import reduce_cables, restore_cables, select
 from onboard.robot.topology import topology
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
@@ -32,6 +46,21 @@ from toolchain.controllers import Decision
 
 SENSOR_PERIODS = 5  # sensor (PID) periods per control tick: 50 Hz / 10 Hz
 DEBOUNCE = 3  # the service's default ([control] debounce, onboard.config)
+ORACLES = ("face", "rest")
+
+
+class _TrueFace:
+    """A bundle whose classifier answers ``face`` (set by the controller each tick)."""
+
+    def __init__(self, bundle: Bundle) -> None:
+        self._bundle = bundle
+        self.face = 0
+
+    def classify(self, features: np.ndarray) -> int:
+        return self.face
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bundle, name)
 
 
 class OnboardSensingController:
@@ -42,9 +71,22 @@ class OnboardSensingController:
     sensor_periods = SENSOR_PERIODS
 
     def __init__(
-        self, bundle_dir: str, rest_bounds_m: tuple[float, float], debounce: int = DEBOUNCE
+        self,
+        bundle_dir: str,
+        rest_bounds_m: tuple[float, float],
+        debounce: int = DEBOUNCE,
+        oracle: tuple[str, ...] = (),
+        policy_onnx: bytes | None = None,
     ) -> None:
-        self.bundle = load_bundle(bundle_dir)
+        bundle = load_bundle(bundle_dir)
+        if policy_onnx is not None:  # training: this iteration's policy, the bundle's classifier
+            bundle = dataclasses.replace(bundle, _policy=inference_session(policy_onnx))
+        self.bundle = bundle
+        unknown = set(oracle) - set(ORACLES)
+        if unknown:
+            raise ValueError(f"unknown oracle {sorted(unknown)} (known: {ORACLES})")
+        self.oracle = tuple(oracle)
+        self._true_face = _TrueFace(bundle) if "face" in oracle else None
         self.debounce = debounce
         self.name = str(self.bundle.manifest.get("controller", "bundle"))
         self.bounds = rest_bounds_m
@@ -55,7 +97,13 @@ class OnboardSensingController:
     def reset(self) -> None:
         self.table = SensorTable()
         self.fusion = Fusion(self.spools)
-        self.policy = PolicyStep(self.bundle, 0.0, self.debounce, self.bounds)
+        self.policy = PolicyStep(
+            self._true_face or self.bundle,  # type: ignore[arg-type]
+            0.0,
+            self.debounce,
+            self.bounds,
+        )
+        self.remap: Any = None  # the last frame the service chose
         self.targets: np.ndarray | None = None
         self.faces = 0  # control ticks with a debounced face
         self.wrong = 0  # ... of which the debounced face was not the true bottom face
@@ -83,13 +131,53 @@ class OnboardSensingController:
         if not self._sensed:
             self.sense(step)
         fused = self.fusion.fuse(self.table)
+        if self._true_face is not None:
+            self._true_face.face = step.truth.bottom_face
         res = self.policy.step(fused, self._heading_of(step, goal_dir))
         if res.face is not None:
             self.faces += 1
             self.wrong += int(res.face != step.truth.bottom_face)
-        if res.targets_m is not None:
+        observed = res.targets_m is not None and res.remap is not None
+        if observed and "rest" in self.oracle:
+            y = np.array(res.observation, dtype=np.float64)
+            sl = OBS_SLICES["rest_length_b"]
+            y[sl] = reduce_cables(step.truth.rest_length_m, res.remap) / self.bundle.bar_length_m
+            u = np.asarray(self.bundle.policy(y), dtype=np.float64)
+            lo, hi = self.bounds
+            b = self.bundle.bar_length_m
+            self.targets = np.clip(
+                restore_cables(u, res.remap) * b,
+                lo,
+                hi,  # type: ignore[arg-type]
+            )
+            res = dataclasses.replace(res, observation=y)
+        elif res.targets_m is not None:
             self.targets = res.targets_m
         elif self.targets is None:
             self.targets = fused.rest_length_m.copy()  # acquiring: hold the measured shape
-        y = res.observation if res.observation is not None else np.zeros(45)
-        return Decision(res.remap, y, np.zeros(24), self.targets)  # type: ignore[arg-type]
+        if res.remap is not None:
+            self.remap = res.remap
+        # the frame the action is expressed in: the service's, or (before its first face) the
+        # true one, which only serves to write the held shape as a reduced action
+        h = self.remap if self.remap is not None else select(step.truth.node_pos_m, goal_dir)
+        u = reduce_cables(self.targets, h) / self.bundle.bar_length_m
+        y = res.observation if observed else np.zeros(45)
+        return Decision(h, y, u, self.targets, observed=observed)  # type: ignore[arg-type]
+
+
+def controller_for(spec: tuple[str, object], ep: Any) -> Any:
+    """A controller from a picklable spec in a worker: ``("onboard-bundle", (path, debounce[,
+    oracle]))`` (a bundle on onboard sensing), ``("onboard-onnx", (bundle path, policy ONNX
+    bytes))`` (training: the policy behind the bundle's classifier), anything else
+    ``toolchain.controllers.from_spec``."""
+    from toolchain.controllers import from_spec
+
+    kind, payload = spec
+    bounds = ep.cfg.robot.rest_bounds_m
+    if kind == "onboard-bundle":
+        path, debounce, *rest = payload  # type: ignore[misc]
+        return OnboardSensingController(path, bounds, debounce, tuple(rest[0]) if rest else ())
+    if kind == "onboard-onnx":
+        path, blob = payload  # type: ignore[misc]
+        return OnboardSensingController(path, bounds, policy_onnx=bytes(blob))
+    return from_spec(spec, ep.cfg.robot.b)

@@ -10,6 +10,7 @@ reduced action before H^-1, as the policy's own output would be.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -57,6 +58,11 @@ class Rollout:
     hits: int
     misses: int
     diverged: bool
+    # a controller with its own estimate of the frame (onboard sensing): the frame each step's
+    # observation and action are in ([T] Remap), and whether the policy had an observation
+    # ([T] bool); None: the controller used the true state's frame (``j``)
+    policy_frames: tuple[Any, ...] | None = None
+    observed: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -74,19 +80,24 @@ def collect(
     """Reset with ``seed`` and run ``steps`` control steps of ``ctrl`` plus smooth noise.
     ``sense_substeps`` > 1 reads the sensors that many times per control period (the physics
     is the same) and runs the classifier's filter on every reading, as the service does at its
-    PID rate (``SENSE_SUBSTEPS``; the kNN's training data)."""
+    PID rate (``SENSE_SUBSTEPS``; the kNN's training data). A controller with a
+    ``sensor_periods`` rate (``toolchain.onboard_eval``) gets ``sense`` after each of those
+    slices, and its frames are recorded (``Rollout.policy_frames``)."""
     rng = np.random.default_rng([seed, 7])
     scale = float(rng.uniform())
     noise = scale * smooth_noise(rng, steps, 24, noise_b)
     step = ep.reset(seed)
     ctrl.reset()
     b = ep.cfg.robot.b
+    periods = int(getattr(ctrl, "sensor_periods", 1))
+    if periods > 1:
+        sense_substeps = periods
     if ep.cfg.substeps % sense_substeps:
         raise ValueError(f"{ep.cfg.substeps} physics steps do not split into {sense_substeps}")
     chunk = ep.cfg.substeps // sense_substeps
     sense_dt = chunk * ep.cfg.physics_dt_s
     grav = GravityFilter()
-    obs, act, js, goal = [], [], [], []
+    obs, act, js, goal, frames, seen = [], [], [], [], [], []
     truths = [step.truth]
     feats = [grav.update(step.sensors.accel_m_s2, step.sensors.gyro_rad_s, sense_dt).ravel()]
     diverged = False
@@ -99,12 +110,16 @@ def collect(
             for _ in range(sense_substeps):
                 step = ep.step(target, physics_steps=chunk)
                 up = grav.update(step.sensors.accel_m_s2, step.sensors.gyro_rad_s, sense_dt)
+                if periods > 1:
+                    ctrl.sense(step)  # type: ignore[attr-defined]
         except SimulationDiverged:
             diverged = True
             break
         obs.append(d.observation)
         act.append(u)
         js.append(d.remap.j)
+        frames.append(d.remap)
+        seen.append(d.observed)
         goal.append(g)
         truths.append(step.truth)
         feats.append(up.ravel())
@@ -124,4 +139,6 @@ def collect(
         hits=ep.tracker.hits,
         misses=ep.tracker.misses,
         diverged=diverged,
+        policy_frames=tuple(frames) if periods > 1 else None,
+        observed=np.array(seen, dtype=bool) if periods > 1 else None,
     )

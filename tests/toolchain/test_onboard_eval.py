@@ -79,3 +79,71 @@ def test_the_debounce_count_reaches_the_service_step_and_survives_reset():
     ctrl.reset()
     assert ctrl.policy.debouncer.k == 1
     assert OnboardSensingController(BUNDLE, (0.5, 1.5)).policy.debouncer.k == 3  # the service's
+
+
+def _policy_bytes() -> bytes:
+    return (load_bundle(BUNDLE).path / "policy.onnx").read_bytes()
+
+
+def test_a_training_rollout_on_onboard_sensing_records_the_service_frames():
+    """Training on onboard sensing (issue 17): the rollout's observations and actions are in the
+    frames the service chose; the reduction writes the applied action in the true frame (the
+    same physical cables) and gives the permutation back into the service's frame."""
+    from onboard.robot.remap import restore_cables
+    from toolchain.controllers import frame
+    from toolchain.gps.reduce import reduce_rollouts
+    from toolchain.gps.train import to_observed_frames
+    from toolchain.onboard_eval import controller_for
+    from toolchain.rollout import collect
+
+    ep = WorldSpec().build()
+    ctrl = controller_for(("onboard-onnx", (BUNDLE, _policy_bytes())), ep)
+    r = collect(ep, ctrl, 4_000_003, 40)
+    assert r.policy_frames is not None and len(r.policy_frames) == r.steps == 40
+    assert r.observed is not None and not r.observed[0] and r.observed[5:].all()  # debounce 3
+    s = reduce_rollouts([r])
+    assert s.obs_perm is not None and s.obs_perm.shape == (40, 24)
+    for t in range(r.steps):
+        h = frame(r.node_pos[t], r.goal[t])
+        was = r.policy_frames[t]
+        assert np.allclose(restore_cables(s.u[t], h), restore_cables(r.action[t], was))
+        assert np.array_equal(s.obs[t], r.obs[t])
+    # the S-step's target, in the service's frame, is the same physical action
+    prec = np.broadcast_to(np.diag(np.arange(1.0, 25.0)), (40, 24, 24)).copy()
+    y, u, lam, _ = to_observed_frames(s.obs, s.u, prec, s.obs_perm, s.observed)
+    kept = np.flatnonzero(s.observed)
+    assert len(y) == len(kept)
+    for i, t in enumerate(kept):
+        h = frame(r.node_pos[t], r.goal[t])
+        was = r.policy_frames[t]
+        assert np.allclose(restore_cables(u[i], was), restore_cables(s.u[t], h))
+        # the precision follows its cable: the weight of a physical cable is unchanged
+        w_obs = restore_cables(np.diag(lam[i]), was)
+        w_true = restore_cables(np.diag(prec[t]), h)
+        assert np.allclose(w_obs, w_true)
+
+
+def test_a_tiny_gps_iteration_trains_on_onboard_sensing():
+    from toolchain.gps.cstep import CStepConfig
+    from toolchain.gps.train import GpsConfig, iteration
+
+    cfg = GpsConfig(
+        rollouts=3, steps=40, epochs=2, rollout_sensing="onboard", onboard_bundle=BUNDLE,
+        cstep=CStepConfig(t_sub=5, components=2, min_class_points=30),
+    )  # fmt: skip
+    net, _ = iteration(WorldSpec(), None, 0, cfg, workers=1)  # QuickStep's first rollouts
+    net, m = iteration(WorldSpec(), net, 1, cfg, workers=1)
+    assert m["pairs"] > 50 and np.isfinite(m["s_step_loss"])
+    assert 0 <= m["pairs_reframed"] <= m["pairs"]
+
+
+def test_the_face_oracle_removes_the_classifier_errors():
+    """``--oracle face``: the debounced face is wrong only while the debouncer lags a change."""
+    ep = WorldSpec().build()
+    est = OnboardSensingController(BUNDLE, ep.cfg.robot.rest_bounds_m)
+    run_trial(ep, est, 4_000_000, 8.0)
+    true = OnboardSensingController(BUNDLE, ep.cfg.robot.rest_bounds_m, oracle=("face",))
+    run_trial(ep, true, 4_000_000, 8.0)
+    assert true.wrong < est.wrong, (true.wrong, est.wrong)
+    with pytest.raises(ValueError, match="unknown oracle"):
+        OnboardSensingController(BUNDLE, (0.5, 1.5), oracle=("gyro",))

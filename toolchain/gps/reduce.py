@@ -61,6 +61,13 @@ class Samples:
     obs: np.ndarray  # [n, 45] policy observation at t
     rollout: np.ndarray  # [n] index of the rollout
     step: np.ndarray  # [n] step within it
+    # rollouts on onboard sensing (``Rollout.policy_frames``): ``obs`` is in the frame the service
+    # chose, which may differ from the true frame the dynamics and the C-step's actions are in;
+    # ``obs_perm`` [n, 24] takes an action from the true frame into the observation's
+    # (``u[obs_perm]``), ``observed`` [n] says whether the policy saw an observation at all;
+    # None: ``obs`` is in the true frame
+    obs_perm: np.ndarray | None = None
+    observed: np.ndarray | None = None
 
 
 def reduce_rollouts(
@@ -82,23 +89,45 @@ def reduce_rollouts(
     if subspace not in SUBSPACES:
         raise ValueError(f"subspace must be one of {SUBSPACES}")
     xs, us, xn, xi, goal, obs, ri, si = [], [], [], [], [], [], [], []
+    onboard = any(r.policy_frames is not None for r in rollouts)
+    if onboard and not (symmetry and behaviour_symmetric):
+        raise ValueError("rollouts on onboard sensing need the symmetry reduction")
+    identity = np.arange(24)
+    perms: list[np.ndarray] = []
+    seen: list[bool] = []
     for r_id, r in enumerate(rollouts):
         frames = [
             frame(r.node_pos[t], r.goal[min(t, r.steps - 1)], symmetry) for t in range(r.steps + 1)
         ]
         for t in range(r.steps):
             h, h1 = frames[t], frames[t + 1]
-            if not convert and symmetry and h.j != r.j[t]:
-                raise AssertionError("rollout frame and recomputed frame disagree")
             xs.append(reduced_state(r.node_pos[t], r.node_vel[t], h, subspace))
             xn.append(reduced_state(r.node_pos[t + 1], r.node_vel[t + 1], h1, subspace))
-            if convert:  # the applied action, physically, in this reduction's frame
-                was = frame(r.node_pos[t], r.goal[t], behaviour_symmetric)
-                us.append(reduce_cables(restore_cables(r.action[t], was), h))
-                obs.append(build_observation(h, r.rest[t], r.bar_omega[t], r.goal[t], bar_length_m))
-            else:
-                us.append(r.action[t])
+            if r.policy_frames is not None:  # onboard sensing: the frame the service chose
+                was = r.policy_frames[t]
+                same = was.j == h.j
+                # the applied action, physically, in the true frame; the observation as seen
+                us.append(
+                    r.action[t] if same else reduce_cables(restore_cables(r.action[t], was), h)
+                )
                 obs.append(r.obs[t])
+                perms.append(identity if same else reduce_cables(restore_cables(identity, h), was))
+                seen.append(bool(r.observed[t]) if r.observed is not None else True)
+            else:
+                if onboard:  # a true-state rollout among onboard ones
+                    perms.append(identity)
+                    seen.append(True)
+                if convert:  # the applied action, physically, in this reduction's frame
+                    was = frame(r.node_pos[t], r.goal[t], behaviour_symmetric)
+                    us.append(reduce_cables(restore_cables(r.action[t], was), h))
+                    obs.append(
+                        build_observation(h, r.rest[t], r.bar_omega[t], r.goal[t], bar_length_m)
+                    )
+                else:
+                    if symmetry and h.j != r.j[t]:
+                        raise AssertionError("rollout frame and recomputed frame disagree")
+                    us.append(r.action[t])
+                    obs.append(r.obs[t])
             changed = h1.j != h.j or h1.face != h.face
             xi.append(2 * (h.face_type != DELTA) + int(changed))
             goal.append(h.reduce_direction(r.goal[t]))
@@ -113,4 +142,6 @@ def reduce_rollouts(
         np.array(obs),
         np.array(ri),
         np.array(si),
+        np.array(perms) if onboard else None,
+        np.array(seen, dtype=bool) if onboard else None,
     )

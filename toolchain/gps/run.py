@@ -157,6 +157,8 @@ def train_run(
     else:
         cfg_path.write_text(config_text)
         metrics_path.unlink(missing_ok=True)
+        if exp.gps.init_checkpoint:  # fine-tuning: another run's network, this run's iterations
+            net = _load_checkpoint(Path(exp.gps.init_checkpoint))[0]
     metrics = (
         [json.loads(x) for x in metrics_path.read_text().splitlines()]
         if metrics_path.exists()

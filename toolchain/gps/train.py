@@ -15,7 +15,6 @@ import numpy as np
 
 from onboard.robot.layout import build_observation
 from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
-from toolchain.controllers import from_spec
 from toolchain.gps.cstep import CStepConfig, fit_class_gmms, improve, step_cost
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
 from toolchain.gps.reduce import reduce_rollouts
@@ -44,15 +43,28 @@ class GpsConfig:
     adapt_step: bool = False
     step_kl_min: float = 0.25
     step_kl_max: float = 16.0
+    # what the rollouts' policy sees (issue 17): "true" (the simulator's state and frame) or
+    # "onboard" (the service's estimation path, toolchain.onboard_eval, with the classifier of
+    # ``onboard_bundle``); the C-step always uses the true state
+    rollout_sensing: str = "true"
+    onboard_bundle: str = "models/gps-sync-flat-normal"
+    # start from another run's network (its checkpoint.pt) instead of QuickStep's rollouts
+    init_checkpoint: str = ""
     cstep: CStepConfig = field(default_factory=CStepConfig)
 
     def __post_init__(self) -> None:
         if self.s_step_weighting not in ("none", "precision"):
             raise ValueError("s_step_weighting must be 'none' or 'precision'")
+        if self.rollout_sensing not in ("true", "onboard"):
+            raise ValueError("rollout_sensing must be 'true' or 'onboard'")
+        if self.rollout_sensing == "onboard" and not self.symmetry:
+            raise ValueError("rollout_sensing = 'onboard' needs the symmetry reduction")
 
 
 def _collect(ep: Any, spec: tuple[str, object], seed: int, steps: int) -> Rollout:
-    return collect(ep, from_spec(spec, ep.cfg.robot.b), seed, steps)
+    from toolchain.onboard_eval import controller_for
+
+    return collect(ep, controller_for(spec, ep), seed, steps)
 
 
 def speed_to_goal(rollouts: list[Rollout], dt_s: float = 0.1) -> float:
@@ -98,6 +110,27 @@ def duplicates(
     return y, np.array(us).reshape(-1, 24), (np.array(ps).reshape(-1, 24, 24) if ps else None)
 
 
+def to_observed_frames(
+    y: np.ndarray,
+    u: np.ndarray,
+    lam: np.ndarray | None,
+    perm: np.ndarray,
+    observed: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, float]:
+    """The S-step pairs of onboard-sensing rollouts: keep the points where the policy saw an
+    observation, and write each improved action ``u`` ``[m, 24]`` (and its precision
+    ``[m, 24, 24]``) in the observation's frame with ``perm`` ``[m, 24]``
+    (``Samples.obs_perm``). Returns (y, u, precision, how many pairs changed frame)."""
+    keep = np.asarray(observed, dtype=bool)
+    y, u, perm = y[keep], u[keep], perm[keep]
+    moved = float(np.sum(np.any(perm != np.arange(perm.shape[1]), axis=1)))
+    u = np.take_along_axis(u, perm, axis=1)
+    if lam is not None:
+        lam = lam[keep]
+        lam = lam[np.arange(len(lam))[:, None, None], perm[:, :, None], perm[:, None, :]]
+    return y, u, lam, moved
+
+
 def adapted_step(prev: dict[str, float] | None, cost: float, cfg: GpsConfig) -> float:
     """The KL step for this iteration. Fixed, or adapted as guided policy search does (Levine
     and Abbeel 2014): the last C-step predicted a relative improvement (its local models'
@@ -138,6 +171,8 @@ def iteration(
             if cfg.init_quickstep
             else np.full(24, cfg.initial_shape_b),
         )
+    elif cfg.rollout_sensing == "onboard":
+        spec = ("onboard-onnx", (cfg.onboard_bundle, export_onnx(net)))
     else:
         spec = ("onnx" if cfg.symmetry else "onnx-nosym", export_onnx(net))
     seeds = [10_000_000 + 100_000 * cfg.seed + 1000 * it + i for i in range(cfg.rollouts)]
@@ -165,14 +200,24 @@ def iteration(
     lam = None
     if cfg.s_step_weighting == "precision":  # normalised: a mean eigenvalue of 1
         lam = imp.precision / np.mean(np.trace(imp.precision, axis1=1, axis2=2) / 24.0)
+    onboard_pairs = 0.0
+    if samples.obs_perm is not None and samples.observed is not None and len(idx):
+        # the S-step maps what the service saw to the improved action, written in the frame
+        # the service chose (the same physical cables as the C-step's action in the true frame)
+        y, u, lam_fit, onboard_pairs = to_observed_frames(
+            y, u, lam, samples.obs_perm[idx], samples.observed[idx]
+        )
+    else:
+        lam_fit = lam
     if (cfg.same_tri or cfg.neighbor_tri) and cfg.symmetry and len(idx):
         y2, u2, lam2 = duplicates(
             rollouts, samples.rollout[idx], samples.step[idx], u_star, lam,
             same=cfg.same_tri, neighbor=cfg.neighbor_tri,
         )  # fmt: skip
+        # (in the true state's frames: the other frames of the true bottom triangle)
         y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
-        if lam is not None and lam2 is not None:
-            lam = np.concatenate([lam, lam2])
+        if lam_fit is not None and lam2 is not None:
+            lam_fit = np.concatenate([lam_fit, lam2])
     if net is None:
         import torch
 
@@ -180,7 +225,7 @@ def iteration(
         net = PolicyNet()
         net.set_normalisation(y)
     losses = train(
-        net, y, u, lam, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it)
+        net, y, u, lam_fit, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it)
     )
     t3 = time.perf_counter()
     metrics = {
@@ -189,6 +234,7 @@ def iteration(
         "samples": float(len(samples.x)),
         "speed_to_goal_cm_s": 100.0 * speed_to_goal(rollouts),
         "pairs": float(len(y)),
+        "pairs_reframed": onboard_pairs,  # onboard sensing: pairs the service saw in another frame
         "s_step_loss": losses[-1],
         "rollout_s": t1 - t0,
         "c_step_s": t2 - t1,
