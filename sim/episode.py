@@ -16,6 +16,8 @@ from onboard.robot.topology import neutral_nodes, topology
 from onboard.spool import SpoolParams
 from sim import kernel
 from sim.params import SimConfig
+from sim.perturb import Perturbation
+from sim.reality_gap import RealityGap
 from sim.sensors import NoiseParams, SensorFrame, SensorModel
 from sim.terrain import Terrain
 from sim.waypoints import WaypointConfig, WaypointTracker, meandering_path, straight_path
@@ -96,6 +98,8 @@ class Episode:
         resets: reset randomisation.
         mount_error: ``[24, 3, 3]`` the modules' IMU mounting errors (``sim.sensors.mount_errors``;
             default none: every module mounted as designed).
+        perturb: reality-gap perturbations (``sim.perturb``, ``docs/robustness.md``), drawn from
+            each reset's seed; None or all zero: the unperturbed episode, bit for bit.
     """
 
     cfg: SimConfig
@@ -105,12 +109,18 @@ class Episode:
     waypoints: WaypointConfig = field(default_factory=WaypointConfig)
     resets: ResetConfig = field(default_factory=ResetConfig)
     mount_error: np.ndarray | None = None
+    perturb: Perturbation | None = None
 
     def __post_init__(self) -> None:
         self.physics = Physics(self.cfg, self.terrain)
         self.sensor_model = SensorModel(
             self.spools, self.noise, self.cfg.system.gravity_m_s2, self.mount_error
         )
+        self.gap: RealityGap | None = None
+        if self.perturb is not None and self.perturb.active:
+            self.gap = RealityGap(
+                self.perturb, self.cfg, self.physics, self.sensor_model, self.spools
+            )
         self.rng = np.random.default_rng(0)
         self.tracker = WaypointTracker(np.zeros((1, 2)), self.cfg.robot.b, self.waypoints)
         self._t0 = 0.0
@@ -135,6 +145,8 @@ class Episode:
         """
         rng = np.random.default_rng(seed)
         self.rng = rng
+        if self.gap is not None:
+            self.gap.reset(seed)
         b = self.cfg.robot.b
         lo, hi = self.cfg.robot.rest_bounds_m
         if start_rest_m is None:
@@ -176,6 +188,8 @@ class Episode:
             ph.step(target)
         self._t0 = ph.time_s
         self.sensor_model.reset(rng)
+        if self.gap is not None:
+            self.gap.settled()
         x, _ = ph.nodes()
         com = x.mean(axis=0)
         if constant_heading:
@@ -204,9 +218,10 @@ class Episode:
         ph = self.physics
         n = self.cfg.substeps if physics_steps is None else physics_steps
         w = min(IMU_WINDOW_STEPS, n)
-        ph.step(target_rest_m, n - w, check=False)
+        run = ph.step if self.gap is None else self.gap.command(target_rest_m)
+        run(target_rest_m, n - w, check=False)
         _, v0 = ph.nodes()
-        ph.step(target_rest_m, w)
+        run(target_rest_m, w)
         _, v1 = ph.nodes()
         self._acc = (v1 - v0) / (w * self.cfg.physics_dt_s)
         truth = self.truth()

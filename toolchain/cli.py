@@ -27,6 +27,18 @@ SYSTEM_NAMES = ("hardware", "normal", "fast", "lowgrav", "lgfast")  # sim.params
 POSITIVE = cli.integer(1, 1_000_000)
 WORKERS = cli.integer(1, 1024)
 SEED = cli.integer(0, 2**32 - 1)
+PERTURBATIONS = (  # sim.perturb.Perturbation's fields (a test keeps them equal)
+    "sensor_noise",
+    "gyro_bias",
+    "imu_mount",
+    "spool",
+    "mass",
+    "friction",
+    "cable_stiffness",
+    "cable_damping",
+    "motor",
+    "can_drop",
+)
 
 
 def _cmd_quickstep(a: argparse.Namespace) -> int:
@@ -201,15 +213,34 @@ def _eval_trial(
     ].tolist()  # type: ignore[attr-defined]
 
 
+def _perturb_pair(text: str) -> tuple[str, float]:
+    """``--perturb NAME=SCALE`` (``sim.perturb``)."""
+    from sim.perturb import parse_pair
+
+    try:
+        return parse_pair(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _cmd_eval(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from sim.perturb import Perturbation
     from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
     from toolchain.pool import WorldSpec, run_parallel
 
     spec = _controller_spec(a)
+    try:
+        perturb = Perturbation.from_pairs(a.perturb)
+    except ValueError as err:
+        raise cli.UsageError(f"--perturb: {err}") from err
     world = WorldSpec(
-        system=a.system, terrain=a.terrain, terrain_seed=a.terrain_seed, slope_deg=a.slope
+        system=a.system,
+        terrain=a.terrain,
+        terrain_seed=a.terrain_seed,
+        slope_deg=a.slope,
+        perturb=perturb.pairs(),
     )
     seeds = eval_seeds(a.trials, a.seed_base)
     rng = np.random.default_rng(0)
@@ -238,6 +269,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         task += ", onboard sensing"
         if a.oracle:
             task += f" (true {' and '.join(a.oracle)})"
+    if perturb.active:
+        task += f", perturbed ({perturb.describe()})"
     (a.out / "table.md").write_text(
         f"{a.trials} trials × {a.seconds:g} s, {a.terrain}, {task}, seeds {seeds[0]}..{seeds[-1]}\n\n"
         f"{TABLE_HEADER}\n{row}\n\nwall time {wall:.0f} s; command: python -m toolchain {' '.join(sys.argv[1:])}\n"
@@ -249,6 +282,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
                 "system": a.system,
                 "terrain": a.terrain,
                 "task": task,
+                "perturb": dict(perturb.pairs()),
                 "trials": a.trials,
                 "seconds": a.seconds,
                 "seeds": seeds,
@@ -540,6 +574,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --onboard-sensing, a diagnosis: replace the classifier's face (face) or the "
         "fused rest lengths (rest) by the truth, to see how much of the onboard gap each causes "
         "(repeatable)",
+    )
+    e.add_argument(
+        "--perturb",
+        type=_perturb_pair,
+        action="append",
+        default=[],
+        metavar="NAME=SCALE",
+        help="a reality-gap perturbation of the simulated robot, repeatable (sim/perturb.py, "
+        "docs/robustness.md): SCALE 0 off, 1 its nominal size, 2 twice that; NAME one of "
+        + ", ".join(PERTURBATIONS),
     )
     e.add_argument("--workers", type=WORKERS, default=None)
     e.add_argument("--no-progress", action="store_true")

@@ -27,6 +27,8 @@ class WorldSpec:
     imu_mount_seed: int | None = None
     imu_clocking_deg: float = 20.0
     imu_tilt_deg: float = 3.0
+    # reality-gap perturbations, (name, scale) pairs of sim.perturb.Perturbation; (): none
+    perturb: tuple[tuple[str, float], ...] = ()
 
     def build(self) -> Any:
         import numpy as np
@@ -34,6 +36,7 @@ class WorldSpec:
         from sim import terrain as terrains
         from sim.episode import Episode
         from sim.params import SimConfig, system
+        from sim.perturb import Perturbation
         from sim.sensors import mount_errors
 
         mount = None
@@ -44,6 +47,7 @@ class WorldSpec:
             SimConfig(system=system(self.system)),
             terrains.make(self.terrain, self.terrain_seed, self.slope_deg),
             mount_error=mount,
+            perturb=Perturbation.from_pairs(self.perturb) if self.perturb else None,
         )
 
 

@@ -1,0 +1,203 @@
+"""The robustness table (issue 17, docs/robustness.md): the waypoint evaluation of each bundle
+with each reality-gap perturbation (sim/perturb.py) alone at each scale, plus an unperturbed row.
+
+    python scripts/robustness.py --bundle models/quickstep-flat-normal \\
+        --bundle models/gps-sync-flat-normal --trials 16 --seconds 60
+
+Every trial is the one ``toolchain eval --bundle DIR --onboard-sensing --perturb NAME=SCALE``
+runs (the same functions: ``toolchain.cli``'s controller spec and trial, ``toolchain.pool``), so a
+row can be checked with that command. ``--truth`` runs the bundles on the simulator's true state
+instead. Writes ``table.md`` (rows: perturbation x scale; columns: per bundle, waypoint hits and
+forward speed) and ``results.json`` (the command line, the nominal sizes, every row's summaries
+and per-trial numbers) to ``--out``, rewritten after every row, so an interrupted run keeps the
+rows it finished (``"complete": false``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from onboard import cli
+
+DEFAULT_OUT = Path("results/robustness")
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    from sim.perturb import Perturbation
+    from toolchain.cli import SYSTEM_NAMES, TERRAINS
+
+    names = Perturbation.names()
+    p = cli.ArgumentParser(
+        prog="python scripts/robustness.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--bundle", type=cli.existing_dir, action="append", required=True, help="repeatable"
+    )
+    p.add_argument("--trials", type=cli.integer(1, 100_000), default=16, help="per cell")
+    p.add_argument("--seconds", type=cli.seconds, default=60.0, help="per trial")
+    p.add_argument(
+        "--seed-base",
+        type=cli.integer(0, 2**32 - 1),
+        default=None,
+        help="trial i resets with seed BASE + i (default: toolchain eval's 1,000,000)",
+    )
+    p.add_argument(
+        "--scales",
+        type=_scales,
+        default=(1.0, 2.0),
+        help="scales of each perturbation, comma-separated (default 1,2)",
+    )
+    p.add_argument(
+        "--only",
+        choices=names,
+        action="append",
+        default=None,
+        metavar="NAME",
+        help=f"only these perturbations (repeatable; default all: {', '.join(names)})",
+    )
+    p.add_argument(
+        "--truth",
+        action="store_true",
+        help="the bundles on the simulator's true state instead of onboard sensing",
+    )
+    p.add_argument("--debounce", type=cli.integer(1, 50), default=3, help="onboard sensing")
+    p.add_argument("--system", type=str.lower, choices=SYSTEM_NAMES, default="normal")
+    p.add_argument("--terrain", choices=TERRAINS, default="flat")
+    p.add_argument("--workers", type=cli.integer(1, 1024), default=None, help="default: per core")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def _scales(text: str) -> tuple[float, ...]:
+    parse = cli.number(0.0, 1000.0, lo_open=True)
+    out = tuple(parse(x) for x in text.split(",") if x.strip())
+    if not out:
+        raise argparse.ArgumentTypeError("give at least one scale")
+    return out
+
+
+def controller_spec(bundle: Path, truth: bool, debounce: int) -> tuple[str, object]:
+    """The spec ``toolchain eval`` builds for this bundle (its own parser and function)."""
+    from toolchain.cli import _controller_spec, build_parser
+
+    argv = ["eval", "--bundle", str(bundle), "--debounce", str(debounce), "--out", "unused"]
+    return _controller_spec(
+        build_parser().parse_args(argv + ([] if truth else ["--onboard-sensing"]))
+    )
+
+
+def rows(names: tuple[str, ...], scales: tuple[float, ...]) -> list[tuple[str, float]]:
+    return [("none", 0.0)] + [(n, s) for n in names for s in scales]
+
+
+def _pm(s: dict[str, dict[str, float]], key: str) -> str:
+    return f"{s[key]['mean']:.1f} ± {s[key]['std']:.1f}"
+
+
+def table(head: str, bundles: list[str], done: list[dict[str, Any]], footer: str) -> str:
+    cols = "".join(f" {b} hits | {b} forward (cm/s) |" for b in bundles)
+    lines = [head, "", f"| perturbation | scale |{cols}", "|---|---|" + "---|---|" * len(bundles)]
+    for row in done:
+        cells = "".join(
+            f" {_pm(row['summary'][b], 'hits')} | {_pm(row['summary'][b], 'forward_cm_s')} |"
+            for b in bundles
+        )
+        lines.append(f"| {row['perturbation']} | {row['scale']:g} |{cells}")
+    return "\n".join([*lines, "", footer]) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tqdm import tqdm
+
+    from sim.perturb import NOMINAL, Perturbation
+    from toolchain.cli import _eval_trial
+    from toolchain.evaluate import eval_seeds, summarise
+    from toolchain.pool import WorldSpec, run_parallel
+
+    a = parse_args(argv)
+    command = "python scripts/robustness.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    names = tuple(a.only) if a.only else Perturbation.names()
+    bundles = [Path(b).name for b in a.bundle]
+    if len(set(bundles)) != len(bundles):
+        raise SystemExit("robustness: two bundles with the same directory name")
+    specs = [controller_spec(b, a.truth, a.debounce) for b in a.bundle]
+    seeds = eval_seeds(a.trials, a.seed_base)
+    sensing = "true state" if a.truth else f"onboard sensing (debounce {a.debounce})"
+    head = (
+        f"{a.trials} trials × {a.seconds:g} s per cell, {a.system}/{a.terrain}, waypoints, "
+        f"{sensing}, seeds {seeds[0]}..{seeds[-1]}; each perturbation alone, scale 1 = its "
+        "nominal size (docs/robustness.md); hits and forward speed: mean ± 1 sigma over trials"
+    )
+    todo = rows(names, a.scales)
+    a.out.mkdir(parents=True, exist_ok=True)
+    done: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+
+    def write(complete: bool) -> None:
+        wall = time.perf_counter() - t0
+        footer = f"wall time {wall:.0f} s; command: {command}"
+        if not complete:
+            footer += f" (incomplete: {len(done)} of {len(todo)} rows)"
+        (a.out / "table.md").write_text(table(head, bundles, done, footer))
+        record = {
+            "command": command,
+            "complete": complete,
+            "bundles": [str(b) for b in a.bundle],
+            "sensing": "truth" if a.truth else "onboard",
+            "debounce": a.debounce,
+            "system": a.system,
+            "terrain": a.terrain,
+            "trials": a.trials,
+            "seconds": a.seconds,
+            "seeds": seeds,
+            "nominal": {n: vars(NOMINAL[n]) for n in names},
+            "rows": done,
+            "wall_s": round(wall, 1),
+        }
+        (a.out / "results.json").write_text(json.dumps(record, indent=1) + "\n")
+
+    jobs = [(spec, s, a.seconds, False, 0.0) for spec in specs for s in seeds]
+    with tqdm(
+        total=len(todo) * len(jobs), desc="robustness", unit="trial", disable=a.no_progress
+    ) as bar:
+        for name, scale in todo:
+            bar.set_postfix_str(f"{name}={scale:g}")
+            world = WorldSpec(
+                system=a.system, terrain=a.terrain, perturb=((name, scale),) if scale else ()
+            )
+            results = []
+            for r, _ in run_parallel(world, _eval_trial, jobs, a.workers):
+                results.append(r)
+                bar.update(1)
+            per = {b: results[i * len(seeds) : (i + 1) * len(seeds)] for i, b in enumerate(bundles)}
+            done.append(
+                {
+                    "perturbation": name,
+                    "scale": scale,
+                    "summary": {b: summarise(rs) for b, rs in per.items()},
+                    "per_trial": {
+                        b: [
+                            {k: getattr(r, k) for k in ("seed", "hits", "misses", "forward_cm_s")}
+                            | {"diverged": r.diverged}
+                            for r in rs
+                        ]
+                        for b, rs in per.items()
+                    },
+                }
+            )
+            write(complete=False)
+    write(complete=True)
+    print((a.out / "table.md").read_text(), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
