@@ -49,6 +49,10 @@ class TrialResult:
     # trial is cut off by its end), and how many of those transitions were flickers
     lambda_lambda_dwell_steps: list[int]
     lambda_lambda_flicker: int
+    # onboard sensing (toolchain.onboard_eval): control ticks with a debounced face, and how many
+    # of those had a face other than the true bottom face; 0 for the true-state controllers
+    face_ticks: int = 0
+    face_wrong: int = 0
 
     @property
     def lambda_lambda_share(self) -> float:
@@ -155,6 +159,8 @@ def run_trial(
         waypoints_missed=[i for _, i, e in ev if e == "miss"],
         lambda_lambda_dwell_steps=dwell,
         lambda_lambda_flicker=flicker,
+        face_ticks=int(getattr(ctrl, "faces", 0)),
+        face_wrong=int(getattr(ctrl, "wrong", 0)),
     )
 
 
@@ -191,6 +197,12 @@ def summarise(results: list[TrialResult]) -> dict[str, dict[str, float]]:
     }
     out["lambda_lambda_dwell_min_steps"] = {"mean": float(min(dwell, default=0)), "std": 0.0}
     out["diverged"] = {"mean": float(sum(r.diverged for r in results)), "std": 0.0}
+    ticks = sum(r.face_ticks for r in results)
+    if ticks:  # onboard sensing: the share of ticks on a wrongly estimated bottom face
+        out["face_wrong_share"] = {
+            "mean": sum(r.face_wrong for r in results) / ticks,
+            "std": 0.0,
+        }
     return out
 
 
