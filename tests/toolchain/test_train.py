@@ -99,3 +99,14 @@ def test_a_run_directory_refuses_another_config(tmp_path):
     (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")
     with pytest.raises(ValueError, match="another config"):
         train_run(TINY, tmp_path / "run", progress=False)
+
+
+def test_a_training_config_randomises_the_reality_gap_by_name():
+    from toolchain.gps.run import parse_experiment
+
+    exp = parse_experiment('system = "normal"\n[perturb]\nmotor = 1\nspool = 2.0\n')
+    assert exp.perturb == (("motor", 1.0), ("spool", 2.0))
+    with pytest.raises(ValueError, match="motr"):
+        parse_experiment("[perturb]\nmotr = 1\n")
+    with pytest.raises(ValueError, match="table"):
+        parse_experiment("perturb = 1\n")

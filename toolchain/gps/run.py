@@ -35,6 +35,9 @@ class Experiment:
     terrain: str = "flat"
     iterations: int = 5
     workers: int | None = None
+    # reality-gap randomisation in the rollouts (sim.perturb, docs/robustness.md): a TOML table
+    # of name = scale, each drawn anew at every rollout's reset
+    perturb: tuple[tuple[str, float], ...] = ()
     gps: GpsConfig = dataclasses.field(default_factory=GpsConfig)
 
 
@@ -48,7 +51,15 @@ def parse_experiment(text: str) -> Experiment:
     gps: dict[str, Any] = {}
     cstep: dict[str, Any] = {}
     for k, v in doc.items():
-        if k in top:
+        if k == "perturb":
+            from sim.perturb import Perturbation
+
+            if not isinstance(v, dict):
+                raise ValueError("perturb must be a table of name = scale")
+            pairs = tuple((str(n), float(x)) for n, x in sorted(v.items()))
+            Perturbation.from_pairs(pairs)  # names and scales checked here
+            exp[k] = pairs
+        elif k in top:
             exp[k] = v
         elif k in gps_keys:
             gps[k] = v
@@ -166,7 +177,7 @@ def train_run(
     )
     metrics = metrics[:done]  # an iteration killed after its line but before its checkpoint
     metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))
-    world = WorldSpec(system=exp.system, terrain=exp.terrain)
+    world = WorldSpec(system=exp.system, terrain=exp.terrain, perturb=exp.perturb)
     todo = range(
         done, exp.iterations if stop_after is None else min(exp.iterations, done + stop_after)
     )
