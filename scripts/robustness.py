@@ -114,8 +114,61 @@ def table(head: str, bundles: list[str], done: list[dict[str, Any]], footer: str
     return "\n".join([*lines, "", footer]) + "\n"
 
 
+def merge(dirs: list[Path], out: Path) -> int:
+    """One table from several complete runs of this script over the same rows, trials and seeds
+    (a bundle column added later without re-running the others)."""
+    recs = [json.loads((d / "results.json").read_text()) for d in dirs]
+    key = ("sensing", "debounce", "system", "terrain", "trials", "seconds", "seeds")
+    for d, r in zip(dirs, recs, strict=True):
+        if not r.get("complete"):
+            raise SystemExit(f"robustness: {d} is not complete")
+        if any(r[k] != recs[0][k] for k in key) or [
+            (x["perturbation"], x["scale"]) for x in r["rows"]
+        ] != [(x["perturbation"], x["scale"]) for x in recs[0]["rows"]]:
+            raise SystemExit(f"robustness: {d} has other rows, trials or seeds than {dirs[0]}")
+    bundles = [Path(b).name for r in recs for b in r["bundles"]]
+    if len(set(bundles)) != len(bundles):
+        raise SystemExit("robustness: a bundle appears in two of the merged runs")
+    done = []
+    for i, row in enumerate(recs[0]["rows"]):
+        both = [r["rows"][i] for r in recs]
+        done.append(
+            {
+                "perturbation": row["perturbation"],
+                "scale": row["scale"],
+                "summary": {b: v for x in both for b, v in x["summary"].items()},
+                "per_trial": {b: v for x in both for b, v in x["per_trial"].items()},
+            }
+        )
+    r0 = recs[0]
+    head = recs[0].get("head") or (
+        f"{r0['trials']} trials × {r0['seconds']:g} s per cell, {r0['system']}/{r0['terrain']}, "
+        f"waypoints, {r0['sensing']} sensing, seeds {r0['seeds'][0]}..{r0['seeds'][-1]}; each "
+        "perturbation alone, scale 1 = its nominal size (docs/robustness.md); hits and forward "
+        "speed: mean ± 1 sigma over trials"
+    )
+    commands = [r["command"] for r in recs]
+    footer = "merged from: " + "; ".join(commands)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(table(head, bundles, done, footer))
+    merged = {**r0, "command": commands, "bundles": [b for r in recs for b in r["bundles"]]}
+    merged["rows"] = done
+    merged["wall_s"] = sum(r["wall_s"] for r in recs)
+    (out / "results.json").write_text(json.dumps(merged, indent=1) + "\n")
+    print((out / "table.md").read_text(), end="")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
+
+    args = sys.argv[1:] if argv is None else argv
+    if args and args[0] == "merge":  # python scripts/robustness.py merge DIR DIR ... --out OUT
+        m = cli.ArgumentParser(prog="python scripts/robustness.py merge", description=merge.__doc__)
+        m.add_argument("dirs", type=cli.existing_dir, nargs="+")
+        m.add_argument("--out", type=Path, default=DEFAULT_OUT)
+        ma = m.parse_args(args[1:])
+        return merge([Path(d) for d in ma.dirs], ma.out)
 
     from sim.perturb import NOMINAL, Perturbation
     from toolchain.cli import _eval_trial

@@ -249,3 +249,25 @@ def test_the_robustness_script_writes_its_table(tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert res["complete"] and res["sensing"] == "onboard" and len(res["rows"]) == 3
     assert res["command"].startswith("python scripts/robustness.py --bundle")
+    # a bundle column added later: a second run over the same rows and seeds, merged
+    out2 = tmp_path / "rb2"
+    argv2 = [
+        a if a != "models/quickstep-flat-normal" else "models/gps-sync-flat-normal" for a in argv
+    ]
+    assert mod.main([*argv2, "--out", str(out2)]) == 0
+    assert mod.main(["merge", str(out), str(out2), "--out", str(tmp_path / "m")]) == 0
+    merged = (tmp_path / "m" / "table.md").read_text().splitlines()
+    assert "quickstep-flat-normal hits" in merged[2] and "gps-sync-flat-normal hits" in merged[2]
+    assert merged[4].count("±") == 4  # two bundles x (hits, forward)
+    m = json.loads((tmp_path / "m" / "results.json").read_text())
+    assert len(m["command"]) == 2 and len(m["rows"]) == 3
+    # runs over other rows are refused
+    short = tmp_path / "rb3"
+    assert (
+        mod.main(
+            [*argv2[:-7], "--only", "mass", "--workers", "1", "--no-progress", "--out", str(short)]
+        )
+        == 0
+    )
+    with pytest.raises(SystemExit, match="other rows"):
+        mod.main(["merge", str(out), str(short), "--out", str(tmp_path / "m2")])
