@@ -314,8 +314,12 @@ def _cmd_knn(a: argparse.Namespace) -> int:
     from toolchain.export import knn_onnx, run_onnx_each
     from toolchain.pool import WorldSpec
 
-    q = json.loads(a.quickstep.read_text())
-    u, selection = np.asarray(q["u_bar_b"]), q.get("selection")  # the JSON's frame rule, if any
+    controller: tuple[str, object] | None = None
+    if a.bundle:  # the classifier for this bundle, trained on its own policy's rollouts
+        u, selection, controller = None, None, ("bundle", str(a.bundle))
+    else:
+        q = json.loads(a.quickstep.read_text())
+        u, selection = np.asarray(q["u_bar_b"]), q.get("selection")  # the JSON's frame rule
     world = WorldSpec(system=a.system, terrain=a.terrain)
     steps = round(a.seconds / 0.1)
     train_seeds = [2_000_000 + i for i in range(a.train_rollouts)]
@@ -327,8 +331,12 @@ def _cmd_knn(a: argparse.Namespace) -> int:
         unit="rollout",
         disable=a.no_progress,
     ) as bar:
-        x, y = knn.collect_samples(world, u, train_seeds, steps, a.workers, bar, selection)
-        xt, yt = knn.collect_samples(world, u, test_seeds, steps, a.workers, bar, selection)
+        x, y = knn.collect_samples(
+            world, u, train_seeds, steps, a.workers, bar, selection, controller
+        )
+        xt, yt = knn.collect_samples(
+            world, u, test_seeds, steps, a.workers, bar, selection, controller
+        )
     # consecutive control steps are strongly correlated: for a given number of rows (= bundle
     # size and onboard time), more rollouts sampled sparser win (flat/normal, 14,424 rows:
     # 48 rollouts every 2nd step 91.3 %, 144 rollouts every 6th 92.7 %)
@@ -593,11 +601,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(fn=_cmd_eval)
 
     k = sub.add_parser("knn", help="train the bottom-triangle kNN classifier and export it to ONNX")
-    k.add_argument(
+    src = k.add_mutually_exclusive_group(required=True)
+    src.add_argument(
         "--quickstep",
         type=cli.existing_file,
-        required=True,
-        help="controller used to generate the rollouts",
+        help="QuickStep JSON whose rollouts give the training data",
+    )
+    src.add_argument(
+        "--bundle",
+        type=cli.existing_dir,
+        help="a bundle whose policy's rollouts (true state, exploration noise) give the training "
+        "data: the classifier for that policy's own way of rolling (results/onboard/README.md)",
     )
     k.add_argument("--system", type=str.lower, choices=SYSTEM_NAMES, default="normal")
     k.add_argument("--terrain", choices=TERRAINS, default="flat")

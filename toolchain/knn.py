@@ -22,26 +22,39 @@ DEFAULT_K = 5  # the CLI's default and the shipped classifier's
 
 
 def _samples(
-    ep: Any, u_bar: np.ndarray, seed: int, steps: int, selection: dict[str, float] | None = None
+    ep: Any,
+    u_bar: np.ndarray | None,
+    seed: int,
+    steps: int,
+    selection: dict[str, float] | None = None,
+    controller: tuple[str, object] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    ctrl = quickstep(u_bar, ep.cfg.robot.b, SelectionRule.from_dict(selection))
+    if controller is not None:  # e.g. ("bundle", path): the policy the classifier will serve
+        from toolchain.controllers import from_spec
+
+        ctrl = from_spec(controller, ep.cfg.robot.b)
+    else:
+        ctrl = quickstep(np.asarray(u_bar), ep.cfg.robot.b, SelectionRule.from_dict(selection))
     r = collect(ep, ctrl, seed, steps, sense_substeps=SENSE_SUBSTEPS)
     return r.features, r.face
 
 
 def collect_samples(
     spec: WorldSpec,
-    u_bar: np.ndarray,
+    u_bar: np.ndarray | None,
     seeds: list[int],
     steps: int,
     workers: int | None = None,
     progress: Any = None,
     selection: dict[str, float] | None = None,
+    controller: tuple[str, object] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Features ``[n, 72]`` and true faces ``[n]`` from rollouts with the given seeds
-    (``selection``: the QuickStep JSON's frame rule; None: Eq. 10)."""
+    """Features ``[n, 72]`` and true faces ``[n]`` from rollouts with the given seeds of the
+    QuickStep shape ``u_bar`` (``selection``: the QuickStep JSON's frame rule; None: Eq. 10) or
+    of ``controller`` (a ``toolchain.controllers.from_spec`` spec, e.g. a bundle's policy on the
+    true state), with the rollouts' exploration noise."""
     xs, ys = [], []
-    args = [(u_bar, s, steps, selection) for s in seeds]
+    args = [(u_bar, s, steps, selection, controller) for s in seeds]
     for x, y in run_parallel(spec, _samples, args, workers):
         xs.append(x)
         ys.append(y)
