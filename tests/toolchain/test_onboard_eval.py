@@ -147,3 +147,33 @@ def test_the_face_oracle_removes_the_classifier_errors():
     assert true.wrong < est.wrong, (true.wrong, est.wrong)
     with pytest.raises(ValueError, match="unknown oracle"):
         OnboardSensingController(BUNDLE, (0.5, 1.5), oracle=("gyro",))
+
+
+def test_the_shipped_bundle_on_onboard_sensing_beats_quickstep_with_its_own_classifier(tmp_path):
+    """Issue 17's regression test, on validation seeds, 4 x 40 s each through the service's
+    estimation path: the shipped GPS bundle (the P2 policy and a kNN trained on its own rollouts)
+    against the same policy with QuickStep's classifier and against the QuickStep bundle.
+    Measured when written (2026-12-15): the debounced face wrong on 15.2 % of the ticks against
+    19.5 % with QuickStep's classifier; 17.1 cm/s forward against QuickStep's 10.5 (64 x 100 s
+    standard seeds: 21.4 against 19.1 hits). The floors fail for a classifier no better than
+    QuickStep's on this policy, or a bundle that does not out-roll QuickStep."""
+    from toolchain.cli import _eval_trial, main
+    from toolchain.pool import run_parallel
+
+    old = tmp_path / "p2-quickstep-knn"
+    argv = ["bundle", "--run", "results/train/gps-flat-normal-p2", "--classifier"]
+    assert main([*argv, "models/quickstep-flat-normal/classifier.onnx", "--out", str(old)]) == 0
+    seeds = [4_000_000 + i for i in range(4)]
+    bundles = (BUNDLE, str(old), "models/quickstep-flat-normal")
+    specs = [("onboard-bundle", (b, 3, ())) for b in bundles]
+    args = [(spec, s, 40.0, False, 0.0) for spec in specs for s in seeds]
+    res = [r for r, _ in run_parallel(WorldSpec(), _eval_trial, args)]
+    ship, p2_qs_knn, qs = res[:4], res[4:8], res[8:]
+
+    def wrong(rs):
+        return sum(r.face_wrong for r in rs) / sum(r.face_ticks for r in rs)
+
+    fwd = [float(np.mean([r.forward_cm_s for r in rs])) for rs in (ship, qs)]
+    print("face wrong", wrong(ship), wrong(p2_qs_knn), "forward", fwd)
+    assert wrong(ship) < 0.85 * wrong(p2_qs_knn), (wrong(ship), wrong(p2_qs_knn))
+    assert fwd[0] > 1.2 * fwd[1], fwd
