@@ -220,3 +220,27 @@ def test_eval_takes_a_policy_file(tmp_path, capsys):
         main(["eval", "--policy", str(tmp_path / "missing.onnx"), "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and "no such file" in err and len(err.splitlines()) == 1
+
+
+def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
+    """``toolchain knn --bundle``: the classifier's rows come from that bundle policy's rollouts
+    (issue 17); ``--quickstep`` and ``--bundle`` exclude each other."""
+    from toolchain import knn
+    from toolchain.cli import main
+    from toolchain.pool import WorldSpec
+
+    out = tmp_path / "knn"
+    argv = ["knn", "--bundle", "models/gps-sync-flat-normal", "--train-rollouts", "2"]
+    argv += ["--test-rollouts", "1", "--seconds", "2", "--workers", "1", "--no-progress"]
+    assert main([*argv, "--out", str(out)]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["onnx_equals_sklearn"] == rep["samples"] > 0
+    # the rows differ from QuickStep's on the same seeds: they are the policy's own
+    spec = ("bundle", "models/gps-sync-flat-normal")
+    x_p, _ = knn.collect_samples(WorldSpec(), None, [2_000_000], 20, 1, controller=spec)
+    u = np.asarray(json.loads(open("results/quickstep/normal.json").read())["u_bar_b"])
+    x_q, _ = knn.collect_samples(WorldSpec(), u, [2_000_000], 20, 1)
+    assert x_p.shape == x_q.shape and not np.allclose(x_p, x_q)
+    with pytest.raises(SystemExit):
+        main([*argv, "--quickstep", "results/quickstep/normal.json", "--out", str(out)])
+    assert "not allowed with" in capsys.readouterr().err
