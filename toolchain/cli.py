@@ -27,18 +27,6 @@ SYSTEM_NAMES = ("hardware", "normal", "fast", "lowgrav", "lgfast")  # sim.params
 POSITIVE = cli.integer(1, 1_000_000)
 WORKERS = cli.integer(1, 1024)
 SEED = cli.integer(0, 2**32 - 1)
-PERTURBATIONS = (  # sim.perturb.Perturbation's fields (a test keeps them equal)
-    "sensor_noise",
-    "gyro_bias",
-    "imu_mount",
-    "spool",
-    "mass",
-    "friction",
-    "cable_stiffness",
-    "cable_damping",
-    "motor",
-    "can_drop",
-)
 
 
 def _cmd_quickstep(a: argparse.Namespace) -> int:
@@ -447,6 +435,8 @@ def _add_run_policy_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sim.perturb import Perturbation  # light: dataclasses and sim.errors
+
     p = cli.ArgumentParser(
         prog="python -m toolchain",
         description=__doc__,
@@ -591,7 +581,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=SCALE",
         help="a reality-gap perturbation of the simulated robot, repeatable (sim/perturb.py, "
         "docs/robustness.md): SCALE 0 off, 1 its nominal size, 2 twice that; NAME one of "
-        + ", ".join(PERTURBATIONS),
+        + ", ".join(Perturbation.names()),
     )
     e.add_argument("--workers", type=WORKERS, default=None)
     e.add_argument("--no-progress", action="store_true")

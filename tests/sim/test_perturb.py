@@ -183,9 +183,8 @@ EVAL = ["eval", "--quickstep", "results/quickstep/normal.json", "--trials", "1",
 
 
 def test_eval_help_lists_the_perturbations(capsys):
-    from toolchain.cli import PERTURBATIONS, main
+    from toolchain.cli import main
 
-    assert PERTURBATIONS == Perturbation.names()
     with pytest.raises(SystemExit):
         main(["eval", "--help"])
     text = " ".join(capsys.readouterr().out.split())
