@@ -35,9 +35,8 @@ import numpy as np
 
 from onboard.bundle import Bundle, inference_session, load_bundle
 from onboard.control import PolicyStep
-from onboard.robot.layout import OBS_SLICES
 from onboard.robot.orientation import face_heading_angle, horizontal_angle
-from onboard.robot.remap import reduce_cables, restore_cables, select
+from onboard.robot.remap import reduce_cables, select
 from onboard.robot.topology import topology
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
@@ -133,25 +132,15 @@ class OnboardSensingController:
         fused = self.fusion.fuse(self.table)
         if self._true_face is not None:
             self._true_face.face = step.truth.bottom_face
-        res = self.policy.step(fused, self._heading_of(step, goal_dir))
+        seen = fused
+        if "rest" in self.oracle:  # the observation from the true rest lengths
+            seen = dataclasses.replace(fused, rest_length_m=step.truth.rest_length_m.copy())
+        res = self.policy.step(seen, self._heading_of(step, goal_dir))
         if res.face is not None:
             self.faces += 1
             self.wrong += int(res.face != step.truth.bottom_face)
         observed = res.targets_m is not None and res.remap is not None
-        if observed and "rest" in self.oracle:
-            y = np.array(res.observation, dtype=np.float64)
-            sl = OBS_SLICES["rest_length_b"]
-            y[sl] = reduce_cables(step.truth.rest_length_m, res.remap) / self.bundle.bar_length_m
-            u = np.asarray(self.bundle.policy(y), dtype=np.float64)
-            lo, hi = self.bounds
-            b = self.bundle.bar_length_m
-            self.targets = np.clip(
-                restore_cables(u, res.remap) * b,
-                lo,
-                hi,  # type: ignore[arg-type]
-            )
-            res = dataclasses.replace(res, observation=y)
-        elif res.targets_m is not None:
+        if res.targets_m is not None:
             self.targets = res.targets_m
         elif self.targets is None:
             self.targets = fused.rest_length_m.copy()  # acquiring: hold the measured shape
