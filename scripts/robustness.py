@@ -102,6 +102,24 @@ def _pm(s: dict[str, dict[str, float]], key: str) -> str:
     return f"{s[key]['mean']:.1f} ± {s[key]['std']:.1f}"
 
 
+def heading(
+    trials: int,
+    seconds: float,
+    system: str,
+    terrain: str,
+    truth: bool,
+    debounce: int,
+    seeds: list[int],
+) -> str:
+    """The table's first line (also for a merged table, from its runs' records)."""
+    sensing = "true state" if truth else f"onboard sensing (debounce {debounce})"
+    return (
+        f"{trials} trials × {seconds:g} s per cell, {system}/{terrain}, waypoints, "
+        f"{sensing}, seeds {seeds[0]}..{seeds[-1]}; each perturbation alone, scale 1 = its "
+        "nominal size (docs/robustness.md); hits and forward speed: mean ± 1 sigma over trials"
+    )
+
+
 def table(head: str, bundles: list[str], done: list[dict[str, Any]], footer: str) -> str:
     cols = "".join(f" {b} hits | {b} forward (cm/s) |" for b in bundles)
     lines = [head, "", f"| perturbation | scale |{cols}", "|---|---|" + "---|---|" * len(bundles)]
@@ -141,12 +159,10 @@ def merge(dirs: list[Path], out: Path) -> int:
             }
         )
     r0 = recs[0]
-    head = recs[0].get("head") or (
-        f"{r0['trials']} trials × {r0['seconds']:g} s per cell, {r0['system']}/{r0['terrain']}, "
-        f"waypoints, {r0['sensing']} sensing, seeds {r0['seeds'][0]}..{r0['seeds'][-1]}; each "
-        "perturbation alone, scale 1 = its nominal size (docs/robustness.md); hits and forward "
-        "speed: mean ± 1 sigma over trials"
-    )
+    head = heading(
+        r0["trials"], r0["seconds"], r0["system"], r0["terrain"], r0["sensing"] == "truth",
+        r0["debounce"], r0["seeds"],
+    )  # fmt: skip
     commands = [r["command"] for r in recs]
     footer = "merged from: " + "; ".join(commands)
     out.mkdir(parents=True, exist_ok=True)
@@ -183,12 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("robustness: two bundles with the same directory name")
     specs = [controller_spec(b, a.truth, a.debounce) for b in a.bundle]
     seeds = eval_seeds(a.trials, a.seed_base)
-    sensing = "true state" if a.truth else f"onboard sensing (debounce {a.debounce})"
-    head = (
-        f"{a.trials} trials × {a.seconds:g} s per cell, {a.system}/{a.terrain}, waypoints, "
-        f"{sensing}, seeds {seeds[0]}..{seeds[-1]}; each perturbation alone, scale 1 = its "
-        "nominal size (docs/robustness.md); hits and forward speed: mean ± 1 sigma over trials"
-    )
+    head = heading(a.trials, a.seconds, a.system, a.terrain, a.truth, a.debounce, seeds)
     todo = rows(names, a.scales)
     a.out.mkdir(parents=True, exist_ok=True)
     done: list[dict[str, Any]] = []
