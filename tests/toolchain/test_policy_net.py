@@ -34,3 +34,27 @@ def test_warm_start_continues_and_precision_weighting_is_used():
     lam = np.broadcast_to(np.eye(24) * 10.0, (500, 24, 24)).copy()
     weighted = train(PolicyNet(), y, u, lam, cfg=TrainConfig(epochs=1))
     assert weighted[0] > 0
+
+
+def test_s_step_blend_moves_the_weights_part_way_and_keeps_the_normalisation():
+    from toolchain.gps.train import GpsConfig, blend_weights
+
+    torch.manual_seed(0)
+    net = PolicyNet()
+    net.set_normalisation(np.random.default_rng(2).normal(size=(50, 45)).astype(np.float32))
+    before = {k: v.detach().clone() for k, v in net.named_parameters()}
+    mean = net.obs_mean.clone()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(1.0)
+    blend_weights(net, before, 0.25)
+    for k, p in net.named_parameters():
+        assert torch.allclose(p, before[k] + 0.25, atol=1e-6), k
+    assert torch.equal(net.obs_mean, mean)
+    for bad in (0.0, 1.5):
+        try:
+            GpsConfig(s_step_blend=bad)
+        except ValueError as e:
+            assert "s_step_blend" in str(e)
+        else:
+            raise AssertionError(bad)

@@ -50,6 +50,10 @@ class GpsConfig:
     onboard_bundle: str = "models/gps-sync-flat-normal"
     # start from another run's network (its checkpoint.pt) instead of QuickStep's rollouts
     init_checkpoint: str = ""
+    # a trust region on the S-step in weight space: the new weights are
+    # old + s_step_blend (trained - old); 1 keeps the trained network (issue 16: the Fast policies
+    # swing between iterations, and the weight average of a run's iterations rolled best)
+    s_step_blend: float = 1.0
     cstep: CStepConfig = field(default_factory=CStepConfig)
 
     def __post_init__(self) -> None:
@@ -57,6 +61,8 @@ class GpsConfig:
             raise ValueError("s_step_weighting must be 'none' or 'precision'")
         if self.rollout_sensing not in ("true", "onboard"):
             raise ValueError("rollout_sensing must be 'true' or 'onboard'")
+        if not 0.0 < self.s_step_blend <= 1.0:
+            raise ValueError("s_step_blend must be in (0, 1]")
         if self.rollout_sensing == "onboard" and not self.symmetry:
             raise ValueError("rollout_sensing = 'onboard' needs the symmetry reduction")
 
@@ -131,6 +137,16 @@ def to_observed_frames(
     return y, u, lam, moved
 
 
+def blend_weights(net: PolicyNet, before: dict[str, Any], alpha: float) -> None:
+    """Move ``net`` back toward the weights ``before`` it was trained: old + alpha (new - old).
+    The input normalisation (buffers fixed at the first iteration) is unchanged."""
+    import torch
+
+    with torch.no_grad():
+        for name, p in net.named_parameters():
+            p.copy_(before[name] + alpha * (p - before[name]))
+
+
 def adapted_step(prev: dict[str, float] | None, cost: float, cfg: GpsConfig) -> float:
     """The KL step for this iteration. Fixed, or adapted as guided policy search does (Levine
     and Abbeel 2014): the last C-step predicted a relative improvement (its local models'
@@ -161,6 +177,10 @@ def iteration(
     from toolchain.pool import default_workers
 
     t0 = time.perf_counter()
+    # the weights the S-step starts from (a network made below for QuickStep's data is not blended)
+    before = None
+    if net is not None and cfg.s_step_blend < 1:
+        before = {k: v.detach().clone() for k, v in net.named_parameters()}
     spec: tuple[str, object]
     if net is None:
         # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
@@ -227,6 +247,8 @@ def iteration(
     losses = train(
         net, y, u, lam_fit, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it)
     )
+    if before is not None:
+        blend_weights(net, before, cfg.s_step_blend)
     t3 = time.perf_counter()
     metrics = {
         "iteration": it,
