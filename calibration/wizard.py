@@ -730,7 +730,9 @@ def _faces_step(
 ) -> int:
     """Step 6 (or nothing with ``--faces 0``); the run is complete when it returns EXIT_OK."""
     if a.faces:
-        base = Path(a.bundle or cfg.files.bundle)
+        from onboard.bundle import resolve_bundle
+
+        base = resolve_bundle(a.bundle or cfg.files.bundle)
         out = Path(a.out)
         order = face_order(a.faces)
         if any(str(f) not in state.data.get("faces", {}) for f in order):

@@ -31,6 +31,38 @@ _FILE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}")
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
 
+MODELS_ENV = "SUPERBALL_MODELS"  # an explicit folder of bundles, searched before the shipped ones
+
+
+def shipped_models_dirs() -> list[Path]:
+    """Where a bundle named by its name alone is looked for, in order: ``$SUPERBALL_MODELS``, the
+    bundles installed with the package (``onboard/models/`` in a wheel) and a checkout's
+    ``models/`` (docs/bundle.md, "Finding a bundle")."""
+    import os
+
+    here = Path(__file__).resolve().parent
+    dirs = [Path(os.environ[MODELS_ENV])] if os.environ.get(MODELS_ENV) else []
+    return dirs + [here / "models", here.parent / "models"]
+
+
+def resolve_bundle(path: str | Path) -> Path:
+    """The bundle directory ``path`` names: itself if it is a directory; else, for a bare name
+    or ``models/NAME``, the first ``shipped_models_dirs()`` entry holding NAME; else ``path``
+    unchanged (``load_bundle`` then says it does not exist and where it looked)."""
+    p = Path(path)
+    if (
+        p.is_dir()
+        or p.is_absolute()
+        or len(p.parts) > 2
+        or (len(p.parts) == 2 and p.parts[0] != "models")
+    ):
+        return p
+    for d in shipped_models_dirs():
+        if (d / p.name / MANIFEST).is_file():
+            return d / p.name
+    return p
+
+
 def sha256_file(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -132,8 +164,13 @@ def load_bundle(path: str | Path, bar_length_m: float | None = None) -> Bundle:
     Raises:
         BundleError: with a message naming what is wrong.
     """
-    root = Path(path)
-    _require(root.is_dir(), f"bundle {root} does not exist or is not a directory")
+    root = resolve_bundle(path)
+    _require(
+        root.is_dir(),
+        f"bundle {root} does not exist or is not a directory (a bare name is also looked for in "
+        + ", ".join(str(d) for d in shipped_models_dirs())
+        + ")",
+    )
     mpath = root / MANIFEST
     _require(mpath.is_file(), f"bundle {root} has no {MANIFEST}")
     try:

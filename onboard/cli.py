@@ -11,14 +11,33 @@ import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 EXIT_ERROR, EXIT_USAGE = 1, 2
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
+def version() -> str:
+    """The installed package's version (``pyproject.toml``), or "unknown" when run from a
+    checkout that was never installed."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as _version
+
+    try:
+        return _version("superball")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """``argparse.ArgumentParser`` whose usage errors are a single line: ``prog: error: ...``."""
+    """``argparse.ArgumentParser`` whose usage errors are a single line: ``prog: error: ...``,
+    with ``--version`` on every program (and on none of its subcommand parsers)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if not kwargs.get("add_help", True) or "parents" in kwargs:
+            return
+        self.add_argument("--version", action="version", version=f"{self.prog} {version()}")
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
@@ -75,6 +94,20 @@ def existing_dir(text: str) -> Path:
     p = Path(text)
     if not p.is_dir():
         raise argparse.ArgumentTypeError(f"no such directory: {text}")
+    return p
+
+
+def bundle_dir(text: str) -> Path:
+    """A ``--bundle`` argument: a directory, or the name of a shipped bundle
+    (``onboard.bundle.resolve_bundle``)."""
+    from onboard.bundle import resolve_bundle, shipped_models_dirs
+
+    p = resolve_bundle(text)
+    if not p.is_dir():
+        where = ", ".join(str(d) for d in shipped_models_dirs())
+        raise argparse.ArgumentTypeError(
+            f"no such bundle directory: {text} (also looked in {where})"
+        )
     return p
 
 

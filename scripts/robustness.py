@@ -38,7 +38,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "--bundle", type=cli.existing_dir, action="append", required=True, help="repeatable"
+        "--bundle", type=cli.bundle_dir, action="append", required=True, help="repeatable"
     )
     p.add_argument("--trials", type=cli.integer(1, 100_000), default=16, help="per cell")
     p.add_argument("--seconds", type=cli.seconds, default=60.0, help="per trial")

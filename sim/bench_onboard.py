@@ -321,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         default=120.0,
         help="simulated seconds (10 control ticks each)",
     )
-    p.add_argument("--bundle", type=cli.existing_dir, default="models/quickstep-flat-normal")
+    p.add_argument("--bundle", type=cli.bundle_dir, default="models/quickstep-flat-normal")
     p.add_argument(
         "--cpu-dma-latency",
         type=cli.integer(-1, 1_000_000),

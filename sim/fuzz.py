@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=cli.integer(1, 10_000_000), default=100_000)
     p.add_argument("--seconds", type=cli.number(2.0, 3600.0), default=60.0, help="simulated")
     p.add_argument("--seed", type=cli.integer(0, 2**32 - 1), default=0)
-    p.add_argument("--bundle", type=cli.existing_dir, default=BUNDLE)
+    p.add_argument("--bundle", type=cli.bundle_dir, default=BUNDLE)
     p.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temp dir)")
     p.add_argument("--json", type=Path, default=None, help="also write the result as JSON")
     a = p.parse_args(argv)

@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--seconds", type=cli.seconds, default=60.0, help="simulated seconds")
-    p.add_argument("--bundle", type=cli.existing_dir, default="models/quickstep-flat-normal")
+    p.add_argument("--bundle", type=cli.bundle_dir, default="models/quickstep-flat-normal")
     p.add_argument("--transport", choices=["tcp", "virtual"], default="tcp")
     p.add_argument("--system", type=str.lower, choices=sorted(SYSTEMS), default="normal")
     p.add_argument("--seed", type=cli.integer(0, 2**32 - 1), default=0)
@@ -365,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="calibration file for the service (default nominal)",
     )
-    p.add_argument("--out", default="out/demo")
+    p.add_argument("--out", default="out/hil", help="output folder (make demo writes out/demo)")
     p.add_argument("--prefix", default="hil", help="name on the result line (make demo: demo)")
     p.add_argument(
         "--realtime",

@@ -516,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.set_defaults(fn=_cmd_steer)
 
     e = sub.add_parser("eval", help="evaluate a controller with the paper's metrics")
-    e.add_argument("--bundle", type=cli.existing_dir, help="bundle directory")
+    e.add_argument("--bundle", type=cli.bundle_dir, help="bundle directory")
     e.add_argument("--quickstep", type=cli.existing_file, help="QuickStep JSON from `quickstep`")
     e.add_argument(
         "--run",
