@@ -20,10 +20,11 @@ from onboard.bus import codec
 from onboard.busio import BusIO
 from onboard.clock import BusClock, MonotonicClock
 from onboard.config import ServiceConfig
+from onboard.constants import HeartbeatState
 from onboard.sensing import SensorTable
 
 PERIOD_S = 0.02
-STATE_RUN, STATE_HOLD = 1, 2  # heartbeat states, as onboard.service (docs/bus.md)
+STATE_RUN, STATE_HOLD = int(HeartbeatState.RUN), int(HeartbeatState.HOLD)
 
 Motion = Callable[[float, SensorTable], tuple[np.ndarray, np.ndarray] | None]
 

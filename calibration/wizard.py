@@ -56,6 +56,7 @@ from onboard.calibration_file import (
     with_imu_rotation,
 )
 from onboard.config import load_config
+from onboard.constants import Status
 from onboard.features import classifier_features
 from onboard.pid import SpoolPid
 from onboard.robot.orientation import matrix_to_rotvec, rotvecs_to_matrices
@@ -66,7 +67,7 @@ log = logging.getLogger("calibration")
 EXIT_OK, EXIT_USAGE, EXIT_BUS, EXIT_REFUSED = 0, 2, 3, 4
 POSITIONS_M = (1.38, 0.98, 0.62)  # nominal-model rest lengths the spools are turned to
 # (inside the travel of a spool whose radius or offset is 10 % / 20 mm off nominal)
-STATUS_ESTOP, STATUS_HB_LOST = 1 << 4, 1 << 5
+STATUS_ESTOP = int(Status.ESTOP_LATCHED)
 LENGTH_RANGE_MM = (200.0, 2500.0)
 WAVE_AMPLITUDE_M, WAVE_PERIOD_S = 0.05, 8.0  # tracking test
 STILL_GYRO_RAD_S = 0.2  # a face recording with any module turning faster is retaken

@@ -24,6 +24,7 @@ import numpy as np
 
 from onboard.bundle import Bundle
 from onboard.calibration_file import Calibration
+from onboard.constants import HeartbeatState
 from onboard.control import ControlResult, PolicyStep
 from onboard.pid import SpoolPid
 from onboard.safety import Bounds, Fault, FaultKind, modules_where
@@ -32,7 +33,7 @@ from onboard.watchdog import Watchdog, sensors_ok
 
 log = logging.getLogger(__name__)
 
-STATE_INIT, STATE_RUN, STATE_HOLD, STATE_ESTOP = 0, 1, 2, 3  # heartbeat states (docs/bus.md)
+STATE_INIT, STATE_RUN, STATE_HOLD, STATE_ESTOP = (int(s) for s in HeartbeatState)  # docs/bus.md
 N = 24
 
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.bus.codec import Decoded
-from onboard.bus.dbc_gen import ONBOARD_SOURCE
+from onboard.constants import ONBOARD_SOURCE
 from onboard.features import GravityFilter
 from onboard.spool import SpoolParams
 

@@ -32,11 +32,11 @@ import numpy as np
 from onboard import cli
 from onboard.bundle import Bundle, load_bundle
 from onboard.bus import codec
-from onboard.bus.dbc_gen import ONBOARD_SOURCE
 from onboard.busio import BusIO, RateLimitedLog
 from onboard.calibration_file import Calibration, load_calibration
 from onboard.clock import BusClock, MonotonicClock
 from onboard.config import ServiceConfig, load_config
+from onboard.constants import ONBOARD_SOURCE
 from onboard.control import PolicyStep
 from onboard.controller import STATE_INIT, Controller, TickInput, TickOutput
 from onboard.errors import BundleError, CalibrationFileError
@@ -388,6 +388,8 @@ class Service:
             "bad_frames": self.io.bad_frames,
             "foreign_frames": self.table.foreign_frames,
             "frames_in": self.io.frames_in,
+            "frames_out": self.io.frames_out,
+            "bus_log_dropped": self.telemetry.dropped_frames,
             "telemetry_faults": self.telemetry.faults,
             "pid_tick_p50_ms": pct(self.compute_s, 0.5),
             "pid_tick_p99_ms": pct(self.compute_s, 0.99),

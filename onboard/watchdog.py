@@ -12,10 +12,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from onboard.constants import FAULT_BITS
 from onboard.safety import Fault, FaultKind, modules_where
 from onboard.sensing import SensorTable
-
-FAULT_BITS = 0b1110  # overcurrent, encoder, imu (docs/bus.md)
 
 
 class Watchdog:

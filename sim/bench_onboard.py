@@ -45,7 +45,7 @@ import numpy as np
 from onboard import cli
 from onboard.bundle import load_bundle
 from onboard.bus import codec
-from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
+from onboard.constants import CMD_GROUP, N_MODULES
 from onboard.errors import BundleError
 from onboard.telemetry import latest_run
 from sim.hil import run_hil, service_toml, start_service_process, stop_service_process

@@ -24,7 +24,7 @@ import numpy as np
 
 from onboard import cli
 from onboard.bus import codec
-from onboard.bus.dbc_gen import ID_ACCEL, ID_ESTOP, ID_GYRO, ID_HEARTBEAT, ID_STATE
+from onboard.constants import ID_ACCEL, ID_ESTOP, ID_GYRO, ID_HEARTBEAT, ID_STATE
 from onboard.telemetry import latest_run
 
 BUNDLE = "models/quickstep-flat-normal"

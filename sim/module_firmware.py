@@ -20,7 +20,15 @@ from __future__ import annotations
 import numpy as np
 
 from onboard.bus import codec, e2e
-from onboard.bus.dbc_gen import CMD_GROUP, ID_ESTOP, ID_HEARTBEAT, N_MODULES, ONBOARD_SOURCE
+from onboard.constants import (
+    CMD_GROUP,
+    HOLD_VELOCITY,
+    ID_ESTOP,
+    ID_HEARTBEAT,
+    ID_MOTOR_CMD,
+    N_MODULES,
+    ONBOARD_SOURCE,
+)
 
 CMD_TIMEOUT_S = 0.1
 HEARTBEAT_TIMEOUT_S = 0.25
@@ -80,7 +88,7 @@ class ModuleFirmware:
         return False
 
     def _motor_cmd(self, fid: int, data: bytes, msg: object, now: float) -> bool:
-        g = fid - codec.ID_MOTOR_CMD
+        g = fid - ID_MOTOR_CMD
         mods = slice(g * CMD_GROUP, (g + 1) * CMD_GROUP)
         check = self._cmd_check[fid]
         if np.all(now - self.last_command[mods] > CMD_TIMEOUT_S):
@@ -98,7 +106,7 @@ class ModuleFirmware:
         assert isinstance(d, codec.Decoded)
         for m in range(g * CMD_GROUP, (g + 1) * CMD_GROUP):
             v = d.values[f"velocity_{m:02d}"]
-            self.hold[m] = v <= codec.HOLD_VELOCITY + 1e-6
+            self.hold[m] = v <= HOLD_VELOCITY + 1e-6
             self.omega_cmd[m] = 0.0 if self.hold[m] else v
             self.last_command[m] = now
         return True

@@ -34,16 +34,17 @@ from typing import Any
 import numpy as np
 
 from onboard.bus import codec
-from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
+from onboard.constants import CMD_GROUP, N_MODULES, PID_PERIOD_S, Status
 from sim.episode import Episode
 from sim.module_firmware import ModuleFirmware
 
 log = logging.getLogger(__name__)
 
-PERIOD_S = 0.02
+PERIOD_S = PID_PERIOD_S
 IMU_EVERY = 2  # periods: 25 Hz
 MOTOR_TAU_S = 0.05
-STATUS_MOTOR_ENABLED, STATUS_ESTOP, STATUS_HB_LOST, STATUS_REJECTED = 1, 1 << 4, 1 << 5, 1 << 6
+STATUS_MOTOR_ENABLED, STATUS_ESTOP = int(Status.MOTOR_ENABLED), int(Status.ESTOP_LATCHED)
+STATUS_HB_LOST, STATUS_REJECTED = int(Status.HEARTBEAT_LOST), int(Status.COMMAND_REJECTED)
 
 
 def wait_for_heartbeat(bus: Any, timeout_s: float) -> bool:

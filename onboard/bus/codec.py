@@ -14,8 +14,10 @@ from typing import Any
 import numpy as np
 
 from onboard.bus import e2e
-from onboard.bus.dbc_gen import (
+from onboard.bus.dbc_gen import STATUS_SIGNALS
+from onboard.constants import (
     CMD_GROUP,
+    HOLD_VELOCITY,
     ID_ACCEL,
     ID_ESTOP,
     ID_GYRO,
@@ -23,9 +25,8 @@ from onboard.bus.dbc_gen import (
     ID_MOTOR_CMD,
     ID_STATE,
     N_MODULES,
+    N_MOTOR_FRAMES,
 )
-
-HOLD_VELOCITY = -327.68  # raw 0x8000 in a MOTOR_CMD slot: hold (motor off, brake on)
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,7 @@ def _by_id() -> dict[int, tuple[str, int, Any]]:
             table[fid] = ("estop", -1, msg)
         elif fid == ID_HEARTBEAT:
             table[fid] = ("heartbeat", -1, msg)
-        elif ID_MOTOR_CMD <= fid < ID_MOTOR_CMD + N_MODULES // CMD_GROUP:  # N_MOTOR_FRAMES
+        elif ID_MOTOR_CMD <= fid < ID_MOTOR_CMD + N_MOTOR_FRAMES:
             table[fid] = ("motor_cmd", fid - ID_MOTOR_CMD, msg)
         elif ID_STATE <= fid < ID_STATE + N_MODULES:
             table[fid] = ("state", fid - ID_STATE, msg)
@@ -96,10 +97,14 @@ def decode(msg: Any) -> Decoded | BadFrame:
         data = bytes(msg.data)
         if len(data) != dbmsg.length:
             return BadFrame(f"length {len(data)}, expected {dbmsg.length}", fid)
-        values = dbmsg.decode(data, decode_choices=False, scaling=True)
-        return Decoded(
-            kind, module, {k: float(v) for k, v in values.items()}, float(msg.timestamp or 0.0)
-        )
+        values = {
+            k: float(v) for k, v in dbmsg.decode(data, decode_choices=False, scaling=True).items()
+        }
+        if kind == "state":  # the status bits, one signal each in the DBC, as one status byte
+            values["status"] = float(
+                sum(int(flag) for name, flag in STATUS_SIGNALS.items() if values.pop(name))
+            )
+        return Decoded(kind, module, values, float(msg.timestamp or 0.0))
     except Exception as err:  # anything a hostile frame can provoke
         return BadFrame(f"undecodable: {err}", int(getattr(msg, "arbitration_id", -1) or -1))
 
@@ -111,7 +116,6 @@ def _clip(x: float, lo: float, hi: float) -> float:
 # --- onboard side ----------------------------------------------------------------------------
 
 
-N_MOTOR_FRAMES = N_MODULES // CMD_GROUP
 MOTOR_CMD_IDS = range(ID_MOTOR_CMD, ID_MOTOR_CMD + N_MOTOR_FRAMES)
 # identifiers only the onboard service transmits: one it did not send is a foreign command
 COMMAND_IDS = frozenset((ID_HEARTBEAT, *MOTOR_CMD_IDS))
@@ -233,7 +237,7 @@ def encode_state(
             {
                 "encoder_angle": _clip(angle_rad, -214748.0, 214748.0),
                 "motor_velocity": _clip(velocity_rad_s, -327.67, 327.67),
-                "status": status & 0xFF,
+                **{name: int(bool(status & flag)) for name, flag in STATUS_SIGNALS.items()},
                 "counter": counter & 0xFF,
             }
         ),

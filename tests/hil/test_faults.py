@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from onboard.bus import codec
-from onboard.bus.dbc_gen import ID_STATE
+from onboard.constants import ID_STATE
 from onboard.telemetry import latest_run
 from sim.hil import run_hil
 

@@ -12,15 +12,16 @@ from onboard.bus import codec
 from onboard.bus.dbc_gen import generate
 from onboard.bus.tcphub import Hub, TcpHubBus
 from onboard.bus.transport import BusConfig, open_bus
+from onboard.constants import HOLD_VELOCITY, N_MOTOR_FRAMES
 
 
 def test_dbc_is_generated_and_in_sync():
     path = Path(codec.__file__).with_name("superball.dbc")
-    assert path.read_text() == generate(), (
+    assert path.read_bytes().decode() == generate(), (  # cantools writes CRLF line ends
         "run: python -m onboard.bus.dbc_gen > onboard/bus/superball.dbc"
     )
-    assert len(codec.database().messages) == 2 + codec.N_MOTOR_FRAMES + 3 * 24
-    assert codec.N_MOTOR_FRAMES == 8
+    assert len(codec.database().messages) == 2 + N_MOTOR_FRAMES + 3 * 24
+    assert N_MOTOR_FRAMES == 8
 
 
 def test_worst_case_bus_load_is_under_half():
@@ -43,10 +44,26 @@ def test_round_trips():
     vals = {}
     for fr in frames:
         vals.update(codec.decode(fr).values)
-    assert vals["velocity_00"] == codec.HOLD_VELOCITY and abs(vals["velocity_03"] - 0.3) < 0.01
+    assert vals["velocity_00"] == HOLD_VELOCITY and abs(vals["velocity_03"] - 0.3) < 0.01
     hb = codec.decode(codec.encode_heartbeat(1, 70000, 3))
     assert hb.kind == "heartbeat" and hb.values["tick"] == 70000 % 65536
     assert codec.decode(codec.encode_estop(True)).values["active"] == 1
+    assert codec.decode(codec.encode_state(5, 0.0, 0.0, 0b1010001, 0)).values["status"] == 0b1010001
+
+
+def test_third_party_decoders_see_named_values():
+    """cantools' own decoding (what ``cantools decode`` prints) names the hold sentinel, the
+    heartbeat state and each status bit."""
+    db = codec.database()
+    frames = codec.encode_motor_cmds(np.full(24, 0.5), np.arange(24) == 0, 3)
+    cmd = db.decode_message(frames[0].arbitration_id, bytes(frames[0].data))
+    assert str(cmd["velocity_00"]) == "HOLD" and cmd["velocity_01"] == 0.5
+    hb = codec.encode_heartbeat(2, 9, 0)
+    assert str(db.decode_message(hb.arbitration_id, bytes(hb.data))["state"]) == "HOLD"
+    st = codec.encode_state(3, 1.0, 0.0, 0b10001, 7)
+    bits = db.decode_message(st.arbitration_id, bytes(st.data))
+    assert bits["motor_enabled"] == 1 and bits["estop_latched"] == 1 and bits["fault_imu"] == 0
+    assert db.get_message_by_name("STATE_03").cycle_time == 20
 
 
 def test_out_of_range_and_nan_values_are_clipped_not_raised():

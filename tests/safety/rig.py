@@ -22,8 +22,8 @@ import numpy as np
 
 from onboard.bundle import Bundle, load_bundle
 from onboard.bus import codec
-from onboard.bus.dbc_gen import CMD_GROUP, N_MODULES
 from onboard.config import parse_config
+from onboard.constants import CMD_GROUP, HOLD_VELOCITY, N_MODULES
 from onboard.service import Service
 from onboard.spool import SpoolParams
 
@@ -182,5 +182,5 @@ def motor_velocities(frames: list[Any]) -> tuple[np.ndarray, np.ndarray]:
         for name, x in d.values.items():
             if name.startswith("velocity_"):
                 v[int(name[len("velocity_") :])] = x
-    hold = v <= codec.HOLD_VELOCITY + 1e-6
+    hold = v <= HOLD_VELOCITY + 1e-6
     return np.where(hold, 0.0, v), hold

@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from onboard.bus import codec
-from onboard.bus.dbc_gen import ID_MOTOR_CMD, ID_STATE
 from onboard.bus.transport import BusConfig
 from onboard.busio import BusIO
 from onboard.calibration_file import load_calibration
+from onboard.constants import HOLD_VELOCITY, ID_MOTOR_CMD, ID_STATE, N_MOTOR_FRAMES
 from onboard.controller import Controller, TickInput
 from onboard.safety import Bounds, FaultKind
 from onboard.sensing import SensorTable
@@ -180,12 +180,12 @@ def check_sequence(steps, seed) -> dict[str, int]:
         # what goes on the bus: hold in every slot when holding, the velocities otherwise
         sent = {}
         for f in codec.encode_motor_cmds(v, np.full(24, out.hold), k):
-            assert f.arbitration_id - ID_MOTOR_CMD in range(codec.N_MOTOR_FRAMES)
+            assert f.arbitration_id - ID_MOTOR_CMD in range(N_MOTOR_FRAMES)
             sent.update(codec.decode(f).values)
         for i in range(24):
             x = sent[f"velocity_{i:02d}"]
             if out.hold:
-                assert x == codec.HOLD_VELOCITY
+                assert x == HOLD_VELOCITY
             else:
                 assert abs(x - v[i]) <= 0.005 + 1e-9
     return counts

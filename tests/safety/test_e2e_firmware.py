@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from onboard.bus import codec, e2e
-from onboard.bus.dbc_gen import ID_ESTOP, ID_HEARTBEAT, ID_MOTOR_CMD, ONBOARD_SOURCE
+from onboard.constants import ID_ESTOP, ID_HEARTBEAT, ID_MOTOR_CMD, N_MOTOR_FRAMES, ONBOARD_SOURCE
 from sim.module_firmware import CMD_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, ModuleFirmware
 
 
@@ -60,7 +60,7 @@ def test_modules_take_the_services_commands():
     fw = ModuleFirmware()
     assert fw.stopped(0.0).all()  # nothing heard yet
     for k in range(10):
-        assert _run(fw, 0.02 * k, k) == codec.N_MOTOR_FRAMES
+        assert _run(fw, 0.02 * k, k) == N_MOTOR_FRAMES
     assert not fw.stopped(0.18).any() and np.allclose(fw.omega_cmd, 2.0)
 
 

@@ -1,0 +1,69 @@
+"""Issue 19, findings 2 and 3: the demo's raw bus log opened with the CAN world's own tools. It
+replays with python-can at its recorded speed (``can.LogReader`` + ``can.MessageSync``, what
+``python -m can.player`` does), on one monotonic clock, with the service's own frames marked as
+transmitted, every frame the service saw or sent is in it, and cantools decodes every frame
+against the DBC with the hold sentinel and the heartbeat state shown by name."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from onboard.bus import codec
+from onboard.bus.codec import COMMAND_IDS
+from onboard.telemetry import latest_run
+from sim.hil import run_hil
+
+BUNDLE = str(Path(__file__).resolve().parents[2] / "models" / "gps-sync-flat-normal")
+
+
+@pytest.fixture(scope="module")
+def demo_log(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("demo")
+    res = run_hil(seconds=2.0, bundle=BUNDLE, transport="tcp", out_dir=out)
+    return latest_run(out / "telemetry") / "bus.log", res.service
+
+
+def test_the_log_is_on_one_clock_with_tx_marked_and_complete(demo_log):
+    path, summary = demo_log
+    frames = list(can.LogReader(str(path)))
+    stamps = [f.timestamp for f in frames]
+    assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False)), "one monotonic clock"
+    assert 1.9 <= stamps[-1] - stamps[0] <= 2.1, (stamps[0], stamps[-1])
+    tx = [f for f in frames if not f.is_rx]
+    assert tx and all(f.arbitration_id in COMMAND_IDS for f in tx), "the service's frames are TX"
+    assert all(f.arbitration_id not in COMMAND_IDS for f in frames if f.is_rx)
+    assert summary["bus_log_dropped"] == 0
+    assert len(tx) == summary["frames_out"] and len(frames) - len(tx) == summary["frames_in"]
+    assert {f.channel for f in frames} == {"tcp"}  # the interface: the hub's port is not a name
+
+
+def test_the_log_replays_at_recorded_speed_and_decodes_by_name(demo_log):
+    path, _ = demo_log
+    db = codec.database()
+    sent = 0
+    names: set[str] = set()
+    with (
+        can.Bus(interface="virtual", channel="replay", receive_own_messages=False) as tx,
+        can.Bus(interface="virtual", channel="replay") as rx,
+    ):
+        t0 = time.perf_counter()
+        for msg in can.MessageSync(can.LogReader(str(path)), timestamps=True):
+            tx.send(msg)
+            sent += 1
+            got = rx.recv(timeout=1.0)
+            assert got is not None and got.arbitration_id == msg.arbitration_id
+            decoded = db.decode_message(got.arbitration_id, bytes(got.data), decode_choices=True)
+            names |= {
+                f"{k.split('_')[0]}={v}" for k, v in decoded.items() if not isinstance(v, int | float)
+            }
+        wall = time.perf_counter() - t0
+    recorded = [f.timestamp for f in can.LogReader(str(path))]
+    assert sent == len(recorded)
+    span = recorded[-1] - recorded[0]
+    assert 0.9 * span <= wall <= 1.5 * span + 0.5, (wall, span)  # paced by the recorded stamps
+    assert "velocity=HOLD" in names, "the hold sentinel decodes as its named value"
+    assert {"state=INIT", "state=RUN"} <= names, "the heartbeat states decode by name"
