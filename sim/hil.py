@@ -325,21 +325,24 @@ def plot_track(res: HilResult, start: np.ndarray, path: Path, title: str) -> Non
 
     tr = np.array(res.track_xy)
     fig, ax = plt.subplots(figsize=(5, 5))
-    ax.plot(tr[:, 0], tr[:, 1], "k-", lw=1.2, label="CoM")
-    ax.plot(*start, "ko")
+    ax.plot(tr[:, 0], tr[:, 1], "k-", lw=1.2, label="CoM track")
+    ax.plot(*start, "ko", label="start")
     L = max(1.0, abs(res.distance_m) * 1.2)
+    tip = start + L * np.array([math.cos(res.heading_world_rad), math.sin(res.heading_world_rad)])
+    # the heading as a plotted line (so the axes' limits include it) with an arrow head on it
+    ax.plot(*np.array([start, tip]).T, color="tab:blue", lw=1, label="commanded heading")
     ax.annotate(
-        "",
-        xy=(
-            start[0] + L * math.cos(res.heading_world_rad),
-            start[1] + L * math.sin(res.heading_world_rad),
-        ),
-        xytext=tuple(start),
-        arrowprops={"arrowstyle": "->", "color": "tab:blue"},
-    )
+        "", xy=tuple(tip), xytext=tuple(start + 0.9 * (tip - start)),
+        arrowprops={"arrowstyle": "-|>", "color": "tab:blue"},
+    )  # fmt: skip
     ax.set_aspect("equal", adjustable="datalim")
+    ax.margins(0.08)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
     ax.set_title(
-        f"{title}\n{res.distance_m:.2f} m along the heading (blue), {res.speed_cm_s:.1f} cm/s, drift {res.drift_deg:.1f} deg",
+        f"{title}\n{res.distance_m:.2f} m along the heading, {res.speed_cm_s:.1f} cm/s, drift {res.drift_deg:.1f} deg",
         fontsize=8,
     )
     fig.tight_layout()

@@ -9,9 +9,10 @@ output, a strip of still frames.
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -106,8 +107,31 @@ def _draw(ax: object, rec: Recording, fr: Frame, track: np.ndarray) -> None:
     ax.set_ylim(com[1] - r, com[1] + r)  # type: ignore[attr-defined]
     ax.set_zlim(com[2] - r, com[2] + r)  # type: ignore[attr-defined]
     ax.set_box_aspect((1, 1, 1))  # type: ignore[attr-defined]
+    for axis in "xyz":
+        getattr(ax, f"set_{axis}label")(f"{axis} (m)", fontsize=7, labelpad=-4)
+    ax.tick_params(labelsize=6, pad=0)  # type: ignore[attr-defined]
     kind = "Delta" if topo.face_type[fr.bottom_face] == DELTA else "Lambda"
-    ax.set_title(f"{rec.title}  t = {fr.time_s:5.1f} s  bottom {kind} {fr.bottom_face}", fontsize=9)  # type: ignore[attr-defined]
+    ax.set_title(  # type: ignore[attr-defined]
+        f"{rec.title}\nt = {fr.time_s:5.1f} s, bottom {kind} {fr.bottom_face}", fontsize=8
+    )
+
+
+def _legend(fig: Any) -> None:
+    """What the colours and markers mean, once per figure."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [
+        Patch(color="tab:blue", alpha=0.6, label="bottom face: Delta"),
+        Patch(color="tab:orange", alpha=0.6, label="bottom face: Lambda"),
+        Line2D([], [], color="0.45", lw=0.8, label="cable"),
+        Line2D([], [], color="k", ls="--", lw=1, label="CoM track"),
+        Line2D([], [], color="k", marker="X", ls="", label="active waypoint"),
+        Line2D([], [], color="tab:green", marker="o", ls="", label="hit"),
+        Line2D([], [], color="tab:red", marker="o", ls="", label="missed"),
+        Line2D([], [], color="0.5", marker="o", ls="", label="pending"),
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=7, frameon=False)
 
 
 def render(rec: Recording, out: Path, fps: int = 5) -> Path:
@@ -123,16 +147,18 @@ def render(rec: Recording, out: Path, fps: int = 5) -> Path:
     coms = np.array([f.node_pos_m.mean(axis=0) for f in rec.frames])
     if out.suffix.lower() == ".png":
         idx = np.unique(np.linspace(0, len(rec.frames) - 1, min(6, len(rec.frames))).astype(int))
-        fig = plt.figure(figsize=(3.2 * len(idx), 3.4))
+        fig = plt.figure(figsize=(3.2 * len(idx), 4.0))
         for n, i in enumerate(idx):
             ax = fig.add_subplot(1, len(idx), n + 1, projection="3d")
             _draw(ax, rec, rec.frames[i], coms[: i + 1])
-        fig.tight_layout()
+        fig.tight_layout(rect=(0, 0.1, 1, 1))
+        _legend(fig)
         fig.savefig(out, dpi=80)
         plt.close(fig)
         return out
-    fig = plt.figure(figsize=(5, 5))
-    ax = fig.add_subplot(projection="3d")
+    fig = plt.figure(figsize=(5, 5.6))
+    ax = fig.add_axes((0.0, 0.12, 1.0, 0.85), projection="3d")
+    _legend(fig)
 
     def update(i: int) -> list[object]:
         _draw(ax, rec, rec.frames[i], coms[: i + 1])
@@ -142,6 +168,36 @@ def render(rec: Recording, out: Path, fps: int = 5) -> Path:
     anim.save(out, writer=PillowWriter(fps=fps), dpi=70)
     plt.close(fig)
     return out
+
+
+def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray], str]:
+    """What drives the rendered robot: a bundle, policy or QuickStep through the toolchain's
+    controllers (the same path as ``toolchain eval``: true state, the goal from the waypoints),
+    or, with none of them, random shapes (a new one every 2 s)."""
+    b = ep.cfg.robot.b
+    if a.bundle or a.policy or a.quickstep:
+        from toolchain.controllers import from_spec  # the rollout path; only for these options
+
+        if a.bundle:
+            spec: tuple[str, object] = ("bundle", str(a.bundle))
+        elif a.policy:
+            spec = ("onnx", Path(a.policy).read_bytes())
+        else:
+            spec = ("quickstep-json", str(a.quickstep))
+        ctrl = from_spec(spec, b)
+        ctrl.reset()
+        name = Path(a.bundle).name if a.bundle else Path(a.policy or a.quickstep).stem
+        return (lambda step: ctrl.decide(step, ep.goal_direction()).target_rest_m), name
+    rng = np.random.default_rng(a.seed)
+    shape = {"u": rng.uniform(0.3, 0.7, 24) * b, "n": 0}
+
+    def random_shapes(_: object) -> np.ndarray:
+        shape["n"] += 1
+        if shape["n"] % 20 == 0:
+            shape["u"] = rng.uniform(0.3, 0.7, 24) * b
+        return np.asarray(shape["u"])
+
+    return random_shapes, "random shapes"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,21 +222,20 @@ def main(argv: list[str] | None = None) -> int:
         "--every", type=cli.integer(1, 1000), default=2, help="keep every n-th control step"
     )
     p.add_argument("--out", type=Path, default=Path("out/rollout.gif"), help=".gif or .png")
+    who = p.add_mutually_exclusive_group()
+    who.add_argument(
+        "--bundle", type=cli.bundle_dir, help="drive the robot with a bundle's policy (true state)"
+    )
+    who.add_argument("--policy", type=cli.existing_file, help="drive it with a policy .onnx")
+    who.add_argument("--quickstep", type=cli.existing_file, help="drive it with a QuickStep JSON")
     a = p.parse_args(argv)
     ep = Episode(SimConfig(system=system(a.system)), terrains.make(a.terrain, a.seed, a.slope))
     ep.reset(a.seed)
-    rng = np.random.default_rng(a.seed)
-    b = ep.cfg.robot.b
-    shape = {"u": rng.uniform(0.3, 0.7, 24) * b, "n": 0}
-
-    def random_shapes(_: object) -> np.ndarray:  # a new random shape every 2 s
-        shape["n"] += 1
-        if shape["n"] % 20 == 0:
-            shape["u"] = rng.uniform(0.3, 0.7, 24) * b
-        return shape["u"]
-
-    rec = record(ep, random_shapes, a.seconds, a.every)
-    rec = Recording(rec.frames, rec.waypoints, rec.events, rec.terrain, f"{a.terrain}/{a.system}")
+    drive, name = _driver(a, ep)
+    rec = record(ep, drive, a.seconds, a.every)
+    rec = Recording(
+        rec.frames, rec.waypoints, rec.events, rec.terrain, f"{name}, {a.terrain}/{a.system}"
+    )
     print(f"wrote {render(rec, a.out)}")
     return 0
 

@@ -265,7 +265,23 @@ def plot_tracks(
         ax.tick_params(labelsize=6)
     for ax in axes.ravel()[k:]:
         ax.axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("x (m)", fontsize=7)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("y (m)", fontsize=7)
+    from matplotlib.lines import Line2D
+
+    fig.legend(
+        handles=[
+            Line2D([], [], color="k", lw=1, label="CoM track"),
+            Line2D([], [], color="k", marker="o", ls="", ms=4, label="start"),
+            Line2D([], [], color="0.7", ls=":", label="waypoint sequence"),
+            Line2D([], [], color="tab:green", marker="o", ls="", label="waypoint hit"),
+            Line2D([], [], color="tab:red", marker="x", ls="", label="waypoint missed"),
+        ],
+        loc="lower center", ncol=5, fontsize=8, frameon=False,
+    )  # fmt: skip
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     fig.savefig(out, dpi=90)
     plt.close(fig)
