@@ -73,6 +73,7 @@ class BusIO:
         self.send_errors = 0
         self.recv_errors = 0
         self.frames_in = 0
+        self.saturated_values = 0  # of rejected_values: saturated IMU readings (impacts)
         self.frames_out = 0
         self.last_error = ""
         self._next_open = 0.0
@@ -144,7 +145,13 @@ class BusIO:
         reason = self.table.update(d, self.stamp(d))
         if reason is not None:
             self.rejected_values += 1
-            self.rl.warning("value:" + reason.split(":")[0], "bus: rejected value: %s", reason)
+            if reason.endswith("saturated"):
+                # expected: a bar end striking the ground saturates its IMU for a sample or two
+                # (a sensor that stays saturated goes stale and faults in the watchdog)
+                self.saturated_values += 1
+                self.rl.log(logging.INFO, "saturated", "bus: rejected value: %s", reason)
+            else:
+                self.rl.warning("value:" + reason.split(":")[0], "bus: rejected value: %s", reason)
 
     def poll(self, timeout_s: float = 0.0) -> Any:
         """Receive one frame (waiting up to ``timeout_s``), process it and return it, or None."""

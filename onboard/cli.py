@@ -8,12 +8,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
 EXIT_ERROR, EXIT_USAGE = 1, 2
+# set to 1: every program stops, with status 0, right after its arguments parsed (the README test
+# runs each documented command this far: tests/test_readme.py)
+PARSE_ONLY_ENV = "SUPERBALL_PARSE_ONLY"
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
@@ -41,6 +45,12 @@ class ArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+    def parse_args(self, args: Any = None, namespace: Any = None) -> Any:
+        ns = super().parse_args(args, namespace)
+        if os.environ.get(PARSE_ONLY_ENV) == "1":
+            self.exit(0, f"{self.prog}: arguments parsed ({PARSE_ONLY_ENV}=1)\n")
+        return ns
 
 
 class UsageError(Exception):

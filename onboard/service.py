@@ -389,6 +389,8 @@ class Service:
             "foreign_frames": self.table.foreign_frames,
             "frames_in": self.io.frames_in,
             "frames_out": self.io.frames_out,
+            "rejected_values": self.io.rejected_values,
+            "saturated_values": self.io.saturated_values,
             "bus_log_dropped": self.telemetry.dropped_frames,
             "telemetry_faults": self.telemetry.faults,
             "pid_tick_p50_ms": pct(self.compute_s, 0.5),

@@ -58,7 +58,9 @@ def test_the_log_replays_at_recorded_speed_and_decodes_by_name(demo_log):
             assert got is not None and got.arbitration_id == msg.arbitration_id
             decoded = db.decode_message(got.arbitration_id, bytes(got.data), decode_choices=True)
             names |= {
-                f"{k.split('_')[0]}={v}" for k, v in decoded.items() if not isinstance(v, int | float)
+                f"{k.split('_')[0]}={v}"
+                for k, v in decoded.items()
+                if not isinstance(v, int | float)
             }
         wall = time.perf_counter() - t0
     recorded = [f.timestamp for f in can.LogReader(str(path))]
