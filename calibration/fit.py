@@ -90,11 +90,16 @@ LAYER_FLOOR_M_PER_RAD = 1e-6  # relative errors are taken against at least this 
 def layer_precision(
     thetas: list[np.ndarray], lengths: list[np.ndarray]
 ) -> tuple[float, np.ndarray]:
-    """How well the spool fits know their layering term: the measurement sigma pooled over every
-    spool's residuals (one rule, one technician), and per spool the 1-sigma standard error of
-    kappa relative to the fitted kappa (``sigma sqrt((X'X)^-1)_kk / kappa``, inf below 4 points).
-    The wizard measures more rounds until ``LAYER_SIGMAS`` of it fit in its tolerance."""
-    rss, dof = 0.0, 0
+    """How well the spool fits know their layering term: the measurement sigma pooled over the
+    spools (one rule, one technician), and per spool the 1-sigma standard error of kappa
+    relative to the fitted kappa (``sigma sqrt((X'X)^-1)_kk / kappa``, inf below 4 points). The
+    wizard measures more rounds until ``LAYER_SIGMAS`` of it fit in its tolerance.
+
+    The pooled sigma is the median of the spools' own residual variances (each spool's rss over
+    its degrees of freedom): a misread length makes its own spool's fit fail (``fit_spool``),
+    and must not inflate every other spool's uncertainty, as pooling all residuals did (one
+    25 mm outlier: 900 % on every spool)."""
+    variances: list[float] = []
     per: list[tuple[float, float] | None] = []
     for th_in, y_in in zip(thetas, lengths, strict=True):
         th, y = _finite_points(th_in, y_in)
@@ -102,10 +107,10 @@ def layer_precision(
             per.append(None)
             continue
         x, coef = _solve(th, y)
-        rss += float(np.sum((x @ coef - y) ** 2))
-        dof += len(th) - 3
+        variances.append(float(np.sum((x @ coef - y) ** 2)) / (len(th) - 3))
         per.append((float(np.linalg.pinv(x.T @ x)[2, 2]), float(coef[2])))
-    sigma = math.sqrt(rss / dof) if dof else math.nan
+    dof = len(variances)
+    sigma = math.sqrt(float(np.median(variances))) if dof else math.nan
     rel = np.array(
         [
             math.inf

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import json
 import logging
 import math
 import sys
@@ -40,12 +39,13 @@ from calibration.fit import (
     MotorFit,
     SpoolFit,
     fit_motor,
-    fit_spool,
     layer_precision,
     pid_gains,
 )
 from calibration.link import PERIOD_S, LinkError, RobotLink
-from calibration.prompts import NoAnswer, Prompter, load_answers, parse_number, parse_text
+from calibration.prompts import NoAnswer, Prompter, load_answers, parse_text
+from calibration.spools import POSITIONS_M, fit_all, measure_spools, remeasure, spool_points
+from calibration.state import State
 from onboard import cli
 from onboard.calibration_file import (
     NOMINAL_PID,
@@ -65,48 +65,11 @@ from onboard.spool import N_SPOOLS, SpoolParams
 log = logging.getLogger("calibration")
 
 EXIT_OK, EXIT_USAGE, EXIT_BUS, EXIT_REFUSED = 0, 2, 3, 4
-POSITIONS_M = (1.38, 0.98, 0.62)  # nominal-model rest lengths the spools are turned to
-# (inside the travel of a spool whose radius or offset is 10 % / 20 mm off nominal)
 STATUS_ESTOP = int(Status.ESTOP_LATCHED)
-LENGTH_RANGE_MM = (200.0, 2500.0)
 WAVE_AMPLITUDE_M, WAVE_PERIOD_S = 0.05, 8.0  # tracking test
 STILL_GYRO_RAD_S = 0.2  # a face recording with any module turning faster is retaken
 FACES_SECTION = "## Bottom-triangle data"  # report.md heading of step 6
 MIN_TURNED_ACCURACY = 0.9  # of the recorded samples, by the shipped rows turned alone
-
-
-def round_positions(r: int) -> list[int]:
-    """The positions of round ``r`` in the order measured: back and forth, so repeats are
-    independent."""
-    order = list(range(len(POSITIONS_M)))
-    return order if r % 2 == 0 else order[::-1]
-
-
-class State:
-    """What is done so far, saved as JSON after every answer."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.data: dict[str, Any] = {"version": 1, "measurements": [], "steps": {}}
-
-    def load(self) -> bool:
-        try:
-            d = json.loads(self.path.read_text())
-        except (OSError, json.JSONDecodeError):
-            return False
-        if d.get("version") != 1:
-            return False
-        self.data = d
-        return True
-
-    def save(self) -> None:
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.data, indent=1))
-        tmp.replace(self.path)
-
-    @property
-    def measurements(self) -> list[dict[str, Any]]:
-        return self.data["measurements"]  # type: ignore[no-any-return]
 
 
 def _module_list(ms: Any) -> str:
@@ -158,114 +121,6 @@ def bus_check(link: Any, ui: Prompter) -> None:
 
 class BusProblem(RuntimeError):
     pass
-
-
-def _spool_points(
-    state: State, before_round: int | None = None
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    rows = [x for x in state.measurements if before_round is None or x["repeat"] < before_round]
-    th = [np.array([x["theta_rad"] for x in rows if x["module"] == m]) for m in range(N_SPOOLS)]
-    y = [np.array([x["length_m"] for x in rows if x["module"] == m]) for m in range(N_SPOOLS)]
-    return th, y
-
-
-def measure_spools(
-    link: Any,
-    ui: Prompter,
-    state: State,
-    repeats: int,
-    tolerance: float = 0.0,
-    max_repeats: int = 0,
-) -> None:
-    """Step 2: turn the spools to each position, ask the 24 lengths; ``repeats`` rounds, then
-    (``tolerance`` > 0) more rounds of the spools whose layering term is not yet known to within
-    ``tolerance`` (``LAYER_SIGMAS`` standard errors, ``calibration.fit.layer_precision``), up to
-    ``max_repeats`` rounds in all; the technician may stop after the first ``repeats``."""
-    ui.say("\n== Step 2/6: spool model ==")
-    ui.say(
-        "  At each position, measure every cable from the mark at its spool exit to the centre "
-        "of its end loop, pulled straight by hand, in millimetres (steel rule, to 0.5 mm)."
-    )
-    nominal = SpoolParams.nominal()
-    done = {(m["position"], m["repeat"], m["module"]) for m in state.measurements}
-    steps = state.data["steps"]
-    r = 0
-    while r < max(repeats, max_repeats if tolerance > 0 else 0):
-        modules = list(range(N_SPOOLS))
-        if r >= repeats:
-            sigma, rel = layer_precision(*_spool_points(state, before_round=r))
-            spread = LAYER_SIGMAS * rel
-            modules = [int(m) for m in np.flatnonzero(spread > tolerance)]
-            worst = int(np.argmax(spread))
-            if not modules:
-                ui.say(
-                    f"\n  layering known to within {100 * spread.max():.1f} % on every spool "
-                    f"({LAYER_SIGMAS:.0f} standard errors; measurements scatter "
-                    f"{1000 * sigma:.2f} mm): enough"
-                )
-                break
-            if "more_rounds" not in steps:
-                # rounds each spool needs: the standard error falls as 1/sqrt(rounds)
-                need = np.minimum(np.ceil(r * (spread / tolerance) ** 2), max_repeats) - r
-                more = int(need.max())
-                lengths = int(len(POSITIONS_M) * need[need > 0].sum())
-                ui.say(
-                    f"\n  After {r} rounds the layering term is known to within "
-                    f"{100 * spread.max():.1f} % (module {worst:02d}; {LAYER_SIGMAS:.0f} standard "
-                    f"errors, measurements scatter {1000 * sigma:.2f} mm); {len(modules)} spools "
-                    f"are above the {100 * tolerance:.1f} % tolerance. About {more} more rounds "
-                    f"of those spools (~{lengths} lengths) would bring every spool within it. "
-                    "The other parameters are already known far better; without more rounds "
-                    "the calibration is still usable."
-                )
-                steps["more_rounds"] = ui.yes("more", "Measure the layering further?")
-                state.save()
-            if not steps["more_rounds"]:
-                break
-            ui.say(
-                f"\n  Round {r + 1}: {len(modules)} spools above {100 * tolerance:.1f} % "
-                f"(worst {100 * spread.max():.1f} %, module {worst:02d})"
-            )
-        for k, p in enumerate(round_positions(r)):
-            ask = [m for m in modules if (p, r, m) not in done]
-            if not ask:
-                continue
-            ui.say(
-                f"\n  Round {r + 1}, position {k + 1}/{len(POSITIONS_M)}: turning the spools "
-                f"(nominal {POSITIONS_M[p]:.2f} m) ..."
-            )
-            # a fresh spot each repeat, at most 2.45 rad from the position (the travel's margin)
-            shift = 0.7 * (r % 4) + 0.35 * ((r // 4) % 2)
-            target = nominal.angle(np.full(N_SPOOLS, POSITIONS_M[p])) + shift
-            reached = link.move_to(target)
-            for m in ask:
-                mm = ui.ask(
-                    f"length.p{p}.r{r}.m{m:02d}",
-                    f"    cable of module {m:02d}: length in mm",
-                    parse_number(*LENGTH_RANGE_MM, "mm"),
-                )
-                state.measurements.append(
-                    {
-                        "position": p,
-                        "repeat": r,
-                        "module": m,
-                        "theta_rad": float(reached[m]),
-                        "length_m": mm / 1000.0,
-                    }
-                )
-                state.save()
-        r += 1
-    else:
-        if tolerance > 0 and r > repeats:
-            _, rel = layer_precision(*_spool_points(state))
-            ui.say(
-                f"\n  stopped after {r} rounds (--max-repeats): layering known to within "
-                f"{100 * LAYER_SIGMAS * rel.max():.1f} %"
-            )
-
-
-def fit_all(state: State) -> list[SpoolFit]:
-    return [fit_spool(th, y) for th, y in zip(*_spool_points(state), strict=True)]
 
 
 def motor_response(link: Any, ui: Prompter) -> tuple[list[MotorFit], np.ndarray, np.ndarray]:
@@ -474,7 +329,7 @@ def write_report(
         "| tracking RMS mm |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    sigma, rel = layer_precision(*_spool_points(state))
+    sigma, rel = layer_precision(*spool_points(state))
     for m in range(N_SPOOLS):
         f, mo, g = fits[m], motors[m] if motors else None, gains[m] if gains else None
         rows.append(
@@ -639,7 +494,7 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
             else f"after {len(state.measurements)} lengths"
         )
         if not ui.yes("resume", f"A previous run stopped {where}. Resume it?"):
-            state.data = {"version": 1, "measurements": [], "steps": {}}
+            state.data = State.empty()
     if "robot" not in state.data:
         state.data["robot"] = ui.ask("robot", "Robot name", parse_text, "SBv2")
     if not ui.yes("ready", "Ready to start?"):
@@ -647,6 +502,13 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
         return EXIT_OK
     state.save()
     cfg = load_config(a.config)
+    if a.config is None:
+        ui.say(
+            f"  No --config given: listening on an in-process {cfg.bus.interface} bus, not on the "
+            "robot's (for the robot: --config /etc/superball/service.toml)."
+        )
+    else:
+        ui.say(f"  Bus: {cfg.bus.interface} {cfg.bus.channel} (from {a.config})")
     link = RobotLink(cfg).start()
     try:
         written = state.data["steps"].get("calibration_file")
@@ -656,10 +518,10 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
                 ui.say(f"\n  steps 2-5 done before: {written}")
                 return _faces_step(a, ui, link, state, cfg)
             measure_spools(link, ui, state, a.repeats, a.layer_tolerance, a.max_repeats)
+            fits = _fit_or_remeasure(link, ui, state)
         except (BusProblem, LinkError) as err:
             ui.say(f"\n  STOP: {err}")
             return EXIT_BUS
-        fits = fit_all(state)
         problems = [f"module {m}: {'; '.join(f.problems)}" for m, f in enumerate(fits) if not f.ok]
         motors, _, _ = motor_response(link, ui)
         problems += [
@@ -724,6 +586,27 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
             return EXIT_BUS
     finally:
         link.close()
+
+
+def _fit_or_remeasure(link: RobotLink, ui: Prompter, state: State) -> list[SpoolFit]:
+    """The spool fits; while some are refused, offer to measure only those spools again (their
+    earlier lengths are kept in the progress file under ``replaced``)."""
+    while True:
+        fits = fit_all(state)
+        bad = [m for m, f in enumerate(fits) if not f.ok]
+        if not bad:
+            return fits
+        ui.say("\n  The spool model does not fit on modules " + _module_list(bad) + ":")
+        for m in bad:
+            ui.say(f"    - module {m}: {'; '.join(fits[m].problems)}")
+        qid = "remeasure." + ".".join(f"{m:02d}" for m in bad)
+        n = sum(1 for x in state.measurements if x["module"] in bad)
+        if not ui.yes(qid, f"Measure only these spools again ({n} lengths)?"):
+            return fits
+        state.data.setdefault("replaced", []).extend(
+            x for x in state.measurements if x["module"] in bad
+        )
+        remeasure(link, ui, state, bad)
 
 
 def _faces_step(

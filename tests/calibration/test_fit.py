@@ -60,3 +60,20 @@ def test_pid_rule_gives_the_phase_margin_it_promises(tau):
     assert ki == pytest.approx(kp * kp / 40)
     assert kd == 0.0
     assert pid_gains(0.08, 0.02)[0] < pid_gains(0.03, 0.02)[0]  # slower motor, lower gain
+
+
+def test_one_misread_spool_does_not_inflate_the_others_layering_uncertainty():
+    """Issue 19: pooling every spool's residuals made one 25 mm outlier give every spool a
+    layering uncertainty of several hundred percent."""
+    from calibration.fit import layer_precision
+
+    rng = np.random.default_rng(0)
+    th = np.tile(np.array([10.0, 55.0, 95.0]), 4) + rng.uniform(0, 2, 12)
+    clean = [1.5 - 0.0089 * th - 0.5 * 1.2e-5 * th**2 + rng.normal(0, 3e-4, 12) for _ in range(24)]
+    sigma0, rel0 = layer_precision([th] * 24, clean)
+    bad = [y.copy() for y in clean]
+    bad[9][4] += 0.025
+    sigma, rel = layer_precision([th] * 24, bad)
+    assert abs(sigma - sigma0) < 0.2 * sigma0
+    others = np.delete(rel, 9)
+    assert np.all(others < 1.5 * np.delete(rel0, 9)), others.round(2)

@@ -124,9 +124,14 @@ def test_interrupted_run_resumes_where_it_stopped(tmp_path):
 
 def test_implausible_measurements_are_refused_with_the_reason(tmp_path):
     spools, tau = perturbed_robot(7)
-    # the technician reads cable 9 against the wrong mark once: 25 mm off
+    # the technician reads cable 9 against the wrong mark once: 25 mm off (close enough to the
+    # nominal spool to pass the entry check), and declines to measure it again
     rc, tech = run_wizard(
-        tmp_path, spools, tau, repeats=2, mistakes={"length.p1.r0.m09": ["__offset__25"]}
+        tmp_path,
+        spools,
+        tau,
+        repeats=2,
+        mistakes={"length.p1.r0.m09": ["__offset__25"], "remeasure.09": ["n"]},
     )
     text = "\n".join(tech.transcript)
     assert rc == 4, text[-2000:]
@@ -135,10 +140,59 @@ def test_implausible_measurements_are_refused_with_the_reason(tmp_path):
     assert "Refused" in (tmp_path / "report" / "report.md").read_text()
 
 
+def test_a_refused_spool_is_measured_again_alone(tmp_path):
+    """The same misread; Enter on the offer measures only module 9 again (its 6 lengths), and
+    the calibration is written; the other 138 lengths stand."""
+    spools, tau = perturbed_robot(7)
+    rc, tech = run_wizard(
+        tmp_path, spools, tau, repeats=2, mistakes={"length.p1.r0.m09": ["__offset__25"]}
+    )
+    text = "\n".join(tech.transcript)
+    assert rc == 0, text[-2000:]
+    assert "module 9: RMS residual" in text and "(id remeasure.09)" in text
+    assert tech.answered == 144 + 6
+    again = re.findall(r"\(id length\.p\d\.r\d\.m(\d\d)\)", text)[144:]
+    assert again == ["09"] * 6, again
+    err = _errors(tmp_path / "calibration.toml", spools)
+    assert err["radius_m"][9] < 0.02 and err["length_at_zero_m"][9] < 0.02
+
+
+def test_a_typo_is_caught_against_the_commanded_angle_and_undo_takes_back(tmp_path):
+    """``1e3`` for a cable of about 1385 mm (plausible as a length, not at this spool angle) is
+    refused at once with both numbers; a misread of module 4 that passed is taken back with
+    ``undo`` at the next prompt and measured again; the fits then hold."""
+    spools, tau = perturbed_robot(7)
+    rc, tech = run_wizard(
+        tmp_path,
+        spools,
+        tau,
+        repeats=2,
+        mistakes={
+            "length.p0.r0.m03": ["1e3"],
+            "length.p1.r0.m04": ["__offset__25"],
+            "length.p1.r0.m05": ["undo"],
+            # in round 2 module 7's own fit knows its length: a 25 mm misread is caught too
+            "length.p0.r1.m07": ["__offset__25"],
+        },
+    )
+    text = "\n".join(tech.transcript)
+    assert rc == 0, text[-2000:]
+    assert re.search(r"1000 mm is \d+ mm from the \d+ mm this spool should show", text), text[
+        -3000:
+    ]
+    assert "took back module 04's" in text
+    assert text.count("(id length.p1.r0.m04)") == 2
+    assert text.count("(id length.p0.r1.m07)") == 2 and "25 mm from the" in text
+    assert tech.answered == 144 + 2  # module 4 (taken back) and module 7 (refused) once more
+    assert "REFUSED" not in text
+
+
 def test_more_rounds_measure_only_the_imprecise_spools_until_the_tolerance(tmp_path):
     """Smoke version of the slow test below: a loose tolerance is reached in a few rounds."""
     spools, tau = perturbed_robot(7)
-    rc, tech = run_wizard(tmp_path, spools, tau, repeats=2, layer_tolerance=0.08)
+    rc, tech = run_wizard(
+        tmp_path, spools, tau, repeats=2, layer_tolerance=0.065, mistakes={"more": ["y"]}
+    )
     text = "\n".join(tech.transcript)
     assert rc == 0, text[-2000:]
     assert "After 2 rounds the layering term is known to within" in text
@@ -154,14 +208,14 @@ def test_more_rounds_measure_only_the_imprecise_spools_until_the_tolerance(tmp_p
     assert err["layer_m_per_rad"].max() < 0.08
 
 
-def test_the_technician_may_decline_more_rounds(tmp_path):
+def test_enter_on_more_rounds_declines_them(tmp_path):
+    """Enter takes the default, and the default is no: more rounds can take hours."""
     spools, tau = perturbed_robot(7)
-    rc, tech = run_wizard(
-        tmp_path, spools, tau, repeats=2, layer_tolerance=0.02, mistakes={"more": ["n"]}
-    )
+    rc, tech = run_wizard(tmp_path, spools, tau, repeats=2, layer_tolerance=0.02)
     text = "\n".join(tech.transcript)
     assert rc == 0, text[-2000:]
     assert "above the 2.0 % tolerance. About" in text
+    assert "Measure the layering further? (y/n) [n] (id more)" in text  # answered with Enter
     assert tech.answered == 144  # nothing more asked
     assert (tmp_path / "calibration.toml").exists()
 
@@ -171,7 +225,9 @@ def test_full_wizard_recovers_every_spool_within_2_percent(tmp_path):
     """The issue's target, with the wizard's defaults: 4 rounds, then more rounds of the spools
     whose layering is not yet known to 2 % (3 standard errors)."""
     spools, tau = perturbed_robot(7)
-    rc, tech = run_wizard(tmp_path, spools, tau, repeats=4, layer_tolerance=0.02)
+    rc, tech = run_wizard(
+        tmp_path, spools, tau, repeats=4, layer_tolerance=0.02, mistakes={"more": ["y"]}
+    )
     assert rc == 0
     err = _errors(tmp_path / "calibration.toml", spools)
     assert err["radius_m"].max() < 0.02
