@@ -11,7 +11,6 @@ designed module's reading) as a rotation vector. The nominal file
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 
 from onboard.errors import CalibrationFileError
 from onboard.robot.orientation import matrix_to_rotvec, rotvecs_to_matrices
+from onboard.schema import from_toml
 from onboard.spool import N_SPOOLS, SpoolParams
 
 CALIBRATION_FORMAT_VERSION = 1
@@ -81,82 +81,95 @@ def pid_arrays(gains: tuple[PidGains, ...] | list[PidGains]) -> dict[str, np.nda
     }
 
 
-def _num(d: dict[str, Any], key: str, where: str) -> float:
-    if key not in d:
-        raise CalibrationFileError(f"{where}: missing {key}")
-    v = d[key]
-    if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(float(v)):
-        raise CalibrationFileError(f"{where}: {key} must be a finite number, got {v!r}")
-    return float(v)
+def _finite(where: str, key: str, v: float) -> None:
+    if not math.isfinite(v):
+        raise ValueError(f"{where} {key} must be a finite number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class _SpoolTable:
+    """One ``[[spool]]`` table as the file holds it (``onboard.schema`` checks the types)."""
+
+    module: int
+    radius_m: float
+    layer_m_per_rad: float
+    length_at_zero_m: float
+    kp: float
+    ki: float
+    kd: float
+    max_velocity_rad_s: float
+    residual_m: float = math.nan  # absent: not fitted
+    imu_rotvec_rad: list[Any] | None = None  # checked below: three finite numbers, |v| <= pi
+
+    def __post_init__(self) -> None:
+        w = f"[spool {self.module}]"
+        for key in ("radius_m", "layer_m_per_rad", "length_at_zero_m"):
+            _finite(w, key, getattr(self, key))
+        if not self.residual_m >= 0 and not math.isnan(self.residual_m):
+            raise ValueError(f"{w} residual_m must be >= 0, got {self.residual_m}")
+        if not 0.003 < self.radius_m < 0.03:
+            raise ValueError(f"{w} radius_m {self.radius_m} is implausible (expected 3-30 mm)")
+        if not 0 <= self.layer_m_per_rad < 1e-3:
+            raise ValueError(f"{w} layer_m_per_rad {self.layer_m_per_rad} is implausible")
+        if not 0.5 < self.length_at_zero_m < 3.0:
+            raise ValueError(f"{w} length_at_zero_m {self.length_at_zero_m} is implausible")
+        if self.imu_rotvec_rad is not None:
+            _rotvec(self.imu_rotvec_rad, w)
+        try:
+            self.gains()
+        except CalibrationFileError as err:
+            raise ValueError(f"{w} {err}") from None
+
+    def gains(self) -> PidGains:
+        return PidGains(self.kp, self.ki, self.kd, self.max_velocity_rad_s)
+
+
+@dataclass(frozen=True)
+class _CalibrationTable:
+    format_version: int
+    spool: list[_SpoolTable]
+    date: str = ""
+    robot: str = ""
+
+    def __post_init__(self) -> None:
+        if self.format_version != CALIBRATION_FORMAT_VERSION:
+            raise ValueError(
+                f"format_version {self.format_version!r}, this software reads {CALIBRATION_FORMAT_VERSION}"
+            )
+        if len(self.spool) != N_SPOOLS:
+            raise ValueError(f"needs exactly {N_SPOOLS} [[spool]] tables, found {len(self.spool)}")
+        for i, s in enumerate(self.spool):
+            if s.module != i:
+                raise ValueError(f"[spool {i}] tables must be in module order with module = {i}")
+        imu = sum(s.imu_rotvec_rad is not None for s in self.spool)
+        if imu not in (0, N_SPOOLS):
+            raise ValueError(
+                f"imu_rotvec_rad is given for {imu} of {N_SPOOLS} modules (all or none)"
+            )
 
 
 def parse_calibration(text: str, source: str = "<string>") -> Calibration:
-    """Parse and validate calibration TOML; ``CalibrationFileError`` says what is wrong."""
+    """Parse and validate calibration TOML (``onboard.schema``); ``CalibrationFileError`` says
+    what is wrong."""
     try:
-        doc = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, RecursionError) as err:
-        raise CalibrationFileError(f"{source}: not valid TOML ({err})") from err
-    version = doc.get("format_version")
-    if isinstance(version, bool) or version != CALIBRATION_FORMAT_VERSION:
-        raise CalibrationFileError(
-            f"{source}: format_version {doc.get('format_version')!r}, this software reads {CALIBRATION_FORMAT_VERSION}"
+        doc = from_toml(text, _CalibrationTable, source)
+        spools = doc.spool
+        params = SpoolParams(
+            np.array([s.radius_m for s in spools]),
+            np.array([s.layer_m_per_rad for s in spools]),
+            np.array([s.length_at_zero_m for s in spools]),
         )
-    spools = doc.get("spool")
-    if not isinstance(spools, list) or len(spools) != N_SPOOLS:
-        raise CalibrationFileError(
-            f"{source}: needs exactly {N_SPOOLS} [[spool]] tables, found {len(spools) if isinstance(spools, list) else 0}"
-        )
-    r, k, l0, res, pid, imu = [], [], [], [], [], []
-    for i, s in enumerate(spools):
-        where = f"{source}: spool {i}"
-        module = s.get("module") if isinstance(s, dict) else None
-        if isinstance(module, bool) or module != i:
-            raise CalibrationFileError(f"{where}: tables must be in module order with module = {i}")
-        r.append(_num(s, "radius_m", where))
-        k.append(_num(s, "layer_m_per_rad", where))
-        l0.append(_num(s, "length_at_zero_m", where))
-        res.append(_num(s, "residual_m", where) if "residual_m" in s else float("nan"))
-        if res[-1] < 0:
-            raise CalibrationFileError(f"{where}: residual_m must be >= 0, got {res[-1]}")
-        if not 0.003 < r[-1] < 0.03:
-            raise CalibrationFileError(
-                f"{where}: radius_m {r[-1]} is implausible (expected 3-30 mm)"
-            )
-        if not 0 <= k[-1] < 1e-3:
-            raise CalibrationFileError(f"{where}: layer_m_per_rad {k[-1]} is implausible")
-        if not 0.5 < l0[-1] < 3.0:
-            raise CalibrationFileError(f"{where}: length_at_zero_m {l0[-1]} is implausible")
-        if "imu_rotvec_rad" in s:
-            imu.append(_rotvec(s["imu_rotvec_rad"], where))
-        try:
-            pid.append(
-                PidGains(
-                    _num(s, "kp", where),
-                    _num(s, "ki", where),
-                    _num(s, "kd", where),
-                    _num(s, "max_velocity_rad_s", where),
-                )
-            )
-        except CalibrationFileError as err:
-            raise CalibrationFileError(f"{where}: {err}") from None
-    if imu and len(imu) != N_SPOOLS:
-        raise CalibrationFileError(
-            f"{source}: imu_rotvec_rad is given for {len(imu)} of {N_SPOOLS} modules (all or none)"
-        )
-    try:
-        params = SpoolParams(np.array(r), np.array(k), np.array(l0))
-    except ValueError as err:
-        raise CalibrationFileError(f"{source}: {err}") from err
-    for key in ("date", "robot"):
-        if not isinstance(doc.get(key, ""), str):
-            raise CalibrationFileError(f"{source}: {key} must be a string, got {doc[key]!r}")
+    except ValueError as err:  # ConfigError, or SpoolParams' own check
+        msg = str(err)
+        raise CalibrationFileError(msg if msg.startswith(source) else f"{source}: {msg}") from None
+    imu = [_rotvec(s.imu_rotvec_rad, "") for s in spools if s.imu_rotvec_rad is not None]
     return Calibration(
-        int(doc["format_version"]),
-        str(doc.get("date", "")),
-        str(doc.get("robot", "")),
+        doc.format_version,
+        doc.date,
+        doc.robot,
         params,
-        tuple(pid),
-        np.array(res),
+        tuple(s.gains() for s in spools),
+        np.array([s.residual_m for s in spools]),
         source,
         rotvecs_to_matrices(np.array(imu)) if imu else None,
     )
@@ -171,7 +184,7 @@ def _rotvec(v: Any, where: str) -> np.ndarray:
     a = np.array(v, dtype=np.float64) if ok else np.full(3, np.nan)
     if not np.all(np.isfinite(a)) or np.linalg.norm(a) > math.pi + 1e-4:  # 6-decimal rounding
         raise CalibrationFileError(
-            f"{where}: imu_rotvec_rad must be three finite numbers, a rotation of at most pi "
+            f"{where} imu_rotvec_rad must be three finite numbers, a rotation of at most pi "
             f"rad, got {v!r}"
         )
     return a

@@ -10,13 +10,12 @@ the one a bundle must have been made for.
 from __future__ import annotations
 
 import math
-import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from onboard.bus.transport import BusConfig
 from onboard.robot.layout import REST_MAX_B, REST_MIN_B
+from onboard.schema import from_toml
 
 BAR_LENGTH_M = 1.94  # SBv2 (paper Table 1)
 
@@ -130,54 +129,10 @@ class ServiceConfig:
         check_range("duration_s", self.duration_s, 0.0, 1e7)  # 0: forever; else < 4 months
 
 
-_SECTIONS = {
-    "bus": BusConfig,
-    "robot": RobotConfig,
-    "control": ControlConfig,
-    "limits": LimitsConfig,
-    "files": FilesConfig,
-    "telemetry": TelemetryConfig,
-}
-
-
-def _section(cls: Any, data: Any, name: str) -> Any:
-    if not isinstance(data, dict):
-        raise ValueError(f"[{name}] must be a table")
-    known = {f.name: f for f in fields(cls)}
-    unknown = set(data) - set(known)
-    if unknown:
-        raise ValueError(f"[{name}] has unknown keys {sorted(unknown)}")
-    kwargs = {}
-    for k, v in data.items():
-        default = getattr(cls(), k)
-        if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        if type(v) is not type(default):
-            raise ValueError(f"[{name}] {k} must be {type(default).__name__}, got {v!r}")
-        kwargs[k] = v
-    try:
-        return cls(**kwargs)
-    except ValueError as err:
-        msg = str(err)
-        raise ValueError(msg if msg.startswith("[") else f"[{name}] {msg}") from None
-
-
 def parse_config(text: str) -> ServiceConfig:
-    """Parse service TOML; ``ValueError`` names the bad key."""
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"not valid TOML: {err}") from err
-    unknown = set(doc) - set(_SECTIONS) - {"duration_s"}
-    if unknown:
-        raise ValueError(f"unknown configuration sections {sorted(unknown)}")
-    parts = {name: _section(cls, doc.get(name, {}), name) for name, cls in _SECTIONS.items()}
-    duration = doc.get("duration_s", 0.0)
-    if isinstance(duration, int) and not isinstance(duration, bool):
-        duration = float(duration)
-    if not isinstance(duration, float):
-        raise ValueError(f"duration_s must be a number, got {duration!r}")
-    return ServiceConfig(duration_s=duration, **parts)
+    """Parse service TOML (``onboard.schema``: types, unknown keys, then the ranges above);
+    ``ConfigError`` (a ``ValueError``) names the bad key."""
+    return from_toml(text, ServiceConfig)
 
 
 def load_config(path: str | Path | None) -> ServiceConfig:

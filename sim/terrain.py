@@ -140,6 +140,9 @@ def ascent(
     return Terrain("ascent", h, (x0, y0), s, slope_deg)
 
 
+TERRAINS = ("flat", "rough", "ascent")
+
+
 def make(kind: str, seed: int = 0, slope_deg: float = 25.0) -> Terrain:
     """A terrain by name: "flat", "rough" or "ascent"."""
     kind = kind.lower()

@@ -357,7 +357,11 @@ def _cmd_train(a: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     metrics = train_run(
-        a.config.read_text(), a.out, progress=not a.no_progress, stop_after=a.stop_after
+        a.config.read_text(),
+        a.out,
+        progress=not a.no_progress,
+        stop_after=a.stop_after,
+        source=str(a.config),
     )
     for m in metrics:
         print(

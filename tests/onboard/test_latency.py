@@ -34,7 +34,7 @@ def test_out_of_range_values_are_refused_by_the_config():
     for bad in ("-2", "2000000"):
         with pytest.raises(ValueError, match="cpu_dma_latency_us"):
             parse_config(f"[control]\ncpu_dma_latency_us = {bad}\n")
-    with pytest.raises(ValueError, match="cpu_dma_latency_us must be int"):
+    with pytest.raises(ValueError, match="cpu_dma_latency_us: expected `int`"):
         parse_config('[control]\ncpu_dma_latency_us = "0"\n')
 
 

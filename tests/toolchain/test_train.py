@@ -110,3 +110,25 @@ def test_a_training_config_randomises_the_reality_gap_by_name():
         parse_experiment("[perturb]\nmotr = 1\n")
     with pytest.raises(ValueError, match="table"):
         parse_experiment("perturb = 1\n")
+
+
+def test_a_bad_config_is_one_line_and_makes_no_run_directory(tmp_path):
+    """Issue 19: a wrong type or a negative count used to crash with a traceback after the run
+    directory was made."""
+    for text, says in (
+        ("rollouts = -5\n", "rollouts: expected `int` >= 1"),
+        ('rollouts = "100"\n', "rollouts: expected `int`, got `str`"),
+        ("[cstep]\nt_sub = 0\n", "[cstep] t_sub: expected `int` >= 1"),
+        ('system = "fastt"\n', "system must be one of"),
+        ("iterations = 2.5\n", "iterations: expected `int`, got `float`"),
+    ):
+        cfg = tmp_path / "bad.toml"
+        cfg.write_text(text)
+        r = subprocess.run(
+            [sys.executable, "-m", "toolchain", "train", "--config", str(cfg), "--out",
+             str(tmp_path / "run")],
+            capture_output=True, text=True,
+        )  # fmt: skip
+        assert r.returncode == 1 and r.stderr.count("\n") == 1, r.stderr
+        assert says in r.stderr and str(cfg) in r.stderr, r.stderr
+        assert not (tmp_path / "run").exists()

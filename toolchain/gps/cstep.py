@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.schema import Count, NonNegative, NonNegInt, Positive
 from toolchain.gps.lingauss import condition
 from toolchain.gps.lqg import solve_eta
 from toolchain.gps.reduce import Samples
@@ -19,18 +20,18 @@ from toolchain.gps.reduce import Samples
 
 @dataclass(frozen=True)
 class CStepConfig:
-    components: int = 6
-    min_class_points: int = 60
-    t_sub: int = 20
-    v_star_m_s: float = 0.8
-    w_vertical: float = 0.1
-    sampling_std_b: float = 0.04  # the sampling policy's action noise, units of b
-    step_kl: float = 2.0
-    seed: int = 0
+    components: Count = 6
+    min_class_points: Count = 60
+    t_sub: Count = 20
+    v_star_m_s: Positive = 0.8
+    w_vertical: NonNegative = 0.1
+    sampling_std_b: Positive = 0.04  # the sampling policy's action noise, units of b
+    step_kl: Positive = 2.0
+    seed: NonNegInt = 0
     # the sampling policy p_bar the KL is measured to: "fixed" = N(u_applied, sampling_std_b^2 I);
     # "gmm" = the paper's surrogate (Eq. 13), u | x conditioned from each point's class mixture
     sampling: str = "fixed"
-    gmm_max_iter: int = 100  # EM iterations of the class GMMs at most
+    gmm_max_iter: Count = 100  # EM iterations of the class GMMs at most
 
     def __post_init__(self) -> None:
         if self.sampling not in ("fixed", "gmm"):

@@ -23,7 +23,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from toolchain.gps.cstep import CStepConfig
+from onboard.schema import ConfigError, Count, convert
 from toolchain.gps.train import GpsConfig
 
 RUN_FORMAT_VERSION = 1
@@ -33,44 +33,59 @@ RUN_FORMAT_VERSION = 1
 class Experiment:
     system: str = "normal"
     terrain: str = "flat"
-    iterations: int = 5
-    workers: int | None = None
+    iterations: Count = 5
+    workers: Count | None = None
     # reality-gap randomisation in the rollouts (sim.perturb, docs/robustness.md): a TOML table
     # of name = scale, each drawn anew at every rollout's reset
     perturb: tuple[tuple[str, float], ...] = ()
     gps: GpsConfig = dataclasses.field(default_factory=GpsConfig)
 
+    def __post_init__(self) -> None:
+        from sim.params import SYSTEMS
+        from sim.terrain import TERRAINS
 
-def parse_experiment(text: str) -> Experiment:
-    """TOML -> ``Experiment``; unknown keys are errors that name the key."""
-    doc = tomllib.loads(text)
-    top = {f.name for f in dataclasses.fields(Experiment)} - {"gps"}
-    gps_keys = {f.name for f in dataclasses.fields(GpsConfig)} - {"cstep"}
-    c_keys = {f.name for f in dataclasses.fields(CStepConfig)}
-    exp: dict[str, Any] = {}
-    gps: dict[str, Any] = {}
-    cstep: dict[str, Any] = {}
-    for k, v in doc.items():
-        if k == "perturb":
-            from sim.perturb import Perturbation
+        if self.system not in SYSTEMS:
+            raise ValueError(f"system must be one of {sorted(SYSTEMS)}, got {self.system!r}")
+        if self.terrain not in TERRAINS:
+            raise ValueError(f"terrain must be one of {sorted(TERRAINS)}, got {self.terrain!r}")
 
-            if not isinstance(v, dict):
-                raise ValueError("perturb must be a table of name = scale")
-            pairs = tuple((str(n), float(x)) for n, x in sorted(v.items()))
-            Perturbation.from_pairs(pairs)  # names and scales checked here
-            exp[k] = pairs
-        elif k in top:
-            exp[k] = v
-        elif k in gps_keys:
-            gps[k] = v
-        elif k == "cstep" and isinstance(v, dict):
-            for ck, cv in v.items():
-                if ck not in c_keys:
-                    raise ValueError(f"unknown [cstep] key {ck!r} (known: {sorted(c_keys)})")
-                cstep[ck] = cv
-        else:
-            raise ValueError(f"unknown key {k!r} (known: {sorted(top | gps_keys | {'cstep'})})")
-    return Experiment(**exp, gps=GpsConfig(**gps, cstep=CStepConfig(**cstep)))
+
+@dataclasses.dataclass(frozen=True)
+class _RunKeys:
+    """The experiment TOML's own keys; every other top-level key is a ``GpsConfig`` field (the
+    C-step's in ``[cstep]``)."""
+
+    system: str = "normal"
+    terrain: str = "flat"
+    iterations: Count = 5
+    workers: Count | None = None
+    perturb: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+def parse_experiment(text: str, source: str = "") -> Experiment:
+    """TOML -> ``Experiment`` (``onboard.schema``: types, ranges, unknown keys); a
+    ``ConfigError`` names the key. Checked before a run directory is made."""
+    prefix = f"{source}: " if source else ""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{prefix}not valid TOML ({err})") from None
+    run_keys = {f.name for f in dataclasses.fields(_RunKeys)}
+    gps_keys = {f.name for f in dataclasses.fields(GpsConfig)}
+    unknown = sorted(set(doc) - run_keys - gps_keys)
+    if unknown:
+        known = ", ".join(sorted(run_keys | gps_keys))
+        raise ConfigError(f"{prefix}unknown key {unknown[0]!r} (known: {known})")
+    run = convert({k: v for k, v in doc.items() if k in run_keys}, _RunKeys, source)
+    gps = convert({k: v for k, v in doc.items() if k in gps_keys}, GpsConfig, source)
+    from sim.perturb import Perturbation
+
+    pairs = tuple((str(n), float(x)) for n, x in sorted(run.perturb.items()))
+    try:
+        Perturbation.from_pairs(pairs)  # names and scales checked here
+        return Experiment(run.system, run.terrain, run.iterations, run.workers, pairs, gps)
+    except ValueError as err:
+        raise ConfigError(f"{prefix}{err}") from None
 
 
 def _save_checkpoint(path: Path, net: Any, finished: int, elapsed_s: float) -> None:
@@ -140,16 +155,22 @@ def _without_iterations(text: str) -> dict[str, Any]:
 
 
 def train_run(
-    config_text: str, out: Path, progress: bool = True, stop_after: int | None = None
+    config_text: str,
+    out: Path,
+    progress: bool = True,
+    stop_after: int | None = None,
+    source: str = "",
 ) -> list[dict[str, float]]:
-    """Run (or resume) the experiment in ``out``; returns all iterations' metrics."""
+    """Run (or resume) the experiment in ``out``; returns all iterations' metrics. A config that
+    does not parse (``source``: its file name, for the message) is refused before ``out`` is
+    made."""
     from tqdm import tqdm
 
     from toolchain.gps.policy_net import export_onnx
     from toolchain.gps.train import iteration
     from toolchain.pool import WorldSpec
 
-    exp = parse_experiment(config_text)
+    exp = parse_experiment(config_text, source)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path, ck_path, metrics_path = (
         out / "config.toml",

@@ -15,9 +15,10 @@ import numpy as np
 
 from onboard.robot.layout import build_observation
 from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
+from onboard.schema import Count, NonNegInt, Positive
 from toolchain.gps.cstep import CStepConfig, fit_class_gmms, improve, step_cost
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
-from toolchain.gps.reduce import reduce_rollouts
+from toolchain.gps.reduce import SUBSPACES, reduce_rollouts
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import Rollout, collect
 
@@ -26,23 +27,23 @@ B = 1.94
 
 @dataclass(frozen=True)
 class GpsConfig:
-    rollouts: int = 100
-    steps: int = 250
+    rollouts: Count = 100
+    steps: Count = 250
     subspace: str = "bottom3"
     same_tri: bool = True
     symmetry: bool = True  # False: the ablation of Sec. 6.5 (unreduced frame, no duplicates)
-    epochs: int = 40
-    seed: int = 0
-    initial_shape_b: float = 0.55
+    epochs: Count = 40
+    seed: NonNegInt = 0
+    initial_shape_b: Positive = 0.55
     init_quickstep: str = ""  # QuickStep JSON to start from (the first rollouts), else the constant
-    max_points: int | None = 1500  # C-step start points per iteration (0 or None: all)
-    lr: float = 1e-3
+    max_points: NonNegInt | None = 1500  # C-step start points per iteration (0 or None: all)
+    lr: Positive = 1e-3
     neighbor_tri: bool = False  # NeighborTri duplication too (Sec. 5.3, Eq. 14)
     s_step_weighting: str = "none"  # "precision": the S-step loss weighted by Sigma_pi^-1
     # adapt the C-step's KL step from iteration to iteration (predicted vs actual improvement)
     adapt_step: bool = False
-    step_kl_min: float = 0.25
-    step_kl_max: float = 16.0
+    step_kl_min: Positive = 0.25
+    step_kl_max: Positive = 16.0
     # what the rollouts' policy sees (issue 17): "true" (the simulator's state and frame) or
     # "onboard" (the service's estimation path, toolchain.onboard_eval, with the classifier of
     # ``onboard_bundle``); the C-step always uses the true state
@@ -57,6 +58,8 @@ class GpsConfig:
     cstep: CStepConfig = field(default_factory=CStepConfig)
 
     def __post_init__(self) -> None:
+        if self.subspace not in SUBSPACES:
+            raise ValueError(f"subspace must be one of {SUBSPACES}, got {self.subspace!r}")
         if self.s_step_weighting not in ("none", "precision"):
             raise ValueError("s_step_weighting must be 'none' or 'precision'")
         if self.rollout_sensing not in ("true", "onboard"):
