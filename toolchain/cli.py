@@ -48,9 +48,14 @@ def _cmd_quickstep(a: argparse.Namespace) -> int:
     if a.init:
         prev = json.loads(a.init.read_text())
         init, earlier = np.asarray(prev["u_bar_b"]), prev.get("history", [])
-    u, history = search(
-        spec, cfg, workers=a.workers, init=init, init_std_b=a.init_std if a.init else None
-    )
+    from tqdm import tqdm
+
+    total = cfg.iterations * cfg.population * cfg.trials
+    with tqdm(total=total, desc="quickstep", unit="trial", disable=a.no_progress) as bar:
+        u, history = search(
+            spec, cfg, workers=a.workers, init=init, init_std_b=a.init_std if a.init else None,
+            log=lambda msg, **_: bar.write(msg), on_trial=lambda: bar.update(1),
+        )  # fmt: skip
     history = earlier + history
     out = {
         "kind": "quickstep",
@@ -239,14 +244,22 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         (spec, s, a.seconds, a.constant_heading, float(h))
         for s, h in zip(seeds, headings, strict=True)
     ]
+    interrupted = False
     with tqdm(
         total=len(args), desc=f"eval {a.system}/{a.terrain}", unit="trial", disable=a.no_progress
     ) as bar:
-        for r, wp in run_parallel(world, _eval_trial, args, a.workers):
-            results.append(r)
-            paths.append(np.array(wp))
-            bar.update(1)
+        try:
+            for r, wp in run_parallel(world, _eval_trial, args, a.workers):
+                results.append(r)
+                paths.append(np.array(wp))
+                bar.update(1)
+        except KeyboardInterrupt:  # Ctrl-C: keep and write the trials that finished
+            interrupted = True
+    if not results:
+        print("eval: interrupted before any trial finished; nothing written", file=sys.stderr)
+        return 130
     wall = time.perf_counter() - t0
+    seeds = seeds[: len(results)]
     s = summarise(results)
     source = a.bundle or a.run or a.policy or a.quickstep
     name = a.name or (Path(source).name if a.bundle or a.run else Path(source).stem)
@@ -259,8 +272,10 @@ def _cmd_eval(a: argparse.Namespace) -> int:
             task += f" (true {' and '.join(a.oracle)})"
     if perturb.active:
         task += f", perturbed ({perturb.describe()})"
+    if interrupted:
+        task += f", interrupted after {len(results)} of {a.trials} trials"
     (a.out / "table.md").write_text(
-        f"{a.trials} trials × {a.seconds:g} s, {a.terrain}, {task}, seeds {seeds[0]}..{seeds[-1]}\n\n"
+        f"{len(results)} trials × {a.seconds:g} s, {a.terrain}, {task}, seeds {seeds[0]}..{seeds[-1]}\n\n"
         f"{TABLE_HEADER}\n{row}\n\nwall time {wall:.0f} s; command: python -m toolchain {' '.join(sys.argv[1:])}\n"
     )
     (a.out / "results.json").write_text(
@@ -271,7 +286,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
                 "terrain": a.terrain,
                 "task": task,
                 "perturb": dict(perturb.pairs()),
-                "trials": a.trials,
+                "trials": len(results),
+                "trials_asked": a.trials,
                 "seconds": a.seconds,
                 "seeds": seeds,
                 "wall_s": round(wall, 1),
@@ -291,7 +307,10 @@ def _cmd_eval(a: argparse.Namespace) -> int:
             f"constant heading: distance {s['distance_m']['mean']:.2f} ± {s['distance_m']['std']:.2f} m, "
             f"speed {100 * s['distance_m']['mean'] / a.seconds:.1f} cm/s, drift {s['drift_deg']['mean']:.1f} ± {s['drift_deg']['std']:.1f} deg"
         )
-    print(f"eval: trials={a.trials} wall_s={wall:.0f} out={a.out}")
+    print(f"eval: trials={len(results)} wall_s={wall:.0f} out={a.out}")
+    if interrupted:
+        print(f"eval: interrupted; the {len(results)} finished trials are in {a.out}", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -459,6 +478,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--elite", type=POSITIVE, default=6)
     q.add_argument("--trials", type=POSITIVE, default=6, help="common trials per candidate")
     q.add_argument("--trial-seconds", type=cli.seconds, default=20.0)
+    q.add_argument("--no-progress", action="store_true")
     q.add_argument("--seed", type=SEED, default=0)
     q.add_argument(
         "--task",

@@ -56,6 +56,15 @@ def _init(spec: WorldSpec) -> None:
     _EPISODE = spec.build()
 
 
+def _init_worker(spec: WorldSpec) -> None:
+    """A worker process: Ctrl-C (SIGINT, sent to the whole process group) is the parent's to
+    handle; the worker ignores it and is terminated by the parent (no traceback per worker)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init(spec)
+
+
 def _call(job: tuple[Callable[..., Any], tuple[Any, ...]]) -> Any:
     fn, args = job
     return fn(_EPISODE, *args)
@@ -81,7 +90,7 @@ def run_parallel(
         for j in jobs:
             yield _call(j)
         return
-    pool = mp.get_context("spawn").Pool(n, initializer=_init, initargs=(spec,))
+    pool = mp.get_context("spawn").Pool(n, initializer=_init_worker, initargs=(spec,))
     try:
         yield from pool.imap(_call, jobs)
         pool.close()

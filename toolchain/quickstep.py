@@ -8,6 +8,7 @@ Deterministic for a given seed. Usage: ``python -m toolchain quickstep --system 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,11 +58,13 @@ def search(
     log: object = print,
     init: np.ndarray | None = None,
     init_std_b: float | None = None,
+    on_trial: Callable[[], object] | None = None,
 ) -> tuple[np.ndarray, list[dict[str, float]]]:
     """Returns the best shape found (highest score on the common trials) and the history.
 
     ``init`` continues from an earlier result (its shape as the first mean, ``init_std_b`` as the
-    spread), so a search can be resumed or refined.
+    spread), so a search can be resumed or refined. ``on_trial`` is called after every scored
+    trial (a progress bar).
     """
     rng = np.random.default_rng(cfg.seed)
     mean = (
@@ -78,11 +81,12 @@ def search(
         pop = np.clip(mean + std * rng.normal(size=(cfg.population, 24)), 0.25, 0.75)
         pop[0] = mean  # the current mean is always re-scored on the same trials
         args = [(u, s, cfg.trial_s, h, cfg.task) for u in pop for s, h in seeds]
-        scores = (
-            np.array(list(run_parallel(spec, _score, args, workers)))
-            .reshape(cfg.population, cfg.trials)
-            .mean(1)
-        )
+        done = []
+        for score in run_parallel(spec, _score, args, workers):
+            done.append(score)
+            if on_trial is not None:
+                on_trial()
+        scores = np.array(done).reshape(cfg.population, cfg.trials).mean(1)
         if scores.max() > best_score:
             best_score, best_u = float(scores.max()), pop[int(np.argmax(scores))].copy()
         elite = pop[np.argsort(scores)[::-1][: cfg.elite]]

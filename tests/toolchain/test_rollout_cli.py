@@ -244,3 +244,41 @@ def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*argv, "--quickstep", "results/quickstep/normal.json", "--out", str(out)])
     assert "not allowed with" in capsys.readouterr().err
+
+
+def test_ctrl_c_on_eval_keeps_the_finished_trials_without_worker_tracebacks(tmp_path):
+    """Issue 19: Ctrl-C (SIGINT to the whole process group, as a terminal sends it) used to
+    print a traceback per worker and lose every finished trial."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import re
+    import select
+
+    out = tmp_path / "eval"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "toolchain", "eval", "--quickstep",
+         "results/quickstep/normal-steered.json", "--trials", "40", "--seconds", "20",
+         "--workers", "2", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+    # read the progress bar until two trials are done, then Ctrl-C
+    seen, t0 = b"", time.monotonic()
+    while time.monotonic() - t0 < 300:
+        if select.select([proc.stderr], [], [], 1.0)[0]:
+            seen += os.read(proc.stderr.fileno(), 65536)
+            done = [int(n) for n in re.findall(rb"(\d+)/40", seen)]
+            if done and max(done) >= 2:
+                break
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout_b, stderr_b = proc.communicate(timeout=60)
+    stdout, stderr = stdout_b.decode(), (seen + stderr_b).decode()
+    assert proc.returncode == 130, stdout + stderr
+    assert "Traceback" not in stderr, stderr
+    res = json.loads((out / "results.json").read_text())
+    assert 0 < res["trials"] < 40 and res["trials_asked"] == 40
+    assert len(res["per_trial"]) == res["trials"] == len(res["seeds"])
+    assert "interrupted after" in res["task"]
