@@ -45,7 +45,7 @@ from onboard.latency import LatencyRequest
 from onboard.robot.topology import DELTA
 from onboard.safety import Bounds, Fault, FaultKind
 from onboard.sensing import SensorTable
-from onboard.telemetry import Telemetry
+from onboard.telemetry import TELEMETRY_VERSION, Telemetry
 from onboard.watchdog import Watchdog
 
 log = logging.getLogger("onboard.service")
@@ -285,12 +285,14 @@ class Service:
         r = self.controller.last_result
         tel = self.telemetry
         rec: dict[str, Any] = {
+            "v": TELEMETRY_VERSION,
             "t": round(t, 4),
             "tick": self.control_ticks,
             "hold": out.hold,
             "state": out.state,
             "late_ms": round(1000 * late_s, 2),
             "faults": [str(f) for f in out.faults],
+            "fault_detail": {str(f): f.detail for f in out.faults if f.detail},
             "overruns": self.overruns,
             "late_ticks": self.late_ticks,
             "bad_frames": self.io.bad_frames,
@@ -298,30 +300,28 @@ class Service:
             "foreign_frames": self.table.foreign_frames,
             "send_errors": self.io.send_errors,
             "telemetry_dropped": tel.dropped_records + tel.dropped_frames,
+            # every key on every tick (docs/telemetry.schema.json): null where nothing is known
+            "mu_raw": None if r is None else r.raw_face,
+            "mu": None if r is None else r.face,
+            "j": None,
+            "face_type": None,
+            "reflect": None,
+            # summarised by the writer thread (obs_summary)
+            "obs": None if r is None else r.observation,
+            "edge_crossings": None,
+            # the arrays are handed over, not copied: the controller only ever rebinds these to
+            # new arrays (clip, setpoint + step, a new result), never writes into them
+            "setpoint_m": out.setpoint_m,
+            "targets_m": out.targets_m,
+            "measured_m": out.measured_m,
         }
-        details = {str(f): f.detail for f in out.faults if f.detail}
-        if details:
-            rec["fault_detail"] = details
-        if r is not None:
-            rec["mu_raw"] = r.raw_face
-            rec["mu"] = r.face
-            if r.remap is not None:
-                rec["j"] = r.remap.j
-                rec["face_type"] = "delta" if r.remap.face_type == DELTA else "lambda"
-                rec["reflect"] = r.remap.reflect
-            if r.observation is not None:
-                rec["obs"] = r.observation  # summarised by the writer thread (obs_summary)
+        if r is not None and r.remap is not None:
+            rec["j"] = r.remap.j
+            rec["face_type"] = "delta" if r.remap.face_type == DELTA else "lambda"
+            rec["reflect"] = r.remap.reflect
         policy = self.controller.policy
         if policy is not None and policy.tracker is not None:
             rec["edge_crossings"] = policy.tracker.crossings
-        # the arrays are handed over, not copied: the controller only ever rebinds these to new
-        # arrays (clip, setpoint + step, a new result), never writes into them
-        if out.setpoint_m is not None:
-            rec["setpoint_m"] = out.setpoint_m
-        if out.targets_m is not None:
-            rec["targets_m"] = out.targets_m
-        if out.measured_m is not None:
-            rec["measured_m"] = out.measured_m
         tel.line(rec)
 
     # --- loop ------------------------------------------------------------------------------------

@@ -70,6 +70,9 @@ def _new_run_dir(root: Path) -> Path:
     raise OSError(f"cannot create a new run directory under {root}")
 
 
+TELEMETRY_VERSION = 1  # the "v" of every ticks.jsonl record (docs/telemetry.schema.json)
+
+
 def obs_summary(y: np.ndarray) -> dict[str, Any]:
     """The telemetry's summary of an observation (``docs/layout.md``): rest-length range in
     units of b, the largest bar angular velocity, the reduced waypoint direction in degrees."""

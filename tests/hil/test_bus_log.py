@@ -69,3 +69,25 @@ def test_the_log_replays_at_recorded_speed_and_decodes_by_name(demo_log):
     assert 0.9 * span <= wall <= 1.5 * span + 0.5, (wall, span)  # paced by the recorded stamps
     assert "velocity=HOLD" in names, "the hold sentinel decodes as its named value"
     assert {"state=INIT", "state=RUN"} <= names, "the heartbeat states decode by name"
+
+
+def test_every_telemetry_record_follows_the_schema(demo_log):
+    """Issue 19, finding 9: versioned records, the same keys on every tick, checked against
+    the JSON Schema in docs/."""
+    import json
+
+    import jsonschema
+
+    schema = json.loads(
+        (Path(__file__).resolve().parents[2] / "docs" / "telemetry.schema.json").read_text()
+    )
+    jsonschema.Draft202012Validator.check_schema(schema)
+    validator = jsonschema.Draft202012Validator(schema)
+    path, _ = demo_log
+    records = [json.loads(x) for x in (path.parent / "ticks.jsonl").read_text().splitlines()]
+    assert len(records) >= 19
+    for rec in records:
+        errors = sorted(validator.iter_errors(rec), key=str)
+        assert not errors, (rec["tick"], [e.message for e in errors[:3]])
+    assert {tuple(r) for r in records} == {tuple(records[0])}, "the same keys in the same order"
+    assert any(r["obs"] is not None for r in records) and records[0]["mu"] is None

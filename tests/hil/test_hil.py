@@ -27,7 +27,7 @@ def test_hil_60s_constant_heading(tmp_path, transport):
     assert res.ticks >= 599
     ticks = _ticks(tmp_path)
     assert [t["tick"] for t in ticks] == list(range(len(ticks))), "no telemetry line lost"
-    running = [t for t in ticks if "obs" in t]
+    running = [t for t in ticks if t["obs"] is not None]
     assert len(running) > 500
     obs = running[-1]["obs"]  # the writer thread's summary of the observation
     assert 0.25 <= obs["rest_b"][0] <= obs["rest_b"][1] <= 0.75 and obs["omega_max"] >= 0
