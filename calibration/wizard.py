@@ -216,14 +216,14 @@ def retrain_bundle(
     and a new bundle with it in ``out_dir``. Returns (problems, classifier report); nothing is
     written when there are problems."""
     from calibration import faces as fc
-    from onboard.bundle import load_bundle
+    from onboard.bundle import load_bundle, run_onnx, run_onnx_each
     from onboard.errors import BundleError
 
     try:
-        from toolchain import knn
-        from toolchain.export import knn_onnx, knn_rows, run_onnx, run_onnx_each, write_bundle
+        import onnx  # noqa: F401  (the bundle writer's one dependency: the "bundle" extra)
     except ImportError as err:
-        return [f"retraining the classifier needs the toolchain extra ({err})"], {}
+        return [f"writing a bundle needs onnx: pip install 'superball[bundle]' ({err})"], {}
+    from onboard.bundle_writer import knn_graph, knn_predict, knn_rows, write_bundle
     if len(recorded) < 3:
         return [f"{len(recorded)} faces recorded; at least 3 are needed"], {}
     try:
@@ -239,8 +239,7 @@ def retrain_bundle(
     rec_x = np.concatenate([recorded[f] for f in fit.faces])
     rec_y = np.concatenate([np.full(len(recorded[f]), f) for f in fit.faces])
     x, y = fc.retrained_rows(bx, by, recorded, fit)  # the turned shipped rows come first
-    turned = knn.train(x[: len(by)], by, k)
-    turned_acc = float(np.mean(turned.predict(rec_x) == rec_y))
+    turned_acc = float(np.mean(knn_predict(x[: len(by)], by, k, rec_x) == rec_y))
     base_acc = float(np.mean(run_onnx(blob, rec_x) == rec_y))
     if turned_acc < MIN_TURNED_ACCURACY:
         problems.append(
@@ -264,15 +263,15 @@ def retrain_bundle(
     }
     if problems:
         return problems, report
-    model = knn.train(x, y, k)
-    new_blob = knn_onnx(model)
-    equal = int(np.sum(run_onnx_each(new_blob, rec_x) == model.predict(rec_x)))
+    new_blob = knn_graph(x, y, k)
+    equal = int(np.sum(run_onnx_each(new_blob, rec_x) == knn_predict(x, y, k, rec_x)))
     if equal != len(rec_y):
         return [
-            f"the exported classifier differs from scikit-learn on {len(rec_y) - equal} samples"
+            f"the exported classifier differs from its numpy reference on {len(rec_y) - equal} "
+            "samples"
         ], report
     report["rows"] = int(len(y))
-    report["onnx_equals_sklearn_on_recorded"] = equal
+    report["onnx_equals_reference_on_recorded"] = equal
     write_bundle(
         out_dir,
         (base.path / files["policy"]["name"]).read_bytes(),

@@ -125,6 +125,24 @@ def inference_session(model: str | Path | bytes) -> Any:
     return ort.InferenceSession(source, opts, providers=["CPUExecutionProvider"])
 
 
+def run_onnx(blob: bytes, x: np.ndarray) -> np.ndarray:
+    """First output of an ONNX model on ``x`` (float32), one thread."""
+    s = inference_session(blob)
+    return np.asarray(s.run(None, {s.get_inputs()[0].name: np.asarray(x, dtype=np.float32)})[0])
+
+
+def run_onnx_each(blob: bytes, x: np.ndarray) -> np.ndarray:
+    """``run_onnx`` one row at a time, as the robot calls it (a batch takes the pruned kNN's
+    full-search branch as soon as one of its rows needs it; one row at a time checks the branch
+    each row takes on the robot)."""
+    s = inference_session(blob)
+    name = s.get_inputs()[0].name
+    rows = np.asarray(x, dtype=np.float32)
+    return np.concatenate(
+        [np.asarray(s.run(None, {name: rows[i : i + 1]})[0]) for i in range(len(rows))]
+    )
+
+
 def _session(path: Path, what: str) -> Any:
     try:
         return inference_session(path)

@@ -317,8 +317,10 @@ def _cmd_eval(a: argparse.Namespace) -> int:
 def _cmd_knn(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from onboard.bundle import run_onnx_each
+    from onboard.bundle_writer import knn_graph
     from toolchain import knn
-    from toolchain.export import knn_onnx, run_onnx_each
+    from toolchain.export import knn_onnx
     from toolchain.pool import WorldSpec
 
     controller: tuple[str, object] | None = None
@@ -350,7 +352,8 @@ def _cmd_knn(a: argparse.Namespace) -> int:
     x, y = x[:: a.subsample], y[:: a.subsample]
     model = knn.train(x, y, a.k, a.weights)
     rep = knn.report(model, xt, yt)
-    blob = knn_onnx(model, "pruned" if a.weights == "uniform" else "skl2onnx")
+    # the graph from the rows and labels the model was fitted on (weighted votes: skl2onnx)
+    blob = knn_graph(x, y, a.k) if a.weights == "uniform" else knn_onnx(model, "skl2onnx")
     onnx_pred = run_onnx_each(blob, xt).reshape(-1)  # one at a time, as on the robot
     skl_pred = model.predict(xt)
     rep["onnx_equals_sklearn"] = int(np.sum(onnx_pred == skl_pred))
@@ -394,9 +397,10 @@ def _cmd_train(a: argparse.Namespace) -> int:
 
 
 def _cmd_bundle(a: argparse.Namespace) -> int:
-    from onboard.bundle import load_bundle
+    from onboard.bundle import load_bundle, run_onnx
+    from onboard.bundle_writer import write_bundle
     from onboard.robot.selection import SelectionRule
-    from toolchain.export import quickstep_onnx, run_onnx, write_bundle
+    from toolchain.export import quickstep_onnx
 
     if a.quickstep:
         q = json.loads(a.quickstep.read_text())

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from calibration import faces as fc
+from onboard.bundle_writer import knn_rows
 from onboard.robot.topology import face_adjacency_matrix
 from sim.sensors import mount_errors
-from toolchain.export import knn_rows
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "quickstep-flat-normal"
 

@@ -6,18 +6,11 @@ import shutil
 import numpy as np
 import pytest
 
-from onboard.bundle import load_bundle
+from onboard.bundle import load_bundle, run_onnx, run_onnx_each
+from onboard.bundle_writer import knn_rows, write_bundle
 from onboard.errors import BundleError
 from onboard.features import classifier_features
-from toolchain.export import (
-    knn_onnx,
-    knn_rows,
-    linear_policy_onnx,
-    quickstep_onnx,
-    run_onnx,
-    run_onnx_each,
-    write_bundle,
-)
+from toolchain.export import knn_onnx, linear_policy_onnx, quickstep_onnx
 
 pytest.importorskip("sklearn")
 
@@ -52,7 +45,7 @@ def test_knn_onnx_equals_sklearn_on_every_sample(method):
 
 
 def test_pruned_knn_falls_back_to_the_full_search_when_the_candidates_may_miss(monkeypatch):
-    import toolchain.export as export
+    import onboard.bundle_writer as export
 
     model, xt, _ = _knn()
     rng = np.random.default_rng(5)
@@ -66,6 +59,20 @@ def test_pruned_knn_falls_back_to_the_full_search_when_the_candidates_may_miss(m
     unchecked = run_onnx_each(knn_onnx(model), x)
     assert np.array_equal(unchecked[:200], expected[:200])  # near the rows the candidates suffice
     assert np.sum(unchecked[200:] != expected[200:]) > 0  # far from them the check is needed
+
+
+def test_the_graph_is_built_from_rows_and_labels_and_matches_its_numpy_reference():
+    """Issue 21: the bundle writer (onboard.bundle_writer) builds the classifier from rows and
+    labels, without a scikit-learn object; its numpy reference answers as scikit-learn does."""
+    from onboard.bundle_writer import knn_graph, knn_predict
+
+    model, xt, _ = _knn()
+    rows, labels = model._fit_X, model.classes_[model._y]
+    expected = model.predict(xt)
+    assert np.array_equal(knn_predict(rows, labels, 5, xt), expected)
+    assert np.array_equal(
+        run_onnx(knn_graph(rows, 3 * labels + 1, 5), xt).reshape(-1), 3 * expected + 1
+    )
 
 
 def test_knn_onnx_keeps_class_labels_that_are_not_0_to_n():

@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from toolchain.export import run_onnx
+from onboard.bundle import run_onnx
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
 
 

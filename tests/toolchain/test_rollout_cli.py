@@ -161,8 +161,9 @@ def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path)
     import torch
     from onnx import numpy_helper
 
+    from onboard.bundle import run_onnx
     from toolchain.cli import _run_policy
-    from toolchain.export import average_policies, run_onnx
+    from toolchain.export import average_policies
     from toolchain.gps.policy_net import PolicyNet, export_onnx
 
     rng = np.random.default_rng(0)
@@ -250,13 +251,12 @@ def test_ctrl_c_on_eval_keeps_the_finished_trials_without_worker_tracebacks(tmp_
     """Issue 19: Ctrl-C (SIGINT to the whole process group, as a terminal sends it) used to
     print a traceback per worker and lose every finished trial."""
     import os
+    import re
+    import select
     import signal
     import subprocess
     import sys
     import time
-
-    import re
-    import select
 
     out = tmp_path / "eval"
     proc = subprocess.Popen(
