@@ -19,7 +19,7 @@ import numpy as np
 
 from onboard.errors import BundleError
 from onboard.features import FEATURES_VERSION, N_FEATURES
-from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM
+from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM, REST_MAX_B, REST_MIN_B
 from onboard.robot.selection import SelectionRule
 
 BUNDLE_FORMAT = "superball-bundle"
@@ -71,6 +71,38 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+@dataclass(frozen=True)
+class Manifest:
+    """The typed view of a verified ``manifest.json`` (``docs/bundle.md``); the whole document,
+    with its free-form reports, stays in ``Bundle.manifest``."""
+
+    bar_length_m: float
+    rest_bounds_b: tuple[float, float]
+    controller: str
+    system: str
+    terrain: str
+    selection: SelectionRule
+    policy_file: str
+    classifier_file: str
+
+    @classmethod
+    def from_dict(cls, m: dict[str, Any]) -> Manifest:
+        """Of a manifest ``load_bundle`` has checked."""
+        lo, hi = m.get("rest_bounds_b", [REST_MIN_B, REST_MAX_B])
+        raw = m.get("training")
+        training: dict[str, Any] = raw if isinstance(raw, dict) else {}
+        return cls(
+            float(m["bar_length_m"]),
+            (float(lo), float(hi)),
+            str(m.get("controller", "")),
+            str(training.get("system", "")),
+            str(training.get("terrain", "")),
+            SelectionRule.from_dict(m.get("selection")),
+            str(m["files"]["policy"]["name"]),
+            str(m["files"]["classifier"]["name"]),
+        )
+
+
 @dataclass(frozen=True, eq=False)
 class Bundle:
     """A verified bundle, ready to run (onnxruntime, one thread each)."""
@@ -81,21 +113,22 @@ class Bundle:
     _classifier: Any
     _policy_input: str = field(init=False, default="")
     _classifier_input: str = field(init=False, default="")
+    info: Manifest = field(init=False)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "info", Manifest.from_dict(self.manifest))
         # the input names, looked up once (``get_inputs()`` builds new objects on every call)
         object.__setattr__(self, "_policy_input", self._policy.get_inputs()[0].name)
         object.__setattr__(self, "_classifier_input", self._classifier.get_inputs()[0].name)
 
     @property
     def bar_length_m(self) -> float:
-        return float(self.manifest["bar_length_m"])
+        return self.info.bar_length_m
 
     @property
     def selection(self) -> SelectionRule:
-        """The frame rule the policy was made for (``selection`` in the manifest; absent: Eq. 10).
-        ``load_bundle`` has already checked it."""
-        return SelectionRule.from_dict(self.manifest.get("selection"))
+        """The frame rule the policy was made for (``selection`` in the manifest; absent: Eq. 10)."""
+        return self.info.selection
 
     def policy(self, y: np.ndarray) -> np.ndarray:
         """Observation ``[45]`` or ``[n, 45]`` -> reduced action ``[24]`` / ``[n, 24]`` (units of b)."""
@@ -237,6 +270,12 @@ def load_bundle(path: str | Path, bar_length_m: float | None = None) -> Bundle:
         and all(isinstance(x, int | float) and not isinstance(x, bool) for x in bounds)
         and 0.0 < bounds[0] < bounds[1] < 1.5,
         f"bundle {root}: rest_bounds_b must be [min, max] in units of b, got {bounds!r}",
+    )
+    # the policy's actions were trained inside these bounds; the robot's range must hold them
+    _require(
+        REST_MIN_B <= bounds[0] < bounds[1] <= REST_MAX_B,
+        f"bundle {root}: rest_bounds_b {bounds} is outside the robot's range "
+        f"[{REST_MIN_B}, {REST_MAX_B}] b (onboard.robot.layout)",
     )
     try:
         SelectionRule.from_dict(manifest.get("selection"))

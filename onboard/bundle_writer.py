@@ -59,7 +59,12 @@ def knn_graph(rows: np.ndarray, labels: np.ndarray, k: int, method: str = "prune
     train = np.asarray(rows, dtype=np.float32)
     classes, labels = np.unique(np.asarray(labels, dtype=np.int64), return_inverse=True)
     k = int(k)
-    if train.ndim != 2 or train.shape[1] != N_FEATURES or len(classes) == 0 or not 0 < k <= len(train):
+    if (
+        train.ndim != 2
+        or train.shape[1] != N_FEATURES
+        or len(classes) == 0
+        or not 0 < k <= len(train)
+    ):
         raise ValueError(f"kNN with {train.shape} training rows and k={k} cannot be exported")
     pruned = method == "pruned" and len(train) > 2 * KNN_PRUNE_CANDIDATES
     const = {
@@ -181,10 +186,13 @@ def knn_rows(blob: bytes) -> tuple[np.ndarray, np.ndarray, int]:
         labels = t["classes"][np.argmax(t["one_hot"], axis=1)].astype(np.int64)
         k = int(t["k"][0])
     except Exception as err:  # noqa: BLE001 - any unreadable graph gets the same message
-        raise ValueError(f"not a MatMul kNN classifier (onboard.bundle_writer.knn_graph): {err}") from err
+        raise ValueError(
+            f"not a MatMul kNN classifier (onboard.bundle_writer.knn_graph): {err}"
+        ) from err
     if train.shape[1] != N_FEATURES or len(labels) != len(train):
         raise ValueError(f"kNN rows of shape {train.shape} with {len(labels)} labels")
     return train, labels, k
+
 
 def knn_predict(rows: np.ndarray, labels: np.ndarray, k: int, x: np.ndarray) -> np.ndarray:
     """The faces the k nearest ``rows`` (euclidean, uniform votes; a tie goes to the lowest

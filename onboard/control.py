@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from onboard.bundle import Bundle
-from onboard.robot.layout import build_observation
-from onboard.robot.remap import Remap, candidates, restore_cables
+from onboard.robot.layout import action_to_rest_lengths, build_observation
+from onboard.robot.remap import Remap, candidates
 from onboard.robot.selection import Selector
 from onboard.sensing import Fused
 from onboard.tracking import Debouncer, HeadingTracker, bar_rotations, estimated_nodes
@@ -38,6 +38,7 @@ class PolicyStep:
         self.debouncer = Debouncer(debounce)
         self.tracker: HeadingTracker | None = None
         self.bounds = rest_bounds_m
+        self._bounds_b = (rest_bounds_m[0] / self.b, rest_bounds_m[1] / self.b)
         self._rot: np.ndarray | None = None
         self.stage_s = {"classify": 0.0, "select": 0.0, "observe": 0.0, "policy": 0.0}
         self.stage_n = 0  # steps that ran the whole pipeline
@@ -96,5 +97,6 @@ class PolicyStep:
             return ControlResult(raw, face, h, y, None, f"policy failed: {err}")
         if u.shape != (24,) or not np.all(np.isfinite(u)):
             return ControlResult(raw, face, h, y, None, "policy output not finite")
-        targets = np.clip(restore_cables(u, h) * self.b, *self.bounds)
+        # the layout's one action map, clipped to the service's bounds (in units of b)
+        targets = action_to_rest_lengths(u, h, self.b, self._bounds_b)
         return ControlResult(raw, face, h, y, targets, None)

@@ -69,7 +69,14 @@ def rest_lengths_to_action(rest_length_m: FloatArray, h: Remap, bar_length_m: fl
     return reduce_cables(np.asarray(rest_length_m, dtype=np.float64) / bar_length_m, h)
 
 
-def action_to_rest_lengths(u: FloatArray, h: Remap, bar_length_m: float) -> FloatArray:
-    """Reduced action (units of b) ``[24]`` -> physical rest-length targets, m, clipped to bounds."""
-    u = np.clip(np.asarray(u, dtype=np.float64), REST_MIN_B, REST_MAX_B)
+def action_to_rest_lengths(
+    u: FloatArray,
+    h: Remap,
+    bar_length_m: float,
+    bounds_b: tuple[float, float] = (REST_MIN_B, REST_MAX_B),
+) -> FloatArray:
+    """Reduced action (units of b) ``[24]`` -> physical rest-length targets, m, clipped to
+    ``bounds_b`` (units of b; default the robot's physical range). Training, evaluation and the
+    robot (``onboard.control``, with the service's configured bounds) all go through it."""
+    u = np.clip(np.asarray(u, dtype=np.float64), *bounds_b)
     return restore_cables(u, h) * bar_length_m

@@ -178,6 +178,8 @@ def test_missing_file_is_refused(bundle):
         ("features_version", 0, "features version 0"),
         ("format", "zip", "format is 'zip'"),
         ("bar_length_m", -1, "implausible bar_length_m"),
+        ("rest_bounds_b", [0.1, 0.9], r"outside the robot's range \[0.25, 0.75\] b"),
+        ("rest_bounds_b", [0.6, 0.4], "rest_bounds_b must be"),
     ],
 )
 def test_wrong_versions_are_refused(bundle, key, value, match):
@@ -205,6 +207,12 @@ def test_a_bad_selection_rule_is_refused(bundle, selection, match):
     (bundle / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(BundleError, match=match):
         load_bundle(bundle)
+
+
+def test_the_manifest_has_a_typed_view(bundle):
+    info = load_bundle(bundle).info
+    assert info.rest_bounds_b == (0.25, 0.75) and info.policy_file == "policy.onnx"
+    assert isinstance(info.bar_length_m, float) and info.controller
 
 
 def test_the_selection_rule_travels_in_the_manifest(bundle, tmp_path):
