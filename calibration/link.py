@@ -20,10 +20,10 @@ from onboard.bus import codec
 from onboard.busio import BusIO
 from onboard.clock import BusClock, MonotonicClock
 from onboard.config import ServiceConfig
-from onboard.constants import HeartbeatState
+from onboard.constants import PID_PERIOD_S, HeartbeatState
 from onboard.sensing import SensorTable
 
-PERIOD_S = 0.02
+PERIOD_S = PID_PERIOD_S
 STATE_RUN, STATE_HOLD = int(HeartbeatState.RUN), int(HeartbeatState.HOLD)
 
 Motion = Callable[[float, SensorTable], tuple[np.ndarray, np.ndarray] | None]

@@ -224,6 +224,7 @@ def retrain_bundle(
     except ImportError as err:
         return [f"writing a bundle needs onnx: pip install 'superball[bundle]' ({err})"], {}
     from onboard.bundle_writer import knn_graph, knn_predict, knn_rows, write_bundle
+
     if len(recorded) < 3:
         return [f"{len(recorded)} faces recorded; at least 3 are needed"], {}
     try:
@@ -359,10 +360,9 @@ def write_report(
     )
     (out_dir / "report.md").write_text(text)
     try:
-        import matplotlib
+        from onboard.plotting import pyplot
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        plt = pyplot()
 
         fig, axes = plt.subplots(4, 6, figsize=(18, 10), sharex=True)
         for m, ax in enumerate(axes.ravel()):
@@ -621,8 +621,8 @@ def _faces_step(
         if any(str(f) not in state.data.get("faces", {}) for f in order):
             # one known shape for every recording: each cable at the middle of its range
             from onboard.bundle import load_bundle
+            from onboard.constants import REST_MAX_B, REST_MIN_B
             from onboard.errors import BundleError
-            from onboard.robot.layout import REST_MAX_B, REST_MIN_B
 
             try:
                 b = load_bundle(base).bar_length_m

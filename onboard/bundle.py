@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.errors import BundleError
 from onboard.features import FEATURES_VERSION, N_FEATURES
-from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM, REST_MAX_B, REST_MIN_B
+from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM
 from onboard.robot.selection import SelectionRule
 
 BUNDLE_FORMAT = "superball-bundle"
@@ -263,7 +264,7 @@ def load_bundle(path: str | Path, bar_length_m: float | None = None) -> Bundle:
             f"bundle {root} was made for bar_length_m {b} m; this robot's is {bar_length_m:g} m "
             "([robot] bar_length_m)",
         )
-    bounds = manifest.get("rest_bounds_b", [0.25, 0.75])
+    bounds = manifest.get("rest_bounds_b", [REST_MIN_B, REST_MAX_B])
     _require(
         isinstance(bounds, list)
         and len(bounds) == 2

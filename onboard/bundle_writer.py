@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 
 from onboard.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, MANIFEST, sha256_file
+from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.features import FEATURES_VERSION, N_FEATURES
-from onboard.robot.layout import LAYOUT_VERSION, REST_MAX_B, REST_MIN_B
+from onboard.robot.layout import LAYOUT_VERSION
 
 OPSET = 17
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from onboard.bus.codec import Decoded
 from onboard.busio import BusIO
+from onboard.constants import PID_PERIOD_S
 
 
 class MonotonicClock:
@@ -42,7 +43,7 @@ class BusClock:
     """Lock-step time from the modules' frame counters (one count per ``period_s``)."""
 
     def __init__(
-        self, period_s: float = 0.02, grace_s: float = 0.3, start_timeout_s: float = 30.0
+        self, period_s: float = PID_PERIOD_S, grace_s: float = 0.3, start_timeout_s: float = 30.0
     ) -> None:
         self.period_s = period_s
         self.t = 0.0

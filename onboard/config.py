@@ -14,10 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from onboard.bus.transport import BusConfig
-from onboard.robot.layout import REST_MAX_B, REST_MIN_B
+from onboard.constants import BAR_LENGTH_M, REST_MAX_B, REST_MIN_B
 from onboard.schema import from_toml
-
-BAR_LENGTH_M = 1.94  # SBv2 (paper Table 1)
 
 
 def check_range(

@@ -1,13 +1,21 @@
-"""The bus protocol's facts, defined once (``docs/bus.md``): identifiers, rates, module count,
-status bits, heartbeat states, e-stop sources and the hold sentinel. The DBC
-(``onboard/bus/superball.dbc``) is generated from them (``onboard.bus.dbc_gen``); everything else
-imports them from here.
+"""The robot's and the bus protocol's facts, defined once.
+
+Robot (paper Table 1): the bar length b of SBv2 and the cables' rest-length range in units of b.
+Bus (``docs/bus.md``): identifiers, rates, module count, status bits, heartbeat states, e-stop
+sources and the hold sentinel; the DBC (``onboard/bus/superball.dbc``) is generated from them
+(``onboard.bus.dbc_gen``). Everything else imports them from here.
 """
 
 from __future__ import annotations
 
 from enum import IntEnum, IntFlag
 
+# --- the robot -----------------------------------------------------------------------------
+BAR_LENGTH_M = 1.94  # b of SBv2 (paper Table 1)
+REST_MIN_B = 0.25  # a cable's rest length, units of b: the actuators' range (paper Table 1)
+REST_MAX_B = 0.75
+
+# --- the bus -------------------------------------------------------------------------------
 N_MODULES = 24  # one per cable; module id = cable id (docs/numbering.md)
 CMD_GROUP = 3  # modules per motor command frame (three int16, then E2E counter and CRC)
 N_MOTOR_FRAMES = N_MODULES // CMD_GROUP

@@ -45,7 +45,7 @@ import numpy as np
 from onboard import cli
 from onboard.bundle import load_bundle
 from onboard.bus import codec
-from onboard.constants import CMD_GROUP, N_MODULES
+from onboard.constants import CMD_GROUP, N_MODULES, PID_PERIOD_S
 from onboard.errors import BundleError
 from onboard.telemetry import latest_run
 from sim.hil import run_hil, service_toml, start_service_process, stop_service_process
@@ -259,7 +259,7 @@ def flood(
     # control ticks): line the flood window up with it
     t_first = pings[0] - ticks[0]["t"] if pings else mono0
     f0, f1 = mono0 + lead_s - t_first, mono0 + lead_s + flood_s - t_first
-    period = 0.02
+    period = PID_PERIOD_S
     in_flood = [t for t in ticks if f0 <= t["t"] < f1]
     expected = round(flood_s * 10)
     on_time = sum(1 for t in in_flood if t.get("late_ms", 0.0) <= 1000 * period / 2)

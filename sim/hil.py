@@ -318,10 +318,9 @@ def _drive(
 
 
 def plot_track(res: HilResult, start: np.ndarray, path: Path, title: str) -> None:
-    import matplotlib
+    from onboard.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     tr = np.array(res.track_xy)
     fig, ax = plt.subplots(figsize=(5, 5))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+from onboard.constants import BAR_LENGTH_M, REST_MAX_B, REST_MIN_B
 from sim.errors import ConfigError
 
 
@@ -26,7 +27,7 @@ def _positive(name: str, value: float) -> None:
 
 @dataclass(frozen=True)
 class BarParams:
-    length_m: float = 1.94
+    length_m: float = BAR_LENGTH_M
     tube_mass_kg: float = 1.0
     motor_mass_kg: float = 2.4  # per motor block, two per bar
     motor_inset_m: float = 0.15  # motor block centre, measured in from the bar end
@@ -108,8 +109,8 @@ def system(name: str) -> SystemParams:
 class RobotParams:
     bar: BarParams = field(default_factory=BarParams)
     cable: CableParams = field(default_factory=CableParams)
-    rest_min_b: float = 0.25
-    rest_max_b: float = 0.75
+    rest_min_b: float = REST_MIN_B
+    rest_max_b: float = REST_MAX_B
     friction: float = 1.0
 
     def __post_init__(self) -> None:

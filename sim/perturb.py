@@ -14,6 +14,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, fields
 
+from onboard.constants import PID_PERIOD_S
 from sim.errors import ConfigError
 
 # --- nominal sizes (scale 1) -------------------------------------------------------------------
@@ -32,7 +33,7 @@ MOTOR_P_LAG_S = 0.078  # motor: 1/kp of the wizard's spool PID for a 50 ms motor
 MOTOR_TAU_S = (0.03, 0.08)  # ... plus a first-order motor, tau uniform in 30-80 ms per spool
 CAN_DROP_P = 0.05  # can_drop: a control tick's new target is lost with this probability
 CAN_LATE_P = 0.10  # ... or arrives CAN_LATE_S late with this one
-CAN_LATE_S = 0.02  # one sensor (PID) period
+CAN_LATE_S = PID_PERIOD_S  # one sensor (PID) period
 
 
 @dataclass(frozen=True)

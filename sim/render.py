@@ -136,10 +136,9 @@ def _legend(fig: Any) -> None:
 
 def render(rec: Recording, out: Path, fps: int = 5) -> Path:
     """Write ``rec`` to ``out`` (.gif animation, or .png strip of up to 6 frames)."""
-    import matplotlib
+    from onboard.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     out = Path(out)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from onboard import cli
+from onboard.constants import BAR_LENGTH_M
 
 log = logging.getLogger("toolchain")
 TERRAINS = ("flat", "rough", "ascent")
@@ -309,7 +310,9 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         )
     print(f"eval: trials={len(results)} wall_s={wall:.0f} out={a.out}")
     if interrupted:
-        print(f"eval: interrupted; the {len(results)} finished trials are in {a.out}", file=sys.stderr)
+        print(
+            f"eval: interrupted; the {len(results)} finished trials are in {a.out}", file=sys.stderr
+        )
         return 130
     return 0
 
@@ -427,7 +430,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         a.out,
         policy,
         a.classifier.read_bytes(),
-        bar_length_m=1.94,
+        bar_length_m=BAR_LENGTH_M,
         controller=controller,
         system=system,
         terrain=terrain,

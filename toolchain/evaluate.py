@@ -233,10 +233,9 @@ def plot_tracks(
     results: list[TrialResult], waypoints: list[np.ndarray], out: Any, title: str, n: int = 16
 ) -> None:
     """Ground tracks with waypoints (paper Fig. 18): hit green, missed red, not reached grey."""
-    import matplotlib
+    from onboard.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     k = min(n, len(results))
     cols = 4

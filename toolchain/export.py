@@ -50,7 +50,6 @@ def quickstep_onnx(u_bar: np.ndarray) -> bytes:
     return linear_policy_onnx(np.zeros((OBS_DIM, ACT_DIM)), u_bar)
 
 
-
 def knn_onnx(model: Any, method: str = "pruned") -> bytes:
     """ONNX bytes of a fitted scikit-learn ``KNeighborsClassifier``. ``pruned`` / ``matmul``:
     ``onboard.bundle_writer.knn_graph`` from the rows and labels the model was fitted on
@@ -109,5 +108,3 @@ def average_policies(blobs: list[bytes]) -> bytes:
             init.CopyFrom(numpy_helper.from_array(mean, init.name))
     onnx.checker.check_model(out)
     return out.SerializeToString()
-
-

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.constants import REST_MAX_B, REST_MIN_B
 from toolchain.controllers import quickstep
 from toolchain.evaluate import run_trial
 from toolchain.pool import WorldSpec, run_parallel
@@ -78,7 +79,7 @@ def search(
         for k in range(cfg.trials)
     ]
     for it in range(cfg.iterations):
-        pop = np.clip(mean + std * rng.normal(size=(cfg.population, 24)), 0.25, 0.75)
+        pop = np.clip(mean + std * rng.normal(size=(cfg.population, 24)), REST_MIN_B, REST_MAX_B)
         pop[0] = mean  # the current mean is always re-scored on the same trials
         args = [(u, s, cfg.trial_s, h, cfg.task) for u in pop for s, h in seeds]
         done = []

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.features import FILTER_RATE_HZ, GravityFilter
 from onboard.robot.layout import action_to_rest_lengths
 from sim.episode import Episode
@@ -104,7 +105,7 @@ def collect(
     for t in range(steps):
         g = ep.goal_direction()
         d = ctrl.decide(step, g)
-        u = np.clip(d.reduced_action + noise[t], 0.25, 0.75)
+        u = np.clip(d.reduced_action + noise[t], REST_MIN_B, REST_MAX_B)
         target = action_to_rest_lengths(u, d.remap, b)
         try:
             for _ in range(sense_substeps):

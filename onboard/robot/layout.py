@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.remap import Remap, reduce_bar_pseudovectors, reduce_cables, restore_cables
 from onboard.robot.topology import DELTA, N_BARS, N_CABLES, FloatArray
 
@@ -34,8 +35,6 @@ OBS_SLICES = {
     "bar_omega_rad_s": slice(1 + N_CABLES, 1 + N_CABLES + 3 * N_BARS),
     "waypoint_dir": slice(OBS_DIM - 2, OBS_DIM),
 }
-REST_MIN_B = 0.25
-REST_MAX_B = 0.75
 
 
 def build_observation(

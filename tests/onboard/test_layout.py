@@ -1,7 +1,8 @@
 import numpy as np
 
+from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot import ACT_DIM, LAYOUT_VERSION, OBS_DIM, build_observation, select
-from onboard.robot.layout import OBS_SLICES, REST_MAX_B, REST_MIN_B, action_to_rest_lengths
+from onboard.robot.layout import OBS_SLICES, action_to_rest_lengths
 from onboard.robot.remap import reduce_bar_pseudovectors, reduce_cables
 from onboard.robot.topology import DELTA
 from tests.onboard.states import B, random_state

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.schema import Count, NonNegative, NonNegInt, Positive
 from toolchain.gps.lingauss import condition
 from toolchain.gps.lqg import solve_eta
@@ -296,7 +297,7 @@ def improve(
             results = list(ex.map(solve_chunk, chunks))
     else:
         results = [solve_chunk(ch) for ch in chunks]
-    u_star = np.clip(np.concatenate([r.u_star for r in results]), 0.25, 0.75)
+    u_star = np.clip(np.concatenate([r.u_star for r in results]), REST_MIN_B, REST_MAX_B)
     eta = np.concatenate([r.eta for r in results])
     kl = np.concatenate([r.kl for r in results])
     stats = {

@@ -13,7 +13,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from onboard.robot.layout import ACT_DIM, OBS_DIM, REST_MAX_B, REST_MIN_B
+from onboard.constants import REST_MAX_B, REST_MIN_B
+from onboard.robot.layout import ACT_DIM, OBS_DIM
 
 HIDDEN = 128
 LAYERS = 4

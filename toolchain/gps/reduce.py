@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.constants import BAR_LENGTH_M
 from onboard.robot.remap import Remap, reduce_node_vectors, reduce_positions
 from onboard.robot.topology import DELTA, reference_face, topology
 from toolchain.rollout import Rollout
@@ -75,7 +76,7 @@ def reduce_rollouts(
     subspace: str = "bottom3",
     symmetry: bool = True,
     behaviour_symmetric: bool = True,
-    bar_length_m: float = 1.94,
+    bar_length_m: float = BAR_LENGTH_M,
 ) -> Samples:
     """All steps of ``rollouts`` as reduced dynamics samples (``symmetry=False``: in the
     unreduced frame of the ablation, ``toolchain.controllers.unreduced_frame``).

@@ -122,10 +122,9 @@ def _load_checkpoint(path: Path) -> tuple[Any, int, float]:
 def plot_curve(metrics: list[dict[str, float]], out: Path, title: str) -> None:
     """The learning curve as in the paper's Fig. 16: the average sample cost (Eq. 15) against
     the samples used and against the wall time, and the mean speed toward the waypoint."""
-    import matplotlib
+    from onboard.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     k = [m["cumulative_samples"] / 1000 for m in metrics]
     minutes = [m["wall_s"] / 60 for m in metrics]

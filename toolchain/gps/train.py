@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.constants import BAR_LENGTH_M
 from onboard.robot.layout import build_observation
 from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
 from onboard.schema import Count, NonNegInt, Positive
@@ -22,7 +23,7 @@ from toolchain.gps.reduce import SUBSPACES, reduce_rollouts
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import Rollout, collect
 
-B = 1.94
+B = BAR_LENGTH_M
 
 
 @dataclass(frozen=True)
