@@ -30,7 +30,8 @@ test-all: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m mypy onboard
+	$(PY) -m mypy onboard sim toolchain calibration
+	$(VENV)/bin/lint-imports
 
 ## make demo: the onboard service (its own process) drives the simulated robot over the
 ## simulated CAN bus (TCP loopback hub), 60 s simulated, the shipped GPS-SyNC bundle, constant heading.

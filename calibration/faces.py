@@ -46,8 +46,8 @@ def face_order(n: int = 20) -> list[int]:
     def extend() -> bool:
         if len(path) == total:
             return True
-        for f in np.flatnonzero(adj[path[-1]]):
-            f = int(f)
+        for face in np.flatnonzero(adj[path[-1]]):
+            f = int(face)
             if f not in seen:
                 path.append(f)
                 seen.add(f)

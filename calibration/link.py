@@ -185,7 +185,8 @@ class RobotLink:
         """Command ``velocity`` to the given spools (bool ``[24]``) from rest for ``seconds``,
         then stop; returns the commanded and the reported motor velocities, one row per period
         ``[n, 24]`` each."""
-        cmd, meas = [], []
+        cmd: list[np.ndarray] = []
+        meas: list[np.ndarray] = []
         start: list[float] = []
 
         def motion(t: float, table: SensorTable) -> Any:

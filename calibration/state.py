@@ -39,4 +39,4 @@ class State:
 
     @property
     def measurements(self) -> list[dict[str, Any]]:
-        return self.data["measurements"]  # type: ignore[no-any-return]
+        return self.data["measurements"]

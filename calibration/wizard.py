@@ -543,9 +543,9 @@ def _run(a: argparse.Namespace, ui: Prompter) -> int:
             track_rms, _ = tracking_test(link, ui, spools, gains)
             # a P-dominated position loop lags a wave of speed amplitude A w by A w / kp: the
             # expected RMS is that over sqrt 2; twice it (plus 1 mm of measurement) is a failure
-            kp = np.array([g.kp for g in gains])
-            expected = WAVE_AMPLITUDE_M * (2 * np.pi / WAVE_PERIOD_S) / kp / np.sqrt(2)
-            bad = np.flatnonzero(track_rms > 2 * expected + 0.001)
+            kps = np.array([g.kp for g in gains])
+            lag_rms = WAVE_AMPLITUDE_M * (2 * np.pi / WAVE_PERIOD_S) / kps / np.sqrt(2)
+            bad = np.flatnonzero(track_rms > 2 * lag_rms + 0.001)
             if len(bad):
                 problems.append(
                     f"tracking RMS more than twice the expected lag on modules {_module_list(bad)}"

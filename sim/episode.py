@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from onboard.robot.orientation import bottom_face, random_rotation, rot_z
+from onboard.robot.orientation import bottom_face, random_rotation, rot_z, rotvecs_to_matrices
 from onboard.robot.state import RobotState
 from onboard.robot.topology import neutral_nodes, topology
 from onboard.spool import SpoolParams
@@ -21,7 +21,7 @@ from sim.reality_gap import RealityGap
 from sim.sensors import NoiseParams, SensorFrame, SensorModel
 from sim.terrain import Terrain
 from sim.waypoints import WaypointConfig, WaypointTracker, meandering_path, straight_path
-from sim.world import Physics, generalized_from_nodes, rotvecs_to_matrices
+from sim.world import Physics, generalized_from_nodes
 
 IMU_WINDOW_STEPS = 10
 SETTLE_RATE_M_S = 0.5  # rest lengths move this fast toward the random start shape during reset

@@ -153,7 +153,8 @@ def stop_service_process(proc: subprocess.Popen[str]) -> dict[str, float]:
 def _world_heading(ep: Episode, heading_deg: float) -> float:
     t = ep.last.truth  # type: ignore[union-attr]
     f = t.bottom_face
-    nodes = tuple(int(n) for n in topology().faces[f])
+    a, b, c = (int(n) for n in topology().faces[f])
+    nodes = (a, b, c)
     return face_heading_angle(t.node_pos_m, nodes, int(topology().face_type[f])) + math.radians(
         heading_deg
     )
@@ -218,7 +219,7 @@ def run_hil(
         toml = toml.replace('channel = ""', f'channel = "{hub.port}"')
         (out / "service.toml").write_text(toml)
         proc = start_service_process(out / "service.toml", log_level)
-        bus = TcpHubBus(channel=hub.port)
+        bus: Any = TcpHubBus(channel=hub.port)
         try:
             robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
             _drive(robot, seconds, track, truth_rest, on_period, realtime)

@@ -57,32 +57,32 @@ def record(episode: object, controller: object, seconds: float, every: int = 2) 
     return Recording(frames, episode.tracker.points, list(episode.tracker.events), episode.terrain)
 
 
-def _draw(ax: object, rec: Recording, fr: Frame, track: np.ndarray) -> None:
+def _draw(ax: Any, rec: Recording, fr: Frame, track: np.ndarray) -> None:
     topo = topology()
     q = fr.node_pos_m
     com = q.mean(axis=0)
-    ax.cla()  # type: ignore[attr-defined]
+    ax.cla()
     r = 2.0
-    terr = rec.terrain
+    terr: Any = rec.terrain
     xs = np.linspace(com[0] - r, com[0] + r, 25)
     ys = np.linspace(com[1] - r, com[1] + r, 25)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
-    Z = terr.height(X, Y)  # type: ignore[attr-defined]
-    ax.plot_surface(X, Y, Z, color="0.8", alpha=0.5, linewidth=0, shade=True)  # type: ignore[attr-defined]
+    Z = terr.height(X, Y)
+    ax.plot_surface(X, Y, Z, color="0.8", alpha=0.5, linewidth=0, shade=True)
     for a, b in topo.cables:
-        ax.plot(*q[[a, b]].T, color="0.45", lw=0.8)  # type: ignore[attr-defined]
+        ax.plot(*q[[a, b]].T, color="0.45", lw=0.8)
     for k, (a, b) in enumerate(topo.bars):
-        ax.plot(*q[[a, b]].T, color=BAR_COLOURS[k], lw=4)  # type: ignore[attr-defined]
+        ax.plot(*q[[a, b]].T, color=BAR_COLOURS[k], lw=4)
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     tri = q[topo.faces[fr.bottom_face]]
     colour = "tab:blue" if topo.face_type[fr.bottom_face] == DELTA else "tab:orange"
-    ax.add_collection3d(Poly3DCollection([tri], facecolor=colour, alpha=0.6))  # type: ignore[attr-defined]
+    ax.add_collection3d(Poly3DCollection([tri], facecolor=colour, alpha=0.6))
     status = {i: e for _, i, e in rec.events}
     wp = rec.waypoints
     near = np.flatnonzero(np.hypot(*(wp - com[:2]).T) < 2.5 * r)
     for i in near:
-        z = float(terr.height(wp[i, 0], wp[i, 1]))  # type: ignore[attr-defined]
+        z = float(terr.height(wp[i, 0], wp[i, 1]))
         kind = status.get(int(i))
         colour = "tab:green" if kind == "hit" else "tab:red" if kind == "miss" else "0.5"
         marker = "o" if int(i) != fr.active_waypoint else "X"
@@ -94,7 +94,7 @@ def _draw(ax: object, rec: Recording, fr: Frame, track: np.ndarray) -> None:
             color=colour if marker == "o" else "k",
             s=size,
             marker=marker,
-        )  # type: ignore[attr-defined]
+        )
     if len(track) > 1:
         ax.plot(
             track[:, 0],
@@ -102,18 +102,16 @@ def _draw(ax: object, rec: Recording, fr: Frame, track: np.ndarray) -> None:
             np.full(len(track), 0.02) + terr.height(track[:, 0], track[:, 1]),
             "k--",
             lw=1,
-        )  # type: ignore[attr-defined]
-    ax.set_xlim(com[0] - r, com[0] + r)  # type: ignore[attr-defined]
-    ax.set_ylim(com[1] - r, com[1] + r)  # type: ignore[attr-defined]
-    ax.set_zlim(com[2] - r, com[2] + r)  # type: ignore[attr-defined]
-    ax.set_box_aspect((1, 1, 1))  # type: ignore[attr-defined]
+        )
+    ax.set_xlim(com[0] - r, com[0] + r)
+    ax.set_ylim(com[1] - r, com[1] + r)
+    ax.set_zlim(com[2] - r, com[2] + r)
+    ax.set_box_aspect((1, 1, 1))
     for axis in "xyz":
         getattr(ax, f"set_{axis}label")(f"{axis} (m)", fontsize=7, labelpad=-4)
-    ax.tick_params(labelsize=6, pad=0)  # type: ignore[attr-defined]
+    ax.tick_params(labelsize=6, pad=0)
     kind = "Delta" if topo.face_type[fr.bottom_face] == DELTA else "Lambda"
-    ax.set_title(  # type: ignore[attr-defined]
-        f"{rec.title}\nt = {fr.time_s:5.1f} s, bottom {kind} {fr.bottom_face}", fontsize=8
-    )
+    ax.set_title(f"{rec.title}\nt = {fr.time_s:5.1f} s, bottom {kind} {fr.bottom_face}", fontsize=8)
 
 
 def _legend(fig: Any) -> None:
@@ -159,7 +157,7 @@ def render(rec: Recording, out: Path, fps: int = 5) -> Path:
     ax = fig.add_axes((0.0, 0.12, 1.0, 0.85), projection="3d")
     _legend(fig)
 
-    def update(i: int) -> list[object]:
+    def update(i: int) -> list[Any]:
         _draw(ax, rec, rec.frames[i], coms[: i + 1])
         return []
 
@@ -169,24 +167,50 @@ def render(rec: Recording, out: Path, fps: int = 5) -> Path:
     return out
 
 
+def _policy(a: argparse.Namespace) -> tuple[Callable[[np.ndarray], np.ndarray], Any, str]:
+    """The reduced policy ``y -> u``, its frame rule and a name, of ``--bundle`` (its policy and
+    selection rule), ``--policy`` (an ONNX policy, Eq. 10) or ``--quickstep`` (a JSON shape and
+    its rule)."""
+    import json
+
+    from onboard.bundle import inference_session, load_bundle
+    from onboard.robot.selection import SelectionRule
+
+    if a.bundle:
+        bundle = load_bundle(a.bundle)
+        return bundle.policy, bundle.selection, Path(a.bundle).name
+    if a.policy:
+        sess = inference_session(Path(a.policy).read_bytes())
+
+        def run(y: np.ndarray) -> np.ndarray:
+            return np.asarray(sess.run(None, {"y": y.reshape(1, -1).astype(np.float32)})[0][0])
+
+        return run, SelectionRule(), Path(a.policy).stem
+    q = json.loads(Path(a.quickstep).read_text())
+    u = np.asarray(q["u_bar_b"], dtype=np.float64)
+    return (lambda _y: u), SelectionRule.from_dict(q.get("selection")), Path(a.quickstep).stem
+
+
 def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray], str]:
-    """What drives the rendered robot: a bundle, policy or QuickStep through the toolchain's
-    controllers (the same path as ``toolchain eval``: true state, the goal from the waypoints),
-    or, with none of them, random shapes (a new one every 2 s)."""
+    """What drives the rendered robot: a bundle, policy or QuickStep on the simulator's true
+    state (``onboard.robot.layout.act`` in the frame its rule selects, the goal from the
+    waypoints: what ``toolchain eval`` rolls out), or, with none of them, random shapes (a new
+    one every 2 s)."""
     b = ep.cfg.robot.b
     if a.bundle or a.policy or a.quickstep:
-        from toolchain.controllers import from_spec  # the rollout path; only for these options
+        from onboard.robot.layout import act
+        from onboard.robot.remap import candidates
+        from onboard.robot.selection import Selector
 
-        if a.bundle:
-            spec: tuple[str, object] = ("bundle", str(a.bundle))
-        elif a.policy:
-            spec = ("onnx", Path(a.policy).read_bytes())
-        else:
-            spec = ("quickstep-json", str(a.quickstep))
-        ctrl = from_spec(spec, b)
-        ctrl.reset()
-        name = Path(a.bundle).name if a.bundle else Path(a.policy or a.quickstep).stem
-        return (lambda step: ctrl.decide(step, ep.goal_direction()).target_rest_m), name
+        policy, rule, name = _policy(a)
+        selector = Selector(rule)
+
+        def drive(step: Any) -> np.ndarray:
+            t, goal = step.truth, ep.goal_direction()
+            h = selector.choose(candidates(t.node_pos_m), goal)
+            return act(policy, h, t.rest_length_m, t.bar_omega_rad_s, goal, b)[2]
+
+        return drive, name
     rng = np.random.default_rng(a.seed)
     shape = {"u": rng.uniform(0.3, 0.7, 24) * b, "n": 0}
 

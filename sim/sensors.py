@@ -61,7 +61,7 @@ def mount_errors(rng: np.random.Generator, clocking_deg: float, tilt_deg: float)
     turn about the bar axis (module z) uniform in +-``clocking_deg`` -- how far an end cap's
     module can be clocked at assembly -- then a tilt of up to ``tilt_deg`` about a random
     horizontal axis."""
-    from sim.world import rotvecs_to_matrices
+    from onboard.robot.orientation import rotvecs_to_matrices
 
     out = np.zeros((24, 3, 3))
     for m in range(24):

@@ -16,6 +16,7 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -195,16 +196,15 @@ def _run_policy(
 
 
 def _eval_trial(
-    ep: object, spec: tuple[str, object], seed: int, seconds: float, constant: bool, heading: float
+    ep: Any, spec: tuple[str, object], seed: int, seconds: float, constant: bool, heading: float
 ) -> tuple[object, list[list[float]]]:
     from toolchain.evaluate import run_trial
     from toolchain.onboard_eval import controller_for
 
     ctrl = controller_for(spec, ep)
-    r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)  # type: ignore[arg-type]
-    return r, ep.tracker.points[
-        : max(len(r.waypoints_hit) + len(r.waypoints_missed) + 2, 2)
-    ].tolist()  # type: ignore[attr-defined]
+    r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)
+    shown = max(len(r.waypoints_hit) + len(r.waypoints_missed) + 2, 2)
+    return r, ep.tracker.points[:shown].tolist()
 
 
 def _perturb_pair(text: str) -> tuple[str, float]:

@@ -13,7 +13,7 @@ from functools import cache
 
 import numpy as np
 
-from onboard.robot.layout import ACT_DIM, action_to_rest_lengths, build_observation
+from onboard.robot.layout import ACT_DIM, act
 from onboard.robot.orientation import bottom_face
 from onboard.robot.remap import Remap, candidates, select
 from onboard.robot.selection import SelectionRule, Selector
@@ -90,9 +90,8 @@ class ReducedController:
     def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
         t = step.truth
         h = self._frame(t.node_pos_m, goal_dir)
-        y = build_observation(h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b)
-        u = np.asarray(self.policy(y), dtype=np.float64).reshape(ACT_DIM)
-        return Decision(h, y, u, action_to_rest_lengths(u, h, self.b))
+        y, u, targets = act(self.policy, h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b)
+        return Decision(h, y, u, targets)
 
 
 def quickstep(
@@ -133,7 +132,8 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
     if kind in ("onnx", "onnx-nosym"):  # policy ONNX bytes (training workers)
         from onboard.bundle import inference_session
 
-        sess = inference_session(bytes(payload))  # type: ignore[arg-type]
+        assert isinstance(payload, bytes)
+        sess = inference_session(payload)
 
         def run(y: np.ndarray) -> np.ndarray:
             return sess.run(None, {"y": np.asarray(y, dtype=np.float32).reshape(1, -1)})[0][0]

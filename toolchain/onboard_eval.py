@@ -164,9 +164,12 @@ def controller_for(spec: tuple[str, object], ep: Any) -> Any:
     kind, payload = spec
     bounds = ep.cfg.robot.rest_bounds_m
     if kind == "onboard-bundle":
-        path, debounce, *rest = payload  # type: ignore[misc]
-        return OnboardSensingController(path, bounds, debounce, tuple(rest[0]) if rest else ())
+        assert isinstance(payload, tuple | list)
+        items: tuple[Any, ...] = tuple(payload)
+        oracle: tuple[str, ...] = tuple(items[2]) if len(items) > 2 else ()
+        return OnboardSensingController(str(items[0]), bounds, int(items[1]), oracle)
     if kind == "onboard-onnx":
-        path, blob = payload  # type: ignore[misc]
-        return OnboardSensingController(path, bounds, policy_onnx=bytes(blob))
+        assert isinstance(payload, tuple | list)
+        path, blob = payload
+        return OnboardSensingController(str(path), bounds, policy_onnx=bytes(blob))
     return from_spec(spec, ep.cfg.robot.b)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
+from sim.episode import Episode
 from toolchain.controllers import quickstep
 from toolchain.evaluate import run_trial
 from toolchain.pool import WorldSpec, run_parallel
@@ -36,16 +37,16 @@ class CemConfig:
 
 
 def _score(
-    ep: object, u: np.ndarray, seed: int, duration_s: float, heading: float, task: str = "heading"
+    ep: Episode, u: np.ndarray, seed: int, duration_s: float, heading: float, task: str = "heading"
 ) -> float:
     if task == "waypoints":  # forward speed toward the active waypoint on a meandering path
-        w = run_trial(ep, quickstep(u, ep.cfg.robot.b), seed, duration_s)  # type: ignore[attr-defined]
+        w = run_trial(ep, quickstep(u, ep.cfg.robot.b), seed, duration_s)
         return w.forward_cm_s / 100.0
     r = run_trial(
         ep,
         quickstep(u, ep.cfg.robot.b),
         seed,
-        duration_s,  # type: ignore[attr-defined]
+        duration_s,
         constant_heading=True,
         heading_rad=heading,
     )

@@ -20,6 +20,8 @@ applies H^-1 (relabel back to physical cables), scales by b and clips to the bou
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
@@ -79,3 +81,19 @@ def action_to_rest_lengths(
     robot (``onboard.control``, with the service's configured bounds) all go through it."""
     u = np.clip(np.asarray(u, dtype=np.float64), *bounds_b)
     return restore_cables(u, h) * bar_length_m
+
+
+def act(
+    policy: Callable[[np.ndarray], np.ndarray],
+    h: Remap,
+    rest_length_m: FloatArray,
+    bar_omega_rad_s: FloatArray,
+    goal_dir: FloatArray,
+    bar_length_m: float,
+) -> tuple[np.ndarray, np.ndarray, FloatArray]:
+    """One step of a reduced policy ``y -> u`` in frame ``h`` on a known state: the observation
+    ``[45]``, the reduced action ``[24]`` (units of b) and the physical targets, m ``[24]``
+    (the toolchain's controllers, and ``sim.render``, on the simulator's true state)."""
+    y = build_observation(h, rest_length_m, bar_omega_rad_s, goal_dir, bar_length_m)
+    u = np.asarray(policy(y), dtype=np.float64).reshape(ACT_DIM)
+    return y, u, action_to_rest_lengths(u, h, bar_length_m)

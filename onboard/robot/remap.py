@@ -24,8 +24,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cache
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from onboard.robot.orientation import (
     LATERAL_REFLECTION,
@@ -193,12 +195,12 @@ def reduce_bar_pseudovectors(w: FloatArray, h: Remap) -> FloatArray:
     return h.det * (np.asarray(w)[symmetry_group().bar_perm[h.j]] @ h.A.T)
 
 
-def reduce_cables(x: FloatArray, h: Remap) -> FloatArray:
+def reduce_cables(x: NDArray[Any], h: Remap) -> NDArray[Any]:
     """Per-cable scalars (rest lengths, tensions) in reduced order, ``[..., 24]``."""
     return np.asarray(x)[..., symmetry_group().cable_perm[h.j]]
 
 
-def restore_cables(x_reduced: FloatArray, h: Remap) -> FloatArray:
+def restore_cables(x_reduced: NDArray[Any], h: Remap) -> NDArray[Any]:
     """Inverse of ``reduce_cables``: reduced cable order back to physical order, ``[..., 24]``."""
     x_reduced = np.asarray(x_reduced)
     out = np.empty_like(x_reduced)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from calibration.faces import face_order
-from calibration.technician import perturbed_imus, perturbed_robot, run_wizard
+from sim.technician import perturbed_imus, perturbed_robot, run_wizard
 from onboard.bundle import load_bundle
 from onboard.calibration_file import load_calibration
 
@@ -41,7 +41,7 @@ def test_wizard_calibrates_a_perturbed_robot_and_re_asks_bad_answers(tmp_path):
     assert text.count(f"(id face.{order[1]:02d})") == 2  # asked again, recorded again
     assert f"face {order[2]} skipped" in text
     manifest = load_bundle(tmp_path / "bundle").manifest
-    from calibration.technician import DEFAULT_BUNDLE
+    from sim.technician import DEFAULT_BUNDLE
 
     base = load_bundle(DEFAULT_BUNDLE).manifest
     assert "selection" in base and manifest["selection"] == base["selection"]  # rule kept

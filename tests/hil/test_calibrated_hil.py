@@ -3,7 +3,7 @@ processes) against the nominal file, and against the unperturbed robot."""
 
 import pytest
 
-from calibration.technician import perturbed_robot, run_wizard
+from sim.technician import perturbed_robot, run_wizard
 from sim.hil import run_hil
 
 
@@ -37,7 +37,7 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
 
     import numpy as np
 
-    from calibration.technician import perturbed_imus
+    from sim.technician import perturbed_imus
     from onboard.bundle import load_bundle
     from toolchain import knn
     from toolchain.pool import WorldSpec

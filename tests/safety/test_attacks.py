@@ -688,7 +688,7 @@ CLI_CASES = [
     ("calibration.wizard", ["--config", "/nonexistent.toml"]),
     ("calibration.wizard", ["--repeats", "0"]),
     ("calibration.wizard", ["--layer-tolerance", "nan"]),
-    ("calibration.technician", ["--repeats", "-1"]),
+    ("sim.technician", ["--repeats", "-1"]),
     ("onboard.bus.tcphub", ["--port", "70000"]),
     ("onboard.calibration_file", ["--check", "/nonexistent.toml"]),
     ("onboard.bus.codec", ["--bogus"]),

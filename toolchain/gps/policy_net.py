@@ -33,6 +33,9 @@ class PolicyNet(nn.Module):
         layers.append(nn.Linear(width, ACT_DIM))
         self.body = nn.Sequential(*layers)
 
+    obs_mean: torch.Tensor  # buffers (register_buffer), typed for the checker
+    obs_std: torch.Tensor
+
     def set_normalisation(self, obs: np.ndarray) -> None:
         """Fix the input normalisation from training observations ``[n, 45]``."""
         self.obs_mean.copy_(torch.as_tensor(obs.mean(axis=0), dtype=torch.float32))
@@ -98,7 +101,7 @@ def export_onnx(net: PolicyNet) -> bytes:
     torch.onnx.export(
         net,
         (torch.zeros(1, OBS_DIM),),
-        buf,
+        buf,  # type: ignore[arg-type]  # torch.onnx.export writes to a file-like object too
         input_names=["y"],
         output_names=["u"],
         dynamic_axes={"y": {0: "n"}, "u": {0: "n"}},

@@ -1,4 +1,4 @@
-"""The simulated technician: ``python -m calibration.technician`` (and the tests).
+"""The simulated technician: ``python -m sim.technician`` (and the tests).
 
 Runs the simulated robot's modules on the bench (``sim.robot_bus.RobotOnBus(bench=True)``, with
 every spool's parameters and motor time constant perturbed) behind the TCP hub, starts the real
@@ -249,7 +249,7 @@ def perturbed_imus(seed: int = 7, clocking_deg: float = 180.0, tilt_deg: float =
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = cli.ArgumentParser(prog="python -m calibration.technician", description=__doc__)
+    p = cli.ArgumentParser(prog="python -m sim.technician", description=__doc__)
     p.add_argument("--out", default="out/calibration-sim")
     p.add_argument("--repeats", type=cli.integer(1, 100), default=4)
     p.add_argument("--layer-tolerance", type=cli.number(0.0, 1.0), default=0.02)
