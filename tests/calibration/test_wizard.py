@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from calibration.faces import face_order
-from sim.technician import perturbed_imus, perturbed_robot, run_wizard
 from onboard.bundle import load_bundle
 from onboard.calibration_file import load_calibration
+from sim.technician import perturbed_imus, perturbed_robot, run_wizard
 
 
 def _errors(cal_path, truth):

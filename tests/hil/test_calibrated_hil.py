@@ -3,8 +3,8 @@ processes) against the nominal file, and against the unperturbed robot."""
 
 import pytest
 
-from sim.technician import perturbed_robot, run_wizard
 from sim.hil import run_hil
+from sim.technician import perturbed_robot, run_wizard
 
 
 @pytest.mark.slow
@@ -37,8 +37,8 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
 
     import numpy as np
 
-    from sim.technician import perturbed_imus
     from onboard.bundle import load_bundle
+    from sim.technician import perturbed_imus
     from toolchain import knn
     from toolchain.pool import WorldSpec
 
