@@ -1,6 +1,6 @@
 """Simulator throughput benchmark: ``python -m sim.bench``.
 
-Flat / Normal at the default physics step. The robot is reset (seed 0) and driven for ``--steps``
+Flat / Normal at the default physics step (`--compare-terrain rough`: also Rough, as a ratio). The robot is reset (seed 0) and driven for ``--steps``
 control steps with a fixed, seeded sequence of random shape commands (a new one every second).
 
 * ``control_steps_per_s``: control steps per second of the full ``Episode.step`` (cables, actuators,
@@ -25,9 +25,9 @@ import time
 import numpy as np
 
 from onboard import cli
+from sim import terrain as terrains
 from sim.episode import Episode
 from sim.params import SimConfig
-from sim.terrain import flat
 
 
 def _commands(steps: int, b: float) -> np.ndarray:
@@ -37,9 +37,11 @@ def _commands(steps: int, b: float) -> np.ndarray:
     return np.repeat(shapes, every, axis=0)[:steps]
 
 
-def run(steps: int, physics_dt_s: float, repeats: int = 3) -> dict[str, float]:
+def run(
+    steps: int, physics_dt_s: float, repeats: int = 3, terrain: str = "flat"
+) -> dict[str, float]:
     cfg = SimConfig(physics_dt_s=physics_dt_s)
-    ep = Episode(cfg, flat())
+    ep = Episode(cfg, terrains.make(terrain, seed=0))
     ep.reset(seed=0)
     ph = ep.physics
     saved = (*ph.generalized(), ph.rest_m.copy(), ph.target_m.copy())
@@ -128,6 +130,11 @@ def main(argv: list[str] | None = None) -> int:
         help="physics step, s (0.0001..0.01)",
     )
     p.add_argument("--no-parallel", action="store_true", help="skip the two-process line")
+    p.add_argument(
+        "--compare-terrain",
+        choices=[t for t in terrains.TERRAINS if t != "flat"],
+        help="also run on this terrain (seed 0) and print its steps/s next to Flat's, as a ratio",
+    )
     a = p.parse_args(argv)
     one = run(a.steps, a.physics_dt)
     print(
@@ -143,6 +150,13 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"sim-2proc: control_steps_per_s={total:.0f} speedup={total / one['control_steps_per_s']:.2f} "
             f"(per process {both[0]['control_steps_per_s']:.0f}, {both[1]['control_steps_per_s']:.0f}; wall {wall:.1f} s incl. start-up)"
+        )
+    if a.compare_terrain:
+        other = run(a.steps, a.physics_dt, terrain=a.compare_terrain)
+        print(
+            f"sim-{a.compare_terrain}: control_steps_per_s={other['control_steps_per_s']:.0f} "
+            f"ratio_to_flat={other['control_steps_per_s'] / one['control_steps_per_s']:.2f} "
+            f"world_step_us={other['world_step_us']:.1f}"
         )
     print(
         f"sim: control_steps_per_s={one['control_steps_per_s']:.0f} overhead_ratio={one['overhead_ratio']:.2f}"
