@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from onboard.bus.transport import BusConfig
 from onboard.constants import BAR_LENGTH_M, REST_MAX_B, REST_MIN_B
@@ -131,6 +132,27 @@ def parse_config(text: str) -> ServiceConfig:
     """Parse service TOML (``onboard.schema``: types, unknown keys, then the ranges above);
     ``ConfigError`` (a ``ValueError``) names the bad key."""
     return from_toml(text, ServiceConfig)
+
+
+def to_toml(cfg: ServiceConfig) -> str:
+    """The TOML text of ``cfg``: ``parse_config(to_toml(cfg)) == cfg`` (programs that start the
+    service, such as ``sim.hil``, build a ``ServiceConfig`` and write it with this)."""
+    import json
+    from dataclasses import asdict
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)  # a TOML basic string
+        return repr(v)
+
+    doc = asdict(cfg)
+    lines = [f"{k} = {value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+    for name, table in doc.items():
+        if isinstance(table, dict):
+            lines += ["", f"[{name}]", *(f"{k} = {value(v)}" for k, v in table.items())]
+    return "\n".join(lines) + "\n"
 
 
 def load_config(path: str | Path | None) -> ServiceConfig:

@@ -476,6 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGUSR2, on_estop)
     rc = svc.run()
     s = svc.summary()
+    svc.telemetry.write_summary(s)
     print(
         "onboard: "
         + " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()),

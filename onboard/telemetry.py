@@ -264,6 +264,18 @@ class Telemetry:
                 self._bus.flush()
         self._close_files()
 
+    def write_summary(self, summary: dict[str, Any]) -> None:
+        """``summary.json`` in the run directory (the service's counters and timings at exit,
+        for programs that started it: ``sim.hil``); a failure is logged, never raised."""
+        if self.run_dir is None:
+            return
+        try:
+            (self.run_dir / "summary.json").write_text(
+                json.dumps(jsonable(summary), indent=1) + "\n"
+            )
+        except OSError as err:
+            log.warning("telemetry: cannot write the summary: %s", err)
+
     def close(self, timeout_s: float = 1.0) -> bool:
         """Let the writer finish what is queued; False when it did not within ``timeout_s`` in
         all (it is a daemon thread: the process can still exit)."""

@@ -45,10 +45,11 @@ import numpy as np
 from onboard import cli
 from onboard.bundle import load_bundle
 from onboard.bus import codec
+from onboard.config import to_toml
 from onboard.constants import CMD_GROUP, N_MODULES, PID_PERIOD_S
 from onboard.errors import BundleError
 from onboard.telemetry import latest_run
-from sim.hil import run_hil, service_toml, start_service_process, stop_service_process
+from sim.hil import run_hil, service_config, start_service_process, stop_service_process
 from sim.params import system
 from sim.robot_bus import PERIOD_S, wait_for_heartbeat
 
@@ -88,15 +89,17 @@ def replay(
     from onboard.bus.tcphub import Hub, TcpHubBus
 
     hub = Hub().start()
-    toml = service_toml(
-        interface="tcp",
-        channel=str(hub.port),
-        bundle=bundle,
-        calibration="",
-        heading_deg=0.0,
-        telemetry_dir=str(out / "telemetry"),
-        rate_m_s=rate_m_s,
-        cpu_dma_latency_us=latency_us,
+    toml = to_toml(
+        service_config(
+            interface="tcp",
+            channel=str(hub.port),
+            bundle=bundle,
+            calibration="",
+            heading_deg=0.0,
+            telemetry_dir=str(out / "telemetry"),
+            rate_m_s=rate_m_s,
+            cpu_dma_latency_us=latency_us,
+        )
     )
     (out / "service.toml").write_text(toml)
     proc = start_service_process(out / "service.toml")
@@ -117,7 +120,7 @@ def replay(
                     got += 1
     finally:
         bus.shutdown()
-        summary = stop_service_process(proc)
+        summary = stop_service_process(proc, out / "telemetry")
         hub.close()
     return summary
 
@@ -209,16 +212,18 @@ def flood(
             f"the recording is {len(periods) * PERIOD_S:.0f} s; the flood needs {need:.0f} s"
         )
     hub = Hub().start()
-    toml = service_toml(
-        interface="tcp",
-        channel=str(hub.port),
-        bundle=bundle,
-        calibration="",
-        heading_deg=0.0,
-        telemetry_dir=str(out / "telemetry"),
-        rate_m_s=rate_m_s,
-        clock="monotonic",
-        cpu_dma_latency_us=latency_us,
+    toml = to_toml(
+        service_config(
+            interface="tcp",
+            channel=str(hub.port),
+            bundle=bundle,
+            calibration="",
+            heading_deg=0.0,
+            telemetry_dir=str(out / "telemetry"),
+            rate_m_s=rate_m_s,
+            clock="monotonic",
+            cpu_dma_latency_us=latency_us,
+        )
     )
     (out / "service.toml").write_text(toml)
     notify = str(out / "notify.sock")
@@ -244,7 +249,7 @@ def flood(
             bus.discard()
     finally:
         bus.shutdown()
-        summary = stop_service_process(proc)
+        summary = stop_service_process(proc, out / "telemetry")
         if flooder is not None:
             flooder.join(10)
         stop.set()

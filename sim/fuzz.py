@@ -101,9 +101,10 @@ def fuzz_hil(
     frames: int, seconds: float, out_dir: Path, seed: int = 0, bundle: str = BUNDLE
 ) -> FuzzResult:
     from onboard.bus.tcphub import Hub, TcpHubBus
+    from onboard.config import to_toml
     from sim import terrain
     from sim.episode import Episode
-    from sim.hil import service_toml, start_service_process, stop_service_process
+    from sim.hil import service_config, start_service_process, stop_service_process
     from sim.params import SimConfig
     from sim.robot_bus import PERIOD_S, RobotOnBus
 
@@ -114,14 +115,16 @@ def fuzz_hil(
     ep = Episode(SimConfig(), terrain.flat())
     ep.reset(seed, constant_heading=True, heading_rad=0.0)
     hub = Hub().start()
-    toml = service_toml(
-        interface="tcp",
-        channel=str(hub.port),
-        bundle=bundle,
-        calibration="",
-        heading_deg=0.0,
-        telemetry_dir=str(out_dir / "telemetry"),
-        rate_m_s=ep.cfg.system.rate_m_s,
+    toml = to_toml(
+        service_config(
+            interface="tcp",
+            channel=str(hub.port),
+            bundle=bundle,
+            calibration="",
+            heading_deg=0.0,
+            telemetry_dir=str(out_dir / "telemetry"),
+            rate_m_s=ep.cfg.system.rate_m_s,
+        )
     )
     (out_dir / "service.toml").write_text(toml)
     stderr_path = out_dir / "service.stderr"
@@ -149,7 +152,7 @@ def fuzz_hil(
             robot.run(seconds, before_period=inject)
         finally:
             bus.shutdown()
-            summary = stop_service_process(proc)
+            summary = stop_service_process(proc, out_dir / "telemetry")
             hub.close()
     text = stderr_path.read_text(errors="replace")
     ticks = [

@@ -15,6 +15,7 @@ direction and the actual displacement).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -31,7 +32,16 @@ import numpy as np
 
 from onboard import cli
 from onboard.bundle import load_bundle
+from onboard.bus.transport import BusConfig
 from onboard.calibration_file import load_calibration
+from onboard.config import (
+    ControlConfig,
+    FilesConfig,
+    LimitsConfig,
+    ServiceConfig,
+    TelemetryConfig,
+    to_toml,
+)
 from onboard.errors import BundleError, CalibrationFileError
 from onboard.robot.orientation import face_heading_angle
 from onboard.robot.topology import topology
@@ -63,7 +73,7 @@ class HilResult:
         )
 
 
-def service_toml(
+def service_config(
     *,
     interface: str,
     channel: str,
@@ -75,33 +85,17 @@ def service_toml(
     retry_s: float = 5.0,
     clock: str = "bus",
     cpu_dma_latency_us: int = -1,
-) -> str:
-    return (
-        "\n".join(
-            [
-                "[bus]",
-                f'interface = "{interface}"',
-                f'channel = "{channel}"',
-                "",
-                "[control]",
-                f'clock = "{clock}"',
-                f"heading_deg = {heading_deg}",
-                f"cpu_dma_latency_us = {cpu_dma_latency_us}",
-                "",
-                "[limits]",
-                f"rate_m_s = {rate_m_s}",
-                "",
-                "[files]",
-                f'bundle = "{bundle}"',
-                f'calibration = "{calibration}"',
-                f"retry_s = {retry_s}",
-                "",
-                "[telemetry]",
-                f'dir = "{telemetry_dir}"',
-                "",
-            ]
-        )
-        + "\n"
+) -> ServiceConfig:
+    """The service's configuration for a run against the simulated robot (validated by the
+    config's own dataclasses; written for the service's process with ``onboard.config.to_toml``)."""
+    return ServiceConfig(
+        bus=BusConfig(interface=interface, channel=channel),
+        control=ControlConfig(
+            clock=clock, heading_deg=heading_deg, cpu_dma_latency_us=cpu_dma_latency_us
+        ),
+        limits=LimitsConfig(rate_m_s=rate_m_s),
+        files=FilesConfig(bundle=bundle, calibration=calibration, retry_s=retry_s),
+        telemetry=TelemetryConfig(dir=telemetry_dir),
     )
 
 
@@ -131,23 +125,24 @@ def start_service_process(
     )
 
 
-def stop_service_process(proc: subprocess.Popen[str]) -> dict[str, float]:
-    """SIGTERM, wait, and the service's ``onboard: k=v ...`` summary line as a dict."""
+def stop_service_process(proc: subprocess.Popen[str], telemetry_dir: Path) -> dict[str, float]:
+    """SIGTERM, wait, and the service's summary (``summary.json`` of its newest telemetry run,
+    ``onboard.telemetry.Telemetry.write_summary``)."""
     proc.terminate()
     try:
-        stdout, _ = proc.communicate(timeout=30)
+        proc.communicate(timeout=30)
     except subprocess.TimeoutExpired:
         proc.kill()
-        stdout, _ = proc.communicate()
-    summary: dict[str, float] = {}
-    for line in stdout.splitlines():
-        if line.startswith("onboard: "):
-            summary = {
-                k: float(v) for k, v in (kv.split("=") for kv in line[len("onboard: ") :].split())
-            }
+        proc.communicate()
     if proc.returncode != 0:
         raise RuntimeError(f"onboard service exited with {proc.returncode}")
-    return summary
+    try:
+        doc = json.loads((latest_run(telemetry_dir) / "summary.json").read_text())
+    except (OSError, ValueError) as err:
+        raise RuntimeError(
+            f"the onboard service wrote no summary in {telemetry_dir}: {err}"
+        ) from err
+    return {k: float(v) for k, v in doc.items() if isinstance(v, int | float)}
 
 
 def _world_heading(ep: Episode, heading_deg: float) -> float:
@@ -176,13 +171,12 @@ def run_hil(
     silent: set[int] | None = None,
     log_level: str = "WARNING",
     on_period: Callable[[RobotOnBus], None] | None = None,
-    extra_toml: str = "",
     retry_s: float = 5.0,
     realtime: bool = False,
     cpu_dma_latency_us: int = -1,
 ) -> HilResult:
     """Run the service against the simulated robot; ``on_period(robot)`` is called before every
-    20 ms period (fault injection in tests); ``extra_toml`` is appended to the service config.
+    20 ms period (fault injection in tests).
     ``spools``, ``motor_tau_s`` and ``mount_error`` describe a robot that differs from the
     design (calibration tests)."""
     out = Path(out_dir)
@@ -196,28 +190,25 @@ def run_hil(
     start = ep.last.truth.com_m[:2].copy()  # type: ignore[union-attr]
     track: list[list[float]] = []
     truth_rest: dict[int, np.ndarray] = {}
-    toml = (
-        service_toml(
-            interface="tcp" if transport == "tcp" else "virtual",
-            channel="",
-            bundle=bundle,
-            calibration=calibration,
-            heading_deg=heading_deg,
-            telemetry_dir=str(out / "telemetry"),
-            rate_m_s=cfg.system.rate_m_s,
-            retry_s=retry_s,
-            clock="monotonic" if realtime else "bus",
-            cpu_dma_latency_us=cpu_dma_latency_us,
-        )
-        + extra_toml
+    cfg_service = service_config(
+        interface="tcp" if transport == "tcp" else "virtual",
+        channel="",
+        bundle=bundle,
+        calibration=calibration,
+        heading_deg=heading_deg,
+        telemetry_dir=str(out / "telemetry"),
+        rate_m_s=cfg.system.rate_m_s,
+        retry_s=retry_s,
+        clock="monotonic" if realtime else "bus",
+        cpu_dma_latency_us=cpu_dma_latency_us,
     )
     summary: dict[str, Any] = {}
     if transport == "tcp":
         from onboard.bus.tcphub import Hub, TcpHubBus
 
         hub = Hub().start()
-        toml = toml.replace('channel = ""', f'channel = "{hub.port}"')
-        (out / "service.toml").write_text(toml)
+        cfg_service = dataclasses.replace(cfg_service, bus=BusConfig("tcp", str(hub.port)))
+        (out / "service.toml").write_text(to_toml(cfg_service))
         proc = start_service_process(out / "service.toml", log_level)
         bus: Any = TcpHubBus(channel=hub.port)
         try:
@@ -225,18 +216,17 @@ def run_hil(
             _drive(robot, seconds, track, truth_rest, on_period, realtime)
         finally:
             bus.shutdown()
-            summary = stop_service_process(proc)
+            summary = stop_service_process(proc, out / "telemetry")
             hub.close()
     else:
         import can
 
-        from onboard.config import parse_config
         from onboard.service import Service
 
         channel = f"hil-{os.getpid()}-{time.monotonic_ns()}"
-        toml = toml.replace('channel = ""', f'channel = "{channel}"')
-        (out / "service.toml").write_text(toml)
-        svc = Service(parse_config(toml))
+        cfg_service = dataclasses.replace(cfg_service, bus=BusConfig("virtual", channel))
+        (out / "service.toml").write_text(to_toml(cfg_service))
+        svc = Service(cfg_service)
         th = threading.Thread(target=svc.run, name="onboard-service", daemon=True)
         bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
         th.start()

@@ -85,7 +85,14 @@ def test_the_short_readme_commands_run_to_the_end(scratch: Path, cmd: str) -> No
 def test_make_demo_prints_the_readme_line(scratch: Path) -> None:
     shown = re.search(r"```\n(demo: .*)\n```", README)
     assert shown, "the README shows the demo's last line"
-    r = _run("make --no-print-directory demo", scratch, parse_only=False, timeout=600)
+    # -o: the environment running this suite is set up; make must not reinstall it from the
+    # scratch folder (a stale stamp would point the editable install there)
+    r = _run(
+        "make --no-print-directory -o .venv/.installed-stamp demo",
+        scratch,
+        parse_only=False,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert r.stdout.strip().splitlines()[-1] == shown.group(1)
     assert "WARNING" not in r.stderr, r.stderr[-2000:]

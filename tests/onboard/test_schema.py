@@ -56,3 +56,21 @@ def test_a_good_file_of_each_kind_parses():
     assert parse_config("[control]\ndebounce = 2\n").control.debounce == 2
     assert len(parse_calibration(nominal_text()).pid) == 24
     assert _experiment("rollouts = 4\n[cstep]\nt_sub = 5\n").gps.cstep.t_sub == 5
+
+
+def test_a_service_config_written_as_toml_reads_back_equal():
+    """Issue 21: programs that start the service (sim.hil) build a ServiceConfig and write it
+    with onboard.config.to_toml instead of TOML by string concatenation."""
+    from dataclasses import replace
+
+    from onboard.bus.transport import BusConfig
+    from onboard.config import ControlConfig, FilesConfig, ServiceConfig, to_toml
+
+    cfg = ServiceConfig(
+        bus=BusConfig("tcp", "45001"),
+        control=ControlConfig(clock="bus", heading_deg=12.5, debounce=2),
+        files=FilesConfig(bundle='models/a "quoted" name', calibration=""),
+        duration_s=3.0,
+    )
+    assert parse_config(to_toml(cfg)) == cfg
+    assert parse_config(to_toml(replace(cfg, duration_s=0.0))).duration_s == 0.0
