@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration.errors import LinkError
 from onboard.bus import codec
 from onboard.busio import BusIO
 from onboard.clock import BusClock, MonotonicClock
@@ -27,10 +28,6 @@ PERIOD_S = PID_PERIOD_S
 STATE_RUN, STATE_HOLD = int(HeartbeatState.RUN), int(HeartbeatState.HOLD)
 
 Motion = Callable[[float, SensorTable], tuple[np.ndarray, np.ndarray] | None]
-
-
-class LinkError(RuntimeError):
-    pass
 
 
 class RobotLink:

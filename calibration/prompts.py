@@ -16,15 +16,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO, TypeVar
 
+from calibration.errors import AnswerError, NoAnswer
+
 T = TypeVar("T")
-
-
-class AnswerError(ValueError):
-    """An answer that cannot be used (the message says why)."""
-
-
-class NoAnswer(RuntimeError):
-    """Non-interactive run: the answers file does not answer a question."""
 
 
 def load_answers(path: str | Path) -> dict[str, Any]:

@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from calibration.errors import AnswerError
 from calibration.fit import LAYER_SIGMAS, SpoolFit, fit_spool, layer_precision
-from calibration.prompts import AnswerError, Prompter, parse_number
+from calibration.prompts import Prompter, parse_number
 from calibration.state import State
 from onboard.spool import N_SPOOLS, SpoolParams
 

@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         return merge([Path(d) for d in ma.dirs], ma.out)
 
     from sim.perturb import NOMINAL, Perturbation
-    from toolchain.cli import _eval_trial
+    from toolchain.eval_job import trial as _eval_trial
     from toolchain.evaluate import eval_seeds, summarise
     from toolchain.pool import WorldSpec, run_parallel
 

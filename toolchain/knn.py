@@ -8,6 +8,7 @@ every control step a sample. Train and held-out sets come from disjoint reset se
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,10 @@ from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import SENSE_SUBSTEPS, collect
 
 DEFAULT_K = 5  # the CLI's default and the shipped classifier's
+# reset seeds of the classifier's rollouts: training and held-out sets disjoint from each other,
+# from the evaluation's (1,000,000 + i), the validation's (4,000,000 + i) and training's
+TRAIN_SEED_BASE, TEST_SEED_BASE = 2_000_000, 3_000_000
+CONTROL_DT_S = 0.1
 
 
 def _samples(
@@ -87,3 +92,55 @@ def report(model: Any, x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
         ],
         "per_face_accuracy": per_face,
     }
+
+
+@dataclass(frozen=True)
+class Source:
+    """Whose rollouts the classifier is trained on: a QuickStep shape ``u_bar`` (with its JSON's
+    frame rule ``selection``) or a ``toolchain.controllers.from_spec`` spec (a bundle's policy)."""
+
+    u_bar: np.ndarray | None = None
+    selection: dict[str, float] | None = None
+    controller: tuple[str, object] | None = None
+
+
+@dataclass(frozen=True)
+class Plan:
+    train_rollouts: int
+    test_rollouts: int
+    seconds: float
+    subsample: int = 1
+    k: int = DEFAULT_K
+    weights: str = "uniform"
+
+
+def build_classifier(
+    spec: WorldSpec, source: Source, plan: Plan, workers: int | None = None, progress: Any = None
+) -> tuple[bytes, dict[str, Any]]:
+    """Collect the rollouts, train the kNN, export its ONNX graph and check it against
+    scikit-learn on the held-out samples, one row at a time as on the robot. Returns the graph
+    and the report (``report`` plus the export check and the plan)."""
+    from onboard.bundle import run_onnx_each
+    from onboard.bundle_writer import knn_graph
+    from toolchain.export import knn_onnx
+
+    steps = round(plan.seconds / CONTROL_DT_S)
+    train_seeds = [TRAIN_SEED_BASE + i for i in range(plan.train_rollouts)]
+    test_seeds = [TEST_SEED_BASE + i for i in range(plan.test_rollouts)]
+    args = (steps, workers, progress, source.selection, source.controller)
+    x, y = collect_samples(spec, source.u_bar, train_seeds, *args)
+    xt, yt = collect_samples(spec, source.u_bar, test_seeds, *args)
+    # consecutive control steps are strongly correlated: for a given number of rows (= bundle
+    # size and onboard time), more rollouts sampled sparser win (flat/normal, 14,424 rows:
+    # 48 rollouts every 2nd step 91.3 %, 144 rollouts every 6th 92.7 %)
+    x, y = x[:: plan.subsample], y[:: plan.subsample]
+    model = train(x, y, plan.k, plan.weights)
+    rep = report(model, xt, yt)
+    # the graph from the rows and labels the model was fitted on (weighted votes: skl2onnx)
+    uniform = plan.weights == "uniform"
+    blob = knn_graph(x, y, plan.k) if uniform else knn_onnx(model, "skl2onnx")
+    onnx_pred = run_onnx_each(blob, xt).reshape(-1)
+    rep["onnx_equals_sklearn"] = int(np.sum(onnx_pred == model.predict(xt)))
+    rep |= {"train_samples": int(len(y)), "k": plan.k, "weights": plan.weights}
+    rep["subsample"] = plan.subsample
+    return blob, rep

@@ -13,7 +13,7 @@ CODE = f"""
 import json, sys
 import numpy as np
 from pathlib import Path
-from calibration.wizard import retrain_bundle
+from calibration.faces_step import retrain_bundle
 from onboard.bundle import load_bundle
 from onboard.bundle_writer import knn_rows
 

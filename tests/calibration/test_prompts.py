@@ -2,7 +2,8 @@ import io
 
 import pytest
 
-from calibration.prompts import NoAnswer, Prompter, parse_number
+from calibration.errors import NoAnswer
+from calibration.prompts import Prompter, parse_number
 
 
 def test_bad_answers_are_asked_again_with_the_reason():

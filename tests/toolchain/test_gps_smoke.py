@@ -34,18 +34,27 @@ max_points = 600
 """
 
 
-def test_two_small_iterations_lower_the_sample_cost(tmp_path):
-    """Issue 6's smoke test: the policy after one GPS-SyNC iteration rolls with a lower average
-    sample cost (Eq. 15) than the QuickStep start. Measured 0.668 -> 0.654 (speed to the goal
-    4.1 -> 5.1 cm/s). The early iterations are noisy: at 12 rollouts x 120 steps and 400 C-step
-    points the cost rose (0.676 -> 0.682), so this is the smallest configuration that showed the
-    decrease; the full run's curve is in results/train/gps-flat-normal/."""
+def test_two_small_iterations_improve_under_the_local_models_within_the_kl_step(tmp_path):
+    """Issue 6's smoke test of the whole loop (rollouts, C-step, S-step, resume files): each
+    C-step's improved controller has a lower expected cost than the sampling one under the
+    fitted local models, it moved by the KL step asked for (Eq. 12: the bound is active), and
+    the S-step fitted its actions.
+
+    The rollouts of a 16 x 150-step iteration are too few to show the improvement on the robot
+    reliably: 0.668 -> 0.654 with the libraries of 2026-12-12, 0.668 -> 0.676 with those of
+    2026-12-16 (scikit-learn 1.9.1, numpy 2.4.6) on the same seeds. That the trained policies
+    roll better than QuickStep is asserted on the shipped policies
+    (test_controllers_evaluate.py) and measured in results/train/."""
     from toolchain.gps.run import train_run
 
     m = train_run(SMOKE, tmp_path / "run", progress=False)
     assert len(m) == 2
-    assert m[1]["sample_cost"] < m[0]["sample_cost"]
-    assert m[1]["speed_to_goal_cm_s"] > m[0]["speed_to_goal_cm_s"]
+    for it in m:
+        assert it["predicted_cost_new"] < 0.8 * it["predicted_cost_sampling"], it
+        assert abs(it["kl_mean"] - 2.0) < 0.2, it  # the default step_kl of 2
+        assert it["s_step_loss"] < 0.1 and it["mean_change_b"] > 0.005, it
+    assert np.isfinite(m[1]["sample_cost"]) and m[1]["speed_to_goal_cm_s"] > 0
+    assert (tmp_path / "run" / "policy-001.onnx").exists()
 
 
 def test_the_paper_options_run_a_tiny_iteration_each():

@@ -157,7 +157,8 @@ def test_the_shipped_bundle_on_onboard_sensing_beats_quickstep_with_its_own_clas
     19.5 % with QuickStep's classifier; 17.1 cm/s forward against QuickStep's 10.5 (64 x 100 s
     standard seeds: 21.4 against 19.1 hits). The floors fail for a classifier no better than
     QuickStep's on this policy, or a bundle that does not out-roll QuickStep."""
-    from toolchain.cli import _eval_trial, main
+    from toolchain.cli import main
+    from toolchain.eval_job import trial as _eval_trial
     from toolchain.pool import run_parallel
 
     old = tmp_path / "p2-quickstep-knn"

@@ -3,11 +3,11 @@ import json
 import numpy as np
 import pytest
 
-from onboard.cli import UsageError
 from toolchain.cli import main
 from toolchain.controllers import from_spec, quickstep
 from toolchain.pool import WorldSpec
 from toolchain.rollout import collect, smooth_noise
+from toolchain.runs import RunError
 
 
 def test_smooth_noise_amplitude_and_smoothness():
@@ -145,14 +145,14 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
 
 def test_run_policy_picks_an_iteration_and_names_a_missing_one(tmp_path):
 
-    from toolchain.cli import _run_policy
+    from toolchain.runs import run_policy as _run_policy
 
     (tmp_path / "config.toml").write_text('system = "fast"\n')
     (tmp_path / "policy.onnx").write_bytes(b"latest")
     (tmp_path / "policy-003.onnx").write_bytes(b"third")
     assert _run_policy(tmp_path) == (b"latest", {"system": "fast"})
     assert _run_policy(tmp_path, 3)[0] == b"third"
-    with pytest.raises(UsageError, match="has no policy-004.onnx"):
+    with pytest.raises(RunError, match="has no policy-004.onnx"):
         _run_policy(tmp_path, 4)
 
 
@@ -162,9 +162,9 @@ def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path)
     from onnx import numpy_helper
 
     from onboard.bundle import run_onnx
-    from toolchain.cli import _run_policy
     from toolchain.export import average_policies
     from toolchain.gps.policy_net import PolicyNet, export_onnx
+    from toolchain.runs import run_policy as _run_policy
 
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(200, 45))
@@ -192,7 +192,7 @@ def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path)
     two, cfg = _run_policy(tmp_path, None, 2)
     assert cfg == {"system": "fast"}
     assert np.allclose(run_onnx(two, y), run_onnx(average_policies(blobs[1:]), y), atol=1e-6)
-    with pytest.raises(UsageError, match="missing"):
+    with pytest.raises(RunError, match="missing"):
         _run_policy(tmp_path, 1, 3)  # would need iteration -1
     # another input normalisation cannot be averaged
     other = PolicyNet()

@@ -25,6 +25,7 @@ from typing import Any
 
 from onboard.schema import ConfigError, Count, convert
 from toolchain.gps.train import GpsConfig
+from toolchain.runs import policy_name
 
 RUN_FORMAT_VERSION = 1
 
@@ -220,7 +221,7 @@ def train_run(
         with metrics_path.open("a") as f:
             f.write(json.dumps(m) + "\n")
         blob = export_onnx(net)
-        (out / f"policy-{it:03d}.onnx").write_bytes(blob)  # each iteration's, for evaluations
+        (out / policy_name(it)).write_bytes(blob)  # each iteration's, for evaluations
         (out / "policy.onnx").write_bytes(blob)
         _save_checkpoint(ck_path, net, it + 1, elapsed)
         plot_curve(metrics, out / "curve.png", f"GPS-SyNC {exp.system}/{exp.terrain}")

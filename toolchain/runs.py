@@ -1,0 +1,64 @@
+"""A training run's directory (``docs/training.md``): the one owner of its file names and of
+picking a policy from it (an iteration's, the latest, or the weight average of several)."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+CONFIG = "config.toml"
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.jsonl"
+CURVE = "curve.png"
+LATEST_POLICY = "policy.onnx"
+
+
+class RunError(ValueError):
+    """A run directory, iteration or average that cannot give a policy (the message says why)."""
+
+
+def policy_name(iteration: int) -> str:
+    """The file each iteration's policy is written to: ``policy-NNN.onnx``."""
+    return f"policy-{iteration:03d}.onnx"
+
+
+def iterations_with_policies(run: Path) -> list[int]:
+    return sorted(int(p.stem.split("-")[1]) for p in run.glob("policy-[0-9][0-9][0-9].onnx"))
+
+
+def run_config(run: Path) -> dict[str, Any]:
+    if not (run / CONFIG).is_file():
+        raise RunError(f"{run} is not a training run directory (no {CONFIG})")
+    return tomllib.loads((run / CONFIG).read_text())
+
+
+def run_policy(
+    run: Path, iteration: int | None = None, average: int | None = None
+) -> tuple[bytes, dict[str, Any]]:
+    """A training run's latest policy ONNX (or iteration ``iteration``'s) and its config.
+    ``average``: the weight average of that many iterations' policies, ending at ``iteration``
+    (default: the last one; ``toolchain.export.average_policies``)."""
+    cfg = run_config(run)
+    if average is None:
+        name = LATEST_POLICY if iteration is None else policy_name(iteration)
+        if not (run / name).is_file():
+            raise RunError(f"{run} has no {name}")
+        return (run / name).read_bytes(), cfg
+    from toolchain.export import average_policies
+
+    done = iterations_with_policies(run)
+    last = done[-1] if done and iteration is None else iteration
+    if last is None or average < 1:
+        raise RunError(f"{run}: nothing to average (iterations found: {len(done)})")
+    wanted = list(range(last - average + 1, last + 1))
+    missing = [i for i in wanted if i not in done]
+    if missing:
+        raise RunError(
+            f"{run}: --average {average} ending at iteration {last} needs policy-NNN.onnx for "
+            f"iterations {wanted[0]}..{last}; missing {missing[:5]}"
+        )
+    try:
+        return average_policies([(run / policy_name(i)).read_bytes() for i in wanted]), cfg
+    except ValueError as err:
+        raise RunError(f"{run}: cannot average its policies: {err}") from err
