@@ -13,35 +13,30 @@ the service's e-stop, SIGUSR2 is the operator's release of every e-stop latch.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
-import os
-import signal
-import socket
-import sys
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from onboard import cli
 from onboard.bundle import Bundle, load_bundle
 from onboard.bus import codec
 from onboard.busio import BusIO, RateLimitedLog
 from onboard.calibration_file import Calibration, load_calibration
 from onboard.clock import BusClock, MonotonicClock
-from onboard.config import ServiceConfig, load_config
+from onboard.config import ServiceConfig
 from onboard.constants import ONBOARD_SOURCE
 from onboard.control import PolicyStep
 from onboard.controller import STATE_INIT, Controller, TickInput, TickOutput
 from onboard.errors import BundleError, CalibrationFileError
 from onboard.features import FILTER_RATE_HZ
 from onboard.latency import LatencyRequest
+from onboard.process import peak_rss_mib, sd_notify
 from onboard.robot.topology import DELTA
 from onboard.safety import Bounds, Fault, FaultKind
 from onboard.sensing import SensorTable
@@ -51,21 +46,6 @@ from onboard.watchdog import Watchdog
 log = logging.getLogger("onboard.service")
 
 RESYNC_PERIODS = 5  # further behind than this, the scheduler skips ticks rather than bursting
-
-
-def sd_notify(message: str) -> None:
-    """systemd notification (Type=notify, WatchdogSec): a datagram to $NOTIFY_SOCKET."""
-    addr = os.environ.get("NOTIFY_SOCKET")
-    if not addr:
-        return
-    if addr.startswith("@"):
-        addr = "\0" + addr[1:]
-    try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
-            s.connect(addr)
-            s.sendall(message.encode())
-    except OSError:
-        pass
 
 
 class Service:
@@ -420,74 +400,7 @@ def _describe(err: BaseException) -> str:
     return f"unexpected {type(err).__name__}: {err}"[:500]
 
 
-def peak_rss_mib() -> float:
-    """Peak resident memory of this process (VmHWM), MiB; NaN where /proc is unavailable."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = cli.ArgumentParser(
-        prog="superball-onboard",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument(
-        "--config",
-        type=cli.existing_file,
-        default=None,
-        help="service TOML (default: built-in defaults; the robot's: deploy/service.toml)",
-    )
-    p.add_argument(
-        "--duration",
-        type=cli.number(0.0, 1e7),
-        default=None,
-        help="stop after this many seconds (0: never)",
-    )
-    p.add_argument("--log-level", type=cli.log_level, default="INFO", help="DEBUG .. CRITICAL")
-    a = p.parse_args(argv)
-    logging.basicConfig(level=a.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        cfg = load_config(a.config)
-    except (OSError, ValueError) as err:
-        print(f"superball-onboard: error: configuration: {cli.one_line(err)}", file=sys.stderr)
-        return cli.EXIT_USAGE
-    if a.duration is not None:
-        cfg = replace(cfg, duration_s=a.duration)
-    svc = Service(cfg)
-
-    def on_term(*_: Any) -> None:
-        svc.stop.set()
-
-    def on_estop(signum: int, *_: Any) -> None:
-        if signum == signal.SIGUSR1:
-            svc.latch_estop()
-        else:
-            svc.operator_release()
-
-    signal.signal(signal.SIGTERM, on_term)
-    signal.signal(signal.SIGINT, on_term)
-    signal.signal(signal.SIGUSR1, on_estop)
-    signal.signal(signal.SIGUSR2, on_estop)
-    rc = svc.run()
-    s = svc.summary()
-    svc.telemetry.write_summary(s)
-    print(
-        "onboard: "
-        + " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()),
-        flush=True,
-    )
-    if not svc.telemetry_closed:  # a stuck telemetry writer must not keep the process alive
-        logging.shutdown()
-        sys.stderr.flush()
-        os._exit(rc)
-    return rc
-
-
 if __name__ == "__main__":
+    from onboard.daemon import main
+
     raise SystemExit(main())

@@ -443,7 +443,7 @@ def test_sigterm_exits_within_two_seconds_with_a_stuck_telemetry_writer(tmp_path
                 return Stuck()
             return real_open(file, mode, *a, **k)
         builtins.open = stuck_open
-        from onboard.service import main
+        from onboard.daemon import main
         raise SystemExit(main(["--config", {str(cfg)!r}, "--log-level", "ERROR"]))
         """
     )
@@ -564,10 +564,10 @@ def _cli(name):
 
 
 CLI_CASES = [
-    ("onboard.service", ["--duration", "-1"]),
-    ("onboard.service", ["--duration", "nan"]),
-    ("onboard.service", ["--config", "/nonexistent/service.toml"]),
-    ("onboard.service", ["--log-level", "LOUD"]),
+    ("onboard.daemon", ["--duration", "-1"]),
+    ("onboard.daemon", ["--duration", "nan"]),
+    ("onboard.daemon", ["--config", "/nonexistent/service.toml"]),
+    ("onboard.daemon", ["--log-level", "LOUD"]),
     ("sim.hil", ["--seconds", "0"]),
     ("sim.hil", ["--seconds", "-5"]),
     ("sim.hil", ["--seconds", "nan"]),
