@@ -29,7 +29,7 @@ DEFAULT_OUT = Path("results/robustness")
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     from sim.perturb import Perturbation
-    from toolchain.cli import SYSTEM_NAMES, TERRAINS
+    from toolchain.cli_args import SYSTEM_NAMES, TERRAINS
 
     names = Perturbation.names()
     p = cli.ArgumentParser(
@@ -86,11 +86,12 @@ def _scales(text: str) -> tuple[float, ...]:
 
 def controller_spec(bundle: Path, truth: bool, debounce: int) -> tuple[str, object]:
     """The spec ``toolchain eval`` builds for this bundle (its own parser and function)."""
-    from toolchain.cli import _controller_spec, build_parser
+    from toolchain.cli import HANDLERS, _controller_spec
+    from toolchain.cli_args import build_parser
 
     argv = ["eval", "--bundle", str(bundle), "--debounce", str(debounce), "--out", "unused"]
     return _controller_spec(
-        build_parser().parse_args(argv + ([] if truth else ["--onboard-sensing"]))
+        build_parser(HANDLERS).parse_args(argv + ([] if truth else ["--onboard-sensing"]))
     )
 
 
