@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from onboard.schema import ConfigError, Count, convert
+from toolchain import runs
 from toolchain.gps.train import GpsConfig
-from toolchain.runs import policy_name
 
 RUN_FORMAT_VERSION = 1
 
@@ -173,9 +173,9 @@ def train_run(
     exp = parse_experiment(config_text, source)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path, ck_path, metrics_path = (
-        out / "config.toml",
-        out / "checkpoint.pt",
-        out / "metrics.jsonl",
+        out / runs.CONFIG,
+        out / runs.CHECKPOINT,
+        out / runs.METRICS,
     )
     net, done, elapsed = None, 0, 0.0
     if ck_path.exists():
@@ -221,8 +221,8 @@ def train_run(
         with metrics_path.open("a") as f:
             f.write(json.dumps(m) + "\n")
         blob = export_onnx(net)
-        (out / policy_name(it)).write_bytes(blob)  # each iteration's, for evaluations
-        (out / "policy.onnx").write_bytes(blob)
+        (out / runs.policy_name(it)).write_bytes(blob)  # each iteration's, for evaluations
+        (out / runs.LATEST_POLICY).write_bytes(blob)
         _save_checkpoint(ck_path, net, it + 1, elapsed)
-        plot_curve(metrics, out / "curve.png", f"GPS-SyNC {exp.system}/{exp.terrain}")
+        plot_curve(metrics, out / runs.CURVE, f"GPS-SyNC {exp.system}/{exp.terrain}")
     return metrics
