@@ -45,11 +45,16 @@ import numpy as np
 from onboard import cli
 from onboard.bundle import load_bundle
 from onboard.bus import codec
-from onboard.config import to_toml
 from onboard.constants import CMD_GROUP, N_MODULES, PID_PERIOD_S
 from onboard.errors import BundleError
 from onboard.telemetry import latest_run
-from sim.hil import run_hil, service_config, start_service_process, stop_service_process
+from sim.hil import (
+    run_hil,
+    service_config,
+    start_service_process,
+    stop_service_process,
+    write_service_toml,
+)
 from sim.params import system
 from sim.robot_bus import PERIOD_S, wait_for_heartbeat
 
@@ -89,20 +94,18 @@ def replay(
     from onboard.bus.tcphub import Hub, TcpHubBus
 
     hub = Hub().start()
-    toml = to_toml(
+    config = write_service_toml(
+        out,
         service_config(
             interface="tcp",
             channel=str(hub.port),
             bundle=bundle,
-            calibration="",
-            heading_deg=0.0,
             telemetry_dir=str(out / "telemetry"),
             rate_m_s=rate_m_s,
             cpu_dma_latency_us=latency_us,
-        )
+        ),
     )
-    (out / "service.toml").write_text(toml)
-    proc = start_service_process(out / "service.toml")
+    proc = start_service_process(config)
     bus = TcpHubBus(channel=hub.port)
     try:
         wait_for_heartbeat(bus, 30.0)
@@ -212,26 +215,24 @@ def flood(
             f"the recording is {len(periods) * PERIOD_S:.0f} s; the flood needs {need:.0f} s"
         )
     hub = Hub().start()
-    toml = to_toml(
+    config = write_service_toml(
+        out,
         service_config(
             interface="tcp",
             channel=str(hub.port),
             bundle=bundle,
-            calibration="",
-            heading_deg=0.0,
             telemetry_dir=str(out / "telemetry"),
             rate_m_s=rate_m_s,
             clock="monotonic",
             cpu_dma_latency_us=latency_us,
-        )
+        ),
     )
-    (out / "service.toml").write_text(toml)
     notify = str(out / "notify.sock")
     pings: list[float] = []
     stop = threading.Event()
     listener = threading.Thread(target=_ping_listener, args=(notify, pings, stop), daemon=True)
     listener.start()
-    proc = start_service_process(out / "service.toml", env={"NOTIFY_SOCKET": notify})
+    proc = start_service_process(config, env={"NOTIFY_SOCKET": notify})
     bus = TcpHubBus(channel=hub.port)
     flooder = None
     try:

@@ -101,10 +101,14 @@ def fuzz_hil(
     frames: int, seconds: float, out_dir: Path, seed: int = 0, bundle: str = BUNDLE
 ) -> FuzzResult:
     from onboard.bus.tcphub import Hub, TcpHubBus
-    from onboard.config import to_toml
     from sim import terrain
     from sim.episode import Episode
-    from sim.hil import service_config, start_service_process, stop_service_process
+    from sim.hil import (
+        service_config,
+        start_service_process,
+        stop_service_process,
+        write_service_toml,
+    )
     from sim.params import SimConfig
     from sim.robot_bus import PERIOD_S, RobotOnBus
 
@@ -115,23 +119,21 @@ def fuzz_hil(
     ep = Episode(SimConfig(), terrain.flat())
     ep.reset(seed, constant_heading=True, heading_rad=0.0)
     hub = Hub().start()
-    toml = to_toml(
+    config = write_service_toml(
+        out_dir,
         service_config(
             interface="tcp",
             channel=str(hub.port),
             bundle=bundle,
-            calibration="",
-            heading_deg=0.0,
             telemetry_dir=str(out_dir / "telemetry"),
             rate_m_s=ep.cfg.system.rate_m_s,
-        )
+        ),
     )
-    (out_dir / "service.toml").write_text(toml)
     stderr_path = out_dir / "service.stderr"
     rss: dict[str, float] = {}
     rejected = [0]
     with open(stderr_path, "w") as err:
-        proc = start_service_process(out_dir / "service.toml", stderr=err)
+        proc = start_service_process(config, stderr=err)
         bus = TcpHubBus(channel=hub.port)
         try:
             robot = RobotOnBus(ep, bus)

@@ -78,10 +78,10 @@ def service_config(
     interface: str,
     channel: str,
     bundle: str,
-    calibration: str,
-    heading_deg: float,
     telemetry_dir: str,
     rate_m_s: float,
+    calibration: str = "",
+    heading_deg: float = 0.0,
     retry_s: float = 5.0,
     clock: str = "bus",
     cpu_dma_latency_us: int = -1,
@@ -97,6 +97,14 @@ def service_config(
         files=FilesConfig(bundle=bundle, calibration=calibration, retry_s=retry_s),
         telemetry=TelemetryConfig(dir=telemetry_dir),
     )
+
+
+def write_service_toml(out: Path, cfg: ServiceConfig) -> Path:
+    """``out/service.toml`` holding ``cfg`` (``onboard.config.to_toml``): the file the service's
+    process is started with, and the record of what a run used."""
+    path = out / "service.toml"
+    path.write_text(to_toml(cfg))
+    return path
 
 
 def start_service_process(
@@ -208,8 +216,7 @@ def run_hil(
 
         hub = Hub().start()
         cfg_service = dataclasses.replace(cfg_service, bus=BusConfig("tcp", str(hub.port)))
-        (out / "service.toml").write_text(to_toml(cfg_service))
-        proc = start_service_process(out / "service.toml", log_level)
+        proc = start_service_process(write_service_toml(out, cfg_service), log_level)
         bus: Any = TcpHubBus(channel=hub.port)
         try:
             robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
@@ -225,7 +232,7 @@ def run_hil(
 
         channel = f"hil-{os.getpid()}-{time.monotonic_ns()}"
         cfg_service = dataclasses.replace(cfg_service, bus=BusConfig("virtual", channel))
-        (out / "service.toml").write_text(to_toml(cfg_service))
+        write_service_toml(out, cfg_service)
         svc = Service(cfg_service)
         th = threading.Thread(target=svc.run, name="onboard-service", daemon=True)
         bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
