@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -157,6 +158,19 @@ def inference_session(model: str | Path | bytes) -> Any:
     opts.log_severity_level = 3
     source = model if isinstance(model, bytes) else str(model)
     return ort.InferenceSession(source, opts, providers=["CPUExecutionProvider"])
+
+
+def onnx_policy(blob: bytes) -> Callable[[np.ndarray], np.ndarray]:
+    """A policy ONNX (input "y") as a function: observation ``[45]`` -> reduced action ``[24]``
+    (units of b), one thread."""
+    sess = inference_session(blob)
+
+    def run(y: np.ndarray) -> np.ndarray:
+        return np.asarray(
+            sess.run(None, {"y": np.asarray(y, dtype=np.float32).reshape(1, -1)})[0][0]
+        )
+
+    return run
 
 
 def run_onnx(blob: bytes, x: np.ndarray) -> np.ndarray:

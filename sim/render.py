@@ -173,19 +173,14 @@ def _policy(a: argparse.Namespace) -> tuple[Callable[[np.ndarray], np.ndarray], 
     its rule)."""
     import json
 
-    from onboard.bundle import inference_session, load_bundle
+    from onboard.bundle import load_bundle, onnx_policy
     from onboard.robot.selection import SelectionRule
 
     if a.bundle:
         bundle = load_bundle(a.bundle)
         return bundle.policy, bundle.selection, Path(a.bundle).name
     if a.policy:
-        sess = inference_session(Path(a.policy).read_bytes())
-
-        def run(y: np.ndarray) -> np.ndarray:
-            return np.asarray(sess.run(None, {"y": y.reshape(1, -1).astype(np.float32)})[0][0])
-
-        return run, SelectionRule(), Path(a.policy).stem
+        return onnx_policy(Path(a.policy).read_bytes()), SelectionRule(), Path(a.policy).stem
     q = json.loads(Path(a.quickstep).read_text())
     u = np.asarray(q["u_bar_b"], dtype=np.float64)
     return (lambda _y: u), SelectionRule.from_dict(q.get("selection")), Path(a.quickstep).stem

@@ -130,15 +130,12 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
     if kind == "quickstep-json":
         return load_quickstep(str(payload), bar_length_m)
     if kind in ("onnx", "onnx-nosym"):  # policy ONNX bytes (training workers)
-        from onboard.bundle import inference_session
+        from onboard.bundle import onnx_policy
 
         assert isinstance(payload, bytes)
-        sess = inference_session(payload)
-
-        def run(y: np.ndarray) -> np.ndarray:
-            return sess.run(None, {"y": np.asarray(y, dtype=np.float32).reshape(1, -1)})[0][0]
-
-        return ReducedController(run, bar_length_m, name="policy", symmetry=kind == "onnx")
+        return ReducedController(
+            onnx_policy(payload), bar_length_m, name="policy", symmetry=kind == "onnx"
+        )
     if kind == "bundle":
         from onboard.bundle import load_bundle
 
