@@ -132,3 +132,33 @@ def test_a_bad_config_is_one_line_and_makes_no_run_directory(tmp_path):
         assert r.returncode == 1 and r.stderr.count("\n") == 1, r.stderr
         assert says in r.stderr and str(cfg) in r.stderr, r.stderr
         assert not (tmp_path / "run").exists()
+
+
+def test_fine_tuning_starts_from_one_iterations_policy_file(tmp_path):
+    """Issue 16: a run may start from a ``policy-NNN.onnx`` (that iteration's network, which
+    the checkpoint no longer holds); the loaded network computes what the file computes, and
+    another network's file is refused by name."""
+    import numpy as np
+    import torch
+
+    from onboard.bundle import onnx_policy
+    from toolchain.export import linear_policy_onnx
+    from toolchain.gps.policy_net import PolicyNet, export_onnx
+    from toolchain.gps.run import load_init
+
+    torch.manual_seed(3)
+    net = PolicyNet()
+    net.set_normalisation(np.random.default_rng(0).normal(size=(50, 45)))
+    path = tmp_path / "policy-007.onnx"
+    path.write_bytes(export_onnx(net))
+    loaded = load_init(path)
+    y = np.random.default_rng(1).normal(size=(5, 45)).astype(np.float32)
+    with torch.no_grad():
+        want = net(torch.as_tensor(y)).numpy()
+        got = loaded(torch.as_tensor(y)).numpy()
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(onnx_policy(path.read_bytes())(y[0]), want[0], atol=1e-5)
+    other = tmp_path / "linear.onnx"
+    other.write_bytes(linear_policy_onnx(np.zeros((45, 24)), np.zeros(24)))
+    with pytest.raises(ValueError, match="not a policy of this network"):
+        load_init(other)

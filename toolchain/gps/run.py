@@ -120,6 +120,30 @@ def _load_checkpoint(path: Path) -> tuple[Any, int, float]:
     return net, int(ck["finished_iterations"]), float(ck["elapsed_s"])
 
 
+def load_init(path: Path) -> Any:
+    """The network a fine-tuning run starts from: another run's ``checkpoint.pt`` (its latest
+    network) or one of its ``policy-NNN.onnx`` files (that iteration's network; the ONNX
+    initializers are the network's state_dict, ``export_onnx``)."""
+    if path.suffix != ".onnx":
+        return _load_checkpoint(path)[0]
+    import onnx
+    import torch
+    from onnx import numpy_helper
+
+    from toolchain.gps.policy_net import PolicyNet
+
+    net = PolicyNet()
+    weights = {
+        i.name: torch.as_tensor(numpy_helper.to_array(i).copy())
+        for i in onnx.load(path).graph.initializer
+    }
+    try:
+        net.load_state_dict(weights)
+    except RuntimeError as err:  # another network's file: names or shapes differ
+        raise ValueError(f"{path}: not a policy of this network ({err})") from None
+    return net
+
+
 def plot_curve(metrics: list[dict[str, float]], out: Path, title: str) -> None:
     """The learning curve as in the paper's Fig. 16: the average sample cost (Eq. 15) against
     the samples used and against the wall time, and the mean speed toward the waypoint."""
@@ -190,7 +214,7 @@ def train_run(
         cfg_path.write_text(config_text)
         metrics_path.unlink(missing_ok=True)
         if exp.gps.init_checkpoint:  # fine-tuning: another run's network, this run's iterations
-            net = _load_checkpoint(Path(exp.gps.init_checkpoint))[0]
+            net = load_init(Path(exp.gps.init_checkpoint))
     metrics = (
         [json.loads(x) for x in metrics_path.read_text().splitlines()]
         if metrics_path.exists()

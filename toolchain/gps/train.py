@@ -50,7 +50,8 @@ class GpsConfig:
     # ``onboard_bundle``); the C-step always uses the true state
     rollout_sensing: str = "true"
     onboard_bundle: str = "models/gps-sync-flat-normal"
-    # start from another run's network (its checkpoint.pt) instead of QuickStep's rollouts
+    # start from another run's network (its checkpoint.pt, or one iteration's policy-NNN.onnx)
+    # instead of QuickStep's rollouts
     init_checkpoint: str = ""
     # a trust region on the S-step in weight space: the new weights are
     # old + s_step_blend (trained - old); 1 keeps the trained network (issue 16: the Fast policies
