@@ -32,22 +32,18 @@ recovered within 1 s.
 from __future__ import annotations
 
 import argparse
-import json
-import socket
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from onboard import cli
 from onboard.bundle import load_bundle
 from onboard.bus import codec
-from onboard.constants import CMD_GROUP, N_MODULES, PID_PERIOD_S
+from onboard.constants import CMD_GROUP, N_MODULES
 from onboard.errors import BundleError
 from onboard.telemetry import latest_run
+from sim.bus_flood import LINE_RATE_FRAMES_S, flood
 from sim.hil import (
     run_hil,
     service_config,
@@ -128,173 +124,6 @@ def replay(
     return summary
 
 
-LINE_RATE_FRAMES_S = 1_000_000 / 111  # 8-byte frames, nominal bits (docs/bus.md)
-
-
-def _flooder(
-    port: int, rate: float, dlc: int, start_at: float, seconds: float, tail_s: float
-) -> None:
-    """Another process: garbage frames (unknown identifiers) at ``rate`` frames/s, in batches
-    every 5 ms, from wall time ``start_at`` (``time.time``) for ``seconds``."""
-    import random
-
-    import can
-
-    from onboard.bus.tcphub import TcpHubBus
-
-    bus = TcpHubBus(channel=port)
-    rnd = random.Random(0)
-    frames = [
-        can.Message(
-            arbitration_id=0x700 + rnd.randrange(256),
-            data=rnd.randbytes(dlc),
-            is_extended_id=False,
-        )
-        for _ in range(4096)
-    ]
-    try:
-        while time.time() < start_at:
-            bus.discard()
-            time.sleep(0.005)
-        t0, sent, k = time.monotonic(), 0, 0
-        while (now := time.monotonic()) < t0 + seconds:
-            due = int(rate * (now - t0)) - sent
-            if due > 0:
-                batch = [frames[(k + i) % len(frames)] for i in range(due)]
-                k += due
-                bus.send_many(batch)
-                sent += due
-            bus.discard()
-            time.sleep(0.005)
-        while time.time() < start_at + seconds + tail_s:
-            bus.discard()
-            time.sleep(0.005)
-    finally:
-        bus.shutdown()
-
-
-def _ping_listener(path: str, pings: list[float], stop: threading.Event) -> None:
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(path)
-    sock.settimeout(0.1)
-    try:
-        while not stop.is_set():
-            try:
-                msg = sock.recv(256)
-            except TimeoutError:
-                continue
-            if b"WATCHDOG=1" in msg:
-                pings.append(time.monotonic())
-    finally:
-        sock.close()
-
-
-def flood(
-    periods: list[list[Any]],
-    bundle: str,
-    out: Path,
-    rate_m_s: float,
-    rate_frames_s: float,
-    flood_s: float,
-    dlc: int = 8,
-    latency_us: int = -1,
-    lead_s: float = 5.0,
-    tail_s: float = 4.0,
-) -> dict[str, float]:
-    """Replay ``periods`` in real time to a service on its monotonic clock with a flood of
-    ``rate_frames_s`` from ``lead_s`` after the start for ``flood_s``; the measured line's
-    numbers."""
-    import multiprocessing as mp
-
-    from onboard.bus.tcphub import Hub, TcpHubBus
-    from onboard.telemetry import latest_run
-
-    need = lead_s + flood_s + tail_s
-    if len(periods) * PERIOD_S < need:
-        raise ValueError(
-            f"the recording is {len(periods) * PERIOD_S:.0f} s; the flood needs {need:.0f} s"
-        )
-    hub = Hub().start()
-    config = write_service_toml(
-        out,
-        service_config(
-            interface="tcp",
-            channel=str(hub.port),
-            bundle=bundle,
-            telemetry_dir=str(out / "telemetry"),
-            rate_m_s=rate_m_s,
-            clock="monotonic",
-            cpu_dma_latency_us=latency_us,
-        ),
-    )
-    notify = str(out / "notify.sock")
-    pings: list[float] = []
-    stop = threading.Event()
-    listener = threading.Thread(target=_ping_listener, args=(notify, pings, stop), daemon=True)
-    listener.start()
-    proc = start_service_process(config, env={"NOTIFY_SOCKET": notify})
-    bus = TcpHubBus(channel=hub.port)
-    flooder = None
-    try:
-        wait_for_heartbeat(bus, 30.0)  # the service is up (its INIT heartbeat)
-        periods = periods[: round(need / PERIOD_S)]
-        wall0, mono0 = time.time(), time.monotonic()
-        flooder = mp.get_context("spawn").Process(
-            target=_flooder,
-            args=(hub.port, rate_frames_s, dlc, wall0 + lead_s, flood_s, tail_s),
-        )
-        flooder.start()
-        for i, frames in enumerate(periods):
-            time.sleep(max(0.0, mono0 + i * PERIOD_S - time.monotonic()))
-            bus.send_many(frames)
-            bus.discard()
-    finally:
-        bus.shutdown()
-        summary = stop_service_process(proc, out / "telemetry")
-        if flooder is not None:
-            flooder.join(10)
-        stop.set()
-        listener.join(2)
-        hub.close()
-    ticks = [
-        json.loads(x)
-        for x in (latest_run(out / "telemetry") / "ticks.jsonl").read_text().splitlines()
-    ]
-    # the service's clock starts when it does; its ticks are at t = k * 0.1 s of its own time
-    # and its monotonic start is the first ping's time minus that tick's t (pings are sent by
-    # control ticks): line the flood window up with it
-    t_first = pings[0] - ticks[0]["t"] if pings else mono0
-    f0, f1 = mono0 + lead_s - t_first, mono0 + lead_s + flood_s - t_first
-    period = PID_PERIOD_S
-    in_flood = [t for t in ticks if f0 <= t["t"] < f1]
-    expected = round(flood_s * 10)
-    on_time = sum(1 for t in in_flood if t.get("late_ms", 0.0) <= 1000 * period / 2)
-    gaps = np.diff(pings) if len(pings) > 1 else np.array([np.inf])
-    window = [p for p in pings if mono0 + lead_s - 1.0 <= p <= mono0 + lead_s + flood_s + 2.0]
-    gap = float(np.max(np.diff(window))) if len(window) > 1 else float("inf")
-    after = [t for t in ticks if t["t"] >= f1]
-    ok_from = None
-    for k in range(len(after)):  # from here on: on time and not held for anything but before
-        if all(
-            x.get("late_ms", 0.0) <= 1000 * period / 2 and not x["hold"] for x in after[k : k + 20]
-        ):
-            ok_from = after[k]["t"]
-            break
-    return {
-        "rate_frames_s": rate_frames_s,
-        "flood_s": flood_s,
-        "control_ticks_in_flood": len(in_flood),
-        "expected_ticks": expected,
-        "on_time_share": on_time / expected if expected else float("nan"),
-        "max_ping_gap_s": gap,
-        "max_ping_gap_whole_run_s": float(np.max(gaps)),
-        "recovery_s": (ok_from - f1) if ok_from is not None else float("inf"),
-        "held_ticks_in_flood": sum(1 for t in in_flood if t["hold"]),
-        "frames_in": summary.get("frames_in", float("nan")),
-        "telemetry_faults": summary.get("telemetry_faults", float("nan")),
-    }
-
-
 def _print(name: str, s: dict[str, float]) -> None:
     print(
         f"{name}: control ticks={int(s['control_ticks'])} pid ticks={int(s['ticks'])} "
@@ -315,7 +144,7 @@ def _flood_rate(text: str) -> float:
     return LINE_RATE_FRAMES_S if text == "line" else cli.number(1.0, 100_000.0)(text)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> cli.ArgumentParser:
     p = cli.ArgumentParser(
         prog="python -m sim.bench_onboard",
         description=__doc__,
@@ -371,6 +200,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--flood-dlc", type=cli.integer(0, 8), default=8, help="data bytes per flood frame"
     )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
     a = p.parse_args(argv)
     try:
         load_bundle(a.bundle)
@@ -381,8 +215,10 @@ def main(argv: list[str] | None = None) -> int:
     a.bundle = str(a.bundle)
     a.compare = None if a.compare is None else str(a.compare)
     rate = system("normal").rate_m_s
-    if a.flood is not None:
-        return _main_flood(a, rate)
+    return _main_flood(a, rate) if a.flood is not None else _main_replay(a, rate)
+
+
+def _main_replay(a: argparse.Namespace, rate: float) -> int:
     variants = [(a.bundle, a.cpu_dma_latency)]
     if a.compare is not None:
         variants.append((a.compare, a.cpu_dma_latency))

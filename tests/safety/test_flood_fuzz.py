@@ -8,7 +8,8 @@ import pytest
 pytest.importorskip("dartpy")
 
 from onboard.telemetry import latest_run  # noqa: E402
-from sim.bench_onboard import LINE_RATE_FRAMES_S, flood, recorded_periods  # noqa: E402
+from sim.bench_onboard import recorded_periods  # noqa: E402
+from sim.bus_flood import LINE_RATE_FRAMES_S, flood  # noqa: E402
 from sim.fuzz import fuzz_hil  # noqa: E402
 from sim.hil import run_hil  # noqa: E402
 from sim.params import system  # noqa: E402
@@ -52,3 +53,29 @@ def test_fuzzed_frames_through_the_hil_short(tmp_path):
 def test_a_hundred_thousand_fuzzed_frames_through_the_hil(tmp_path):
     r = fuzz_hil(100_000, 60.0, tmp_path)
     assert r.tracebacks == 0 and r.contiguous and r.rss_growth_mib < 5.0, r
+
+
+def test_the_flood_line_is_read_off_the_ticks_and_pings():
+    """``flood_metrics`` on a made-up service: ticks every 0.1 s of its own clock (which
+    started 0.5 s after the replay), 2 s lead, a 3 s flood during which every other tick is
+    30 ms late and the last second is held, on time again 0.4 s after it."""
+    from sim.bus_flood import FloodWindow, flood_metrics
+
+    start = 100.0  # the replay's first period, monotonic
+    ticks, pings = [], []
+    for k in range(80):
+        t = 0.1 * k
+        mono = start + 0.5 + t
+        in_flood = 2.0 <= mono - start < 5.0
+        ticks.append({
+            "t": t,
+            "late_ms": 30.0 if in_flood and k % 2 else 0.0,
+            "hold": 4.0 <= mono - start < 5.4,
+        })  # fmt: skip
+        pings.append(mono)
+    m = flood_metrics(ticks, pings, FloodWindow(start, 2.0, 3.0, 9009.0))
+    assert m["control_ticks_in_flood"] == m["expected_ticks"] == 30
+    assert m["on_time_share"] == 0.5
+    assert m["held_ticks_in_flood"] == 10
+    assert abs(m["recovery_s"] - 0.4) < 1e-6
+    assert abs(m["max_ping_gap_s"] - 0.1) < 1e-6
