@@ -44,15 +44,15 @@ from onboard.constants import CMD_GROUP, N_MODULES
 from onboard.errors import BundleError
 from onboard.telemetry import latest_run
 from sim.bus_flood import LINE_RATE_FRAMES_S, flood
-from sim.hil import (
-    run_hil,
+from sim.hil import run_hil
+from sim.params import system
+from sim.robot_bus import PERIOD_S, wait_for_heartbeat
+from sim.service_proc import (
     service_config,
     start_service_process,
     stop_service_process,
     write_service_toml,
 )
-from sim.params import system
-from sim.robot_bus import PERIOD_S, wait_for_heartbeat
 
 ROBOT_KINDS = ("state", "accel", "gyro")
 

@@ -17,8 +17,13 @@ import numpy as np
 
 from onboard.constants import PID_PERIOD_S
 from onboard.telemetry import latest_run
-from sim.hil import service_config, start_service_process, stop_service_process, write_service_toml
 from sim.robot_bus import PERIOD_S, wait_for_heartbeat
+from sim.service_proc import (
+    service_config,
+    start_service_process,
+    stop_service_process,
+    write_service_toml,
+)
 
 LINE_RATE_FRAMES_S = 1_000_000 / 111  # 8-byte frames, nominal bits (docs/bus.md)
 

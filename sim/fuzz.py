@@ -103,14 +103,14 @@ def fuzz_hil(
     from onboard.bus.tcphub import Hub, TcpHubBus
     from sim import terrain
     from sim.episode import Episode
-    from sim.hil import (
+    from sim.params import SimConfig
+    from sim.robot_bus import PERIOD_S, RobotOnBus
+    from sim.service_proc import (
         service_config,
         start_service_process,
         stop_service_process,
         write_service_toml,
     )
-    from sim.params import SimConfig
-    from sim.robot_bus import PERIOD_S, RobotOnBus
 
     out_dir.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)

@@ -19,8 +19,6 @@ import dataclasses
 import json
 import math
 import os
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,14 +32,7 @@ from onboard import cli
 from onboard.bundle import load_bundle
 from onboard.bus.transport import BusConfig
 from onboard.calibration_file import load_calibration
-from onboard.config import (
-    ControlConfig,
-    FilesConfig,
-    LimitsConfig,
-    ServiceConfig,
-    TelemetryConfig,
-    to_toml,
-)
+from onboard.config import ServiceConfig
 from onboard.errors import BundleError, CalibrationFileError
 from onboard.robot.orientation import face_heading_angle
 from onboard.robot.topology import topology
@@ -51,6 +42,12 @@ from sim import terrain as terrains
 from sim.episode import Episode
 from sim.params import SYSTEMS, SimConfig, system
 from sim.robot_bus import MOTOR_TAU_S, PERIOD_S, RobotOnBus
+from sim.service_proc import (
+    service_config,
+    start_service_process,
+    stop_service_process,
+    write_service_toml,
+)
 
 
 @dataclass(frozen=True)
@@ -71,86 +68,6 @@ class HilResult:
             f"distance_m={self.distance_m:.2f} speed_cm_s={self.speed_cm_s:.1f} drift_deg={self.drift_deg:.1f} "
             f"ticks={self.ticks} overruns={self.overruns}"
         )
-
-
-def service_config(
-    *,
-    interface: str,
-    channel: str,
-    bundle: str,
-    telemetry_dir: str,
-    rate_m_s: float,
-    calibration: str = "",
-    heading_deg: float = 0.0,
-    retry_s: float = 5.0,
-    clock: str = "bus",
-    cpu_dma_latency_us: int = -1,
-) -> ServiceConfig:
-    """The service's configuration for a run against the simulated robot (validated by the
-    config's own dataclasses; written for the service's process with ``onboard.config.to_toml``)."""
-    return ServiceConfig(
-        bus=BusConfig(interface=interface, channel=channel),
-        control=ControlConfig(
-            clock=clock, heading_deg=heading_deg, cpu_dma_latency_us=cpu_dma_latency_us
-        ),
-        limits=LimitsConfig(rate_m_s=rate_m_s),
-        files=FilesConfig(bundle=bundle, calibration=calibration, retry_s=retry_s),
-        telemetry=TelemetryConfig(dir=telemetry_dir),
-    )
-
-
-def write_service_toml(out: Path, cfg: ServiceConfig) -> Path:
-    """``out/service.toml`` holding ``cfg`` (``onboard.config.to_toml``): the file the service's
-    process is started with, and the record of what a run used."""
-    path = out / "service.toml"
-    path.write_text(to_toml(cfg))
-    return path
-
-
-def start_service_process(
-    config: Path,
-    log_level: str = "WARNING",
-    env: dict[str, str] | None = None,
-    stderr: Any = None,
-) -> subprocess.Popen[str]:
-    """The unchanged onboard service as its own process (``python -m onboard.service``);
-    ``env``: variables to set for it (``NOTIFY_SOCKET``, ...); ``stderr``: a file for its
-    stderr (default: ours)."""
-    return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "onboard.service",
-            "--config",
-            str(config),
-            "--log-level",
-            log_level,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=sys.stderr if stderr is None else stderr,
-        text=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
-    )
-
-
-def stop_service_process(proc: subprocess.Popen[str], telemetry_dir: Path) -> dict[str, float]:
-    """SIGTERM, wait, and the service's summary (``summary.json`` of its newest telemetry run,
-    ``onboard.telemetry.Telemetry.write_summary``)."""
-    proc.terminate()
-    try:
-        proc.communicate(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate()
-    if proc.returncode != 0:
-        raise RuntimeError(f"onboard service exited with {proc.returncode}")
-    try:
-        doc = json.loads((latest_run(telemetry_dir) / "summary.json").read_text())
-    except (OSError, ValueError) as err:
-        raise RuntimeError(
-            f"the onboard service wrote no summary in {telemetry_dir}: {err}"
-        ) from err
-    return {k: float(v) for k, v in doc.items() if isinstance(v, int | float)}
 
 
 def _world_heading(ep: Episode, heading_deg: float) -> float:
@@ -210,43 +127,76 @@ def run_hil(
         clock="monotonic" if realtime else "bus",
         cpu_dma_latency_us=cpu_dma_latency_us,
     )
-    summary: dict[str, Any] = {}
+
+    def drive(bus: Any) -> None:
+        robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
+        _drive(robot, seconds, track, truth_rest, on_period, realtime)
+
     if transport == "tcp":
-        from onboard.bus.tcphub import Hub, TcpHubBus
-
-        hub = Hub().start()
-        cfg_service = dataclasses.replace(cfg_service, bus=BusConfig("tcp", str(hub.port)))
-        proc = start_service_process(write_service_toml(out, cfg_service), log_level)
-        bus: Any = TcpHubBus(channel=hub.port)
-        try:
-            robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
-            _drive(robot, seconds, track, truth_rest, on_period, realtime)
-        finally:
-            bus.shutdown()
-            summary = stop_service_process(proc, out / "telemetry")
-            hub.close()
+        summary = _service_process_on_tcp(out, cfg_service, log_level, drive)
     else:
-        import can
+        summary = _service_thread_on_virtual(out, cfg_service, drive)
+    rest_error = _setpoint_error(out / "telemetry", truth_rest)
+    res = _result(track, start, heading_world, seconds, summary, rest_error)
+    (out / "result.json").write_text(json.dumps(res.__dict__, indent=1) + "\n")
+    plot_track(res, start, out / "ground_track.png", f"HIL {transport}, {system_name}, {bundle}")
+    return res
 
-        from onboard.service import Service
 
-        channel = f"hil-{os.getpid()}-{time.monotonic_ns()}"
-        cfg_service = dataclasses.replace(cfg_service, bus=BusConfig("virtual", channel))
-        write_service_toml(out, cfg_service)
-        svc = Service(cfg_service)
-        th = threading.Thread(target=svc.run, name="onboard-service", daemon=True)
-        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
-        th.start()
-        try:
-            robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
-            _drive(robot, seconds, track, truth_rest, on_period, realtime)
-        finally:
-            svc.stop.set()
-            th.join(timeout=30)
-            bus.shutdown()
-        summary = svc.summary()
-    end = np.array(track[-1])
-    disp = end - start
+def _service_process_on_tcp(
+    out: Path, cfg: ServiceConfig, log_level: str, drive: Callable[[Any], None]
+) -> dict[str, Any]:
+    """The service as its own process on a fresh TCP hub while ``drive(bus)`` runs the robot;
+    the service's summary."""
+    from onboard.bus.tcphub import Hub, TcpHubBus
+
+    hub = Hub().start()
+    cfg = dataclasses.replace(cfg, bus=BusConfig("tcp", str(hub.port)))
+    proc = start_service_process(write_service_toml(out, cfg), log_level)
+    bus = TcpHubBus(channel=hub.port)
+    try:
+        drive(bus)
+    finally:
+        bus.shutdown()
+        summary = stop_service_process(proc, out / "telemetry")
+        hub.close()
+    return summary
+
+
+def _service_thread_on_virtual(
+    out: Path, cfg: ServiceConfig, drive: Callable[[Any], None]
+) -> dict[str, Any]:
+    """The service in a thread of this process on a fresh python-can virtual channel."""
+    import can
+
+    from onboard.service import Service
+
+    channel = f"hil-{os.getpid()}-{time.monotonic_ns()}"
+    cfg = dataclasses.replace(cfg, bus=BusConfig("virtual", channel))
+    write_service_toml(out, cfg)
+    svc = Service(cfg)
+    th = threading.Thread(target=svc.run, name="onboard-service", daemon=True)
+    bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    th.start()
+    try:
+        drive(bus)
+    finally:
+        svc.stop.set()
+        th.join(timeout=30)
+        bus.shutdown()
+    return svc.summary()
+
+
+def _result(
+    track: list[list[float]],
+    start: np.ndarray,
+    heading_world: float,
+    seconds: float,
+    summary: dict[str, Any],
+    rest_rms_error_m: float,
+) -> HilResult:
+    """Distance along the commanded heading, speed and drift from the ground track."""
+    disp = np.array(track[-1]) - start
     h = np.array([math.cos(heading_world), math.sin(heading_world)])
     along = float(disp @ h)
     drift = (
@@ -254,7 +204,7 @@ def run_hil(
         if np.hypot(*disp) > 1e-6
         else 0.0
     )
-    res = HilResult(
+    return HilResult(
         along,
         100 * along / seconds,
         drift,
@@ -263,12 +213,9 @@ def run_hil(
         int(summary.get("overruns", 0)),
         track[::10],
         heading_world,
-        _setpoint_error(out / "telemetry", truth_rest),
+        rest_rms_error_m,
         summary,
     )
-    (out / "result.json").write_text(json.dumps(res.__dict__, indent=1) + "\n")
-    plot_track(res, start, out / "ground_track.png", f"HIL {transport}, {system_name}, {bundle}")
-    return res
 
 
 def _setpoint_error(telemetry_dir: Path, truth_rest: dict[int, np.ndarray]) -> float:
