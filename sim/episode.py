@@ -20,7 +20,13 @@ from sim.perturb import Perturbation
 from sim.reality_gap import RealityGap
 from sim.sensors import NoiseParams, SensorFrame, SensorModel
 from sim.terrain import Terrain
-from sim.waypoints import WaypointConfig, WaypointTracker, meandering_path, straight_path
+from sim.waypoints import (
+    WaypointConfig,
+    WaypointTracker,
+    meandering_path,
+    straight_path,
+    uphill_path,
+)
 from sim.world import Physics, generalized_from_nodes
 
 IMU_WINDOW_STEPS = 10
@@ -136,12 +142,14 @@ class Episode:
         constant_heading: bool = False,
         start_rest_m: np.ndarray | None = None,
         face: int | None = None,
+        uphill: bool = False,
     ) -> Step:
         """Randomised reset (deformation, orientation, location), settled; clock back to 0.
 
         ``constant_heading`` gives a straight waypoint line (the hardware-style task) along
         ``heading_rad`` (random if None); otherwise a meandering path. ``face`` puts the robot
         down on that face (random yaw) instead of in a random orientation -- a person placing it.
+        ``uphill``: the Ascent task's waypoints (``sim.waypoints.uphill_path``).
         """
         rng = np.random.default_rng(seed)
         self.rng = rng
@@ -192,12 +200,15 @@ class Episode:
             self.gap.settled()
         x, _ = ph.nodes()
         com = x.mean(axis=0)
-        if constant_heading:
+        timeout = None
+        if uphill:
+            pts, timeout = uphill_path(com, b, rng, self.waypoints), self.waypoints.uphill_timeout_s
+        elif constant_heading:
             h = rng.uniform(-np.pi, np.pi) if heading_rad is None else heading_rad
             pts = straight_path(com, h, b, self.waypoints)
         else:
             pts = meandering_path(com, b, rng, self.waypoints, heading_rad)
-        self.tracker = WaypointTracker(pts, b, self.waypoints)
+        self.tracker = WaypointTracker(pts, b, self.waypoints, timeout)
         self._acc = np.zeros((12, 3))  # at rest after settling
         self.last = self._observe(None)
         return self.last

@@ -5,6 +5,13 @@ each leg turns by a random amount (Gaussian, 25 degrees by default) pulled back 
 initial heading so the path meanders instead of curling up. A waypoint is hit when the CoM comes
 within b/4 (ground-plane distance); it is missed when ``timeout_s`` (10 s) passes since the last
 hit or miss (or the start); either way the next one becomes active.
+
+The Ascent task (Sec. 7.3: "a sequence of 6 waypoints that advance directly up the slope, with
+random offsets in the lateral direction"; the paper gives no spacing or timeout for it): our
+reading puts the first waypoint at the foot of the slope (x = 0, the robot starts 2.5 m before
+it) and the others b/2 apart up the slope (+x, the waypoint system's spacing), each offset
+across the slope by a uniform draw within the hit radius, with a 20 s timeout (the climb is
+slower than the flat). The trial's score is the number of waypoints hit (Fig. 22).
 """
 
 from __future__ import annotations
@@ -22,10 +29,14 @@ class WaypointConfig:
     turn_sigma_deg: float = 25.0
     pull_back: float = 0.1  # fraction of the heading error to the initial heading removed per leg
     count: int = 400
+    uphill_count: int = 6  # the Ascent task's waypoints
+    uphill_timeout_s: float = 20.0
 
     def __post_init__(self) -> None:
         if self.spacing_b <= 0 or self.hit_radius_b <= 0 or self.timeout_s <= 0 or self.count < 1:
             raise ValueError("waypoint spacing, hit radius, timeout and count must be positive")
+        if self.uphill_count < 1 or self.uphill_timeout_s <= 0:
+            raise ValueError("the ascent task's waypoint count and timeout must be positive")
 
 
 def meandering_path(
@@ -56,6 +67,16 @@ def straight_path(
     return np.asarray(start_xy, dtype=np.float64)[:2] + k * cfg.spacing_b * b * d
 
 
+def uphill_path(
+    start_xy: np.ndarray, b: float, rng: np.random.Generator, cfg: WaypointConfig = WaypointConfig()
+) -> np.ndarray:
+    """The Ascent task's ``[uphill_count, 2]`` waypoints: up the slope (+x) from its foot at
+    x = 0, b/2 apart, each within the hit radius of the start's y (module docstring)."""
+    k = np.arange(cfg.uphill_count)
+    y = float(np.asarray(start_xy)[1]) + cfg.hit_radius_b * b * rng.uniform(-1, 1, len(k))
+    return np.stack([k * cfg.spacing_b * b, y], axis=1)
+
+
 @dataclass
 class WaypointTracker:
     """Which waypoint is active, and the hits and misses so far."""
@@ -63,6 +84,7 @@ class WaypointTracker:
     points: np.ndarray
     b: float
     cfg: WaypointConfig = field(default_factory=WaypointConfig)
+    timeout_s: float | None = None  # None: cfg.timeout_s
     active: int = 0
     hits: int = 0
     misses: int = 0
@@ -75,6 +97,11 @@ class WaypointTracker:
         n = float(np.hypot(*g))
         return g / n if n > 1e-12 else np.array([1.0, 0.0])
 
+    @property
+    def finished(self) -> bool:
+        """Every waypoint hit or missed."""
+        return self.active >= len(self.points)
+
     def update(self, com_xy: np.ndarray, t_s: float) -> str | None:
         """Register a hit or a miss at time ``t_s``; returns "hit", "miss" or None."""
         if self.active >= len(self.points):
@@ -84,7 +111,7 @@ class WaypointTracker:
         if d < self.cfg.hit_radius_b * self.b:
             self.hits += 1
             event = "hit"
-        elif t_s - self.last_event_s >= self.cfg.timeout_s:
+        elif t_s - self.last_event_s >= (self.timeout_s or self.cfg.timeout_s):
             self.misses += 1
             event = "miss"
         if event is not None:

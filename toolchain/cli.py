@@ -14,6 +14,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -153,7 +154,6 @@ def _cmd_eval(a: argparse.Namespace) -> int:
 
     from sim.perturb import Perturbation
     from toolchain.eval_job import EvalJob, run_job, task_label, write_job
-    from toolchain.evaluate import TABLE_HEADER
     from toolchain.pool import WorldSpec
 
     spec = _controller_spec(a)
@@ -176,17 +176,10 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     name = a.name or (Path(source).name if a.bundle or a.run else Path(source).stem)
     task = task_label(job, run, a.onboard_sensing, a.oracle, perturb)
     command = "python -m toolchain " + " ".join(sys.argv[1:])
-    row, s = write_job(
+    row, doc = write_job(
         a.out, job, run, name, f"{a.train_system or '?'}→{a.system}", task, perturb, command
     )
-    print(TABLE_HEADER)
-    print(row)
-    if a.constant_heading:
-        print(
-            f"constant heading: distance {s['distance_m']['mean']:.2f} ± {s['distance_m']['std']:.2f} m, "
-            f"speed {100 * s['distance_m']['mean'] / a.seconds:.1f} cm/s, drift {s['drift_deg']['mean']:.1f} ± {s['drift_deg']['std']:.1f} deg"
-        )
-    print(f"eval: trials={len(run.results)} wall_s={run.wall_s:.0f} out={a.out}")
+    _print_eval(a, row, doc)
     if run.interrupted:
         print(
             f"eval: interrupted; the {len(run.results)} finished trials are in {a.out}",
@@ -194,6 +187,26 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         )
         return 130
     return 0
+
+
+def _print_eval(a: argparse.Namespace, row: str, doc: dict[str, Any]) -> None:
+    from toolchain.evaluate import TABLE_HEADER
+
+    s = doc["summary"]
+    print(TABLE_HEADER)
+    print(row)
+    if a.constant_heading:
+        print(
+            f"constant heading: distance {s['distance_m']['mean']:.2f} ± {s['distance_m']['std']:.2f} m, "
+            f"speed {100 * s['distance_m']['mean'] / a.seconds:.1f} cm/s, drift {s['drift_deg']['mean']:.1f} ± {s['drift_deg']['std']:.1f} deg"
+        )
+    if "ascent" in doc:
+        up = doc["ascent"]
+        print(
+            f"ascent {a.slope:g} deg: waypoints reached {up['counts']} (0..{up['waypoints']}), "
+            f"top {100 * up['top_share']:.0f} %, halfway {100 * up['halfway_share']:.0f} %"
+        )
+    print(f"eval: trials={doc['trials']} wall_s={doc['wall_s']:.0f} out={a.out}")
 
 
 def _cmd_knn(a: argparse.Namespace) -> int:

@@ -30,7 +30,10 @@ def trial(
     from toolchain.onboard_eval import controller_for
 
     ctrl = controller_for(spec, ep)
-    r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)
+    uphill = ep.terrain.kind == "ascent" and not constant  # the Ascent task (toolchain.ascent)
+    r = run_trial(
+        ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading, uphill=uphill
+    )
     shown = max(len(r.waypoints_hit) + len(r.waypoints_missed) + 2, 2)
     return r, ep.tracker.points[:shown].tolist()
 
@@ -84,7 +87,12 @@ def run_job(
 
 def task_label(job: EvalJob, run: EvalRun, onboard_sensing: bool, oracle: Any, perturb: Any) -> str:
     """How the trials were run, in words (the table's first line and ``results.json``)."""
-    task = "constant heading" if job.constant_heading else "waypoints"
+    if job.constant_heading:
+        task = "constant heading"
+    elif job.world.terrain == "ascent":
+        task = f"uphill waypoints, {job.world.slope_deg:g} degrees"
+    else:
+        task = "waypoints"
     if onboard_sensing:
         task += ", onboard sensing"
         if oracle:
@@ -106,8 +114,8 @@ def write_job(
     perturb: Any,
     command: str,
 ) -> tuple[str, dict[str, Any]]:
-    """``table.md``, ``results.json`` and ``tracks.png`` in ``out``; returns the table row and
-    the summary."""
+    """``table.md``, ``results.json`` and ``tracks.png`` (on Ascent also ``waypoints.png``) in
+    ``out``; returns the table row and what ``results.json`` holds."""
     seeds = job.seeds[: len(run.results)]
     s = summarise(run.results)
     row = table_row(name, train_test, s)
@@ -132,7 +140,16 @@ def write_job(
         "per_trial": [r.as_dict() for r in run.results],
         "command": command,
     }
+    if w.terrain != "flat":
+        doc["terrain_seed"] = w.terrain_seed
+    if w.terrain == "ascent" and not job.constant_heading:
+        from sim.waypoints import WaypointConfig
+        from toolchain import ascent
+
+        doc["slope_deg"] = w.slope_deg
+        doc["ascent"] = ascent.summary([r.hits for r in run.results], WaypointConfig().uphill_count)
+        ascent.plot_histograms([doc], out / "waypoints.png")
     (out / "results.json").write_text(json.dumps(doc, indent=1) + "\n")
     title = f"{name} on {w.system}/{w.terrain} ({task})"
     plot_tracks(run.results, run.paths, out / "tracks.png", title)
-    return row, s
+    return row, doc

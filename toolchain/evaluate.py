@@ -89,13 +89,16 @@ def run_trial(
     duration_s: float,
     constant_heading: bool = False,
     heading_rad: float = 0.0,
+    uphill: bool = False,
 ) -> TrialResult:
-    """One trial: reset with ``seed``, run ``ctrl`` for ``duration_s``, score it."""
+    """One trial: reset with ``seed``, run ``ctrl`` for ``duration_s`` or until every waypoint
+    is hit or missed, score it. ``uphill``: the Ascent task (``sim.waypoints.uphill_path``)."""
     topo = topology()
     step = ep.reset(
         seed,
         heading_rad=heading_rad if constant_heading else None,
         constant_heading=constant_heading,
+        uphill=uphill,
     )
     ctrl.reset()
     start = step.truth.com_m[:2].copy()
@@ -130,6 +133,8 @@ def run_trial(
             faces.append(step.truth.bottom_face)
             entered.append(k + 1)
         track.append(step.truth.com_m[:2].tolist())
+        if ep.tracker.finished:
+            break
     ll, dwell, flicker = lambda_lambda_visits(faces, entered, len(track) - 1, topo.face_type)
     end = np.array(track[-1])
     disp = end - start

@@ -126,3 +126,23 @@ def test_fusion_with_the_imu_mountings_reads_the_bars_as_designed():
     ang = lambda u, v: np.degrees(np.arccos(np.clip(np.sum(u * v, axis=1), -1, 1)))  # noqa: E731
     assert ang(right, truth).max() < 1e-6
     assert ang(wrong, truth).max() > 30
+
+
+def test_the_ascent_task_puts_six_waypoints_up_the_slope():
+    """Sec. 7.3's task (our reading, sim.waypoints): the robot starts before the foot of the
+    slope; six waypoints from the foot up (+x), b/2 apart, each within b/4 of the start's y."""
+    from sim.waypoints import WaypointConfig
+
+    b = 1.94
+    ep = Episode(
+        SimConfig(), T.ascent(25.0, seed=0), waypoints=WaypointConfig(uphill_timeout_s=1.0)
+    )
+    step = ep.reset(seed=5, uphill=True)
+    pts = ep.tracker.points
+    assert pts.shape == (6, 2) and step.truth.com_m[0] < -1.5
+    np.testing.assert_allclose(pts[:, 0], np.arange(6) * b / 2)
+    assert np.all(np.abs(pts[:, 1] - step.truth.com_m[1]) <= b / 4)
+    assert len(set(pts[:, 1].round(6))) == 6  # offsets drawn, not one line
+    for _ in range(25):  # 2.5 s, the robot at rest 2.5 m away: the 1 s timeouts miss two
+        ep.step(np.full(24, 0.56 * b))
+    assert ep.tracker.misses == 2 and ep.tracker.hits == 0 and not ep.tracker.finished

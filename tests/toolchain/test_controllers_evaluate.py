@@ -109,3 +109,16 @@ def test_the_steered_quickstep_lambda_lambda_transitions_are_traverses_not_flick
     assert sum(r.lambda_lambda for r in res) > 0, "the shape no longer crosses Lambda edges"
     assert s["lambda_lambda_flicker_share"]["mean"] == 0.0, s["lambda_lambda_flicker_share"]
     assert s["lambda_lambda_dwell_min_steps"]["mean"] >= 5, s["lambda_lambda_dwell_min_steps"]
+
+
+def test_an_ascent_trial_ends_when_every_waypoint_is_resolved_and_is_scored_by_hits():
+    from sim.waypoints import WaypointConfig
+    from toolchain import ascent
+
+    ep = WorldSpec(terrain="ascent").build()
+    ep.waypoints = WaypointConfig(uphill_timeout_s=1.0)
+    r = run_trial(ep, quickstep(np.full(24, 0.56), B), seed=1, duration_s=30.0, uphill=True)
+    assert r.misses + r.hits == 6 and 5.5 < r.duration_s < 7.0  # six 1 s timeouts, then stop
+    s = ascent.summary([0, 6, 6, 3, 2, 9], 6)
+    assert s["counts"] == [1, 0, 1, 1, 0, 0, 3] and s["top_share"] == 0.5
+    assert s["halfway_share"] == 4 / 6  # 3 or more of 6
