@@ -169,10 +169,38 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     )
     e.add_argument("--terrain", choices=TERRAINS, default="flat")
     e.add_argument("--terrain-seed", type=SEED, default=0)
-    e.add_argument("--slope", type=cli.number(0.0, 45.0), default=25.0, help="ascent, degrees")
+    e.add_argument(
+        "--slope",
+        type=cli.number(0.0, 45.0),
+        default=25.0,
+        help="ascent, degrees; on the ascent terrain every trial is the paper's Ascent task "
+        "(six waypoints up the slope, docs/sim.md) and results.json holds the histogram of "
+        "waypoints reached (Fig. 22, also waypoints.png)",
+    )
     e.add_argument("--trials", type=POSITIVE, default=64)
     e.add_argument("--seconds", type=cli.seconds, default=100.0)
     e.add_argument("--constant-heading", action="store_true", help="hardware-style task (Sec. 8.2)")
+    _add_eval_sensing_options(e)
+    e.add_argument(
+        "--perturb",
+        type=_perturb_pair,
+        action="append",
+        default=[],
+        metavar="NAME=SCALE",
+        help="a reality-gap perturbation of the simulated robot, repeatable (sim/perturb.py, "
+        "docs/robustness.md): SCALE 0 off, 1 its nominal size, 2 twice that; NAME one of "
+        + ", ".join(Perturbation.names()),
+    )
+    e.add_argument("--workers", type=WORKERS, default=None)
+    e.add_argument("--no-progress", action="store_true")
+    e.add_argument(
+        "--out", type=Path, required=True, help="directory for table.md, results.json, tracks.png"
+    )
+    e.set_defaults(fn=handlers["eval"])
+
+
+def _add_eval_sensing_options(e: argparse.ArgumentParser) -> None:
+    """``eval``'s options for running a bundle through the service's estimation path."""
     e.add_argument(
         "--onboard-sensing",
         action="store_true",
@@ -195,22 +223,6 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
         "fused rest lengths (rest) by the truth, to see how much of the onboard gap each causes "
         "(repeatable)",
     )
-    e.add_argument(
-        "--perturb",
-        type=_perturb_pair,
-        action="append",
-        default=[],
-        metavar="NAME=SCALE",
-        help="a reality-gap perturbation of the simulated robot, repeatable (sim/perturb.py, "
-        "docs/robustness.md): SCALE 0 off, 1 its nominal size, 2 twice that; NAME one of "
-        + ", ".join(Perturbation.names()),
-    )
-    e.add_argument("--workers", type=WORKERS, default=None)
-    e.add_argument("--no-progress", action="store_true")
-    e.add_argument(
-        "--out", type=Path, required=True, help="directory for table.md, results.json, tracks.png"
-    )
-    e.set_defaults(fn=handlers["eval"])
 
 
 def _add_knn(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]) -> None:
