@@ -176,24 +176,74 @@ def merge(dirs: list[Path], out: Path) -> int:
     return 0
 
 
+def _merge_main(args: list[str]) -> int:
+    """``python scripts/robustness.py merge DIR DIR ... --out OUT``."""
+    m = cli.ArgumentParser(prog="python scripts/robustness.py merge", description=merge.__doc__)
+    m.add_argument("dirs", type=cli.existing_dir, nargs="+")
+    m.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ma = m.parse_args(args)
+    return merge([Path(d) for d in ma.dirs], ma.out)
+
+
+def _row(name: str, scale: float, per: dict[str, list[Any]]) -> dict[str, Any]:
+    """One perturbation row of ``results.json``: each bundle's summary and its trials."""
+    from toolchain.evaluate import summarise
+
+    keep = ("seed", "hits", "misses", "forward_cm_s")
+    return {
+        "perturbation": name,
+        "scale": scale,
+        "summary": {b: summarise(rs) for b, rs in per.items()},
+        "per_trial": {
+            b: [{k: getattr(r, k) for k in keep} | {"diverged": r.diverged} for r in rs]
+            for b, rs in per.items()
+        },
+    }
+
+
+def _record(
+    a: argparse.Namespace,
+    command: str,
+    complete: bool,
+    names: tuple[str, ...],
+    seeds: list[int],
+    done: list[dict[str, Any]],
+    wall_s: float,
+) -> dict[str, Any]:
+    """What ``results.json`` holds: the run's settings and its rows so far."""
+    from sim.perturb import NOMINAL
+
+    return {
+        "command": command,
+        "complete": complete,
+        "bundles": [str(b) for b in a.bundle],
+        "sensing": "truth" if a.truth else "onboard",
+        "debounce": a.debounce,
+        "system": a.system,
+        "terrain": a.terrain,
+        "trials": a.trials,
+        "seconds": a.seconds,
+        "seeds": seeds,
+        "nominal": {n: vars(NOMINAL[n]) for n in names},
+        "rows": done,
+        "wall_s": round(wall_s, 1),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     args = sys.argv[1:] if argv is None else argv
-    if args and args[0] == "merge":  # python scripts/robustness.py merge DIR DIR ... --out OUT
-        m = cli.ArgumentParser(prog="python scripts/robustness.py merge", description=merge.__doc__)
-        m.add_argument("dirs", type=cli.existing_dir, nargs="+")
-        m.add_argument("--out", type=Path, default=DEFAULT_OUT)
-        ma = m.parse_args(args[1:])
-        return merge([Path(d) for d in ma.dirs], ma.out)
+    if args and args[0] == "merge":
+        return _merge_main(args[1:])
 
-    from sim.perturb import NOMINAL, Perturbation
+    from sim.perturb import Perturbation
     from toolchain.eval_job import trial as _eval_trial
-    from toolchain.evaluate import eval_seeds, summarise
+    from toolchain.evaluate import eval_seeds
     from toolchain.pool import WorldSpec, run_parallel
 
     a = parse_args(argv)
-    command = "python scripts/robustness.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python scripts/robustness.py " + " ".join(args)
     names = tuple(a.only) if a.only else Perturbation.names()
     bundles = [Path(b).name for b in a.bundle]
     if len(set(bundles)) != len(bundles):
@@ -212,21 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         if not complete:
             footer += f" (incomplete: {len(done)} of {len(todo)} rows)"
         (a.out / "table.md").write_text(table(head, bundles, done, footer))
-        record = {
-            "command": command,
-            "complete": complete,
-            "bundles": [str(b) for b in a.bundle],
-            "sensing": "truth" if a.truth else "onboard",
-            "debounce": a.debounce,
-            "system": a.system,
-            "terrain": a.terrain,
-            "trials": a.trials,
-            "seconds": a.seconds,
-            "seeds": seeds,
-            "nominal": {n: vars(NOMINAL[n]) for n in names},
-            "rows": done,
-            "wall_s": round(wall, 1),
-        }
+        record = _record(a, command, complete, names, seeds, done, wall)
         (a.out / "results.json").write_text(json.dumps(record, indent=1) + "\n")
 
     jobs = [(spec, s, a.seconds, False, 0.0) for spec in specs for s in seeds]
@@ -242,21 +278,9 @@ def main(argv: list[str] | None = None) -> int:
             for r, _ in run_parallel(world, _eval_trial, jobs, a.workers):
                 results.append(r)
                 bar.update(1)
-            per = {b: results[i * len(seeds) : (i + 1) * len(seeds)] for i, b in enumerate(bundles)}
+            n = len(seeds)
             done.append(
-                {
-                    "perturbation": name,
-                    "scale": scale,
-                    "summary": {b: summarise(rs) for b, rs in per.items()},
-                    "per_trial": {
-                        b: [
-                            {k: getattr(r, k) for k in ("seed", "hits", "misses", "forward_cm_s")}
-                            | {"diverged": r.diverged}
-                            for r in rs
-                        ]
-                        for b, rs in per.items()
-                    },
-                }
+                _row(name, scale, {b: results[i * n : (i + 1) * n] for i, b in enumerate(bundles)})
             )
             write(complete=False)
     write(complete=True)
