@@ -97,6 +97,30 @@ def _rss_mib(pid: int) -> float:
     return float("nan")
 
 
+class _Injector:
+    """Before each 20 ms period: that period's share of fuzzed frames, sent to the service
+    and shown to the simulated modules; the service's RSS at 10 % and at the end."""
+
+    def __init__(self, rng: np.random.Generator, per_period: np.ndarray, pid: int) -> None:
+        self.rng, self.per_period, self.pid = rng, per_period, pid
+        self.rss: dict[str, float] = {}
+        self.rejected = 0  # frames the modules' firmware refused
+
+    def __call__(self, r: Any) -> None:
+        periods = len(self.per_period)
+        if r.period == periods // 10:
+            self.rss["start"] = _rss_mib(self.pid)
+        if r.period < periods:
+            before = r.firmware.rejected_frames
+            for _ in range(self.per_period[r.period]):
+                msg = fuzzed_frame(self.rng)
+                r.bus.send(msg)  # the service sees it
+                r.take(msg)  # and so do the modules
+            self.rejected += r.firmware.rejected_frames - before
+        if r.period == periods - 1:
+            self.rss["end"] = _rss_mib(self.pid)
+
+
 def fuzz_hil(
     frames: int, seconds: float, out_dir: Path, seed: int = 0, bundle: str = BUNDLE
 ) -> FuzzResult:
@@ -130,28 +154,12 @@ def fuzz_hil(
         ),
     )
     stderr_path = out_dir / "service.stderr"
-    rss: dict[str, float] = {}
-    rejected = [0]
     with open(stderr_path, "w") as err:
         proc = start_service_process(config, stderr=err)
         bus = TcpHubBus(channel=hub.port)
+        inject = _Injector(rng, per_period, proc.pid)
         try:
-            robot = RobotOnBus(ep, bus)
-
-            def inject(r: RobotOnBus) -> None:
-                if r.period == periods // 10:
-                    rss["start"] = _rss_mib(proc.pid)
-                if r.period < periods:
-                    before = r.firmware.rejected_frames
-                    for _ in range(per_period[r.period]):
-                        msg = fuzzed_frame(rng)
-                        r.bus.send(msg)  # the service sees it
-                        r.take(msg)  # and so do the modules
-                    rejected[0] += r.firmware.rejected_frames - before
-                if r.period == periods - 1:
-                    rss["end"] = _rss_mib(proc.pid)
-
-            robot.run(seconds, before_period=inject)
+            RobotOnBus(ep, bus).run(seconds, before_period=inject)
         finally:
             bus.shutdown()
             summary = stop_service_process(proc, out_dir / "telemetry")
@@ -168,11 +176,11 @@ def fuzz_hil(
         tracebacks=text.count("Traceback"),
         control_ticks=len(ticks),
         contiguous=n == list(range(len(n))),
-        rss_start_mib=rss.get("start", float("nan")),
-        rss_end_mib=rss.get("end", float("nan")),
+        rss_start_mib=inject.rss.get("start", float("nan")),
+        rss_end_mib=inject.rss.get("end", float("nan")),
         bad_frames=int(summary.get("bad_frames", -1)),
         foreign_frames=int(summary.get("foreign_frames", -1)),
-        modules_rejected=rejected[0],
+        modules_rejected=inject.rejected,
     )
 
 
