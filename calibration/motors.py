@@ -4,6 +4,7 @@ gains and spool models (the maths: ``calibration.fit``)."""
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,39 @@ log = logging.getLogger("calibration")
 WAVE_AMPLITUDE_M, WAVE_PERIOD_S = 0.05, 8.0  # tracking test
 
 
-def motor_response(link: Any, ui: Prompter) -> tuple[list[MotorFit], np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class MotorResponse:
+    """Step 3's result: each module's first-order fit, and the recorded step."""
+
+    fits: list[MotorFit]
+    command_rad_s: np.ndarray  # [samples, 24] the velocity step sent
+    measured_rad_s: np.ndarray  # [samples, 24] the encoders' velocity
+
+    def problems(self) -> list[str]:
+        return [
+            f"module {m} motor: {'; '.join(f.problems)}"
+            for m, f in enumerate(self.fits)
+            if not f.ok
+        ]
+
+    def gains(self, period_s: float) -> list[PidGains]:
+        """The PID gains of every module from its fit (``gains_for``)."""
+        return [gains_for(f, period_s) for f in self.fits]
+
+
+@dataclass(frozen=True)
+class Tracking:
+    """Step 4's result."""
+
+    rms_m: np.ndarray  # [24] RMS rest-length error after the first half second
+    error_m: np.ndarray  # [samples, 24] the error series
+
+    def failures(self, gains: list[PidGains]) -> np.ndarray:
+        """The modules whose error is a failure (``tracking_failures``)."""
+        return tracking_failures(self.rms_m, np.array([g.kp for g in gains]))
+
+
+def motor_response(link: Any, ui: Prompter) -> MotorResponse:
     """Step 3: a velocity step on every spool at once."""
     ui.say("\n== Step 3/6: motor response ==")
     nominal = SpoolParams.nominal()
@@ -29,15 +62,12 @@ def motor_response(link: Any, ui: Prompter) -> tuple[list[MotorFit], np.ndarray,
     fits = [fit_motor(cmd[:, m], meas[:, m], PERIOD_S) for m in range(N_SPOOLS)]
     taus = [f.tau_s for f in fits]
     ui.say(f"  time constants {1000 * np.nanmin(taus):.0f}-{1000 * np.nanmax(taus):.0f} ms")
-    return fits, cmd, meas
+    return MotorResponse(fits, cmd, meas)
 
 
-def tracking_test(
-    link: Any, ui: Prompter, spools: SpoolParams, gains: list[PidGains]
-) -> tuple[np.ndarray, np.ndarray]:
+def tracking_test(link: Any, ui: Prompter, spools: SpoolParams, gains: list[PidGains]) -> Tracking:
     """Step 4: follow a rest-length wave (50 mm amplitude, 8 s period: at most 40 mm/s, half the
-    Normal rate limit) for 10 s with the new
-    gains and models; returns the RMS error per spool (m) and the error series (m)."""
+    Normal rate limit) for 10 s with the new gains and models."""
     ui.say("\n== Step 4/6: tracking test ==")
     mid = 1.0
     link.move_to(spools.angle(np.full(N_SPOOLS, mid)))
@@ -53,7 +83,7 @@ def tracking_test(
     err_m = err_rad * rate[None, :]
     rms = np.sqrt(np.mean(err_m[25:] ** 2, axis=0))  # after the first half second
     ui.say(f"  RMS rest-length error {1000 * rms.min():.1f}-{1000 * rms.max():.1f} mm")
-    return rms, err_m
+    return Tracking(rms, err_m)
 
 
 def gains_for(motor: MotorFit, period_s: float) -> PidGains:

@@ -48,7 +48,7 @@ from calibration.fit import (
     SpoolFit,
 )
 from calibration.link import RobotLink
-from calibration.motors import gains_for, motor_response, tracking_failures, tracking_test
+from calibration.motors import motor_response, tracking_test
 from calibration.prompts import Prompter, load_answers, parse_text
 from calibration.report import write_report
 from calibration.spools import POSITIONS_M, fit_all, measure_spools, remeasure
@@ -227,11 +227,9 @@ def _model_and_output(
     """Steps 2 (the fits), 3, 4 and 5: the calibration file and the report, or a refusal."""
     fits = _fit_or_remeasure(link, ui, state)
     problems = [f"module {m}: {'; '.join(f.problems)}" for m, f in enumerate(fits) if not f.ok]
-    motors, _, _ = motor_response(link, ui)
-    problems += [
-        f"module {m} motor: {'; '.join(f.problems)}" for m, f in enumerate(motors) if not f.ok
-    ]
-    gains = [gains_for(mo, 1.0 / cfg.control.pid_rate_hz) for mo in motors]
+    motors = motor_response(link, ui)
+    problems += motors.problems()
+    gains = motors.gains(1.0 / cfg.control.pid_rate_hz)
     track_rms = None
     spools = SpoolParams(
         np.array([f.radius_m for f in fits]),
@@ -239,14 +237,14 @@ def _model_and_output(
         np.array([f.length_at_zero_m for f in fits]),
     ) if not problems else None  # fmt: skip
     if spools is not None:
-        track_rms, _ = tracking_test(link, ui, spools, gains)
-        bad = tracking_failures(track_rms, np.array([g.kp for g in gains]))
+        tracking = tracking_test(link, ui, spools, gains)
+        track_rms, bad = tracking.rms_m, tracking.failures(gains)
         if len(bad):
             problems.append(
                 f"tracking RMS more than twice the expected lag on modules {module_list(bad)}"
             )
     ui.say("\n== Step 5/6: output ==")
-    report = write_report(Path(a.report), fits, motors, gains, track_rms, state, problems)
+    report = write_report(Path(a.report), fits, motors.fits, gains, track_rms, state, problems)
     if problems or spools is None or track_rms is None:
         ui.say("  REFUSED to write a calibration file:")
         for pr in problems:
@@ -263,7 +261,7 @@ def _model_and_output(
         comment=(
             "Written by the calibration wizard (python -m calibration).\n"
             "motor time constants, ms: "
-            + " ".join(f"{1000 * mo.tau_s:.0f}" for mo in motors)
+            + " ".join(f"{1000 * mo.tau_s:.0f}" for mo in motors.fits)
             + "\ntracking RMS, mm: "
             + " ".join(f"{1000 * x:.2f}" for x in track_rms)
         ),
