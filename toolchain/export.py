@@ -3,9 +3,9 @@ graph, are ``onboard.bundle`` / ``onboard.bundle_writer``).
 
 * ``linear_policy_onnx``: u = y W + c, which covers QuickStep (W = 0, c = u_bar); the MLP's
   export is ``toolchain.gps.policy_net.export_onnx``.
-* ``knn_onnx``: a fitted scikit-learn kNN through ``onboard.bundle_writer.knn_graph`` (from the
-  rows it was fitted on), 2.6x faster than skl2onnx's ``optim="cdist"`` graph at the same
-  answers; ``method="skl2onnx"`` gives the converter's graph (docs/platform-facts.md section 4).
+* ``skl2onnx_knn``: skl2onnx's graph of a fitted scikit-learn kNN, for weighted votes and for
+  comparison; the bundles' classifier is ``onboard.bundle_writer.knn_graph``, built from the
+  rows and labels (docs/platform-facts.md section 4).
 * ``average_policies``: the weight average of several networks of one architecture (the
   iterations of a training run, ``docs/training.md``).
 """
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.bundle_writer import OPSET, knn_graph
+from onboard.bundle_writer import OPSET
 from onboard.features import N_FEATURES
 from onboard.robot.layout import ACT_DIM, OBS_DIM
 
@@ -50,28 +50,21 @@ def quickstep_onnx(u_bar: np.ndarray) -> bytes:
     return linear_policy_onnx(np.zeros((OBS_DIM, ACT_DIM)), u_bar)
 
 
-def knn_onnx(model: Any, method: str = "pruned") -> bytes:
-    """ONNX bytes of a fitted scikit-learn ``KNeighborsClassifier``. ``pruned`` / ``matmul``:
-    ``onboard.bundle_writer.knn_graph`` from the rows and labels the model was fitted on
-    (``model._fit_X``, ``model._y``: uniform weights, euclidean metric only); ``skl2onnx``: the
-    converter's graph with ``zipmap=False, optim="cdist"`` (for comparison, and for weighted
-    votes)."""
-    if method == "skl2onnx":
-        from skl2onnx import to_onnx
-        from skl2onnx.common.data_types import FloatTensorType
+def skl2onnx_knn(model: Any) -> bytes:
+    """skl2onnx's graph of a fitted scikit-learn ``KNeighborsClassifier`` (``zipmap=False,
+    optim="cdist"``): for distance-weighted votes, which ``onboard.bundle_writer.knn_graph``
+    (built from the rows and labels, 2.6x faster at the same answers) does not cover, and for
+    comparison (docs/platform-facts.md section 4)."""
+    from skl2onnx import to_onnx
+    from skl2onnx.common.data_types import FloatTensorType
 
-        onx = to_onnx(
-            model,
-            initial_types=[("x", FloatTensorType([None, N_FEATURES]))],
-            options={id(model): {"zipmap": False, "optim": "cdist"}},
-            target_opset={"": OPSET, "ai.onnx.ml": 3},
-        )
-        return onx.SerializeToString()
-    if model.weights != "uniform" or model.effective_metric_ != "euclidean":
-        raise ValueError("the matmul kNN export covers uniform weights and the euclidean metric")
-    rows = np.asarray(model._fit_X, dtype=np.float32)
-    labels = np.asarray(model.classes_, dtype=np.int64)[np.asarray(model._y)]
-    return knn_graph(rows, labels, int(model.n_neighbors), method)
+    onx = to_onnx(
+        model,
+        initial_types=[("x", FloatTensorType([None, N_FEATURES]))],
+        options={id(model): {"zipmap": False, "optim": "cdist"}},
+        target_opset={"": OPSET, "ai.onnx.ml": 3},
+    )
+    return onx.SerializeToString()
 
 
 FIXED_INITIALIZERS = ("obs_mean", "obs_std")  # input normalisation: equal, never averaged

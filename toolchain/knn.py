@@ -122,7 +122,7 @@ def build_classifier(
     and the report (``report`` plus the export check and the plan)."""
     from onboard.bundle import run_onnx_each
     from onboard.bundle_writer import knn_graph
-    from toolchain.export import knn_onnx
+    from toolchain.export import skl2onnx_knn
 
     steps = round(plan.seconds / CONTROL_DT_S)
     train_seeds = [TRAIN_SEED_BASE + i for i in range(plan.train_rollouts)]
@@ -138,7 +138,7 @@ def build_classifier(
     rep = report(model, xt, yt)
     # the graph from the rows and labels the model was fitted on (weighted votes: skl2onnx)
     uniform = plan.weights == "uniform"
-    blob = knn_graph(x, y, plan.k) if uniform else knn_onnx(model, "skl2onnx")
+    blob = knn_graph(x, y, plan.k) if uniform else skl2onnx_knn(model)
     onnx_pred = run_onnx_each(blob, xt).reshape(-1)
     rep["onnx_equals_sklearn"] = int(np.sum(onnx_pred == model.predict(xt)))
     rep |= {"train_samples": int(len(y)), "k": plan.k, "weights": plan.weights}

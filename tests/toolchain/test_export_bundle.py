@@ -7,22 +7,35 @@ import numpy as np
 import pytest
 
 from onboard.bundle import load_bundle, run_onnx, run_onnx_each
-from onboard.bundle_writer import knn_rows, write_bundle
+from onboard.bundle_writer import knn_graph, knn_rows, write_bundle
 from onboard.errors import BundleError
 from onboard.features import classifier_features
-from toolchain.export import knn_onnx, linear_policy_onnx, quickstep_onnx
+from toolchain.export import linear_policy_onnx, quickstep_onnx, skl2onnx_knn
 
 pytest.importorskip("sklearn")
+
+
+def _rows():
+    """2,000 feature rows of 20 classes: the first 1,500 to fit, the rest to query."""
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(20, 24, 3))
+    y = rng.integers(0, 20, 2000)
+    return classifier_features(centres[y] + 0.3 * rng.normal(size=(2000, 24, 3))), y
+
+
+ROWS, LABELS = _rows()[0][:1500], _rows()[1][:1500]
 
 
 def _knn():
     from sklearn.neighbors import KNeighborsClassifier
 
-    rng = np.random.default_rng(0)
-    centres = rng.normal(size=(20, 24, 3))
-    y = rng.integers(0, 20, 2000)
-    x = classifier_features(centres[y] + 0.3 * rng.normal(size=(2000, 24, 3)))
+    x, y = _rows()
     return KNeighborsClassifier(5).fit(x[:1500], y[:1500]), x[1500:], y[1500:]
+
+
+def _graph(method="pruned", labels=None, k=5):
+    """The bundles' classifier graph of ROWS (labels LABELS unless given)."""
+    return knn_graph(ROWS, LABELS if labels is None else labels, k, method)
 
 
 def test_linear_and_quickstep_policies_match_python():
@@ -37,9 +50,9 @@ def test_linear_and_quickstep_policies_match_python():
 
 
 @pytest.mark.parametrize("method", ["pruned", "matmul", "skl2onnx"])
-def test_knn_onnx_equals_sklearn_on_every_sample(method):
+def test_the_knn_graphs_equal_sklearn_on_every_sample(method):
     model, xt, _ = _knn()
-    blob = knn_onnx(model, method)
+    blob = skl2onnx_knn(model) if method == "skl2onnx" else _graph(method)
     assert np.array_equal(run_onnx(blob, xt).reshape(-1), model.predict(xt))
     assert np.array_equal(run_onnx_each(blob, xt[:200]).reshape(-1), model.predict(xt[:200]))
 
@@ -54,9 +67,9 @@ def test_pruned_knn_falls_back_to_the_full_search_when_the_candidates_may_miss(m
     far = classifier_features(rng.normal(size=(300, 24, 3)))
     x = np.concatenate([xt[:200], far])
     expected = model.predict(x)
-    assert np.array_equal(run_onnx_each(knn_onnx(model), x), expected)
+    assert np.array_equal(run_onnx_each(_graph(), x), expected)
     monkeypatch.setattr(export, "KNN_PRUNE_MARGIN", -1e9)  # never take the full search
-    unchecked = run_onnx_each(knn_onnx(model), x)
+    unchecked = run_onnx_each(_graph(), x)
     assert np.array_equal(unchecked[:200], expected[:200])  # near the rows the candidates suffice
     assert np.sum(unchecked[200:] != expected[200:]) > 0  # far from them the check is needed
 
@@ -67,7 +80,7 @@ def test_the_graph_is_built_from_rows_and_labels_and_matches_its_numpy_reference
     from onboard.bundle_writer import knn_graph, knn_predict
 
     model, xt, _ = _knn()
-    rows, labels = model._fit_X, model.classes_[model._y]
+    rows, labels = ROWS, LABELS
     expected = model.predict(xt)
     assert np.array_equal(knn_predict(rows, labels, 5, xt), expected)
     assert np.array_equal(
@@ -75,30 +88,27 @@ def test_the_graph_is_built_from_rows_and_labels_and_matches_its_numpy_reference
     )
 
 
-def test_knn_onnx_keeps_class_labels_that_are_not_0_to_n():
+def test_the_knn_graph_keeps_class_labels_that_are_not_0_to_n():
     from sklearn.neighbors import KNeighborsClassifier
 
-    model, xt, _ = _knn()
-    sparse = KNeighborsClassifier(5).fit(model._fit_X, 3 * model._y + 1)  # labels 1, 4, 7, ...
-    pred = run_onnx(knn_onnx(sparse), xt).reshape(-1)
+    _, xt, _ = _knn()
+    sparse = KNeighborsClassifier(5).fit(ROWS, 3 * LABELS + 1)  # labels 1, 4, 7, ...
+    pred = run_onnx(_graph(labels=3 * LABELS + 1), xt).reshape(-1)
     assert np.array_equal(pred, sparse.predict(xt))
 
 
 def test_knn_rows_give_back_the_training_rows_labels_and_k():
-    from sklearn.neighbors import KNeighborsClassifier
 
-    model, _, _ = _knn()
-    sparse = KNeighborsClassifier(7).fit(model._fit_X, 3 * model._y + 1)
-    x, y, k = knn_rows(knn_onnx(sparse))
+    x, y, k = knn_rows(_graph(labels=3 * LABELS + 1, k=7))
     assert k == 7
-    assert np.allclose(x, sparse._fit_X, atol=1e-6)
-    assert np.array_equal(y, 3 * model._y + 1)
-    x, y, k = knn_rows(knn_onnx(sparse, "matmul"))
-    assert k == 7 and np.allclose(x, sparse._fit_X, atol=1e-6)
-    legacy = _legacy_knn_graph(sparse._fit_X, 3 * model._y + 1, 7)  # bundles written before
+    assert np.allclose(x, ROWS, atol=1e-6)
+    assert np.array_equal(y, 3 * LABELS + 1)
+    x, y, k = knn_rows(_graph("matmul", labels=3 * LABELS + 1, k=7))
+    assert k == 7 and np.allclose(x, ROWS, atol=1e-6)
+    legacy = _legacy_knn_graph(ROWS, 3 * LABELS + 1, 7)  # bundles written before
     x, y, k = knn_rows(legacy)
-    assert k == 7 and np.allclose(x, sparse._fit_X, atol=1e-6)
-    assert np.array_equal(y, 3 * model._y + 1)
+    assert k == 7 and np.allclose(x, ROWS, atol=1e-6)
+    assert np.array_equal(y, 3 * LABELS + 1)
     with pytest.raises(ValueError, match="not a MatMul kNN"):
         knn_rows(quickstep_onnx(np.full(24, 0.5)))
     with pytest.raises(ValueError, match="not a MatMul kNN"):
@@ -126,13 +136,13 @@ def _legacy_knn_graph(rows, labels, k):
     return helper.make_model(graph).SerializeToString()
 
 
-def test_knn_onnx_refuses_distance_weights():
+def test_weighted_votes_go_through_skl2onnx():
     from sklearn.neighbors import KNeighborsClassifier
 
-    model, _, _ = _knn()
-    weighted = KNeighborsClassifier(5, weights="distance").fit(model._fit_X, model._y)
-    with pytest.raises(ValueError, match="uniform"):
-        knn_onnx(weighted)
+    _, xt, _ = _knn()
+    weighted = KNeighborsClassifier(5, weights="distance").fit(ROWS, LABELS)
+    blob = skl2onnx_knn(weighted)
+    assert np.mean(run_onnx(blob, xt).reshape(-1) == weighted.predict(xt)) > 0.99
 
 
 @pytest.fixture()
@@ -141,7 +151,7 @@ def bundle(tmp_path):
     return write_bundle(
         tmp_path / "b",
         quickstep_onnx(np.full(24, 0.5)),
-        knn_onnx(model),
+        _graph(),
         bar_length_m=1.94,
         controller="quickstep",
         system="Normal",
@@ -222,7 +232,7 @@ def test_the_selection_rule_travels_in_the_manifest(bundle, tmp_path):
     model, _, _ = _knn()
     rule = {"delta_track_deg": -26.0, "hysteresis_deg": 30.0}
     steered = write_bundle(
-        tmp_path / "s", quickstep_onnx(np.full(24, 0.5)), knn_onnx(model), bar_length_m=1.94,
+        tmp_path / "s", quickstep_onnx(np.full(24, 0.5)), _graph(), bar_length_m=1.94,
         controller="quickstep", system="Normal", terrain="flat", selection=rule,
     )  # fmt: skip
     b = load_bundle(steered)
