@@ -145,13 +145,13 @@ class BusIO:
         reason = self.table.update(d, self.stamp(d))
         if reason is not None:
             self.rejected_values += 1
-            if reason.endswith("saturated"):
+            if reason.saturated:
                 # expected: a bar end striking the ground saturates its IMU for a sample or two
                 # (a sensor that stays saturated goes stale and faults in the watchdog)
                 self.saturated_values += 1
                 self.rl.log(logging.INFO, "saturated", "bus: rejected value: %s", reason)
             else:
-                self.rl.warning("value:" + reason.split(":")[0], "bus: rejected value: %s", reason)
+                self.rl.warning(f"value:module {reason.module}", "bus: rejected value: %s", reason)
 
     def poll(self, timeout_s: float = 0.0) -> Any:
         """Receive one frame (waiting up to ``timeout_s``), process it and return it, or None."""

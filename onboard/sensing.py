@@ -45,6 +45,18 @@ def module_mounts() -> tuple[np.ndarray, np.ndarray]:
     return node // 2, rot
 
 
+@dataclass(frozen=True)
+class Rejected:
+    """Why ``SensorTable.update`` refused a frame's values."""
+
+    module: int
+    what: str
+    saturated: bool = False  # an IMU reading at full scale: a bar end striking the ground
+
+    def __str__(self) -> str:
+        return f"module {self.module}: {self.what}"
+
+
 @dataclass
 class SensorTable:
     encoder_rad: np.ndarray = field(default_factory=lambda: np.zeros(N))
@@ -85,17 +97,17 @@ class SensorTable:
         elif valid:
             self.estop_sources.discard(source)
 
-    def update(self, d: Decoded, t: float) -> str | None:
-        """Take one decoded frame received at time ``t`` (the clock's time base); returns a reason
-        string when its values are rejected. ESTOP frames go through ``estop`` (the caller has
-        the raw bytes for their CRC)."""
+    def update(self, d: Decoded, t: float) -> Rejected | None:
+        """Take one decoded frame received at time ``t`` (the clock's time base); says why when
+        its values are rejected. ESTOP frames go through ``estop`` (the caller has the raw bytes
+        for their CRC)."""
         m, v = d.module, d.values
         if d.kind == "state":
             ang = v["encoder_angle"]
             if not ENCODER_RANGE_RAD[0] <= ang <= ENCODER_RANGE_RAD[1]:
                 self.invalid[m] += 1
                 self.invalid_now[m] = True
-                return f"module {m}: encoder angle {ang:.1f} rad out of range"
+                return Rejected(m, f"encoder angle {ang:.1f} rad out of range")
             self.encoder_rad[m] = ang
             self.motor_vel_rad_s[m] = v["motor_velocity"]
             self.status[m] = int(v["status"])
@@ -105,14 +117,14 @@ class SensorTable:
             a = np.array([v["ax"], v["ay"], v["az"]])
             if np.max(np.abs(a)) >= ACCEL_MAX:  # saturated: an impact or a broken sensor
                 self.invalid[m] += 1
-                return f"module {m}: accelerometer saturated"
+                return Rejected(m, "accelerometer saturated", saturated=True)
             self.accel[m] = a
             self.accel_time[m] = t
         elif d.kind == "gyro":
             w = np.array([v["gx"], v["gy"], v["gz"]])
             if np.max(np.abs(w)) >= GYRO_MAX:
                 self.invalid[m] += 1
-                return f"module {m}: gyro saturated"
+                return Rejected(m, "gyro saturated", saturated=True)
             self.gyro[m] = w
             self.gyro_time[m] = t
         return None
