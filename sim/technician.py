@@ -27,6 +27,8 @@ from typing import Any
 import numpy as np
 
 from onboard import cli
+from onboard.bus.transport import BusConfig
+from onboard.config import ControlConfig, ServiceConfig, to_toml
 from onboard.spool import SpoolParams
 
 STOP_GRACE_S = 20.0  # wall time a wizard gets to stop after Ctrl-C
@@ -136,8 +138,11 @@ def run_wizard(
 
     work.mkdir(parents=True, exist_ok=True)
     hub = Hub().start()
-    (work / "bus.toml").write_text(
-        f'[bus]\ninterface = "tcp"\nchannel = "{hub.port}"\n\n[control]\nclock = "bus"\n'
+    config = work / "bus.toml"  # the wizard's bus: the hub, in lock-step with the bench robot
+    config.write_text(
+        to_toml(
+            ServiceConfig(bus=BusConfig("tcp", str(hub.port)), control=ControlConfig(clock="bus"))
+        )
     )
     bus = TcpHubBus(channel=hub.port)
     robot = robot_on_bench(spools, tau_s, silent, seed, mount_error)(bus)
@@ -156,7 +161,7 @@ def run_wizard(
     master, slave = pty.openpty()
     cmd = [
         sys.executable, "-m", "calibration",
-        "--config", str(work / "bus.toml"),
+        "--config", str(config),
         "--out", str(work / "calibration.toml"),
         "--report", str(work / "report"),
         "--repeats", str(repeats),
@@ -177,49 +182,8 @@ def run_wizard(
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     os.close(slave)
-    buf = ""
-    deadline = time.monotonic() + timeout_s
-    interrupted: float | None = None  # when Ctrl-C was sent
     try:
-        while proc.poll() is None and time.monotonic() < deadline:
-            if interrupted is not None and time.monotonic() - interrupted > STOP_GRACE_S:
-                tech.transcript.append(
-                    f"technician: the wizard was still running {STOP_GRACE_S:.0f} s after Ctrl-C"
-                )
-                break  # killed below
-            r, _, _ = select.select([master], [], [], 0.5)
-            if not r:
-                continue
-            try:
-                chunk = os.read(master, 4096).decode(errors="replace")
-            except OSError:
-                break
-            if echo:
-                sys.stdout.write(chunk)
-            buf += chunk
-            *lines, buf = buf.split("\n")
-            tech.transcript += lines
-            # a prompt is normally the unfinished last line; another thread's log line written
-            # right after it ends that line, so a finished line can hold an unanswered prompt too
-            # (an answered prompt's line was consumed when it was answered)
-            asked = [m.group(1) for line in lines if (m := PROMPT_IN_LINE.search(line))]
-            m = PROMPT.search(buf)
-            if m:
-                tech.transcript.append(buf)
-                asked.append(m.group(1))
-                buf = ""
-            for qid in asked:
-                reply = tech.answer(qid)
-                if reply is None:  # walk away: interrupt the wizard like Ctrl-C
-                    proc.send_signal(signal.SIGINT)
-                    interrupted = time.monotonic() if interrupted is None else interrupted
-                    break
-                os.write(master, (reply + "\n").encode())
-        try:
-            rest = os.read(master, 65536).decode(errors="replace")
-            tech.transcript += rest.split("\n")
-        except OSError:
-            pass
+        _converse(proc, master, tech, timeout_s, echo)
         if proc.poll() is None:
             proc.kill()
         rc = proc.wait()
@@ -230,6 +194,55 @@ def run_wizard(
         bus.shutdown()
         hub.close()
     return rc, tech
+
+
+def _converse(
+    proc: subprocess.Popen[bytes], master: int, tech: Technician, timeout_s: float, echo: bool
+) -> None:
+    """Read the wizard's terminal and answer its prompts as ``tech`` would, until it exits, the
+    time is up, or it outlives a Ctrl-C by ``STOP_GRACE_S``; the transcript goes to ``tech``."""
+    buf = ""
+    deadline = time.monotonic() + timeout_s
+    interrupted: float | None = None  # when Ctrl-C was sent
+    while proc.poll() is None and time.monotonic() < deadline:
+        if interrupted is not None and time.monotonic() - interrupted > STOP_GRACE_S:
+            tech.transcript.append(
+                f"technician: the wizard was still running {STOP_GRACE_S:.0f} s after Ctrl-C"
+            )
+            break  # killed by the caller
+        r, _, _ = select.select([master], [], [], 0.5)
+        if not r:
+            continue
+        try:
+            chunk = os.read(master, 4096).decode(errors="replace")
+        except OSError:
+            break
+        if echo:
+            sys.stdout.write(chunk)
+        buf += chunk
+        *lines, buf = buf.split("\n")
+        tech.transcript += lines
+        # a prompt is normally the unfinished last line; another thread's log line written
+        # right after it ends that line, so a finished line can hold an unanswered prompt too
+        # (an answered prompt's line was consumed when it was answered)
+        asked = [m.group(1) for line in lines if (m := PROMPT_IN_LINE.search(line))]
+        m = PROMPT.search(buf)
+        if m:
+            tech.transcript.append(buf)
+            asked.append(m.group(1))
+            buf = ""
+        for qid in asked:
+            reply = tech.answer(qid)
+            if reply is None:  # walk away: interrupt the wizard like Ctrl-C
+                proc.send_signal(signal.SIGINT)
+                interrupted = time.monotonic() if interrupted is None else interrupted
+                break
+            os.write(master, (reply + "\n").encode())
+    try:
+        rest = os.read(master, 65536).decode(errors="replace")
+        tech.transcript += rest.split("\n")
+    except OSError:
+        pass
 
 
 def perturbed_robot(seed: int = 7) -> tuple[SpoolParams, np.ndarray]:
