@@ -15,6 +15,7 @@ from onboard.robot.state import RobotState
 from onboard.robot.topology import neutral_nodes, topology
 from onboard.spool import SpoolParams
 from sim import kernel
+from sim.errors import SimulationDiverged
 from sim.params import SimConfig
 from sim.perturb import Perturbation
 from sim.reality_gap import RealityGap
@@ -33,6 +34,7 @@ IMU_WINDOW_STEPS = 10
 SETTLE_RATE_M_S = 0.5  # rest lengths move this fast toward the random start shape during reset
 SETTLE_SHAPE_S = 2.0
 SETTLE_REST_S = 1.0
+RESET_ATTEMPTS = 5  # placements tried before a reset gives up (sim.errors.SimulationDiverged)
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,7 @@ class Episode:
         self._t0 = 0.0
         self._acc = np.zeros((12, 3))
         self.last: Step | None = None
+        self.reset_retries = 0  # placements that blew up during a reset and were drawn again
 
     # --- reset ---------------------------------------------------------------------------
 
@@ -155,6 +158,41 @@ class Episode:
         self.rng = rng
         if self.gap is not None:
             self.gap.reset(seed)
+        for attempt in range(RESET_ATTEMPTS):
+            try:
+                self._place_and_settle(rng, start_rest_m, face)
+                break
+            except SimulationDiverged:
+                # a drop onto a steep Rough facet can wedge a bar and blow the state up while
+                # the start shape is formed; the next draw of the same generator places it again
+                self.reset_retries += 1
+                if attempt == RESET_ATTEMPTS - 1:
+                    raise
+        ph, b = self.physics, self.cfg.robot.b
+        self._t0 = ph.time_s
+        self.sensor_model.reset(rng)
+        if self.gap is not None:
+            self.gap.settled()
+        x, _ = ph.nodes()
+        com = x.mean(axis=0)
+        timeout = None
+        if uphill:
+            pts, timeout = uphill_path(com, b, rng, self.waypoints), self.waypoints.uphill_timeout_s
+        elif constant_heading:
+            h = rng.uniform(-np.pi, np.pi) if heading_rad is None else heading_rad
+            pts = straight_path(com, h, b, self.waypoints)
+        else:
+            pts = meandering_path(com, b, rng, self.waypoints, heading_rad)
+        self.tracker = WaypointTracker(pts, b, self.waypoints, timeout)
+        self._acc = np.zeros((12, 3))  # at rest after settling
+        self.last = self._observe(None)
+        return self.last
+
+    def _place_and_settle(
+        self, rng: np.random.Generator, start_rest_m: np.ndarray | None, face: int | None
+    ) -> None:
+        """Draw a start shape, orientation and location from ``rng``, drop the robot there and
+        let it form the shape and settle. Raises ``SimulationDiverged``."""
         b = self.cfg.robot.b
         lo, hi = self.cfg.robot.rest_bounds_m
         if start_rest_m is None:
@@ -194,24 +232,6 @@ class Episode:
             ph.params[kernel.P_RATE_DT] = nominal_rate
         for _ in range(round(SETTLE_REST_S / self.cfg.control_dt_s)):
             ph.step(target)
-        self._t0 = ph.time_s
-        self.sensor_model.reset(rng)
-        if self.gap is not None:
-            self.gap.settled()
-        x, _ = ph.nodes()
-        com = x.mean(axis=0)
-        timeout = None
-        if uphill:
-            pts, timeout = uphill_path(com, b, rng, self.waypoints), self.waypoints.uphill_timeout_s
-        elif constant_heading:
-            h = rng.uniform(-np.pi, np.pi) if heading_rad is None else heading_rad
-            pts = straight_path(com, h, b, self.waypoints)
-        else:
-            pts = meandering_path(com, b, rng, self.waypoints, heading_rad)
-        self.tracker = WaypointTracker(pts, b, self.waypoints, timeout)
-        self._acc = np.zeros((12, 3))  # at rest after settling
-        self.last = self._observe(None)
-        return self.last
 
     # --- stepping ------------------------------------------------------------------------
 

@@ -90,7 +90,8 @@ class Physics:
             "ode": dart.collision.OdeCollisionDetector,
             "dart": dart.collision.DARTCollisionDetector,
         }
-        world.getConstraintSolver().setCollisionDetector(detectors[cfg.collision_detector]())
+        self._detector = detectors[cfg.collision_detector]
+        world.getConstraintSolver().setCollisionDetector(self._detector())
         world.addSkeleton(self._ground(terrain))
 
         sk = dart.dynamics.Skeleton("superball")
@@ -183,6 +184,10 @@ class Physics:
         self._buf[kernel.B_TARGET : kernel.B_TENSION] = rest_m if target_m is None else target_m
         self._buf[kernel.B_TENSION : kernel.B_FORCES] = 0.0
         self.world.setTime(0.0)
+        # a fresh collision detector: Bullet keeps contact manifolds from step to step, and
+        # against a mesh (Rough, Ascent) the old ones changed what the same reset did after
+        # another trial (6 cm at the end of a reset, issue 18); about 50 ms on the Rough mesh
+        self.world.getConstraintSolver().setCollisionDetector(self._detector())
 
     def generalized(self) -> tuple[np.ndarray, np.ndarray]:
         return self.skeleton.getPositions(), self.skeleton.getVelocities()

@@ -146,3 +146,36 @@ def test_the_ascent_task_puts_six_waypoints_up_the_slope():
     for _ in range(25):  # 2.5 s, the robot at rest 2.5 m away: the 1 s timeouts miss two
         ep.step(np.full(24, 0.56 * b))
     assert ep.tracker.misses == 2 and ep.tracker.hits == 0 and not ep.tracker.finished
+
+
+def test_a_reset_that_blows_up_on_rough_places_the_robot_again():
+    """Issue 18: seed 10,000,024 (the 25th rollout of a Rough/Fast training's first iteration)
+    drops the robot where forming its start shape blows the state up (50 m/s); the reset draws
+    the next placement from the same generator instead of failing the whole iteration, so the
+    same seed gives the same start again."""
+    from sim.params import system
+
+    ep = Episode(SimConfig(system=system("fast")), T.rough(0))
+    first = ep.reset(10_000_024)
+    assert ep.reset_retries == 1 and np.all(np.isfinite(first.truth.node_pos_m))
+    again = ep.reset(10_000_024)
+    assert ep.reset_retries == 2
+    np.testing.assert_array_equal(again.truth.node_pos_m, first.truth.node_pos_m)
+
+
+@pytest.mark.parametrize("kind", ["rough", "ascent"])
+def test_a_reset_on_a_mesh_does_not_depend_on_what_the_episode_did_before(kind):
+    """Issue 18: Bullet's contact manifolds outlived a reset, so on the Rough mesh the same seed
+    started 6 cm elsewhere after another trial than in a fresh episode (Flat was unaffected).
+    Workers reuse their episodes, so results depended on which worker ran which trial."""
+    from sim.params import system
+
+    def fresh():
+        return Episode(SimConfig(system=system("fast")), T.make(kind, seed=0, slope_deg=25.0))
+
+    want = fresh().reset(10_000_001).truth.node_pos_m
+    ep = fresh()
+    ep.reset(10_000_005)
+    for _ in range(20):
+        ep.step(np.full(24, 0.6 * 1.94))
+    np.testing.assert_array_equal(ep.reset(10_000_001).truth.node_pos_m, want)
