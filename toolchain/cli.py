@@ -325,11 +325,19 @@ HANDLERS: dict[str, Callable[[argparse.Namespace], int]] = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser(HANDLERS).parse_args(argv)
+    from toolchain import backend
+    from toolchain.cli_args import backend_from_args
+
+    p = build_parser(HANDLERS)
+    a = p.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if a.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    try:
+        backend.configure(backend_from_args(a))
+    except ValueError as err:
+        p.error(str(err))
     if a.verbose:  # tracebacks for everything
         return int(a.fn(a))
     from onboard.errors import OnboardError

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from onboard import cli
+from toolchain.backend import KINDS, BackendConfig, from_env
 
 TERRAINS = ("flat", "rough", "ascent")
 SYSTEM_NAMES = ("hardware", "normal", "fast", "lowgrav", "lgfast")  # sim.params.SYSTEMS
@@ -301,6 +302,16 @@ def _add_bundle(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int
     b.set_defaults(fn=handlers["bundle"])
 
 
+def backend_from_args(a: argparse.Namespace) -> BackendConfig:
+    """The backend the options name, the environment's where they are left out."""
+    env = from_env()
+    return BackendConfig(
+        kind=a.backend or env.kind,
+        address=env.address if a.ray_address is None else a.ray_address,
+        workers=env.workers if a.ray_workers is None else a.ray_workers,
+    )
+
+
 def build_parser(
     handlers: dict[str, Callable[[argparse.Namespace], int]],
 ) -> argparse.ArgumentParser:
@@ -313,6 +324,28 @@ def build_parser(
     )
     p.add_argument(
         "-v", "--verbose", action="store_true", help="debug logging; tracebacks for errors"
+    )
+    p.add_argument(
+        "--backend",
+        choices=KINDS,
+        default=None,
+        help="where rollouts, trials and the C-step's chunks run: local worker processes "
+        "(default) or a Ray cluster (the cluster extra; docs/cluster.md); default: "
+        "$SUPERBALL_BACKEND, else local. Results are the same either way",
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDRESS",
+        help="with --backend ray: the cluster (auto, HOST:6379, ray://HOST:10001); default "
+        "$SUPERBALL_RAY_ADDRESS, else a Ray instance started for this command",
+    )
+    p.add_argument(
+        "--ray-workers",
+        type=POSITIVE,
+        default=None,
+        metavar="N",
+        help="with --backend ray: simulator actors (default: the cluster's CPUs)",
     )
     sub = p.add_subparsers(dest="cmd", required=True)
     _add_quickstep(sub, handlers)

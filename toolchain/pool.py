@@ -1,7 +1,8 @@
 """Worker processes that each own one simulator (one per core by default).
 
 Tasks are (controller spec, seed, duration, task kind) tuples; workers build their Episode once.
-Ctrl-C terminates the pool cleanly.
+Ctrl-C terminates the pool cleanly. With the ``ray`` backend configured (``toolchain.backend``)
+the same calls run on a Ray cluster instead (``toolchain.ray_backend``), with the same results.
 """
 
 from __future__ import annotations
@@ -82,8 +83,17 @@ def run_parallel(
     arg_list: Iterable[tuple[Any, ...]],
     workers: int | None = None,
 ) -> Iterator[Any]:
-    """Yield ``fn(episode, *args)`` for each args, in order, computed in worker processes."""
+    """Yield ``fn(episode, *args)`` for each args, in order, computed in worker processes
+    (``workers`` of them; 1: in this process), or on the configured Ray cluster."""
+    from toolchain import backend
+
     jobs = [(fn, tuple(a)) for a in arg_list]
+    cfg = backend.current()
+    if cfg.kind == "ray":
+        from toolchain import ray_backend
+
+        yield from ray_backend.run(spec, jobs, cfg)
+        return
     n = workers or default_workers()
     if n == 1:
         _init(spec)
@@ -99,3 +109,21 @@ def run_parallel(
         raise
     finally:
         pool.join()
+
+
+def map_plain(fn: Callable[[Any], Any], items: list[Any], workers: int = 1) -> list[Any]:
+    """``[fn(x) for x in items]``, on ``workers`` processes (spawned for this call; 1: in this
+    process), or as tasks on the configured Ray cluster. ``fn`` must be a module-level function."""
+    from toolchain import backend
+
+    cfg = backend.current()
+    if cfg.kind == "ray":
+        from toolchain import ray_backend
+
+        return ray_backend.map_plain(fn, items, cfg)
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    import concurrent.futures as cf
+
+    with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
+        return list(ex.map(fn, items))

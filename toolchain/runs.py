@@ -12,6 +12,7 @@ CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
 CURVE = "curve.png"
 LATEST_POLICY = "policy.onnx"
+BACKENDS = "backend.jsonl"  # one line per start or resume: where its iterations ran
 
 
 class RunError(ValueError):

@@ -289,14 +289,9 @@ def improve(
                 *bar,
             )  # fmt: skip
         )
-    if workers > 1 and len(chunks) > 1:
-        import concurrent.futures as cf
-        import multiprocessing as mp
+    from toolchain.pool import map_plain
 
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
-            results = list(ex.map(solve_chunk, chunks))
-    else:
-        results = [solve_chunk(ch) for ch in chunks]
+    results: list[ChunkResult] = map_plain(solve_chunk, chunks, workers)
     u_star = np.clip(np.concatenate([r.u_star for r in results]), REST_MIN_B, REST_MAX_B)
     eta = np.concatenate([r.eta for r in results])
     kl = np.concatenate([r.kl for r in results])

@@ -10,7 +10,9 @@ A run directory holds (format in ``docs/training.md``):
   after every iteration; a killed run restarted with the same command continues from it, and
   since every iteration's rollout seeds derive from (seed, iteration) it continues the same curve;
 * ``policy.onnx`` (the latest policy), ``policy-NNN.onnx`` (after iteration NNN) and
-  ``curve.png`` (the training curve).
+  ``curve.png`` (the training curve);
+* ``backend.jsonl``: one line per start or resume, where its iterations ran (``local`` and its
+  worker processes, or ``ray``, its address and actors; ``toolchain.backend``).
 """
 
 from __future__ import annotations
@@ -120,6 +122,19 @@ def _load_checkpoint(path: Path) -> tuple[Any, int, float]:
     return net, int(ck["finished_iterations"]), float(ck["elapsed_s"])
 
 
+def _record_backend(out: Path, from_iteration: int, workers: int | None) -> None:
+    """Append where this start or resume runs its iterations to ``backend.jsonl``."""
+    from toolchain import backend
+    from toolchain.pool import default_workers
+
+    cfg = backend.current()
+    line = {"from_iteration": from_iteration, **cfg.describe()}
+    if cfg.kind == "local":
+        line["workers"] = workers or default_workers()
+    with (out / runs.BACKENDS).open("a") as f:
+        f.write(json.dumps(line) + "\n")
+
+
 def load_init(path: Path) -> Any:
     """The network a fine-tuning run starts from: another run's ``checkpoint.pt`` (its latest
     network) or one of its ``policy-NNN.onnx`` files (that iteration's network; the ONNX
@@ -222,6 +237,7 @@ def train_run(
     )
     metrics = metrics[:done]  # an iteration killed after its line but before its checkpoint
     metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))
+    _record_backend(out, done, exp.workers)
     world = WorldSpec(system=exp.system, terrain=exp.terrain, perturb=exp.perturb)
     todo = range(
         done, exp.iterations if stop_after is None else min(exp.iterations, done + stop_after)
