@@ -68,10 +68,19 @@ def _square(x):
     return x * x
 
 
-def test_ray_runs_the_pools_work_with_the_same_results():
+def _die_once(ep, marker, seed):
+    """The first call kills its worker process mid-task (as a lost node would)."""
+    if not os.path.exists(marker):
+        Path(marker).write_text("died")
+        os._exit(1)
+    return _collect(ep, seed)
+
+
+def test_ray_runs_the_pools_work_with_the_same_results(tmp_path):
     """The default suite's Ray smoke: rollouts on simulator actors and plain tasks (the C-step's
     chunks) on an in-process Ray instance equal the local pool's, bit for bit; actors of one
-    world are reused by the next call."""
+    world are reused by the next call; a worker that dies mid-task is restarted and its task
+    run again, with the same result."""
     ray = pytest.importorskip("ray")
     from toolchain import backend, ray_backend
     from toolchain.pool import WorldSpec, map_plain, run_parallel
@@ -87,6 +96,9 @@ def test_ray_runs_the_pools_work_with_the_same_results():
         again = list(run_parallel(spec, _collect, seeds[:1]))
         assert ray_backend.actors_for(spec, backend.current()) is actors  # reused
         assert map_plain(_square, [1, 2, 3], 2) == [1, 4, 9]
+        marker = str(tmp_path / "died")
+        retried = list(run_parallel(spec, _die_once, [[marker, 5], [marker, 6]]))
+        assert os.path.exists(marker)
     finally:
         backend.configure(BackendConfig())
         ray_backend.shutdown()
@@ -94,6 +106,8 @@ def test_ray_runs_the_pools_work_with_the_same_results():
         np.testing.assert_array_equal(xa, xb)
         np.testing.assert_array_equal(ua, ub)
     np.testing.assert_array_equal(again[0][0], local[0][0])
+    for (xa, _), (xb, _) in zip(local[:2], retried, strict=True):
+        np.testing.assert_array_equal(xa, xb)
 
 
 def _free_port() -> int:
