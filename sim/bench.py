@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -37,19 +38,13 @@ def _commands(steps: int, b: float) -> np.ndarray:
     return np.repeat(shapes, every, axis=0)[:steps]
 
 
-def run(
-    steps: int, physics_dt_s: float, repeats: int = 3, terrain: str = "flat"
-) -> dict[str, float]:
-    cfg = SimConfig(physics_dt_s=physics_dt_s)
-    ep = Episode(cfg, terrains.make(terrain, seed=0))
-    ep.reset(seed=0)
+def _alternate(
+    ep: Episode, cmds: np.ndarray, restore: Callable[[], None], repeats: int
+) -> tuple[list[float], list[float], list[np.ndarray]]:
+    """A (uninstrumented) and B (timing each ``world.step``) alternate ``repeats`` times from the
+    same state; returns A's wall times, B's time inside ``world.step`` and every run's final
+    positions (the fastest of each is kept by the caller: robust to a shared machine's stalls)."""
     ph = ep.physics
-    saved = (*ph.generalized(), ph.rest_m.copy(), ph.target_m.copy())
-    cmds = _commands(steps, cfg.robot.b)
-
-    def restore() -> None:
-        ph.set_state(saved[0], saved[1], saved[2], saved[3])
-
     world = ph.world
     inner = world.step
     perf = time.perf_counter
@@ -67,8 +62,6 @@ def run(
         def __getattr__(self, name: str) -> object:
             return getattr(world, name)
 
-    # A (uninstrumented) and B (timing world.step) alternate; the fastest of each is kept, which
-    # is robust to the stalls of a shared virtual machine.
     full_runs, world_runs, ends = [], [], []
     for _ in range(repeats):
         restore()
@@ -87,12 +80,30 @@ def run(
             ph.world = world
         world_runs.append(spent)
         ends.append(ph.generalized()[0].copy())
+    return full_runs, world_runs, ends
+
+
+def run(
+    steps: int, physics_dt_s: float, repeats: int = 3, terrain: str = "flat"
+) -> dict[str, float]:
+    cfg = SimConfig(physics_dt_s=physics_dt_s)
+    ep = Episode(cfg, terrains.make(terrain, seed=0))
+    ep.reset(seed=0)
+    ph = ep.physics
+    saved = (*ph.generalized(), ph.rest_m.copy(), ph.target_m.copy())
+    cmds = _commands(steps, cfg.robot.b)
+
+    def restore() -> None:
+        ph.set_state(saved[0], saved[1], saved[2], saved[3])
+
+    full_runs, world_runs, ends = _alternate(ep, cmds, restore, repeats)
     full_s, spent = min(full_runs), min(world_runs)
     same = all(np.array_equal(ends[0], e) for e in ends)
 
     # bare loop for information (no cables: the bars collapse, contacts differ)
     restore()
     n = steps * cfg.substeps
+    inner = ph.world.step
     t0 = time.perf_counter()
     for _ in range(n):
         inner()
