@@ -158,6 +158,31 @@ def run_wizard(
         target=robot.run, args=(1e6,), kwargs={"stop": stop}, name="bench-robot", daemon=True
     )
     sim.start()
+    master, proc = _start_wizard(config, work, repeats, layer_tolerance, max_repeats, faces, bundle)
+    try:
+        _converse(proc, master, tech, timeout_s, echo)
+        if proc.poll() is None:
+            proc.kill()
+        rc = proc.wait()
+    finally:
+        os.close(master)
+        stop.set()
+        sim.join(timeout=10)
+        bus.shutdown()
+        hub.close()
+    return rc, tech
+
+
+def _start_wizard(
+    config: Path,
+    work: Path,
+    repeats: int,
+    layer_tolerance: float,
+    max_repeats: int,
+    faces: int,
+    bundle: Path,
+) -> tuple[int, subprocess.Popen[bytes]]:
+    """``python -m calibration`` on a new pseudo-terminal; its master end and the process."""
     master, slave = pty.openpty()
     cmd = [
         sys.executable, "-m", "calibration",
@@ -182,18 +207,7 @@ def run_wizard(
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     os.close(slave)
-    try:
-        _converse(proc, master, tech, timeout_s, echo)
-        if proc.poll() is None:
-            proc.kill()
-        rc = proc.wait()
-    finally:
-        os.close(master)
-        stop.set()
-        sim.join(timeout=10)
-        bus.shutdown()
-        hub.close()
-    return rc, tech
+    return master, proc
 
 
 def _converse(
