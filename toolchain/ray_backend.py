@@ -73,6 +73,13 @@ def _workers(cfg: BackendConfig) -> int:
     return max(1, int(ray.cluster_resources().get("CPU", 1)))
 
 
+def describe(cfg: BackendConfig) -> dict[str, object]:
+    """The simulator actors a call will make and the cluster's live nodes (``backend.jsonl``)."""
+    ensure_init(cfg)
+    nodes: list[dict[str, Any]] = ray.nodes()  # type: ignore[no-untyped-call]
+    return {"workers": _workers(cfg), "nodes": len([n for n in nodes if n.get("Alive")])}
+
+
 def actors_for(spec: WorldSpec, cfg: BackendConfig) -> list[Any]:
     """The simulator actors of ``spec`` (made on first use, then reused)."""
     ensure_init(cfg)

@@ -165,6 +165,7 @@ def test_a_two_node_local_cluster_trains_and_evaluates_as_the_local_pool(tmp_pat
     assert metrics("ray-run") == metrics("local-run")
     ray_line = json.loads((tmp_path / "ray-run" / "backend.jsonl").read_text())
     assert ray_line["backend"] == "ray" and ray_line["address"] == f"127.0.0.1:{port}"
+    assert ray_line["workers"] == 2 and ray_line["nodes"] == 2
     a, b = (
         json.loads((tmp_path / d / "results.json").read_text()) for d in ("ray-eval", "local-eval")
     )

@@ -131,6 +131,10 @@ def _record_backend(out: Path, from_iteration: int, workers: int | None) -> None
     line = {"from_iteration": from_iteration, **cfg.describe()}
     if cfg.kind == "local":
         line["workers"] = workers or default_workers()
+    else:  # the actors it will make, and the cluster's nodes
+        from toolchain import ray_backend
+
+        line |= ray_backend.describe(cfg)
     with (out / runs.BACKENDS).open("a") as f:
         f.write(json.dumps(line) + "\n")
 
