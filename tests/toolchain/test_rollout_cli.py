@@ -264,6 +264,9 @@ def test_ctrl_c_on_eval_keeps_the_finished_trials_without_worker_tracebacks(tmp_
          "results/quickstep/normal-steered.json", "--trials", "40", "--seconds", "20",
          "--workers", "2", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+        # Ctrl-C as in a terminal, also when this suite runs as a background job (a shell
+        # starts those with SIGINT ignored, and children inherit that)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     # read the progress bar until two trials are done, then Ctrl-C
     seen, t0 = b"", time.monotonic()
