@@ -48,10 +48,9 @@ from sim.hil import run_hil
 from sim.params import system
 from sim.robot_bus import PERIOD_S, wait_for_heartbeat
 from sim.service_proc import (
-    service_config,
     start_service_process,
     stop_service_process,
-    write_service_toml,
+    write_hub_service_toml,
 )
 
 ROBOT_KINDS = ("state", "accel", "gyro")
@@ -90,17 +89,7 @@ def replay(
     from onboard.bus.tcphub import Hub, TcpHubBus
 
     hub = Hub().start()
-    config = write_service_toml(
-        out,
-        service_config(
-            interface="tcp",
-            channel=str(hub.port),
-            bundle=bundle,
-            telemetry_dir=str(out / "telemetry"),
-            rate_m_s=rate_m_s,
-            cpu_dma_latency_us=latency_us,
-        ),
-    )
+    config = write_hub_service_toml(out, hub.port, bundle, rate_m_s, cpu_dma_latency_us=latency_us)
     proc = start_service_process(config)
     bus = TcpHubBus(channel=hub.port)
     try:

@@ -19,10 +19,9 @@ from onboard.constants import PID_PERIOD_S
 from onboard.telemetry import latest_run
 from sim.robot_bus import PERIOD_S, wait_for_heartbeat
 from sim.service_proc import (
-    service_config,
     start_service_process,
     stop_service_process,
-    write_service_toml,
+    write_hub_service_toml,
 )
 
 LINE_RATE_FRAMES_S = 1_000_000 / 111  # 8-byte frames, nominal bits (docs/bus.md)
@@ -129,18 +128,7 @@ def flood(
             f"the recording is {len(periods) * PERIOD_S:.0f} s; the flood needs {need:.0f} s"
         )
     hub = Hub().start()
-    config = write_service_toml(
-        out,
-        service_config(
-            interface="tcp",
-            channel=str(hub.port),
-            bundle=bundle,
-            telemetry_dir=str(out / "telemetry"),
-            rate_m_s=rate_m_s,
-            clock="monotonic",
-            cpu_dma_latency_us=latency_us,
-        ),
-    )
+    config = write_hub_service_toml(out, hub.port, bundle, rate_m_s, "monotonic", latency_us)
     try:
         with WatchdogPings(str(out / "notify.sock")) as pings:
             proc = start_service_process(config, env={"NOTIFY_SOCKET": pings.path})

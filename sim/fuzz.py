@@ -130,10 +130,9 @@ def fuzz_hil(
     from sim.params import SimConfig
     from sim.robot_bus import PERIOD_S, RobotOnBus
     from sim.service_proc import (
-        service_config,
         start_service_process,
         stop_service_process,
-        write_service_toml,
+        write_hub_service_toml,
     )
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -143,16 +142,7 @@ def fuzz_hil(
     ep = Episode(SimConfig(), terrain.flat())
     ep.reset(seed, constant_heading=True, heading_rad=0.0)
     hub = Hub().start()
-    config = write_service_toml(
-        out_dir,
-        service_config(
-            interface="tcp",
-            channel=str(hub.port),
-            bundle=bundle,
-            telemetry_dir=str(out_dir / "telemetry"),
-            rate_m_s=ep.cfg.system.rate_m_s,
-        ),
-    )
+    config = write_hub_service_toml(out_dir, hub.port, bundle, ep.cfg.system.rate_m_s)
     stderr_path = out_dir / "service.stderr"
     with open(stderr_path, "w") as err:
         proc = start_service_process(config, stderr=err)

@@ -58,6 +58,28 @@ def write_service_toml(out: Path, cfg: ServiceConfig) -> Path:
     return path
 
 
+def write_hub_service_toml(
+    out: Path,
+    port: int,
+    bundle: str,
+    rate_m_s: float,
+    clock: str = "bus",
+    cpu_dma_latency_us: int = -1,
+) -> Path:
+    """``out/service.toml`` for a service on the TCP hub at ``port``, its telemetry in
+    ``out/telemetry`` (the benchmarks' and the fuzz run's service)."""
+    cfg = service_config(
+        interface="tcp",
+        channel=str(port),
+        bundle=bundle,
+        telemetry_dir=str(out / "telemetry"),
+        rate_m_s=rate_m_s,
+        clock=clock,
+        cpu_dma_latency_us=cpu_dma_latency_us,
+    )
+    return write_service_toml(out, cfg)
+
+
 def start_service_process(
     config: Path,
     log_level: str = "WARNING",
