@@ -144,7 +144,7 @@ def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
             raise cli.UsageError(f"no policy file {a.policy}")
         return ("onnx", a.policy.read_bytes())
     if a.run:
-        policy, cfg = run_policy(a.run, a.iteration, a.average)
+        policy, cfg = run_policy(a.run, a.iteration, a.average, a.ensemble)
         return ("onnx" if cfg.get("symmetry", True) else "onnx-nosym", policy)
     raise cli.UsageError("give --bundle DIR, --quickstep JSON, --run DIR or --policy ONNX")
 
@@ -285,7 +285,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         SelectionRule.from_dict(selection)  # refuse a bad rule before writing anything
     else:
         selection = None
-        policy, run_cfg = run_policy(a.run, a.iteration, a.average)
+        policy, run_cfg = run_policy(a.run, a.iteration, a.average, a.ensemble)
         controller = "gps-sync"
         system, terrain = str(run_cfg.get("system", "normal")), str(run_cfg.get("terrain", "flat"))
     evaluation = json.loads(a.evaluation.read_text())["summary"] if a.evaluation else {}

@@ -45,7 +45,8 @@ def _perturb_pair(text: str) -> tuple[str, float]:
 
 
 def _add_run_policy_options(p: argparse.ArgumentParser) -> None:
-    """``--iteration`` and ``--average``, which pick the policy of a ``--run`` (``_run_policy``)."""
+    """``--iteration``, ``--average`` and ``--ensemble``, which pick the policy of a ``--run``
+    (``toolchain.runs.run_policy``)."""
     p.add_argument(
         "--iteration",
         type=cli.integer(0, 1_000_000),
@@ -59,6 +60,14 @@ def _add_run_policy_options(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="with --run: the weight average of the last N iterations' policies (ending at "
         "--iteration, default the last one; docs/training.md)",
+    )
+    p.add_argument(
+        "--ensemble",
+        type=POSITIVE,
+        default=None,
+        metavar="N",
+        help="with --run: one policy whose output is the mean of the last N iterations' "
+        "policies' outputs (ending at --iteration; not with --average; docs/training.md)",
     )
 
 

@@ -8,6 +8,7 @@ graph, are ``onboard.bundle`` / ``onboard.bundle_writer``).
   rows and labels (docs/platform-facts.md section 4).
 * ``average_policies``: the weight average of several networks of one architecture (the
   iterations of a training run, ``docs/training.md``).
+* ``ensemble_policies``: one graph whose output is the mean of several policies' outputs.
 """
 
 from __future__ import annotations
@@ -101,3 +102,55 @@ def average_policies(blobs: list[bytes]) -> bytes:
             init.CopyFrom(numpy_helper.from_array(mean, init.name))
     onnx.checker.check_model(out)
     return out.SerializeToString()
+
+
+def ensemble_policies(blobs: list[bytes]) -> bytes:
+    """One ONNX policy whose output is the mean of ``blobs``' outputs (an output ensemble of a
+    training run's iterations, ``docs/training.md``): each member's graph is copied under the
+    prefix ``mK/``, all read the shared input ``y``, and ``u`` is the mean of their ``u``. The
+    members need the policy interface (input ``y`` [n, 45], output ``u`` [n, 24]) but not the
+    same architecture; ``ValueError`` says which member does not have it."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    if not blobs:
+        raise ValueError("no policies to combine")
+    nodes: list[onnx.NodeProto] = []
+    inits: list[onnx.TensorProto] = []
+    outs: list[str] = []
+    for k, blob in enumerate(blobs):
+        m = onnx.load_from_string(blob)
+        if [i.name for i in m.graph.input] != ["y"] or [o.name for o in m.graph.output] != ["u"]:
+            raise ValueError(f"policy {k} is not a policy graph (input y, output u)")
+
+        def name(t: str, k: int = k) -> str:
+            return t if t in ("y", "") else f"m{k}/{t}"
+
+        for init in m.graph.initializer:
+            inits.append(numpy_helper.from_array(numpy_helper.to_array(init), name(init.name)))
+        for node in m.graph.node:
+            n = onnx.NodeProto()
+            n.CopyFrom(node)
+            n.name = name(node.name) if node.name else ""
+            n.input[:] = [name(t) for t in node.input]
+            n.output[:] = [name(t) for t in node.output]
+            nodes.append(n)
+        outs.append(name("u"))
+    inv_n = np.array(1.0 / len(blobs), dtype=np.float32)
+    nodes += [
+        helper.make_node("Sum", outs, ["u_sum"]),
+        helper.make_node("Mul", ["u_sum", "inv_n"], ["u"]),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "policy_ensemble",
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["n", OBS_DIM])],
+        [helper.make_tensor_value_info("u", TensorProto.FLOAT, ["n", ACT_DIM])],
+        initializer=[*inits, numpy_helper.from_array(inv_n, "inv_n")],
+    )
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="superball-toolchain"
+    )
+    model.ir_version = 8
+    onnx.checker.check_model(model)
+    return model.SerializeToString()

@@ -1,5 +1,6 @@
 """A training run's directory (``docs/training.md``): the one owner of its file names and of
-picking a policy from it (an iteration's, the latest, or the weight average of several)."""
+picking a policy from it (an iteration's, the latest, the weight average of several, or their
+output ensemble)."""
 
 from __future__ import annotations
 
@@ -35,31 +36,46 @@ def run_config(run: Path) -> dict[str, Any]:
 
 
 def run_policy(
-    run: Path, iteration: int | None = None, average: int | None = None
+    run: Path,
+    iteration: int | None = None,
+    average: int | None = None,
+    ensemble: int | None = None,
 ) -> tuple[bytes, dict[str, Any]]:
     """A training run's latest policy ONNX (or iteration ``iteration``'s) and its config.
     ``average``: the weight average of that many iterations' policies, ending at ``iteration``
-    (default: the last one; ``toolchain.export.average_policies``)."""
+    (default: the last one; ``toolchain.export.average_policies``). ``ensemble``: the mean of
+    that many iterations' policies' outputs, one graph (``toolchain.export.ensemble_policies``)."""
     cfg = run_config(run)
-    if average is None:
+    if average is not None and ensemble is not None:
+        raise RunError("give --average or --ensemble, not both")
+    count = average if ensemble is None else ensemble
+    if count is None:
         name = LATEST_POLICY if iteration is None else policy_name(iteration)
         if not (run / name).is_file():
             raise RunError(f"{run} has no {name}")
         return (run / name).read_bytes(), cfg
-    from toolchain.export import average_policies
+    from toolchain.export import average_policies, ensemble_policies
 
+    flag = "--average" if ensemble is None else "--ensemble"
+    blobs = _last_policies(run, count, iteration, flag)
+    try:
+        return (average_policies if ensemble is None else ensemble_policies)(blobs), cfg
+    except ValueError as err:
+        raise RunError(f"{run}: cannot combine its policies: {err}") from err
+
+
+def _last_policies(run: Path, count: int, iteration: int | None, flag: str) -> list[bytes]:
+    """The ONNX bytes of ``count`` consecutive iterations' policies ending at ``iteration``
+    (default: the last one written)."""
     done = iterations_with_policies(run)
     last = done[-1] if done and iteration is None else iteration
-    if last is None or average < 1:
-        raise RunError(f"{run}: nothing to average (iterations found: {len(done)})")
-    wanted = list(range(last - average + 1, last + 1))
+    if last is None or count < 1:
+        raise RunError(f"{run}: nothing to combine (iterations found: {len(done)})")
+    wanted = list(range(last - count + 1, last + 1))
     missing = [i for i in wanted if i not in done]
     if missing:
         raise RunError(
-            f"{run}: --average {average} ending at iteration {last} needs policy-NNN.onnx for "
+            f"{run}: {flag} {count} ending at iteration {last} needs policy-NNN.onnx for "
             f"iterations {wanted[0]}..{last}; missing {missing[:5]}"
         )
-    try:
-        return average_policies([(run / policy_name(i)).read_bytes() for i in wanted]), cfg
-    except ValueError as err:
-        raise RunError(f"{run}: cannot average its policies: {err}") from err
+    return [(run / policy_name(i)).read_bytes() for i in wanted]

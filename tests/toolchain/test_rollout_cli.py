@@ -206,6 +206,44 @@ def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path)
         average_policies([blobs[0], m.SerializeToString()])
 
 
+def test_ensembled_policy_answers_the_mean_of_its_members(tmp_path):
+    import torch
+
+    from onboard.bundle import run_onnx
+    from toolchain.export import ensemble_policies, linear_policy_onnx
+    from toolchain.gps.policy_net import PolicyNet, export_onnx
+    from toolchain.runs import run_policy as _run_policy
+
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(200, 45))
+    blobs = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        net = PolicyNet()
+        net.set_normalisation(obs + seed)  # members may normalise differently
+        blobs.append(export_onnx(net))
+    (tmp_path / "config.toml").write_text('system = "fast"\n')
+    for i, b in enumerate(blobs):
+        (tmp_path / f"policy-{i:03d}.onnx").write_bytes(b)
+    y = obs[:16].astype(np.float32)
+    outs = [run_onnx(b, y) for b in blobs]
+    assert np.allclose(run_onnx(ensemble_policies(blobs), y), np.mean(outs, axis=0), atol=1e-6)
+    # --ensemble 2 ending at iteration 1 is iterations 0 and 1
+    two, _ = _run_policy(tmp_path, 1, None, 2)
+    assert np.allclose(run_onnx(two, y), (outs[0] + outs[1]) / 2, atol=1e-6)
+    assert not np.allclose(run_onnx(two, y), outs[1], atol=1e-3)
+    # another architecture with the policy interface can be a member too
+    lin = linear_policy_onnx(np.zeros((45, 24)), np.full(24, 0.5))
+    mixed = ensemble_policies([blobs[0], lin])
+    assert np.allclose(run_onnx(mixed, y), (outs[0] + 0.5) / 2, atol=1e-6)
+    with pytest.raises(RunError, match="not both"):
+        _run_policy(tmp_path, None, 2, 2)
+    with pytest.raises(RunError, match="--ensemble 3 ending at iteration 1"):
+        _run_policy(tmp_path, 1, None, 3)
+    with pytest.raises(ValueError, match="no policies"):
+        ensemble_policies([])
+
+
 def test_eval_takes_a_policy_file(tmp_path, capsys):
 
     from toolchain.gps.policy_net import PolicyNet, export_onnx
