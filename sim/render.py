@@ -41,7 +41,8 @@ class Recording:
 
 
 def record(episode: object, controller: object, seconds: float, every: int = 2) -> Recording:
-    """Run ``controller(step) -> target_rest_m`` on a reset ``episode`` and keep every n-th frame."""
+    """Run ``controller(step) -> target_rest_m`` on a reset ``episode`` and keep every n-th frame,
+    for ``seconds`` or until every waypoint is resolved (as ``toolchain.evaluate.run_trial``)."""
     from sim.episode import Episode
 
     assert isinstance(episode, Episode) and episode.last is not None
@@ -49,11 +50,13 @@ def record(episode: object, controller: object, seconds: float, every: int = 2) 
     step = episode.last
     n = round(seconds / episode.cfg.control_dt_s)
     for i in range(n + 1):
-        if i % every == 0:
+        done = i == n or episode.tracker.finished
+        if i % every == 0 or done:
             t = step.truth
             frames.append(Frame(t.time_s, t.node_pos_m, t.bottom_face, episode.tracker.active))
-        if i < n:
-            step = episode.step(controller(step))  # type: ignore[operator]
+        if done:
+            break
+        step = episode.step(controller(step))  # type: ignore[operator]
     return Recording(frames, episode.tracker.points, list(episode.tracker.events), episode.terrain)
 
 
@@ -235,7 +238,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--system", type=str.lower, choices=sorted(SYSTEMS), default="normal")
     p.add_argument("--seconds", type=cli.number(0.0, 3600.0, lo_open=True), default=10.0)
-    p.add_argument("--seed", type=cli.integer(0, 2**32 - 1), default=0)
+    p.add_argument(
+        "--seed",
+        type=cli.integer(0, 2**32 - 1),
+        default=0,
+        help="the trial's reset seed (toolchain eval's trial i uses 1,000,000 + i)",
+    )
+    p.add_argument(
+        "--terrain-seed",
+        type=cli.integer(0, 2**32 - 1),
+        default=0,
+        help="the Rough mesh's seed (default 0, as toolchain eval's --terrain-seed)",
+    )
     p.add_argument(
         "--every", type=cli.integer(1, 1000), default=2, help="keep every n-th control step"
     )
@@ -247,8 +261,10 @@ def main(argv: list[str] | None = None) -> int:
     who.add_argument("--policy", type=cli.existing_file, help="drive it with a policy .onnx")
     who.add_argument("--quickstep", type=cli.existing_file, help="drive it with a QuickStep JSON")
     a = p.parse_args(argv)
-    ep = Episode(SimConfig(system=system(a.system)), terrains.make(a.terrain, a.seed, a.slope))
-    ep.reset(a.seed)
+    ep = Episode(
+        SimConfig(system=system(a.system)), terrains.make(a.terrain, a.terrain_seed, a.slope)
+    )
+    ep.reset(a.seed, uphill=a.terrain == "ascent")  # on ascent, the Ascent task as eval runs it
     drive, name = _driver(a, ep)
     rec = record(ep, drive, a.seconds, a.every)
     rec = Recording(

@@ -2,10 +2,12 @@
 uphill task (``sim.waypoints.uphill_path``: 6 waypoints up the slope), scored by how many of its
 waypoints the robot hit. ``summary`` gives the occurrence of each final count and the shares that
 reached the top and the halfway point; ``plot_histograms`` draws Fig. 22 from evaluations'
-``results.json`` (one panel per slope, one bar series per controller and system)."""
+``results.json`` (one panel per slope, one bar series per controller and system);
+``python -m toolchain.ascent DIR ... --out fig22.png`` draws it from several evaluations."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -50,3 +52,30 @@ def plot_histograms(docs: list[dict[str, Any]], out: Path) -> None:
     fig.tight_layout()
     fig.savefig(out, dpi=90)
     plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from onboard import cli
+
+    p = cli.ArgumentParser(
+        prog="python -m toolchain.ascent",
+        description="Draw Fig. 22 (one panel per slope) from Ascent evaluations' results.json.",
+    )
+    p.add_argument("dirs", nargs="+", type=Path, help="toolchain eval --terrain ascent outputs")
+    p.add_argument("--out", type=Path, required=True, help="the .png to write")
+    a = p.parse_args(argv)
+    docs = []
+    for d in a.dirs:
+        f = d / "results.json"
+        doc = json.loads(f.read_text()) if f.is_file() else {}
+        if "ascent" not in doc:
+            p.error(f"{d} holds no Ascent evaluation (a results.json with 'ascent')")
+        docs.append(doc)
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    plot_histograms(docs, a.out)
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

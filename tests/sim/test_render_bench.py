@@ -58,3 +58,30 @@ def test_render_drives_a_bundle_as_the_toolchain_rolls_it_out(tmp_path, capsys):
         runs.append(np.array([f.node_pos_m for f in rec.frames]))
     assert np.array_equal(runs[0], runs[1])
     assert np.linalg.norm(runs[0][-1].mean(axis=0) - runs[0][0].mean(axis=0)) > 0.01
+
+
+def test_render_replays_an_evaluation_trial_on_its_terrain(tmp_path, monkeypatch):
+    """The trial seed does not reseed the mesh (``--terrain-seed``, default 0 as in eval), and on
+    ascent the rendered trial is the Ascent task's six uphill waypoints."""
+    import sim.render as render_mod
+
+    seen = []
+    monkeypatch.setattr(render_mod, "render", lambda rec, out: seen.append(rec) or out)
+    args = ["--terrain", "ascent", "--slope", "20", "--seconds", "0.2", "--out", "x.gif"]
+    assert render_mod.main([*args, "--seed", "1000003"]) == 0
+    assert render_mod.main([*args, "--seed", "1000004", "--terrain-seed", "7"]) == 0
+    want = T.make("ascent", 0, 20.0).heights_m
+    assert np.array_equal(seen[0].terrain.heights_m, want)
+    assert not np.array_equal(seen[1].terrain.heights_m, want)
+    assert len(seen[0].waypoints) == 6 and np.all(np.diff(seen[0].waypoints[:, 0]) > 0)
+
+
+def test_a_recording_stops_when_every_waypoint_is_resolved():
+    from sim.waypoints import WaypointConfig
+
+    ep = Episode(SimConfig(), T.make("ascent", seed=0))
+    ep.waypoints = WaypointConfig(uphill_timeout_s=0.3)
+    ep.reset(2, uphill=True)
+    rec = record(ep, lambda _s: np.full(24, 0.56 * 1.94), seconds=30.0, every=5)
+    assert ep.tracker.finished and len(rec.events) == 6
+    assert rec.frames[-1].time_s < 3.0  # six 0.3 s timeouts, not 30 s

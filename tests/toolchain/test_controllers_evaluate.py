@@ -122,3 +122,26 @@ def test_an_ascent_trial_ends_when_every_waypoint_is_resolved_and_is_scored_by_h
     s = ascent.summary([0, 6, 6, 3, 2, 9], 6)
     assert s["counts"] == [1, 0, 1, 1, 0, 0, 3] and s["top_share"] == 0.5
     assert s["halfway_share"] == 4 / 6  # 3 or more of 6
+
+
+def test_fig22_is_drawn_from_several_ascent_evaluations(tmp_path, capsys):
+    import json
+
+    from toolchain import ascent
+
+    dirs = []
+    for slope, hits in ((20.0, [6, 6, 3]), (25.0, [1, 2, 6])):
+        d = tmp_path / f"a{slope:g}"
+        d.mkdir()
+        doc = {"controller": "p", "system": "fast", "trials": 3, "slope_deg": slope}
+        doc["ascent"] = ascent.summary(hits, 6)
+        (d / "results.json").write_text(json.dumps(doc))
+        dirs.append(str(d))
+    out = tmp_path / "fig22.png"
+    assert ascent.main([*dirs, "--out", str(out)]) == 0
+    assert out.stat().st_size > 10_000
+    (tmp_path / "flat").mkdir()
+    (tmp_path / "flat" / "results.json").write_text(json.dumps({"controller": "p"}))
+    with pytest.raises(SystemExit) as exc:
+        ascent.main([str(tmp_path / "flat"), "--out", str(out)])
+    assert exc.value.code == 2 and "no Ascent evaluation" in capsys.readouterr().err
