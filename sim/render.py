@@ -270,7 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     rec = Recording(
         rec.frames, rec.waypoints, rec.events, rec.terrain, f"{name}, {a.terrain}/{a.system}"
     )
-    print(f"wrote {render(rec, a.out)}")
+    hits = sum(1 for _, _, e in rec.events if e == "hit")
+    print(f"wrote {render(rec, a.out)} ({hits} hits, {len(rec.events) - hits} misses)")
     return 0
 
 
