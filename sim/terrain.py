@@ -101,10 +101,18 @@ def flat() -> Terrain:
     return Terrain("flat")
 
 
-def rough(seed: int = 0, size_m: float = 40.0) -> Terrain:
-    """The Rough terrain, centred on the origin, seeded."""
+def rough(
+    seed: int = 0, size_m: float = 40.0, mean_slope_deg: float = ROUGH_MEAN_SLOPE_DEG
+) -> Terrain:
+    """The Rough terrain, centred on the origin, seeded. ``mean_slope_deg``: the mean per-facet
+    maximal slope its amplitude is solved for (the paper's 44 degrees by default; a gentler
+    Rough of the same shape, scaled down in height, for a curriculum or a difficulty sweep)."""
     if size_m < 5:
         raise ConfigError("rough terrain must be at least 5 m across")
+    if not 0 < mean_slope_deg < 80:
+        raise ConfigError(
+            f"rough mean facet slope must be in (0, 80) degrees, got {mean_slope_deg}"
+        )
     rng = np.random.default_rng(seed)
     n = int(round(size_m / ROUGH_SPACING_M)) + 1
     base = _gaussian_field(n, ROUGH_SPACING_M, ROUGH_CORRELATION_M, rng)
@@ -112,7 +120,7 @@ def rough(seed: int = 0, size_m: float = 40.0) -> Terrain:
     lo, hi = 0.0, 10.0
     for _ in range(60):  # amplitude giving the target mean slope (monotone in amplitude)
         mid = 0.5 * (lo + hi)
-        if facet_slopes_deg(base * mid, ROUGH_SPACING_M).mean() < ROUGH_MEAN_SLOPE_DEG:
+        if facet_slopes_deg(base * mid, ROUGH_SPACING_M).mean() < mean_slope_deg:
             lo = mid
         else:
             hi = mid
@@ -143,13 +151,19 @@ def ascent(
 TERRAINS = ("flat", "rough", "ascent")
 
 
-def make(kind: str, seed: int = 0, slope_deg: float = 25.0) -> Terrain:
-    """A terrain by name: "flat", "rough" or "ascent"."""
+def make(
+    kind: str,
+    seed: int = 0,
+    slope_deg: float = 25.0,
+    rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG,
+) -> Terrain:
+    """A terrain by name: "flat", "rough" (mean facet slope ``rough_slope_deg``) or "ascent"
+    (incline ``slope_deg``)."""
     kind = kind.lower()
     if kind == "flat":
         return flat()
     if kind == "rough":
-        return rough(seed)
+        return rough(seed, mean_slope_deg=rough_slope_deg)
     if kind == "ascent":
         return ascent(slope_deg, seed)
     raise ConfigError(f"unknown terrain {kind!r}; choose flat, rough or ascent")

@@ -187,6 +187,14 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
         "(six waypoints up the slope, docs/sim.md) and results.json holds the histogram of "
         "waypoints reached (Fig. 22, also waypoints.png)",
     )
+    e.add_argument(
+        "--rough-slope",
+        type=cli.number(0.0, 80.0, lo_open=True),
+        default=44.0,
+        metavar="DEG",
+        help="rough: the mean per-facet slope the mesh's height is scaled to (default 44, the "
+        "paper's Rough; lower gives the same hills, gentler: docs/sim.md)",
+    )
     e.add_argument("--trials", type=POSITIVE, default=64)
     e.add_argument("--seconds", type=cli.seconds, default=100.0)
     e.add_argument("--constant-heading", action="store_true", help="hardware-style task (Sec. 8.2)")

@@ -93,6 +93,8 @@ def task_label(job: EvalJob, run: EvalRun, onboard_sensing: bool, oracle: Any, p
         task = f"uphill waypoints, {job.world.slope_deg:g} degrees"
     else:
         task = "waypoints"
+    if job.world.terrain == "rough" and job.world.rough_slope_deg != 44.0:
+        task += f", rough with mean facet slope {job.world.rough_slope_deg:g} degrees"
     if onboard_sensing:
         task += ", onboard sensing"
         if oracle:
@@ -142,6 +144,8 @@ def write_job(
     }
     if w.terrain != "flat":
         doc["terrain_seed"] = w.terrain_seed
+    if w.terrain == "rough":
+        doc["rough_slope_deg"] = w.rough_slope_deg
     if w.terrain == "ascent" and not job.constant_heading:
         from sim.waypoints import WaypointConfig
         from toolchain import ascent

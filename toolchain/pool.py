@@ -24,6 +24,7 @@ class WorldSpec:
     terrain: str = "flat"
     terrain_seed: int = 0
     slope_deg: float = 25.0
+    rough_slope_deg: float = 44.0  # rough: the mean facet slope (sim.terrain.rough; paper 44)
     # a robot whose IMUs are not mounted as designed (sim.sensors.mount_errors); None: as designed
     imu_mount_seed: int | None = None
     imu_clocking_deg: float = 20.0
@@ -46,7 +47,7 @@ class WorldSpec:
             mount = mount_errors(rng, self.imu_clocking_deg, self.imu_tilt_deg)
         return Episode(
             SimConfig(system=system(self.system)),
-            terrains.make(self.terrain, self.terrain_seed, self.slope_deg),
+            terrains.make(self.terrain, self.terrain_seed, self.slope_deg, self.rough_slope_deg),
             mount_error=mount,
             perturb=Perturbation.from_pairs(self.perturb) if self.perturb else None,
         )

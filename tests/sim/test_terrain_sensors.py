@@ -24,6 +24,15 @@ def test_rough_feature_heights_are_robot_scale():
     assert np.percentile(d, 99) < 1.5 * 1.94
 
 
+def test_a_gentler_rough_is_the_same_field_scaled_down():
+    full, gentle = T.rough(0), T.make("rough", 0, rough_slope_deg=20.0)
+    assert abs(gentle.facet_slopes_deg().mean() - 20.0) < 0.01
+    ratio = gentle.heights_m.std() / full.heights_m.std()
+    assert 0.2 < ratio < 0.6 and np.allclose(gentle.heights_m, full.heights_m * ratio, atol=1e-9)
+    with pytest.raises(ValueError, match="mean facet slope"):
+        T.rough(0, mean_slope_deg=0.0)
+
+
 def test_ascent_incline_and_height_lookup():
     t = T.ascent(25.0, seed=0)
     x = np.linspace(2, 20, 50)

@@ -261,6 +261,19 @@ def test_eval_takes_a_policy_file(tmp_path, capsys):
     assert exc.value.code == 2 and "no such file" in err and len(err.splitlines()) == 1
 
 
+def test_eval_on_a_gentler_rough_says_so(tmp_path):
+    from toolchain.gps.policy_net import PolicyNet, export_onnx
+
+    (tmp_path / "p.onnx").write_bytes(export_onnx(PolicyNet()))
+    out = tmp_path / "eval"
+    args = ["eval", "--policy", str(tmp_path / "p.onnx"), "--terrain", "rough", "--rough-slope"]
+    assert main([*args, "20", "--trials", "1", "--seconds", "1", "--workers", "1", "--no-progress",
+                 "--out", str(out)]) == 0  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert res["rough_slope_deg"] == 20.0 and res["terrain_seed"] == 0
+    assert "mean facet slope 20 degrees" in (out / "table.md").read_text().splitlines()[0]
+
+
 def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
     """``toolchain knn --bundle``: the classifier's rows come from that bundle policy's rollouts
     (issue 17); ``--quickstep`` and ``--bundle`` exclude each other."""

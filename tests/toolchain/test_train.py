@@ -112,6 +112,15 @@ def test_a_training_config_randomises_the_reality_gap_by_name():
         parse_experiment("perturb = 1\n")
 
 
+def test_a_training_config_can_ask_for_a_gentler_rough():
+    from toolchain.gps.run import parse_experiment
+
+    assert parse_experiment('terrain = "rough"\n').rough_slope_deg == 44.0
+    assert parse_experiment('terrain = "rough"\nrough_slope_deg = 25.0\n').rough_slope_deg == 25.0
+    with pytest.raises(ValueError, match="rough_slope_deg must be in"):
+        parse_experiment("rough_slope_deg = 90.0\n")
+
+
 def test_a_bad_config_is_one_line_and_makes_no_run_directory(tmp_path):
     """Issue 19: a wrong type or a negative count used to crash with a traceback after the run
     directory was made."""

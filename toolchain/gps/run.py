@@ -38,6 +38,7 @@ class Experiment:
     terrain: str = "flat"
     iterations: Count = 5
     workers: Count | None = None
+    rough_slope_deg: float = 44.0  # rough: the mean facet slope (sim.terrain.rough; paper 44)
     # reality-gap randomisation in the rollouts (sim.perturb, docs/robustness.md): a TOML table
     # of name = scale, each drawn anew at every rollout's reset
     perturb: tuple[tuple[str, float], ...] = ()
@@ -51,6 +52,8 @@ class Experiment:
             raise ValueError(f"system must be one of {sorted(SYSTEMS)}, got {self.system!r}")
         if self.terrain not in TERRAINS:
             raise ValueError(f"terrain must be one of {sorted(TERRAINS)}, got {self.terrain!r}")
+        if not 0 < self.rough_slope_deg < 80:
+            raise ValueError(f"rough_slope_deg must be in (0, 80), got {self.rough_slope_deg}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +65,7 @@ class _RunKeys:
     terrain: str = "flat"
     iterations: Count = 5
     workers: Count | None = None
+    rough_slope_deg: float = 44.0
     perturb: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
@@ -86,7 +90,9 @@ def parse_experiment(text: str, source: str = "") -> Experiment:
     pairs = tuple((str(n), float(x)) for n, x in sorted(run.perturb.items()))
     try:
         Perturbation.from_pairs(pairs)  # names and scales checked here
-        return Experiment(run.system, run.terrain, run.iterations, run.workers, pairs, gps)
+        return Experiment(
+            run.system, run.terrain, run.iterations, run.workers, run.rough_slope_deg, pairs, gps
+        )
     except ValueError as err:
         raise ConfigError(f"{prefix}{err}") from None
 
@@ -242,7 +248,12 @@ def train_run(
     metrics = metrics[:done]  # an iteration killed after its line but before its checkpoint
     metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))
     _record_backend(out, done, exp.workers)
-    world = WorldSpec(system=exp.system, terrain=exp.terrain, perturb=exp.perturb)
+    world = WorldSpec(
+        system=exp.system,
+        terrain=exp.terrain,
+        rough_slope_deg=exp.rough_slope_deg,
+        perturb=exp.perturb,
+    )
     todo = range(
         done, exp.iterations if stop_after is None else min(exp.iterations, done + stop_after)
     )
