@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from onboard import cli
+from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain.backend import KINDS, BackendConfig, from_env
 
 TERRAINS = ("flat", "rough", "ascent")
@@ -190,7 +191,7 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     e.add_argument(
         "--rough-slope",
         type=cli.number(0.0, 80.0, lo_open=True),
-        default=44.0,
+        default=ROUGH_MEAN_SLOPE_DEG,
         metavar="DEG",
         help="rough: the mean per-facet slope the mesh's height is scaled to (default 44, the "
         "paper's Rough; lower gives the same hills, gentler: docs/sim.md)",

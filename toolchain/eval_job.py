@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
 from toolchain.pool import WorldSpec, run_parallel
 
@@ -93,7 +94,7 @@ def task_label(job: EvalJob, run: EvalRun, onboard_sensing: bool, oracle: Any, p
         task = f"uphill waypoints, {job.world.slope_deg:g} degrees"
     else:
         task = "waypoints"
-    if job.world.terrain == "rough" and job.world.rough_slope_deg != 44.0:
+    if job.world.terrain == "rough" and job.world.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:
         task += f", rough with mean facet slope {job.world.rough_slope_deg:g} degrees"
     if onboard_sensing:
         task += ", onboard sensing"

@@ -13,6 +13,8 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+from sim.terrain import ROUGH_MEAN_SLOPE_DEG
+
 _EPISODE: Any = None
 
 
@@ -24,7 +26,7 @@ class WorldSpec:
     terrain: str = "flat"
     terrain_seed: int = 0
     slope_deg: float = 25.0
-    rough_slope_deg: float = 44.0  # rough: the mean facet slope (sim.terrain.rough; paper 44)
+    rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
     # a robot whose IMUs are not mounted as designed (sim.sensors.mount_errors); None: as designed
     imu_mount_seed: int | None = None
     imu_clocking_deg: float = 20.0

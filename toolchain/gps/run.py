@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from onboard.schema import ConfigError, Count, convert
+from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain import runs
 from toolchain.gps.train import GpsConfig
 
@@ -38,7 +39,7 @@ class Experiment:
     terrain: str = "flat"
     iterations: Count = 5
     workers: Count | None = None
-    rough_slope_deg: float = 44.0  # rough: the mean facet slope (sim.terrain.rough; paper 44)
+    rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
     # reality-gap randomisation in the rollouts (sim.perturb, docs/robustness.md): a TOML table
     # of name = scale, each drawn anew at every rollout's reset
     perturb: tuple[tuple[str, float], ...] = ()
@@ -65,7 +66,7 @@ class _RunKeys:
     terrain: str = "flat"
     iterations: Count = 5
     workers: Count | None = None
-    rough_slope_deg: float = 44.0
+    rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG
     perturb: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
