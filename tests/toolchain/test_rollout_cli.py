@@ -242,6 +242,12 @@ def test_ensembled_policy_answers_the_mean_of_its_members(tmp_path):
         _run_policy(tmp_path, 1, None, 3)
     with pytest.raises(ValueError, match="no policies"):
         ensemble_policies([])
+    import onnx
+
+    other = onnx.load_from_string(blobs[0])
+    other.graph.input[0].name = "x"
+    with pytest.raises(ValueError, match="policy 1 is not a policy graph"):
+        ensemble_policies([blobs[0], other.SerializeToString()])
 
 
 def test_eval_takes_a_policy_file(tmp_path, capsys):
