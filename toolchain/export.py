@@ -22,22 +22,17 @@ from onboard.features import N_FEATURES
 from onboard.robot.layout import ACT_DIM, OBS_DIM
 
 
-def linear_policy_onnx(w: np.ndarray, c: np.ndarray) -> bytes:
-    """ONNX bytes of u = y @ w + c; input "y" [n, 45] float32, output "u" [n, 24]."""
+def _policy_onnx(nodes: list[Any], name: str, initializers: list[Any]) -> bytes:
+    """ONNX bytes of a policy graph: input "y" [n, 45] float32, output "u" [n, 24], checked."""
     import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import TensorProto, helper
 
-    w = np.asarray(w, dtype=np.float32).reshape(OBS_DIM, ACT_DIM)
-    c = np.asarray(c, dtype=np.float32).reshape(ACT_DIM)
     graph = helper.make_graph(
-        [
-            helper.make_node("MatMul", ["y", "W"], ["yw"]),
-            helper.make_node("Add", ["yw", "c"], ["u"]),
-        ],
-        "linear_policy",
+        nodes,
+        name,
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["n", OBS_DIM])],
         [helper.make_tensor_value_info("u", TensorProto.FLOAT, ["n", ACT_DIM])],
-        initializer=[numpy_helper.from_array(w, "W"), numpy_helper.from_array(c, "c")],
+        initializer=initializers,
     )
     model = helper.make_model(
         graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="superball-toolchain"
@@ -45,6 +40,22 @@ def linear_policy_onnx(w: np.ndarray, c: np.ndarray) -> bytes:
     model.ir_version = 8
     onnx.checker.check_model(model)
     return model.SerializeToString()
+
+
+def linear_policy_onnx(w: np.ndarray, c: np.ndarray) -> bytes:
+    """ONNX bytes of u = y @ w + c; input "y" [n, 45] float32, output "u" [n, 24]."""
+    from onnx import helper, numpy_helper
+
+    w = np.asarray(w, dtype=np.float32).reshape(OBS_DIM, ACT_DIM)
+    c = np.asarray(c, dtype=np.float32).reshape(ACT_DIM)
+    return _policy_onnx(
+        [
+            helper.make_node("MatMul", ["y", "W"], ["yw"]),
+            helper.make_node("Add", ["yw", "c"], ["u"]),
+        ],
+        "linear_policy",
+        [numpy_helper.from_array(w, "W"), numpy_helper.from_array(c, "c")],
+    )
 
 
 def quickstep_onnx(u_bar: np.ndarray) -> bytes:
@@ -111,7 +122,7 @@ def ensemble_policies(blobs: list[bytes]) -> bytes:
     members need the policy interface (input ``y`` [n, 45], output ``u`` [n, 24]) but not the
     same architecture; ``ValueError`` says which member does not have it."""
     import onnx
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
 
     if not blobs:
         raise ValueError("no policies to combine")
@@ -141,16 +152,4 @@ def ensemble_policies(blobs: list[bytes]) -> bytes:
         helper.make_node("Sum", outs, ["u_sum"]),
         helper.make_node("Mul", ["u_sum", "inv_n"], ["u"]),
     ]
-    graph = helper.make_graph(
-        nodes,
-        "policy_ensemble",
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["n", OBS_DIM])],
-        [helper.make_tensor_value_info("u", TensorProto.FLOAT, ["n", ACT_DIM])],
-        initializer=[*inits, numpy_helper.from_array(inv_n, "inv_n")],
-    )
-    model = helper.make_model(
-        graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="superball-toolchain"
-    )
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    return model.SerializeToString()
+    return _policy_onnx(nodes, "policy_ensemble", [*inits, numpy_helper.from_array(inv_n, "inv_n")])
