@@ -156,6 +156,26 @@ def test_run_policy_picks_an_iteration_and_names_a_missing_one(tmp_path):
         _run_policy(tmp_path, 4)
 
 
+def _three_iteration_run(run, obs, shift=0.0):
+    """A run directory with policy-000..002.onnx: three seeded networks, member i normalising
+    its input by ``obs + i * shift``. Returns the networks and their ONNX bytes."""
+    import torch
+
+    from toolchain.gps.policy_net import PolicyNet, export_onnx
+
+    nets = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        net = PolicyNet()
+        net.set_normalisation(obs + seed * shift)
+        nets.append(net)
+    blobs = [export_onnx(n) for n in nets]
+    (run / "config.toml").write_text('system = "fast"\n')
+    for i, b in enumerate(blobs):
+        (run / f"policy-{i:03d}.onnx").write_bytes(b)
+    return nets, blobs
+
+
 def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path):
     import onnx
     import torch
@@ -168,16 +188,7 @@ def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path)
 
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(200, 45))
-    nets = []
-    for seed in range(3):
-        torch.manual_seed(seed)
-        net = PolicyNet()
-        net.set_normalisation(obs)
-        nets.append(net)
-    blobs = [export_onnx(n) for n in nets]
-    (tmp_path / "config.toml").write_text('system = "fast"\n')
-    for i, b in enumerate(blobs):
-        (tmp_path / f"policy-{i:03d}.onnx").write_bytes(b)
+    nets, blobs = _three_iteration_run(tmp_path, obs)
 
     # the average net, built in torch, answers like the averaged ONNX graph
     mean_net = PolicyNet()
@@ -207,24 +218,13 @@ def test_averaged_policy_is_the_weight_mean_and_mismatches_are_refused(tmp_path)
 
 
 def test_ensembled_policy_answers_the_mean_of_its_members(tmp_path):
-    import torch
-
     from onboard.bundle import run_onnx
     from toolchain.export import ensemble_policies, linear_policy_onnx
-    from toolchain.gps.policy_net import PolicyNet, export_onnx
     from toolchain.runs import run_policy as _run_policy
 
     rng = np.random.default_rng(1)
     obs = rng.normal(size=(200, 45))
-    blobs = []
-    for seed in range(3):
-        torch.manual_seed(seed)
-        net = PolicyNet()
-        net.set_normalisation(obs + seed)  # members may normalise differently
-        blobs.append(export_onnx(net))
-    (tmp_path / "config.toml").write_text('system = "fast"\n')
-    for i, b in enumerate(blobs):
-        (tmp_path / f"policy-{i:03d}.onnx").write_bytes(b)
+    _, blobs = _three_iteration_run(tmp_path, obs, shift=1.0)  # members may normalise differently
     y = obs[:16].astype(np.float32)
     outs = [run_onnx(b, y) for b in blobs]
     assert np.allclose(run_onnx(ensemble_policies(blobs), y), np.mean(outs, axis=0), atol=1e-6)
