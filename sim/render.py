@@ -157,7 +157,7 @@ def render(rec: Recording, out: Path, fps: int = 5) -> Path:
         plt.close(fig)
         return out
     fig = plt.figure(figsize=(5, 5.6))
-    ax = fig.add_axes((0.0, 0.12, 1.0, 0.85), projection="3d")
+    ax = fig.add_axes((0.0, 0.12, 1.0, 0.78), projection="3d")  # room above for the title
     _legend(fig)
 
     def update(i: int) -> list[Any]:

@@ -3,7 +3,8 @@ uphill task (``sim.waypoints.uphill_path``: 6 waypoints up the slope), scored by
 waypoints the robot hit. ``summary`` gives the occurrence of each final count and the shares that
 reached the top and the halfway point; ``plot_histograms`` draws Fig. 22 from evaluations'
 ``results.json`` (one panel per slope, one bar series per controller and system);
-``python -m toolchain.ascent DIR ... --out fig22.png`` draws it from several evaluations."""
+``python -m toolchain.ascent DIR ... --out fig22.png [--name NAME ...]`` draws it from several
+evaluations."""
 
 from __future__ import annotations
 
@@ -63,7 +64,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("dirs", nargs="+", type=Path, help="toolchain eval --terrain ascent outputs")
     p.add_argument("--out", type=Path, required=True, help="the .png to write")
+    p.add_argument(
+        "--name",
+        action="append",
+        default=[],
+        help="the legend's controller name of each directory, in order (once per directory; "
+        "default: the name each evaluation recorded)",
+    )
     a = p.parse_args(argv)
+    if a.name and len(a.name) != len(a.dirs):
+        p.error(f"--name given {len(a.name)} times for {len(a.dirs)} directories")
     docs = []
     for d in a.dirs:
         f = d / "results.json"
@@ -71,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         if "ascent" not in doc:
             p.error(f"{d} holds no Ascent evaluation (a results.json with 'ascent')")
         docs.append(doc)
+    for doc, name in zip(docs, a.name, strict=False):
+        doc["controller"] = name
     a.out.parent.mkdir(parents=True, exist_ok=True)
     plot_histograms(docs, a.out)
     print(f"wrote {a.out}")

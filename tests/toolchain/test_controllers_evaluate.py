@@ -124,7 +124,7 @@ def test_an_ascent_trial_ends_when_every_waypoint_is_resolved_and_is_scored_by_h
     assert s["halfway_share"] == 4 / 6  # 3 or more of 6
 
 
-def test_fig22_is_drawn_from_several_ascent_evaluations(tmp_path, capsys):
+def test_fig22_is_drawn_from_several_ascent_evaluations(tmp_path, capsys, monkeypatch):
     import json
 
     from toolchain import ascent
@@ -145,3 +145,10 @@ def test_fig22_is_drawn_from_several_ascent_evaluations(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         ascent.main([str(tmp_path / "flat"), "--out", str(out)])
     assert exc.value.code == 2 and "no Ascent evaluation" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # --name, when given, names every directory
+        ascent.main([*dirs, "--out", str(out), "--name", "only-one"])
+    assert exc.value.code == 2 and "--name given 1 times for 2" in capsys.readouterr().err
+    drawn: list = []
+    monkeypatch.setattr(ascent, "plot_histograms", lambda docs, _out: drawn.extend(docs))
+    assert ascent.main([*dirs, "--out", str(out), "--name", "A", "--name", "B"]) == 0
+    assert [d["controller"] for d in drawn] == ["A", "B"]

@@ -171,3 +171,11 @@ def test_fine_tuning_starts_from_one_iterations_policy_file(tmp_path):
     other.write_bytes(linear_policy_onnx(np.zeros((45, 24)), np.zeros(24)))
     with pytest.raises(ValueError, match="not a policy of this network"):
         load_init(other)
+
+
+def test_the_learning_curve_names_a_gentler_rough():
+    from toolchain.gps.run import curve_title, parse_experiment
+
+    assert curve_title(parse_experiment('terrain = "rough"\n')) == "GPS-SyNC normal/rough"
+    gentle = parse_experiment('system = "fast"\nterrain = "rough"\nrough_slope_deg = 25.0\n')
+    assert curve_title(gentle) == "GPS-SyNC fast/rough (mean facet slope 25 degrees)"

@@ -280,5 +280,13 @@ def train_run(
         (out / runs.policy_name(it)).write_bytes(blob)  # each iteration's, for evaluations
         (out / runs.LATEST_POLICY).write_bytes(blob)
         _save_checkpoint(ck_path, net, it + 1, elapsed)
-        plot_curve(metrics, out / runs.CURVE, f"GPS-SyNC {exp.system}/{exp.terrain}")
+        plot_curve(metrics, out / runs.CURVE, curve_title(exp))
     return metrics
+
+
+def curve_title(exp: Experiment) -> str:
+    """The learning curve's title: system and terrain, and a gentler Rough's mean facet slope."""
+    title = f"GPS-SyNC {exp.system}/{exp.terrain}"
+    if exp.terrain == "rough" and exp.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:
+        title += f" (mean facet slope {exp.rough_slope_deg:g} degrees)"
+    return title
