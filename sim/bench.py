@@ -12,6 +12,8 @@ control steps with a fixed, seeded sequence of random shape commands (a new one 
   would let the unstrung bars collapse and measure different contacts; it is printed for
   information as ``bare_loop_us``.)
 * The second line runs the same benchmark in two processes at once.
+* ``--compare-tubes``: the same runs with the end caps alone in contact (the bars' tube capsules
+  off), as the ratio of the rates with and without them.
 
 Ratios are measured within one run; absolute numbers depend on the machine.
 """
@@ -22,6 +24,7 @@ import argparse
 import multiprocessing as mp
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -84,9 +87,17 @@ def _alternate(
 
 
 def run(
-    steps: int, physics_dt_s: float, repeats: int = 3, terrain: str = "flat"
+    steps: int,
+    physics_dt_s: float,
+    repeats: int = 3,
+    terrain: str = "flat",
+    tube_radius_m: float | None = None,
 ) -> dict[str, float]:
+    """``tube_radius_m``: the bars' contact capsules (None: the default; 0: end caps only)."""
     cfg = SimConfig(physics_dt_s=physics_dt_s)
+    if tube_radius_m is not None:
+        bar = replace(cfg.robot.bar, tube_radius_m=tube_radius_m)
+        cfg = replace(cfg, robot=replace(cfg.robot, bar=bar))
     ep = Episode(cfg, terrains.make(terrain, seed=0))
     ep.reset(seed=0)
     ph = ep.physics
@@ -146,6 +157,12 @@ def main(argv: list[str] | None = None) -> int:
         choices=[t for t in terrains.TERRAINS if t != "flat"],
         help="also run on this terrain (seed 0) and print its steps/s next to Flat's, as a ratio",
     )
+    p.add_argument(
+        "--compare-tubes",
+        action="store_true",
+        help="also run Flat (and --compare-terrain) with the end caps alone in contact (no tube "
+        "capsules) and print the rate with the tubes over the rate without",
+    )
     a = p.parse_args(argv)
     one = run(a.steps, a.physics_dt)
     print(
@@ -162,13 +179,22 @@ def main(argv: list[str] | None = None) -> int:
             f"sim-2proc: control_steps_per_s={total:.0f} speedup={total / one['control_steps_per_s']:.2f} "
             f"(per process {both[0]['control_steps_per_s']:.0f}, {both[1]['control_steps_per_s']:.0f}; wall {wall:.1f} s incl. start-up)"
         )
+    rates = {"flat": one["control_steps_per_s"]}
     if a.compare_terrain:
         other = run(a.steps, a.physics_dt, terrain=a.compare_terrain)
+        rates[a.compare_terrain] = other["control_steps_per_s"]
         print(
             f"sim-{a.compare_terrain}: control_steps_per_s={other['control_steps_per_s']:.0f} "
             f"ratio_to_flat={other['control_steps_per_s'] / one['control_steps_per_s']:.2f} "
             f"world_step_us={other['world_step_us']:.1f}"
         )
+    if a.compare_tubes:
+        for name, rate in rates.items():
+            bare = run(a.steps, a.physics_dt, terrain=name, tube_radius_m=0.0)
+            print(
+                f"sim-{name}-no-tubes: control_steps_per_s={bare['control_steps_per_s']:.0f} "
+                f"tubes_ratio={rate / bare['control_steps_per_s']:.2f}"
+            )
     print(
         f"sim: control_steps_per_s={one['control_steps_per_s']:.0f} overhead_ratio={one['overhead_ratio']:.2f}"
     )

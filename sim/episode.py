@@ -211,12 +211,7 @@ class Episode:
             a = rng.uniform(-np.pi, np.pi)
             xy = np.array([r * np.cos(a), r * np.sin(a)])
         q[:, :2] += xy
-        ground = self.terrain.height(q[:, 0], q[:, 1])
-        q[:, 2] += (
-            np.max(ground - q[:, 2])
-            + self.cfg.robot.bar.endcap_radius_m
-            + self.resets.drop_clearance_m
-        )
+        q[:, 2] += self._clearance(q) + self.resets.drop_clearance_m
         ph = self.physics
         ph.set_state(
             generalized_from_nodes(q),
@@ -232,6 +227,19 @@ class Episode:
             ph.params[kernel.P_RATE_DT] = nominal_rate
         for _ in range(round(SETTLE_REST_S / self.cfg.control_dt_s)):
             ph.step(target)
+
+    def _clearance(self, q: np.ndarray) -> float:
+        """How far nodes ``q`` ``[12, 3]`` must rise for every end cap and every bar's tube
+        (sampled every 5 cm) to clear the ground."""
+        bar = self.cfg.robot.bar
+        ground = self.terrain.height(q[:, 0], q[:, 1])
+        lift = float(np.max(ground - q[:, 2])) + bar.endcap_radius_m
+        if bar.tube_radius_m > 0 and self.terrain.kind != "flat":
+            s = np.linspace(0.0, 1.0, int(np.ceil(bar.length_m / 0.05)) + 1)[:, None, None]
+            pts = (q[0::2] + s * (q[1::2] - q[0::2])).reshape(-1, 3)
+            z = self.terrain.height(pts[:, 0], pts[:, 1])
+            lift = max(lift, float(np.max(z - pts[:, 2])) + bar.tube_radius_m)
+        return lift
 
     # --- stepping ------------------------------------------------------------------------
 

@@ -8,7 +8,8 @@ the public NTRT models of SUPERball (docs/platform-facts.md section 1), recorded
 * cables: the same model's k = 4000 N/m, c = 1000 N s/m with NTRT's damping cap (the damping force
   never exceeds the elastic one), 380 N pretension in the neutral shape and a 1500 N motor limit.
   It is the model of the paper's era and it keeps the 1 ms explicit step stable.
-* contact: end-cap spheres of 8 cm radius, friction 1.0 (NTRT uses 0.99), no restitution.
+* contact: end-cap spheres of 8 cm radius and the tube between them (a 3 cm capsule: NTRT's rods
+  collide along their length too), friction 1.0 (NTRT uses 0.99), no restitution.
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ class BarParams:
     motor_radius_m: float = 0.06
     endcap_mass_kg: float = 0.2
     endcap_radius_m: float = 0.08  # contact sphere
+    # the tube's contact capsule, end cap to end cap (0: the end caps alone touch the ground,
+    # and a bar passes through a Rough hill between them); our choice, the paper gives none
+    tube_radius_m: float = 0.03
     roll_damping_n_m_s: float = 0.2  # about the bar axis; see sim.kernel.cable_step
     roll_stiffness_n_m_rad: float = 20.0  # holds the bar's roll (off-axis cable attachment)
 
@@ -41,6 +45,8 @@ class BarParams:
         for name in ("length_m", "tube_mass_kg", "motor_mass_kg", "endcap_mass_kg"):
             _positive(name, getattr(self, name))
         _positive("endcap_radius_m", self.endcap_radius_m)
+        if not 0 <= self.tube_radius_m < self.endcap_radius_m:
+            raise ConfigError("tube_radius_m must be in [0, endcap_radius_m)")
         if not 0 <= self.motor_inset_m < self.length_m / 2:
             raise ConfigError("motor_inset_m must lie within half a bar")
 

@@ -1,4 +1,5 @@
-"""The DART world of SBv2: six free bars, end-cap contact spheres, terrain, cables in the kernel.
+"""The DART world of SBv2: six free bars, end-cap contact spheres and tube capsules, terrain,
+cables in the kernel.
 
 ``Physics`` is the bare simulator: generalised state in and out, one control step at a time. The
 episode logic (resets, waypoints, sensors) lives in ``sim.episode`` and ``sim.sensors``.
@@ -20,6 +21,9 @@ from sim import kernel
 from sim.errors import ConfigError, SimulationDiverged
 from sim.params import SimConfig
 from sim.terrain import Terrain, mesh_file
+
+
+TUBE_SEGMENTS = 4  # capsules per bar tube (mesh terrains)
 
 
 def rotvec_to_matrix(rv: np.ndarray) -> np.ndarray:
@@ -109,6 +113,11 @@ class Physics:
                 shape.createCollisionAspect()
                 shape.createVisualAspect()
                 shape.createDynamicsAspect().setFrictionCoeff(robot.friction)
+            # the tube: capsules along the body's z, cap to cap. Not on Flat: a plane meets a
+            # segment first at one of its ends, where the end cap's larger sphere already is, so
+            # there a tube could never touch and would only cost collision checks
+            if robot.bar.tube_radius_m > 0 and terrain.kind != "flat":
+                self._add_tube(body, robot.bar.tube_radius_m, robot.friction)
         sk.disableSelfCollisionCheck()
         world.addSkeleton(sk)
         self.world: Any = world
@@ -128,6 +137,20 @@ class Physics:
         self._buf = np.zeros(kernel.N_BUF)
         self._buf[kernel.B_REST : kernel.B_TENSION] = robot.neutral_rest_length_m
         kernel.warm_up()
+
+    def _add_tube(self, body: Any, radius_m: float, friction: float) -> None:
+        """The bar's tube as TUBE_SEGMENTS end-to-end capsules (together the one capsule from
+        cap centre to cap centre): against a mesh each checks the triangles under its own
+        bounding box, far fewer than under the whole bar's."""
+        dart = self._dart
+        piece = self.b / TUBE_SEGMENTS
+        for i in range(TUBE_SEGMENTS):
+            tube = body.createShapeNode(dart.dynamics.CapsuleShape(radius_m, piece))
+            tf = dart.math.Isometry3()
+            tf.set_translation([0.0, 0.0, -self.b / 2 + (i + 0.5) * piece])
+            tube.setRelativeTransform(tf)
+            tube.createCollisionAspect()
+            tube.createDynamicsAspect().setFrictionCoeff(friction)
 
     def _ground(self, terrain: Terrain) -> Any:
         dart = self._dart

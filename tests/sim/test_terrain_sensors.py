@@ -188,3 +188,33 @@ def test_a_reset_on_a_mesh_does_not_depend_on_what_the_episode_did_before(kind):
     for _ in range(20):
         ep.step(np.full(24, 0.6 * 1.94))
     np.testing.assert_array_equal(ep.reset(10_000_001).truth.node_pos_m, want)
+
+
+def _bar_depth_m(ep: Episode) -> float:
+    """How far the deepest point of any bar (its axis, every 5 cm) lies under the ground."""
+    q, _ = ep.physics.nodes()
+    s = np.linspace(0.0, 1.0, 40)[:, None, None]
+    pts = (q[0::2] + s * (q[1::2] - q[0::2])).reshape(-1, 3)
+    return float(np.max(ep.terrain.height(pts[:, 0], pts[:, 1]) - pts[:, 2]))
+
+
+def test_a_bar_does_not_pass_through_a_rough_hill():
+    """Issue 18: with the end caps alone in contact, the robot's reset on Rough seed 0 left a
+    bar 38 cm deep inside a hill, and in Rough rollouts bars stayed under the ground for most
+    steps, anchoring the robot. The tubes' capsules keep every bar above it."""
+    from sim.params import BarParams, RobotParams
+
+    old = Episode(SimConfig(robot=RobotParams(bar=BarParams(tube_radius_m=0.0))), T.rough(0))
+    old.reset(seed=0)
+    assert _bar_depth_m(old) > 0.2  # the old model: end caps only
+    ep = Episode(SimConfig(), T.rough(0))
+    ep.reset(seed=0)
+    rng = np.random.default_rng(1)
+    depth = [_bar_depth_m(ep)]
+    for i in range(30):
+        if i % 10 == 0:
+            cmd = rng.uniform(0.35, 0.7, 24) * 1.94
+        ep.step(cmd)
+        depth.append(_bar_depth_m(ep))
+    tube = ep.cfg.robot.bar.tube_radius_m
+    assert max(depth) < -0.5 * tube, max(depth)  # the axis stays about a tube radius above
