@@ -93,6 +93,13 @@ class Step:
     waypoint_event: str | None
 
 
+def bar_axis_points(q: np.ndarray, b: float, step_m: float = 0.05) -> np.ndarray:
+    """Points along every bar's axis (bar k joins nodes 2k and 2k + 1 of ``q`` ``[12, 3]``),
+    at most ``step_m`` apart, ends included: ``[n, 3]``."""
+    s = np.linspace(0.0, 1.0, int(np.ceil(b / step_m)) + 1)[:, None, None]
+    return (q[0::2] + s * (q[1::2] - q[0::2])).reshape(-1, 3)
+
+
 @dataclass
 class Episode:
     """A simulated SBv2 on a terrain, stepped at the control rate.
@@ -235,8 +242,7 @@ class Episode:
         ground = self.terrain.height(q[:, 0], q[:, 1])
         lift = float(np.max(ground - q[:, 2])) + bar.endcap_radius_m
         if bar.tube_radius_m > 0 and self.terrain.kind != "flat":
-            s = np.linspace(0.0, 1.0, int(np.ceil(bar.length_m / 0.05)) + 1)[:, None, None]
-            pts = (q[0::2] + s * (q[1::2] - q[0::2])).reshape(-1, 3)
+            pts = bar_axis_points(q, bar.length_m)
             z = self.terrain.height(pts[:, 0], pts[:, 1])
             lift = max(lift, float(np.max(z - pts[:, 2])) + bar.tube_radius_m)
         return lift

@@ -22,7 +22,6 @@ from sim.errors import ConfigError, SimulationDiverged
 from sim.params import SimConfig
 from sim.terrain import Terrain, mesh_file
 
-
 TUBE_SEGMENTS = 4  # capsules per bar tube (mesh terrains)
 
 

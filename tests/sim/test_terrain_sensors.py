@@ -192,9 +192,9 @@ def test_a_reset_on_a_mesh_does_not_depend_on_what_the_episode_did_before(kind):
 
 def _bar_depth_m(ep: Episode) -> float:
     """How far the deepest point of any bar (its axis, every 5 cm) lies under the ground."""
-    q, _ = ep.physics.nodes()
-    s = np.linspace(0.0, 1.0, 40)[:, None, None]
-    pts = (q[0::2] + s * (q[1::2] - q[0::2])).reshape(-1, 3)
+    from sim.episode import bar_axis_points
+
+    pts = bar_axis_points(ep.physics.nodes()[0], ep.cfg.robot.b)
     return float(np.max(ep.terrain.height(pts[:, 0], pts[:, 1]) - pts[:, 2]))
 
 
