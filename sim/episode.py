@@ -241,10 +241,11 @@ class Episode:
         bar = self.cfg.robot.bar
         ground = self.terrain.height(q[:, 0], q[:, 1])
         lift = float(np.max(ground - q[:, 2])) + bar.endcap_radius_m
-        if bar.tube_radius_m > 0 and self.terrain.kind != "flat":
+        tube = self.physics.tube_radius_m  # 0 where the world has no tubes (Flat)
+        if tube > 0:
             pts = bar_axis_points(q, bar.length_m)
             z = self.terrain.height(pts[:, 0], pts[:, 1])
-            lift = max(lift, float(np.max(z - pts[:, 2])) + bar.tube_radius_m)
+            lift = max(lift, float(np.max(z - pts[:, 2])) + tube)
         return lift
 
     # --- stepping ------------------------------------------------------------------------

@@ -82,6 +82,10 @@ class Physics:
         self._dart = dart
         robot = cfg.robot
         self.b = robot.b
+        # the bars' tubes: capsules along the body's z, cap to cap. Not on Flat: a plane meets a
+        # segment first at one of its ends, where the end cap's larger sphere already is, so
+        # there a tube could never touch and would only cost collision checks (0: no tubes)
+        self.tube_radius_m = robot.bar.tube_radius_m if terrain.kind != "flat" else 0.0
         topo = topology()
         self.cables = np.ascontiguousarray(topo.cables, dtype=np.int64)
 
@@ -112,11 +116,8 @@ class Physics:
                 shape.createCollisionAspect()
                 shape.createVisualAspect()
                 shape.createDynamicsAspect().setFrictionCoeff(robot.friction)
-            # the tube: capsules along the body's z, cap to cap. Not on Flat: a plane meets a
-            # segment first at one of its ends, where the end cap's larger sphere already is, so
-            # there a tube could never touch and would only cost collision checks
-            if robot.bar.tube_radius_m > 0 and terrain.kind != "flat":
-                self._add_tube(body, robot.bar.tube_radius_m, robot.friction)
+            if self.tube_radius_m > 0:
+                self._add_tube(body, self.tube_radius_m, robot.friction)
         sk.disableSelfCollisionCheck()
         world.addSkeleton(sk)
         self.world: Any = world
