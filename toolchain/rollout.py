@@ -78,7 +78,8 @@ def collect(
     noise_b: float = NOISE_AMPLITUDE_B,
     sense_substeps: int = 1,
 ) -> Rollout:
-    """Reset with ``seed`` and run ``steps`` control steps of ``ctrl`` plus smooth noise.
+    """Reset with ``seed`` (on Ascent, with the Ascent task's uphill waypoints) and run ``steps``
+    control steps of ``ctrl`` plus smooth noise.
     ``sense_substeps`` > 1 reads the sensors that many times per control period (the physics
     is the same) and runs the classifier's filter on every reading, as the service does at its
     PID rate (``SENSE_SUBSTEPS``; the kNN's training data). A controller with a
@@ -87,7 +88,7 @@ def collect(
     rng = np.random.default_rng([seed, 7])
     scale = float(rng.uniform())
     noise = scale * smooth_noise(rng, steps, 24, noise_b)
-    step = ep.reset(seed)
+    step = ep.reset(seed, uphill=ep.terrain.kind == "ascent")  # Ascent: its task, as eval runs it
     ctrl.reset()
     b = ep.cfg.robot.b
     periods = int(getattr(ctrl, "sensor_periods", 1))

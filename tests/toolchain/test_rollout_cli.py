@@ -29,6 +29,15 @@ def test_collect_records_a_consistent_rollout():
     assert np.array_equal(r.node_pos, r2.node_pos), "same seed, same rollout"
 
 
+def test_a_training_rollout_on_ascent_runs_the_ascent_task():
+    """Issue 18: on Ascent the rollouts start at the slope's foot and chase the six uphill
+    waypoints, as the Ascent evaluation does, instead of a meander that runs off downhill."""
+    ep = WorldSpec(terrain="ascent", terrain_seed=1).build()
+    r = collect(ep, quickstep(np.full(24, 0.5), 1.94), seed=3, steps=2)
+    assert len(ep.tracker.points) == 6 and np.allclose(np.diff(ep.tracker.points[:, 0]), 0.5 * 1.94)
+    assert r.node_pos[0, :, 0].mean() < 0 and np.all(r.goal[:, 0] > 0.9), "from the foot, uphill"
+
+
 def test_cli_pipeline_smoke(tmp_path, capsys):
     qs = tmp_path / "qs.json"
     assert (

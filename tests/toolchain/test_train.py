@@ -179,3 +179,21 @@ def test_the_learning_curve_names_a_gentler_rough():
     assert curve_title(parse_experiment('terrain = "rough"\n')) == "GPS-SyNC normal/rough"
     gentle = parse_experiment('system = "fast"\nterrain = "rough"\nrough_slope_deg = 25.0\n')
     assert curve_title(gentle) == "GPS-SyNC fast/rough (mean facet slope 25 degrees)"
+
+
+def test_a_training_run_can_climb_an_ascent_on_a_mesh_it_is_not_tested_on():
+    """Issue 18: training on Ascent names the incline and the mesh; the run's simulator is built
+    from both (evaluations use mesh 0), and the curve's title names the incline."""
+    from toolchain.gps.run import curve_title, parse_experiment, world_spec
+
+    exp = parse_experiment(
+        'system = "fast"\nterrain = "ascent"\nslope_deg = 30.0\nterrain_seed = 1\n'
+    )
+    w = world_spec(exp)
+    assert (w.terrain, w.slope_deg, w.terrain_seed) == ("ascent", 30.0, 1)
+    assert curve_title(exp) == "GPS-SyNC fast/ascent (30 degrees)"
+    assert world_spec(parse_experiment("")).terrain_seed == 0
+    with pytest.raises(ValueError, match="slope_deg must be in"):
+        parse_experiment('terrain = "ascent"\nslope_deg = 70.0\n')
+    with pytest.raises(ValueError, match="terrain_seed"):
+        parse_experiment("terrain_seed = -1\n")

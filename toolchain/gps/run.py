@@ -25,10 +25,11 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from onboard.schema import ConfigError, Count, convert
+from onboard.schema import ConfigError, Count, NonNegInt, convert
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain import runs
 from toolchain.gps.train import GpsConfig
+from toolchain.pool import WorldSpec
 
 RUN_FORMAT_VERSION = 1
 
@@ -40,6 +41,10 @@ class Experiment:
     iterations: Count = 5
     workers: Count | None = None
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
+    slope_deg: float = 25.0  # ascent: the incline; its rollouts run the Ascent task (uphill)
+    # the terrain mesh's seed (rough, ascent); evaluations use 0, so a run that trains on the
+    # terrain it is tested on says so, and one that must not picks another
+    terrain_seed: NonNegInt = 0
     # reality-gap randomisation in the rollouts (sim.perturb, docs/robustness.md): a TOML table
     # of name = scale, each drawn anew at every rollout's reset
     perturb: tuple[tuple[str, float], ...] = ()
@@ -55,6 +60,8 @@ class Experiment:
             raise ValueError(f"terrain must be one of {sorted(TERRAINS)}, got {self.terrain!r}")
         if not 0 < self.rough_slope_deg < 80:
             raise ValueError(f"rough_slope_deg must be in (0, 80), got {self.rough_slope_deg}")
+        if not 0 < self.slope_deg < 60:
+            raise ValueError(f"slope_deg must be in (0, 60), got {self.slope_deg}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +74,8 @@ class _RunKeys:
     iterations: Count = 5
     workers: Count | None = None
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG
+    slope_deg: float = 25.0
+    terrain_seed: NonNegInt = 0
     perturb: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
@@ -92,7 +101,15 @@ def parse_experiment(text: str, source: str = "") -> Experiment:
     try:
         Perturbation.from_pairs(pairs)  # names and scales checked here
         return Experiment(
-            run.system, run.terrain, run.iterations, run.workers, run.rough_slope_deg, pairs, gps
+            system=run.system,
+            terrain=run.terrain,
+            iterations=run.iterations,
+            workers=run.workers,
+            rough_slope_deg=run.rough_slope_deg,
+            slope_deg=run.slope_deg,
+            terrain_seed=run.terrain_seed,
+            perturb=pairs,
+            gps=gps,
         )
     except ValueError as err:
         raise ConfigError(f"{prefix}{err}") from None
@@ -218,7 +235,6 @@ def train_run(
 
     from toolchain.gps.policy_net import export_onnx
     from toolchain.gps.train import iteration
-    from toolchain.pool import WorldSpec
 
     exp = parse_experiment(config_text, source)
     out.mkdir(parents=True, exist_ok=True)
@@ -249,12 +265,7 @@ def train_run(
     metrics = metrics[:done]  # an iteration killed after its line but before its checkpoint
     metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))
     _record_backend(out, done, exp.workers)
-    world = WorldSpec(
-        system=exp.system,
-        terrain=exp.terrain,
-        rough_slope_deg=exp.rough_slope_deg,
-        perturb=exp.perturb,
-    )
+    world = world_spec(exp)
     todo = range(
         done, exp.iterations if stop_after is None else min(exp.iterations, done + stop_after)
     )
@@ -284,9 +295,24 @@ def train_run(
     return metrics
 
 
+def world_spec(exp: Experiment) -> WorldSpec:
+    """The simulator every rollout of the run is collected in."""
+    return WorldSpec(
+        system=exp.system,
+        terrain=exp.terrain,
+        terrain_seed=exp.terrain_seed,
+        slope_deg=exp.slope_deg,
+        rough_slope_deg=exp.rough_slope_deg,
+        perturb=exp.perturb,
+    )
+
+
 def curve_title(exp: Experiment) -> str:
-    """The learning curve's title: system and terrain, and a gentler Rough's mean facet slope."""
+    """The learning curve's title: system and terrain, a gentler Rough's mean facet slope, the
+    Ascent's incline."""
     title = f"GPS-SyNC {exp.system}/{exp.terrain}"
     if exp.terrain == "rough" and exp.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:
         title += f" (mean facet slope {exp.rough_slope_deg:g} degrees)"
+    if exp.terrain == "ascent":
+        title += f" ({exp.slope_deg:g} degrees)"
     return title
