@@ -42,8 +42,8 @@ class Experiment:
     workers: Count | None = None
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
     slope_deg: float = 25.0  # ascent: the incline; its rollouts run the Ascent task (uphill)
-    # the terrain mesh's seed (rough, ascent); evaluations use 0, so a run that trains on the
-    # terrain it is tested on says so, and one that must not picks another
+    # the Rough or Ascent mesh's seed; evaluations climb mesh 0, so a run that must not train
+    # on the ground it is tested on picks another
     terrain_seed: NonNegInt = 0
     # reality-gap randomisation in the rollouts (sim.perturb, docs/robustness.md): a TOML table
     # of name = scale, each drawn anew at every rollout's reset
