@@ -27,6 +27,7 @@ from sim.errors import ConfigError
 ROUGH_SPACING_M = 0.25
 ROUGH_CORRELATION_M = 0.4
 ROUGH_MEAN_SLOPE_DEG = 44.0
+ASCENT_MAX_SLOPE_DEG = 60.0  # an Ascent incline is in (0, this)
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,8 +135,10 @@ def ascent(
     slope_deg: float = 25.0, seed: int = 0, length_m: float = 30.0, width_m: float = 20.0
 ) -> Terrain:
     """The Ascent terrain: flat for x < 0, then ``slope_deg`` rising along +x, with small roughness."""
-    if not 0 < slope_deg < 60:
-        raise ConfigError(f"ascent slope must be in (0, 60) degrees, got {slope_deg}")
+    if not 0 < slope_deg < ASCENT_MAX_SLOPE_DEG:
+        raise ConfigError(
+            f"ascent slope must be in (0, {ASCENT_MAX_SLOPE_DEG:g}) degrees, got {slope_deg}"
+        )
     rng = np.random.default_rng(seed)
     s = 0.2
     x0, y0 = -5.0, -width_m / 2

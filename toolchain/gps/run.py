@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from onboard.schema import ConfigError, Count, NonNegInt, convert
-from sim.terrain import ROUGH_MEAN_SLOPE_DEG
+from sim.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
 from toolchain import runs
 from toolchain.gps.train import GpsConfig
 from toolchain.pool import WorldSpec
@@ -60,8 +60,10 @@ class Experiment:
             raise ValueError(f"terrain must be one of {sorted(TERRAINS)}, got {self.terrain!r}")
         if not 0 < self.rough_slope_deg < 80:
             raise ValueError(f"rough_slope_deg must be in (0, 80), got {self.rough_slope_deg}")
-        if not 0 < self.slope_deg < 60:
-            raise ValueError(f"slope_deg must be in (0, 60), got {self.slope_deg}")
+        if not 0 < self.slope_deg < ASCENT_MAX_SLOPE_DEG:  # checked before a run directory
+            raise ValueError(
+                f"slope_deg must be in (0, {ASCENT_MAX_SLOPE_DEG:g}), got {self.slope_deg}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
