@@ -152,14 +152,16 @@ class Episode:
         constant_heading: bool = False,
         start_rest_m: np.ndarray | None = None,
         face: int | None = None,
-        uphill: bool = False,
+        uphill: bool | None = None,
     ) -> Step:
         """Randomised reset (deformation, orientation, location), settled; clock back to 0.
 
         ``constant_heading`` gives a straight waypoint line (the hardware-style task) along
         ``heading_rad`` (random if None); otherwise a meandering path. ``face`` puts the robot
         down on that face (random yaw) instead of in a random orientation -- a person placing it.
-        ``uphill``: the Ascent task's waypoints (``sim.waypoints.uphill_path``).
+        ``uphill``: the Ascent task's waypoints (``sim.waypoints.uphill_path``); None (the
+        default): the terrain's own task, the Ascent task on Ascent unless ``constant_heading``
+        asks for a straight line, so that training, evaluation and rendering run one task there.
         """
         rng = np.random.default_rng(seed)
         self.rng = rng
@@ -183,6 +185,8 @@ class Episode:
         x, _ = ph.nodes()
         com = x.mean(axis=0)
         timeout = None
+        if uphill is None:
+            uphill = self.terrain.kind == "ascent" and not constant_heading
         if uphill:
             pts, timeout = uphill_path(com, b, rng, self.waypoints), self.waypoints.uphill_timeout_s
         elif constant_heading:

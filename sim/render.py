@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     ep = Episode(
         SimConfig(system=system(a.system)), terrains.make(a.terrain, a.terrain_seed, a.slope)
     )
-    ep.reset(a.seed, uphill=a.terrain == "ascent")  # on ascent, the Ascent task as eval runs it
+    ep.reset(a.seed)  # the terrain's own task: on Ascent, the Ascent task as eval runs it
     drive, name = _driver(a, ep)
     rec = record(ep, drive, a.seconds, a.every)
     rec = Recording(

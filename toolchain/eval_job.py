@@ -31,10 +31,8 @@ def trial(
     from toolchain.onboard_eval import controller_for
 
     ctrl = controller_for(spec, ep)
-    uphill = ep.terrain.kind == "ascent" and not constant  # the Ascent task (toolchain.ascent)
-    r = run_trial(
-        ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading, uphill=uphill
-    )
+    # the terrain's own task (``Episode.reset``): on Ascent the uphill one (toolchain.ascent)
+    r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)
     shown = max(len(r.waypoints_hit) + len(r.waypoints_missed) + 2, 2)
     return r, ep.tracker.points[:shown].tolist()
 

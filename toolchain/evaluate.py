@@ -89,10 +89,11 @@ def run_trial(
     duration_s: float,
     constant_heading: bool = False,
     heading_rad: float = 0.0,
-    uphill: bool = False,
+    uphill: bool | None = None,
 ) -> TrialResult:
     """One trial: reset with ``seed``, run ``ctrl`` for ``duration_s`` or until every waypoint
-    is hit or missed, score it. ``uphill``: the Ascent task (``sim.waypoints.uphill_path``)."""
+    is hit or missed, score it. ``uphill``: the Ascent task (``sim.waypoints.uphill_path``);
+    None: the terrain's own task (``Episode.reset``)."""
     topo = topology()
     step = ep.reset(
         seed,

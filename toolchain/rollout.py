@@ -88,7 +88,7 @@ def collect(
     rng = np.random.default_rng([seed, 7])
     scale = float(rng.uniform())
     noise = scale * smooth_noise(rng, steps, 24, noise_b)
-    step = ep.reset(seed, uphill=ep.terrain.kind == "ascent")  # Ascent: its task, as eval runs it
+    step = ep.reset(seed)  # the terrain's own task: on Ascent, the Ascent task as eval runs it
     ctrl.reset()
     b = ep.cfg.robot.b
     periods = int(getattr(ctrl, "sensor_periods", 1))

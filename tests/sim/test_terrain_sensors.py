@@ -157,6 +157,27 @@ def test_the_ascent_task_puts_six_waypoints_up_the_slope():
     assert ep.tracker.misses == 2 and ep.tracker.hits == 0 and not ep.tracker.finished
 
 
+def test_a_reset_on_ascent_runs_the_ascent_task_unless_asked_otherwise():
+    """One rule for training, evaluation and rendering: ``Episode.reset`` without ``uphill``
+    runs the terrain's own task, the six uphill waypoints on Ascent; a constant heading still
+    gets its straight line, and ``uphill=False`` the meander. Off Ascent nothing changes."""
+    ep = Episode(SimConfig(), T.ascent(25.0, seed=0))
+    ep.reset(seed=5)
+    own = ep.tracker.points.copy()
+    ep.reset(seed=5, uphill=True)
+    np.testing.assert_array_equal(own, ep.tracker.points)  # the default is the Ascent task
+    ep.reset(seed=5, constant_heading=True, heading_rad=0.0)
+    line = ep.tracker.points
+    assert len(line) != 6 and np.allclose(line[:, 1], line[0, 1])  # straight along +x
+    ep.reset(seed=5, uphill=False)
+    assert len(ep.tracker.points) != 6  # the meander
+    flat = Episode(SimConfig(), T.flat())
+    flat.reset(seed=5)
+    meander = flat.tracker.points.copy()
+    flat.reset(seed=5, uphill=False)
+    np.testing.assert_array_equal(meander, flat.tracker.points)
+
+
 def test_a_reset_that_blows_up_on_rough_places_the_robot_again():
     """Issue 18: seed 10,000,024 (the 25th rollout of a Rough/Fast training's first iteration)
     drops the robot where forming its start shape blows the state up (50 m/s); the reset draws
