@@ -29,7 +29,7 @@ README = (ROOT / "README.md").read_text()
 SHORT = (
     "-m onboard.bus.codec",
     "--help",
-    "-m sim.render --terrain rough",
+    "-m sim.render --terrain rough --out",  # the 10 s default; the 100 s policy GIF only parses
 )
 
 
