@@ -94,5 +94,12 @@ def test_make_demo_prints_the_readme_line(scratch: Path) -> None:
         timeout=600,
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert r.stdout.strip().splitlines()[-1] == shown.group(1)
+    line = r.stdout.strip().splitlines()[-1]
+    # the simulated run is lock-step, so every field is the README's but ``overruns``: the ticks
+    # whose computation outran their period, on the wall clock (0 idle, 1-2 on a slow or busy
+    # machine); up to 1 % of the ticks may overrun
+    same = lambda s: re.sub(r" overruns=\d+", "", s)  # noqa: E731
+    assert same(line) == same(shown.group(1)), line
+    overruns = re.search(r" overruns=(\d+)$", line)
+    assert overruns and int(overruns.group(1)) <= 6, line
     assert "WARNING" not in r.stderr, r.stderr[-2000:]
