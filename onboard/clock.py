@@ -15,7 +15,7 @@ import numpy as np
 
 from onboard.bus.codec import Decoded
 from onboard.busio import BusIO
-from onboard.constants import PID_PERIOD_S
+from onboard.constants import ID_STATE, N_MODULES, PID_PERIOD_S
 
 
 class MonotonicClock:
@@ -68,24 +68,34 @@ class BusClock:
         table = io.table
         first_new: float | None = None
         limit = time.monotonic() + (self.start_timeout_s if not self.started else 5.0)
+        check = True
         while True:
-            # wait for the modules that answered last tick; silent ones are not waited for again
-            expected = (
-                self.present if self.present is not None else np.ones(len(table.state_time), bool)
-            )
-            have = table.state_time >= t - 1e-9
-            if have.any() and first_new is None:
-                first_new = time.monotonic()
-            if self.started and np.all(have[expected]):
-                break
-            if not self.started and have.all():
-                break
+            if check:  # (only a STATE frame, or a quiet poll, can change the answer)
+                # wait for the modules that answered last tick; silent ones are not waited for
+                expected = (
+                    self.present
+                    if self.present is not None
+                    else np.ones(len(table.state_time), bool)
+                )
+                have = table.state_time >= t - 1e-9
+                if first_new is None and have.any():
+                    first_new = time.monotonic()
+                if self.started and np.all(have[expected]):
+                    break
+                if not self.started and have.all():
+                    break
             if first_new is not None and time.monotonic() - first_new > self.grace_s:
                 break  # some modules fell silent: go on with what there is
             if time.monotonic() > limit or (stop is not None and stop.is_set()):
                 break
-            io.poll(0.002)
+            msg = io.poll(0.002)
+            check = msg is None or _is_state(msg)
         io.drain()
         self.present = table.state_time >= t - 1e-9
         self.started = True
         self.t = t
+
+
+def _is_state(msg: object) -> bool:
+    fid = getattr(msg, "arbitration_id", None)
+    return isinstance(fid, int) and ID_STATE <= fid < ID_STATE + N_MODULES

@@ -139,10 +139,18 @@ class RobotOnBus:
                 wait_for_master_s,
             )
 
-    def _send(self, msg: Any) -> None:
-        msg.timestamp = self.time_s
-        self.bus.send(msg)
-        self.frames_sent += 1
+    def _send_all(self, msgs: list[Any]) -> None:
+        """Send a period's frames in order, stamped with simulated time; in one write where the
+        bus can (``TcpHubBus.send_many``: one wake-up of the hub instead of one per frame)."""
+        for msg in msgs:
+            msg.timestamp = self.time_s
+        send_many = getattr(self.bus, "send_many", None)
+        if send_many is not None:
+            send_many(msgs)
+        else:
+            for msg in msgs:
+                self.bus.send(msg)
+        self.frames_sent += len(msgs)
 
     def publish(self) -> None:
         s = self.episode.last
@@ -156,21 +164,22 @@ class RobotOnBus:
             status |= STATUS_HB_LOST
         status[fw.take_status()] |= STATUS_REJECTED
         c = self.period & 0xFF
+        live = [m for m in range(N_MODULES) if m not in self.silent]
+        frames = []
         if self.period % IMU_EVERY == 0:
-            for m in range(N_MODULES):
-                if m not in self.silent:
-                    self._send(codec.encode_accel(m, s.sensors.accel_m_s2[m], c))
-                    self._send(codec.encode_gyro(m, s.sensors.gyro_rad_s[m], c))
+            accel, gyro = s.sensors.accel_m_s2, s.sensors.gyro_rad_s
+            for m in live:
+                frames.append(codec.encode_accel(m, accel[m], c))
+                frames.append(codec.encode_gyro(m, gyro[m], c))
         if self.bench:
             sigma = self.episode.noise.encoder_sigma_rad
             enc = self.theta + self._rng.normal(scale=sigma, size=N_MODULES)
         else:
             enc = s.sensors.encoder_rad  # true spool angle of the actual rest length, plus noise
-        for m in range(N_MODULES):
-            if m not in self.silent:
-                self._send(
-                    codec.encode_state(m, float(enc[m]), float(self.omega[m]), int(status[m]), c)
-                )
+        enc_l, omega_l, status_l = enc.tolist(), self.omega.tolist(), status.tolist()
+        for m in live:
+            frames.append(codec.encode_state(m, enc_l[m], omega_l[m], status_l[m], c))
+        self._send_all(frames)
 
     def take(self, msg: Any) -> bool:
         """Apply one received frame (``sim.module_firmware``); True for an accepted MOTOR_CMD."""

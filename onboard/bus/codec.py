@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
@@ -110,7 +111,8 @@ def decode(msg: Any) -> Decoded | BadFrame:
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
-    return float(min(max(x, lo), hi)) if np.isfinite(x) else 0.0
+    x = float(x)
+    return min(max(x, lo), hi) if math.isfinite(x) else 0.0
 
 
 # --- onboard side ----------------------------------------------------------------------------
@@ -227,21 +229,25 @@ def encode_estop(active: bool, source: int = 0, counter: int = 0, release_all: b
 # --- module side (the simulated robot, bench tools) ---------------------------------------------
 
 
+# the STATE frame's status bits: (signal, flag value), plain ints (enum arithmetic is slow and
+# the simulated robot encodes 1,200 of these frames a second)
+_STATUS_BITS = tuple((name, int(flag)) for name, flag in STATUS_SIGNALS.items())
+
+
 def encode_state(
     module: int, angle_rad: float, velocity_rad_s: float, status: int, counter: int
 ) -> Any:
     fid = ID_STATE + module
-    return _frame(
-        fid,
-        _by_id()[fid][2].encode(
-            {
-                "encoder_angle": _clip(angle_rad, -214748.0, 214748.0),
-                "motor_velocity": _clip(velocity_rad_s, -327.67, 327.67),
-                **{name: int(bool(status & flag)) for name, flag in STATUS_SIGNALS.items()},
-                "counter": counter & 0xFF,
-            }
-        ),
-    )
+    status = int(status)
+    values = {
+        "encoder_angle": _clip(angle_rad, -214748.0, 214748.0),
+        "motor_velocity": _clip(velocity_rad_s, -327.67, 327.67),
+        "counter": counter & 0xFF,
+    }
+    for name, flag in _STATUS_BITS:
+        values[name] = 1 if status & flag else 0
+    # every value is in its signal's range by construction (clipped, bits, masked counter)
+    return _frame(fid, _by_id()[fid][2].encode(values, strict=False))
 
 
 def _encode_vector(fid: int, names: str, v: np.ndarray, limit: float, counter: int) -> Any:

@@ -182,7 +182,14 @@ def test_a_typo_is_caught_against_the_commanded_angle_and_undo_takes_back(tmp_pa
     ]
     assert "took back module 04's" in text
     assert text.count("(id length.p1.r0.m04)") == 2
-    assert text.count("(id length.p0.r1.m07)") == 2 and "25 mm from the" in text
+    assert text.count("(id length.p0.r1.m07)") == 2
+    # refused between its two prompts, by about the misread (the fit's prediction and the
+    # encoder's noise move it by a few mm; the noise drawn depends on how many 20 ms periods
+    # pass while the technician answers, which is wall-clock time)
+    first = text.index("(id length.p0.r1.m07)")
+    between = text[first : text.index("(id length.p0.r1.m07)", first + 1)]
+    off = re.search(r"(\d+) mm from the \d+ mm this spool should show", between)
+    assert off and 20 <= int(off.group(1)) <= 30, between
     assert tech.answered == 144 + 2  # module 4 (taken back) and module 7 (refused) once more
     assert "REFUSED" not in text
 
