@@ -68,15 +68,13 @@ class BusClock:
         table = io.table
         first_new: float | None = None
         limit = time.monotonic() + (self.start_timeout_s if not self.started else 5.0)
+        # wait for the modules that answered last tick; silent ones are not waited for again
+        expected = (
+            self.present if self.present is not None else np.ones(len(table.state_time), bool)
+        )
         check = True
         while True:
             if check:  # (only a STATE frame, or a quiet poll, can change the answer)
-                # wait for the modules that answered last tick; silent ones are not waited for
-                expected = (
-                    self.present
-                    if self.present is not None
-                    else np.ones(len(table.state_time), bool)
-                )
                 have = table.state_time >= t - 1e-9
                 if first_new is None and have.any():
                     first_new = time.monotonic()
