@@ -212,6 +212,24 @@ class Physics:
         # another trial (6 cm at the end of a reset, issue 18); about 50 ms on the Rough mesh
         self.world.getConstraintSolver().setCollisionDetector(self._detector())
 
+    def snapshot(self) -> np.ndarray:
+        """The whole dynamic state as one array (generalised positions and velocities, rest
+        lengths, targets, tensions, forces), for ``restore``."""
+        gpos, gvel = self.generalized()
+        return np.concatenate([gpos, gvel, self._buf])
+
+    def restore(self, state: np.ndarray) -> None:
+        """Put back a ``snapshot``. The clock keeps running, and the collision detector is a
+        fresh one (as ``set_state`` makes), so Bullet's contact manifolds are not restored:
+        stepping on from a restored state reproduces the original only to within that."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (72 + len(self._buf),) or not np.all(np.isfinite(state)):
+            raise ConfigError(f"a snapshot is {72 + len(self._buf)} finite numbers")
+        self.skeleton.setPositions(state[:36])
+        self.skeleton.setVelocities(state[36:72])
+        self._buf[:] = state[72:]
+        self.world.getConstraintSolver().setCollisionDetector(self._detector())
+
     def generalized(self) -> tuple[np.ndarray, np.ndarray]:
         return self.skeleton.getPositions(), self.skeleton.getVelocities()
 

@@ -37,11 +37,31 @@ def test_all_subspaces(rollouts):
         "bottom3+vel": 21,
         "lower6+vel": 39,
         "all12+vel": 75,
+        "bottom3+rest": 36,
+        "all12+rest": 63,
     }
     for sub in SUBSPACES:
         assert reduce_rollouts(rollouts[:1], sub).x.shape[1] == dims[sub]
     with pytest.raises(ValueError):
         reduce_rollouts(rollouts, "cables")
+
+
+def test_the_rest_subspace_appends_the_rest_lengths_in_the_frames_cable_order(rollouts):
+    from onboard.robot.remap import reduce_cables, restore_cables, select
+    from toolchain.gps.reduce import reduced_state
+
+    r = rollouts[0]
+    s = reduce_rollouts(rollouts[:1], "bottom3+rest")
+    plain = reduce_rollouts(rollouts[:1], "bottom3")
+    assert np.array_equal(s.x[:, :12], plain.x) and np.array_equal(s.x_next[:, :12], plain.x_next)
+    for t in (0, 17, r.steps - 1):
+        h = select(r.node_pos[t], r.goal[t])
+        # each slot holds the rest length of the physical cable that slot's action commands
+        phys = reduce_cables(np.arange(24), h)  # the physical cable of each slot
+        assert np.array_equal(restore_cables(s.u[t], h)[phys], s.u[t])
+        assert np.allclose(s.x[t, 12:], r.rest[t][phys] / 1.94)
+    with pytest.raises(ValueError, match="rest lengths"):
+        reduced_state(r.node_pos[0], r.node_vel[0], h, "bottom3+rest")
 
 
 def test_symmetry_off_ablation_keeps_the_applied_physical_actions(rollouts):

@@ -15,7 +15,7 @@ import numpy as np
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.schema import Count, NonNegative, NonNegInt, Positive
 from toolchain.gps.lingauss import condition
-from toolchain.gps.lqg import solve_eta
+from toolchain.gps.lqg import Policy, solve_eta
 from toolchain.gps.reduce import Samples
 
 
@@ -164,6 +164,7 @@ class Chunk:
     K_bar: np.ndarray | None = None  # [r, du, dx] ("gmm" sampling policy)
     k_bar: np.ndarray | None = None  # [r, du]
     S_bar: np.ndarray | None = None  # [r, du, du]
+    keep_policy: bool = False  # return the whole local policy (``ChunkResult.policy``)
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,6 +176,7 @@ class ChunkResult:
     cost_sampling: np.ndarray  # [m] expected cost per step under the sampling policy (models)
     cost_new: np.ndarray  # [m] ... under the improved policy
     regularised: int
+    policy: Policy | None = None  # the improved local policy, when the chunk kept it
 
 
 def _expected_cost(
@@ -190,7 +192,7 @@ def _expected_cost(
 
 def solve_chunk(ch: Chunk) -> ChunkResult:
     """Solve one chunk's sub-trajectories (``solve_eta``) and take the improved actions."""
-    from toolchain.gps.lqg import Policy, forward
+    from toolchain.gps.lqg import forward
 
     cfg = ch.cfg
     F, f, dyn = ch.F[ch.rows], ch.f[ch.rows], ch.dyn[ch.rows]
@@ -226,6 +228,7 @@ def solve_chunk(ch: Chunk) -> ChunkResult:
         _expected_cost(mus_bar, covs_bar, g, cfg),
         _expected_cost(mus, covs, g, cfg),
         pol.regularised,
+        pol if ch.keep_policy else None,
     )
 
 
@@ -237,6 +240,11 @@ class Improvement:
     u_star: np.ndarray  # [m, 24] improved actions (reduced, units of b)
     precision: np.ndarray  # [m, 24, 24] Sigma_pi^-1 at each start
     stats: dict[str, float]
+    cost_sampling: np.ndarray | None = None  # [m] predicted cost per step, sampling policy
+    cost_new: np.ndarray | None = None  # [m] ... improved policy
+    # with ``keep_policy``: the improved local policies u_t = K_t x_t + k_t + N(0, cov_t) of
+    # each start's sub-trajectory, K [m, T, 24, dx], k [m, T, 24], cov [m, T, 24, 24]
+    policy: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def improve(
@@ -247,6 +255,8 @@ def improve(
     workers: int = 1,
     chunk_points: int = 1000,
     eta0: float = 0.03,
+    starts: np.ndarray | None = None,
+    keep_policy: bool = False,
 ) -> Improvement:
     """Improved actions u* for every point that starts a full sub-trajectory (or a random
     ``max_points`` of them, seeded by ``cfg.seed``).
@@ -257,10 +267,18 @@ def improve(
     (the last iteration's median is a good one). The statistics include the expected cost per
     step under the local models for the sampling and the improved policies (the predicted
     improvement an adaptive step size compares with the next iteration's actual one).
+    ``starts``: these start points (each must start a full sub-trajectory) instead;
+    ``keep_policy``: also return each start's whole improved local policy
+    (``Improvement.policy``; ``toolchain.realise`` runs them in the simulator).
     """
     du = samples.u.shape[1]
     T = cfg.t_sub
-    starts = sub_trajectory_starts(samples, T)
+    if starts is not None:
+        starts = np.asarray(starts, dtype=np.int64)
+        if np.setdiff1d(starts, sub_trajectory_starts(samples, T)).size:
+            raise ValueError(f"every start must begin {T} consecutive steps of one rollout")
+    else:
+        starts = sub_trajectory_starts(samples, T)
     if max_points is not None and starts.size > max_points:
         rng = np.random.default_rng(cfg.seed)
         starts = np.sort(rng.choice(starts, max_points, replace=False))
@@ -286,7 +304,10 @@ def improve(
                 samples.x[st[:, 0]],
                 cfg,
                 eta0,
-                *bar,
+                K_bar=bar[0],
+                k_bar=bar[1],
+                S_bar=bar[2],
+                keep_policy=keep_policy,
             )  # fmt: skip
         )
     from toolchain.pool import map_plain
@@ -306,4 +327,20 @@ def improve(
         "step_kl": cfg.step_kl,
     }
     precision = np.concatenate([r.precision for r in results])
-    return Improvement(starts, u_star, precision, stats)
+    policy = None
+    if keep_policy:
+        kept = [r.policy for r in results if r.policy is not None]
+        policy = (
+            np.concatenate([p.K for p in kept]),
+            np.concatenate([p.k for p in kept]),
+            np.concatenate([p.cov for p in kept]),
+        )
+    return Improvement(
+        starts,
+        u_star,
+        precision,
+        stats,
+        np.concatenate([r.cost_sampling for r in results]),
+        np.concatenate([r.cost_new for r in results]),
+        policy,
+    )

@@ -4,7 +4,9 @@ Every step t of a rollout becomes one sample (x_t, u_t, x'_t) in the reduced fra
 
 * x: the dimension-reduced state x-breve — the CoM velocity followed by the CoM-relative positions of
   a node subset (Sec. 6.4: ``bottom3`` = the bottom triangle's nodes, ``lower6``, ``all12``; ``+vel``
-  appends those nodes' velocities), all in the frame of step t;
+  appends those nodes' velocities, ``+rest`` the 24 cables' rest lengths in units of b, in the
+  frame's cable order: the actuators' state, which the paper's "nodes+cables" adds, Fig. 16),
+  all in the frame of step t;
 * u: the reduced action actually applied at t (units of b);
 * x': the same quantities at t + 1, in the frame chosen at t + 1 (across a frame change this is
   what the class's model has to learn, Fig. 12);
@@ -20,11 +22,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from onboard.constants import BAR_LENGTH_M
-from onboard.robot.remap import Remap, reduce_node_vectors, reduce_positions
+from onboard.robot.remap import Remap, reduce_cables, reduce_node_vectors, reduce_positions
 from onboard.robot.topology import DELTA, reference_face, topology
 from toolchain.rollout import Rollout
 
-SUBSPACES = ("bottom3", "lower6", "all12", "bottom3+vel", "lower6+vel", "all12+vel")
+SUBSPACES = (
+    "bottom3",
+    "lower6",
+    "all12",
+    "bottom3+vel",
+    "lower6+vel",
+    "all12+vel",
+    "bottom3+rest",
+    "all12+rest",
+)
 
 
 def _node_subset(kind: str, face_type: int) -> np.ndarray:
@@ -42,13 +53,25 @@ def _node_subset(kind: str, face_type: int) -> np.ndarray:
     return np.argsort(q[:, 2])[:6]
 
 
-def reduced_state(q: np.ndarray, v: np.ndarray, h: Remap, subspace: str) -> np.ndarray:
-    """x-breve for node positions/velocities ``[12, 3]`` in frame ``h``."""
+def reduced_state(
+    q: np.ndarray,
+    v: np.ndarray,
+    h: Remap,
+    subspace: str,
+    rest_m: np.ndarray | None = None,
+    bar_length_m: float = BAR_LENGTH_M,
+) -> np.ndarray:
+    """x-breve for node positions/velocities ``[12, 3]`` in frame ``h`` (a ``+rest`` subspace
+    also needs the rest lengths ``[24]``, m, in physical cable order)."""
     nodes = _node_subset(subspace, h.face_type)
     com_vel = h.A @ v.mean(axis=0)
     parts = [com_vel, reduce_positions(q, h)[nodes].ravel()]
     if subspace.endswith("+vel"):
         parts.append(reduce_node_vectors(v, h)[nodes].ravel())
+    if subspace.endswith("+rest"):
+        if rest_m is None:
+            raise ValueError(f"the {subspace!r} state needs the rest lengths")
+        parts.append(reduce_cables(np.asarray(rest_m) / bar_length_m, h))
     return np.concatenate(parts)
 
 
@@ -102,8 +125,14 @@ def reduce_rollouts(
         ]
         for t in range(r.steps):
             h, h1 = frames[t], frames[t + 1]
-            xs.append(reduced_state(r.node_pos[t], r.node_vel[t], h, subspace))
-            xn.append(reduced_state(r.node_pos[t + 1], r.node_vel[t + 1], h1, subspace))
+            xs.append(
+                reduced_state(r.node_pos[t], r.node_vel[t], h, subspace, r.rest[t], bar_length_m)
+            )
+            xn.append(
+                reduced_state(
+                    r.node_pos[t + 1], r.node_vel[t + 1], h1, subspace, r.rest[t + 1], bar_length_m
+                )
+            )
             if r.policy_frames is not None:  # onboard sensing: the frame the service chose
                 was = r.policy_frames[t]
                 same = was.j == h.j

@@ -17,9 +17,9 @@ from onboard.constants import BAR_LENGTH_M
 from onboard.robot.layout import build_observation
 from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
 from onboard.schema import Count, NonNegInt, Positive
-from toolchain.gps.cstep import CStepConfig, fit_class_gmms, improve, step_cost
+from toolchain.gps.cstep import CStepConfig, Improvement, fit_class_gmms, improve, step_cost
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
-from toolchain.gps.reduce import SUBSPACES, reduce_rollouts
+from toolchain.gps.reduce import SUBSPACES, Samples, reduce_rollouts
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import Rollout, collect
 
@@ -168,6 +168,66 @@ def adapted_step(prev: dict[str, float] | None, cost: float, cfg: GpsConfig) -> 
     return float(np.clip(prev.get("step_kl", base) * mult, cfg.step_kl_min, cfg.step_kl_max))
 
 
+def s_step_pairs(
+    rollouts: list[Rollout], samples: Samples, imp: Improvement, cfg: GpsConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, float]:
+    """The S-step's training pairs from a C-step's improvement ``imp`` (``cstep.Improvement``)
+    of ``samples`` (``reduce.Samples`` of ``rollouts``): each start's observation and improved
+    action, with its normalised precision (``s_step_weighting = "precision"``), written in the
+    frame the policy saw, plus the SameTri/NeighborTri duplicates. Returns (y, u, precision or
+    None, how many pairs onboard sensing saw in another frame)."""
+    idx, u_star = imp.starts, imp.u_star
+    y, u = samples.obs[idx], u_star
+    lam = None
+    if cfg.s_step_weighting == "precision":  # normalised: a mean eigenvalue of 1
+        lam = imp.precision / np.mean(np.trace(imp.precision, axis1=1, axis2=2) / 24.0)
+    onboard_pairs = 0.0
+    if samples.obs_perm is not None and samples.observed is not None and len(idx):
+        # the S-step maps what the service saw to the improved action, written in the frame
+        # the service chose (the same physical cables as the C-step's action in the true frame)
+        y, u, lam_fit, onboard_pairs = to_observed_frames(
+            y, u, lam, samples.obs_perm[idx], samples.observed[idx]
+        )
+    else:
+        lam_fit = lam
+    if (cfg.same_tri or cfg.neighbor_tri) and cfg.symmetry and len(idx):
+        y2, u2, lam2 = duplicates(
+            rollouts, samples.rollout[idx], samples.step[idx], u_star, lam,
+            same=cfg.same_tri, neighbor=cfg.neighbor_tri,
+        )  # fmt: skip
+        # (in the true state's frames: the other frames of the true bottom triangle)
+        y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
+        if lam_fit is not None and lam2 is not None:
+            lam_fit = np.concatenate([lam_fit, lam2])
+    return y, u, lam_fit, onboard_pairs
+
+
+def s_step(
+    net: PolicyNet | None,
+    before: dict[str, Any] | None,
+    y: np.ndarray,
+    u: np.ndarray,
+    lam: np.ndarray | None,
+    cfg: GpsConfig,
+    it: int,
+) -> tuple[PolicyNet, list[float]]:
+    """Fit ``net`` (None: a new network, normalised on ``y``) to the pairs, warm-started, then
+    blend it back toward the weights ``before`` (``s_step_blend``; None: no blend). Returns the
+    network and the loss of each epoch."""
+    if net is None:
+        import torch
+
+        torch.manual_seed(cfg.seed)  # the initial weights: a resumed run repeats them
+        net = PolicyNet()
+        net.set_normalisation(y)
+    losses = train(
+        net, y, u, lam, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it)
+    )
+    if before is not None:
+        blend_weights(net, before, cfg.s_step_blend)
+    return net, losses
+
+
 def iteration(
     world: WorldSpec,
     net: PolicyNet | None,
@@ -219,41 +279,10 @@ def iteration(
         workers=workers or default_workers(),
         eta0=float(prev.get("eta_median", 0.03)) if prev else 0.03,
     )
-    idx, u_star, stats = imp.starts, imp.u_star, imp.stats
+    stats = imp.stats
     t2 = time.perf_counter()
-    y, u = samples.obs[idx], u_star
-    lam = None
-    if cfg.s_step_weighting == "precision":  # normalised: a mean eigenvalue of 1
-        lam = imp.precision / np.mean(np.trace(imp.precision, axis1=1, axis2=2) / 24.0)
-    onboard_pairs = 0.0
-    if samples.obs_perm is not None and samples.observed is not None and len(idx):
-        # the S-step maps what the service saw to the improved action, written in the frame
-        # the service chose (the same physical cables as the C-step's action in the true frame)
-        y, u, lam_fit, onboard_pairs = to_observed_frames(
-            y, u, lam, samples.obs_perm[idx], samples.observed[idx]
-        )
-    else:
-        lam_fit = lam
-    if (cfg.same_tri or cfg.neighbor_tri) and cfg.symmetry and len(idx):
-        y2, u2, lam2 = duplicates(
-            rollouts, samples.rollout[idx], samples.step[idx], u_star, lam,
-            same=cfg.same_tri, neighbor=cfg.neighbor_tri,
-        )  # fmt: skip
-        # (in the true state's frames: the other frames of the true bottom triangle)
-        y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
-        if lam_fit is not None and lam2 is not None:
-            lam_fit = np.concatenate([lam_fit, lam2])
-    if net is None:
-        import torch
-
-        torch.manual_seed(cfg.seed)  # the initial weights: a resumed run repeats them
-        net = PolicyNet()
-        net.set_normalisation(y)
-    losses = train(
-        net, y, u, lam_fit, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it)
-    )
-    if before is not None:
-        blend_weights(net, before, cfg.s_step_blend)
+    y, u, lam_fit, onboard_pairs = s_step_pairs(rollouts, samples, imp, cfg)
+    net, losses = s_step(net, before, y, u, lam_fit, cfg, it)
     t3 = time.perf_counter()
     metrics = {
         "iteration": it,

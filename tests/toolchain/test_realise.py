@@ -1,0 +1,49 @@
+"""toolchain.realise: the C-step's improved controllers run in the simulator from restored states."""
+
+import json
+
+import numpy as np
+import pytest
+
+from sim.errors import ConfigError
+from toolchain.pool import WorldSpec
+from toolchain.realise import CONTROLLERS, main
+
+
+def test_a_restored_state_replays_the_recorded_actions_exactly_and_every_controller_runs(tmp_path):
+    rc = main(
+        [
+            "--config", "configs/ablation/fast-blend.toml",
+            "--policy", "results/train/fast-blend/policy-010.onnx",
+            "--rollouts", "3", "--steps", "30", "--points", "4", "--workers", "1",
+            "--step-kl", "3", "1", "--s-step", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    out = json.loads((tmp_path / "results.json").read_text())
+    assert out["variants"][0]["points"] == 4
+    # on Flat a restore puts back everything the next steps depend on: the same actions give the
+    # recorded trajectory's cost (the method's check; a lost rest length or velocity breaks it)
+    assert out["variants"][0]["replay_abs_diff"]["mean"] < 1e-6
+    assert out["variants"][0]["recorded"]["mean"] > 0
+    v = out["variants"][0]
+    assert v["forward"]["replay"]["mean"] == pytest.approx(v["recorded_forward"]["mean"], abs=1e-9)
+    for kind in CONTROLLERS:  # "fitted" too: the S-step ran
+        assert np.isfinite(v["realised"][kind]["mean"]) and np.isfinite(v["forward"][kind]["mean"])
+    # the second KL step's C-step ran from the same start points
+    a, b = out["variants"]
+    assert (a["step_kl"], b["step_kl"]) == (3.0, 1.0)
+    assert a["recorded"] == b["recorded"] and a["replay_abs_diff"] == b["replay_abs_diff"]
+    assert out["command"].startswith("python -m toolchain.realise --config")
+
+
+def test_restore_refuses_a_snapshot_of_the_wrong_size():
+    ep = WorldSpec().build()
+    state = ep.physics.snapshot()
+    ep.physics.restore(state)
+    with pytest.raises(ConfigError):
+        ep.physics.restore(state[:-1])
+    bad = state.copy()
+    bad[0] = np.nan
+    with pytest.raises(ConfigError):
+        ep.physics.restore(bad)

@@ -1,0 +1,416 @@
+"""Does the simulator realise what the C-step predicts? (issue 16's "where does the gap come from")
+
+Every C-step's local models predict that its improved controllers halve the cost per step, and the
+next iteration's rollouts never show it. Either the local models are wrong (the improved
+controllers do not do in the simulator what the models say), or the models are right and the
+S-step loses the improvement when it fits the network. This tells the two apart:
+
+1. collect rollouts of a policy exactly as a training iteration does (the same smooth exploration
+   noise), keeping the simulator's whole state before every control step (``Physics.snapshot``);
+2. run the C-step on them (reduction, class GMMs, LQG under the KL step) with the run's settings,
+   keeping every start point's whole improved local controller ``u_t = K_t x_t + k_t + N(0, S_t)``;
+3. put the simulator back at a random sample of start points (``Physics.restore``) and run the
+   sub-trajectory's ``t_sub`` control steps under each of
+
+   * ``replay``: the recorded actions (the policy plus its noise). Its cost is the recorded one up to
+     what a restore cannot put back (Bullet's contact manifolds): the check of the method;
+   * ``improved``: the improved local controller, with its noise: what ``predicted_cost_new`` is
+     a prediction of;
+   * ``improved-mean``: the same without noise;
+   * ``policy``: the network itself, without noise;
+   * ``fitted`` (with ``--s-step``): the network after the S-step a training iteration would
+     make from this C-step (all start points, the run's pairs, weighting, duplicates, epochs and
+     blend), without noise: whether the network keeps what the improved controllers gain.
+
+Each run's cost per step is Eq. 15 in the recorded trajectory's reduced frames (the C-step's own
+measure; the frame at each step is the one the recorded rollout had there, which is the frame the
+local model of that step is written in), next to the models' predictions for the sampling and
+the improved controllers. ``python -m toolchain.realise --help``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.constants import REST_MAX_B, REST_MIN_B
+from onboard.robot.layout import act, action_to_rest_lengths
+from onboard.robot.remap import Remap
+from sim.errors import SimulationDiverged
+from toolchain.controllers import ReducedController, frame
+from toolchain.gps.cstep import CStepConfig, improve
+from toolchain.gps.reduce import reduced_state
+from toolchain.gps.train import GpsConfig
+from toolchain.rollout import Rollout, collect
+
+CONTROLLERS = ("replay", "improved", "improved-mean", "policy", "fitted")
+
+
+class _Snapshotting:
+    """A controller that keeps the simulator's state before each of its decisions."""
+
+    def __init__(self, inner: ReducedController, physics: Any) -> None:
+        self.inner, self.physics = inner, physics
+        self.states: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.states.clear()
+
+    def decide(self, step: Any, goal_dir: np.ndarray) -> Any:
+        self.states.append(self.physics.snapshot())
+        return self.inner.decide(step, goal_dir)
+
+
+def collect_with_states(ep: Any, blob: bytes, seed: int, steps: int) -> tuple[Rollout, np.ndarray]:
+    """A training rollout of the policy ONNX ``blob`` and the state before each step."""
+    from onboard.bundle import onnx_policy
+
+    ctrl = _Snapshotting(ReducedController(onnx_policy(blob), ep.cfg.robot.b), ep.physics)
+    r = collect(ep, ctrl, seed, steps)  # type: ignore[arg-type]  # duck-typed controller
+    return r, np.array(ctrl.states[: r.steps])
+
+
+@dataclass(frozen=True, eq=False)
+class Job:
+    """One start point's sub-trajectory, picklable for a worker."""
+
+    state: np.ndarray  # the simulator's state at the start
+    node_pos: np.ndarray  # [T + 1, 12, 3] recorded (for the recorded frames)
+    goal: np.ndarray  # [T + 1, 2] recorded world commanded direction
+    action: np.ndarray  # [T, 24] recorded (policy + noise)
+    K: np.ndarray  # [T, 24, dx]
+    k: np.ndarray  # [T, 24]
+    cov: np.ndarray  # [T, 24, 24]
+    blob: bytes  # the policy ONNX
+    subspace: str
+    cstep: CStepConfig
+    seed: int
+    fitted: bytes | None = None  # the network after the S-step (ONNX), or None
+
+
+def _run(ep: Any, job: Job, kind: str, frames: list[Remap], policy: Any) -> tuple[float, float]:
+    """Cost per step of ``kind`` over the sub-trajectory from the restored start, and the CoM's
+    mean speed along the commanded direction, m/s (nan: the simulation diverged)."""
+    from toolchain.gps.cstep import step_cost
+
+    ph, b = ep.physics, ep.cfg.robot.b
+    ph.restore(job.state)
+    rng = np.random.default_rng(job.seed)
+    T = len(job.action)
+    costs, forward = [], []
+    for t in range(T):
+        q, v = ph.nodes()
+        h = frames[t]
+        if kind == "replay":
+            u = job.action[t]
+        elif kind in ("policy", "fitted"):
+            omega = ph.generalized()[1].reshape(6, 6)[:, :3]
+            h = frame(q, job.goal[t])
+            u = act(policy, h, ph.rest_m.copy(), omega, job.goal[t], b)[1]
+        else:
+            x = reduced_state(q, v, h, job.subspace, ph.rest_m.copy(), b)
+            u = job.K[t] @ x + job.k[t]
+            if kind == "improved":
+                w, V = np.linalg.eigh(0.5 * (job.cov[t] + job.cov[t].T))
+                u = u + V @ (np.sqrt(np.clip(w, 0.0, None)) * rng.normal(size=len(u)))
+        u = np.clip(u, REST_MIN_B, REST_MAX_B)
+        try:
+            ph.step(action_to_rest_lengths(u, h, b))
+        except SimulationDiverged:
+            return float("nan"), float("nan")
+        q1, v1 = ph.nodes()
+        x1 = reduced_state(q1, v1, frames[t + 1], job.subspace, ph.rest_m.copy(), b)
+        g = frames[t].reduce_direction(job.goal[t])
+        costs.append(float(step_cost(x1[None], g[None], job.cstep)[0]))
+        forward.append(float(v1.mean(axis=0)[:2] @ job.goal[t]))
+    return float(np.mean(costs)), float(np.mean(forward))
+
+
+def realise(ep: Any, job: Job) -> dict[str, float]:
+    """Every controller of ``CONTROLLERS`` from one start point."""
+    from onboard.bundle import onnx_policy
+
+    frames = [frame(job.node_pos[t], job.goal[t]) for t in range(len(job.node_pos))]
+    policy = onnx_policy(job.blob)
+    fitted = onnx_policy(job.fitted) if job.fitted is not None else None
+    out = {}
+    for kind in CONTROLLERS:
+        if kind != "fitted" or fitted is not None:
+            pol = fitted if kind == "fitted" else policy
+            out[kind], out[f"{kind}/forward"] = _run(ep, job, kind, frames, pol)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m toolchain.realise",
+        description=(
+            "Run the C-step's improved local controllers in the simulator and compare their "
+            "cost with the local models' prediction (module docstring). One set of rollouts; "
+            "every combination of --subspace and --step-kl is a C-step on it, run from the "
+            "same start points."
+        ),
+    )
+    ap.add_argument("--config", required=True, help="the run's experiment TOML (C-step settings)")
+    ap.add_argument("--policy", required=True, help="the policy ONNX whose rollouts are improved")
+    ap.add_argument("--rollouts", type=int, default=None, help="default: the config's")
+    ap.add_argument("--steps", type=int, default=None, help="default: the config's")
+    ap.add_argument("--points", type=int, default=200, help="start points run in the simulator")
+    ap.add_argument("--seed", type=int, default=20_000_000, help="first rollout seed")
+    ap.add_argument(
+        "--subspace", nargs="+", default=None, help="the C-step's dynamics state (config's)"
+    )
+    ap.add_argument("--step-kl", type=float, nargs="+", default=None, help="KL step (config's)")
+    ap.add_argument(
+        "--v-star", type=float, nargs="+", default=None, help="the cost's v*, m/s (config's)"
+    )
+    ap.add_argument(
+        "--s-step",
+        action="store_true",
+        help="also run the network after the S-step this C-step gives (all start points)",
+    )
+    ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--out", type=Path, default=None, help="write results.json here")
+    a = ap.parse_args(argv)
+
+    from toolchain.gps.run import parse_experiment, world_spec
+    from toolchain.pool import default_workers, run_parallel
+
+    exp = parse_experiment(Path(a.config).read_text(), a.config)
+    cfg = exp.gps
+    blob = Path(a.policy).read_bytes()
+    n, steps = a.rollouts or cfg.rollouts, a.steps or cfg.steps
+    workers = a.workers or default_workers()
+    world = world_spec(exp)
+    t0 = time.perf_counter()
+    args = [(blob, a.seed + i, steps) for i in range(n)]
+    got = list(run_parallel(world, collect_with_states, args, workers))
+    rollouts, states = [r for r, _ in got], [s for _, s in got]
+    rollout_s = time.perf_counter() - t0
+    variants = []
+    for sub in a.subspace or [cfg.subspace]:
+        for kl in a.step_kl or [cfg.cstep.step_kl]:
+            for vs in a.v_star or [cfg.cstep.v_star_m_s]:
+                ccfg = dataclasses.replace(cfg.cstep, step_kl=kl, v_star_m_s=vs)
+                gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg)
+                fit = a.policy if a.s_step else None
+                v = _variant(world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit)
+                print(table(v), flush=True)
+                variants.append(v)
+    cmd = " ".join(sys.argv[1:] if argv is None else argv)
+    out = {
+        "command": f"python -m toolchain.realise {cmd}",
+        "config": a.config,
+        "policy": a.policy,
+        "rollouts": n,
+        "steps": steps,
+        "seed": a.seed,
+        "rollout_s": rollout_s,
+        "variants": variants,
+    }
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "results.json").write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+def _variant(
+    world: Any,
+    rollouts: list[Rollout],
+    states: list[np.ndarray],
+    blob: bytes,
+    cfg: GpsConfig,
+    points: int,
+    seed: int,
+    workers: int,
+    s_step_from: str | None = None,
+) -> dict[str, Any]:
+    """One C-step on the rollouts, and its improved controllers run from ``points`` starts (the
+    same ones for every variant: they depend on ``seed`` and the rollouts only). With
+    ``s_step_from`` (the policy ONNX the rollouts ran), also the S-step's network."""
+    from toolchain.gps.cstep import fit_class_gmms, step_cost, sub_trajectory_starts
+    from toolchain.gps.reduce import reduce_rollouts
+    from toolchain.pool import run_parallel
+
+    subspace, ccfg = cfg.subspace, cfg.cstep
+    t0 = time.perf_counter()
+    samples = reduce_rollouts(rollouts, subspace)
+    gmms = fit_class_gmms(samples, ccfg)
+    fitted, s_step_s = None, 0.0
+    if s_step_from is not None:
+        t_fit = time.perf_counter()
+        fitted = _s_step(rollouts, samples, gmms, cfg, Path(s_step_from), workers)
+        s_step_s = time.perf_counter() - t_fit
+    T = ccfg.t_sub
+    every = sub_trajectory_starts(samples, T)
+    rng = np.random.default_rng(seed)
+    chosen = np.sort(rng.choice(every, min(points, every.size), replace=False))
+    imp = improve(samples, gmms, ccfg, workers=workers, starts=chosen, keep_policy=True)
+    assert imp.policy is not None and imp.cost_sampling is not None and imp.cost_new is not None
+    K, k, cov = imp.policy
+    t1 = time.perf_counter()
+    jobs, recorded, recorded_fwd = [], [], []
+    for i, s in enumerate(chosen):
+        r, t = int(samples.rollout[s]), int(samples.step[s])
+        ro = rollouts[r]
+        gi = [min(t + j, ro.steps - 1) for j in range(T + 1)]
+        jobs.append(
+            Job(
+                states[r][t],
+                ro.node_pos[t : t + T + 1],
+                ro.goal[gi],
+                ro.action[t : t + T],
+                K[i],
+                k[i],
+                cov[i],
+                blob,
+                subspace,
+                ccfg,
+                seed + i,
+                fitted,
+            )
+        )
+        sub = slice(s, s + T)
+        recorded.append(float(step_cost(samples.x_next[sub], samples.goal[sub], ccfg).mean()))
+        v = ro.node_vel[t + 1 : t + T + 1].mean(axis=1)[:, :2]
+        recorded_fwd.append(float(np.mean(np.sum(v * ro.goal[t : t + T], axis=1))))
+    runs = list(run_parallel(world, realise, [(j,) for j in jobs], workers))
+    out = summarise(np.array(recorded), imp.cost_sampling, imp.cost_new, runs)
+    out["recorded_forward"] = _stat(np.array(recorded_fwd))
+    out.update(
+        {
+            "subspace": subspace,
+            "points": len(chosen),
+            "t_sub": T,
+            "step_kl": ccfg.step_kl,
+            "v_star_m_s": ccfg.v_star_m_s,
+            "sample_cost": float(step_cost(samples.x_next, samples.goal, ccfg).mean()),
+            "mean_change_b": imp.stats["mean_change_b"],
+            "c_step_s": t1 - t0 - s_step_s,  # reduction, GMMs, the chosen points' LQG
+            "s_step_s": s_step_s,  # with --s-step: its C-step on all points and the fit
+            "realise_s": time.perf_counter() - t1,
+        }
+    )
+    return out
+
+
+def _s_step(
+    rollouts: list[Rollout],
+    samples: Any,
+    gmms: Any,
+    cfg: GpsConfig,
+    policy: Path,
+    workers: int,
+) -> bytes:
+    """The network a training iteration would make from these rollouts (its C-step on all
+    start points, or ``max_points``, then its S-step from ``policy``'s weights), as ONNX."""
+    from toolchain.gps.policy_net import export_onnx
+    from toolchain.gps.run import load_init
+    from toolchain.gps.train import s_step, s_step_pairs
+
+    imp = improve(samples, gmms, cfg.cstep, max_points=cfg.max_points or None, workers=workers)
+    net = load_init(policy)
+    before = None
+    if cfg.s_step_blend < 1:
+        before = {k: v.detach().clone() for k, v in net.named_parameters()}
+    y, u, lam, _ = s_step_pairs(rollouts, samples, imp, cfg)
+    net, _ = s_step(net, before, y, u, lam, cfg, 0)
+    return export_onnx(net)
+
+
+def _stat(x: np.ndarray) -> dict[str, float]:
+    """Mean and standard error of the finite values, and how many were not (diverged)."""
+    ok = np.isfinite(x)
+    m = int(ok.sum())
+    return {
+        "mean": float(x[ok].mean()) if m else float("nan"),
+        "se": float(x[ok].std() / np.sqrt(m)) if m > 1 else float("nan"),
+        "diverged": int((~ok).sum()),
+    }
+
+
+def summarise(
+    recorded: np.ndarray,
+    predicted_sampling: np.ndarray,
+    predicted_new: np.ndarray,
+    runs: list[dict[str, float]],
+) -> dict[str, Any]:
+    """Means (and standard errors) over the start points."""
+    stat = _stat
+    realised = {k: np.array([r[k] for r in runs]) for k in CONTROLLERS if k in runs[0]}
+    fwd = {k: np.array([r[f"{k}/forward"] for r in runs]) for k in realised}
+    rec = np.asarray(recorded)
+    base = realised["policy"]
+    return {
+        # paired over the start points: what each controller gains on the network itself
+        "minus_policy": {k: stat(v - base) for k, v in realised.items() if k != "policy"},
+        # the CoM's speed along the commanded direction (m/s), and its paired gain
+        "forward": {k: stat(v) for k, v in fwd.items()},
+        "forward_minus_policy": {
+            k: stat(v - fwd["policy"]) for k, v in fwd.items() if k != "policy"
+        },
+        "recorded": stat(rec),
+        "predicted_sampling": stat(np.asarray(predicted_sampling)),
+        "predicted_improved": stat(np.asarray(predicted_new)),
+        "realised": {kind: stat(v) for kind, v in realised.items()},
+        "replay_abs_diff": stat(np.abs(realised["replay"] - rec)),
+        "improved_beats_replay": float(np.nanmean(realised["improved"] < realised["replay"])),
+    }
+
+
+def table(out: dict[str, Any]) -> str:
+    """One variant as a text table: predicted and realised cost per step, and the paired
+    difference to the network's own (negative: better than the network)."""
+
+    def f(s: dict[str, float] | None) -> str:
+        if s is None:
+            return ""
+        more = f" ({s['diverged']} diverged)" if s["diverged"] else ""
+        return f"{s['mean']:.3f} ± {s['se']:.3f}{more}"
+
+    r, d, fw, fd = out["realised"], out["minus_policy"], out["forward"], out["forward_minus_policy"]
+    rows = [
+        ("sampling policy (the recorded actions)", out["predicted_sampling"], out["recorded"], None,
+         out.get("recorded_forward"), None),
+        ("  the same actions, replayed from the restored state", None, r["replay"], d["replay"],
+         fw["replay"], fd["replay"]),
+        ("improved local controller, with its noise", out["predicted_improved"], r["improved"],
+         d["improved"], fw["improved"], fd["improved"]),
+        ("improved local controller, its mean", None, r["improved-mean"], d["improved-mean"],
+         fw["improved-mean"], fd["improved-mean"]),
+        ("the policy network, no noise", None, r["policy"], None, fw["policy"], None),
+    ]  # fmt: skip
+    if "fitted" in r:
+        rows.append(
+            ("the network after the S-step, no noise", None, r["fitted"], d["fitted"],
+             fw["fitted"], fd["fitted"])
+        )  # fmt: skip
+    lines = [
+        f"{out['subspace']}, KL step {out['step_kl']}, v* {out['v_star_m_s']} m/s, t_sub"
+        f" {out['t_sub']}, {out['points']} start"
+        f" points (mean change of the action {out['mean_change_b']:.3f} b): cost per step, Eq. 15",
+        f"{'controller':54s} {'local models predict':>21s} {'simulator':>21s} {'minus network':>21s}"
+        f" {'forward (m/s)':>21s} {'minus network':>21s}",
+    ]
+    lines += [
+        f"{a:54s} {f(b):>21s} {f(c):>21s} {f(e):>21s} {f(g):>21s} {f(h):>21s}"
+        for a, b, c, e, g, h in rows
+    ]
+    lines.append(
+        f"replay vs recorded: mean |difference| {out['replay_abs_diff']['mean']:.4f}; "
+        f"improved below replay on {100 * out['improved_beats_replay']:.0f} % of the points"
+    )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
