@@ -25,7 +25,8 @@ S-step loses the improvement when it fits the network. This tells the two apart:
 Each run's cost per step is Eq. 15 in the recorded trajectory's reduced frames (the C-step's own
 measure; the frame at each step is the one the recorded rollout had there, which is the frame the
 local model of that step is written in), next to the models' predictions for the sampling and
-the improved controllers. ``python -m toolchain.realise --help``.
+the improved controllers, and the CoM's speed along the commanded direction (what the waypoint
+hits need). ``python -m toolchain.realise --help``.
 """
 
 from __future__ import annotations
@@ -155,9 +156,9 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m toolchain.realise",
         description=(
             "Run the C-step's improved local controllers in the simulator and compare their "
-            "cost with the local models' prediction (module docstring). One set of rollouts; "
-            "every combination of --subspace and --step-kl is a C-step on it, run from the "
-            "same start points."
+            "cost with the local models' prediction (docs/training.md). One set of rollouts; "
+            "every combination of --subspace, --step-kl and --v-star is a C-step on it, run "
+            "from the same start points."
         ),
     )
     ap.add_argument("--config", required=True, help="the run's experiment TOML (C-step settings)")
