@@ -183,11 +183,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write results.json here")
     a = ap.parse_args(argv)
 
+    from onboard.schema import ConfigError
     from toolchain.gps.run import parse_experiment, world_spec
     from toolchain.pool import default_workers, run_parallel
 
-    exp = parse_experiment(Path(a.config).read_text(), a.config)
+    for path in (a.config, a.policy):
+        if not Path(path).is_file():
+            ap.error(f"no such file: {path}")
+    try:
+        exp = parse_experiment(Path(a.config).read_text(), a.config)
+    except ConfigError as err:
+        ap.error(str(err))
     cfg = exp.gps
+    if cfg.rollout_sensing != "true" or not cfg.symmetry:
+        ap.error("the check runs true-state rollouts with the symmetry reduction only")
+    if a.points < 1 or (a.rollouts is not None and a.rollouts < 1):
+        ap.error("--points and --rollouts must be at least 1")
     blob = Path(a.policy).read_bytes()
     n, steps = a.rollouts or cfg.rollouts, a.steps or cfg.steps
     workers = a.workers or default_workers()

@@ -47,3 +47,17 @@ def test_restore_refuses_a_snapshot_of_the_wrong_size():
     bad[0] = np.nan
     with pytest.raises(ConfigError):
         ep.physics.restore(bad)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--config", "nope.toml", "--policy", "results/train/fast-blend/policy-010.onnx"], "no such file"),
+        (["--config", "configs/gps-flat-normal-onboard.toml", "--policy", "results/train/fast-blend/policy-010.onnx"], "true-state"),
+        (["--config", "configs/ablation/fast-blend.toml", "--policy", "results/train/fast-blend/policy-010.onnx", "--points", "0"], "at least 1"),
+    ],
+)  # fmt: skip
+def test_bad_arguments_are_one_clear_line(args, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(args)
+    assert stop.value.code == 2 and message in capsys.readouterr().err
