@@ -1,6 +1,9 @@
 """Smoke test of GPS-SyNC iterations on a tiny configuration."""
 
+import dataclasses
+
 import numpy as np
+import pytest
 
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.train import GpsConfig, iteration
@@ -15,11 +18,26 @@ def test_two_tiny_iterations_run_and_report():
         cstep=CStepConfig(t_sub=5, components=2, min_class_points=30),
     )
     net, m0 = iteration(WorldSpec(), None, 0, cfg, workers=1)
-    net, m1 = iteration(WorldSpec(), net, 1, cfg, workers=1)
+    # the second with half its rollouts noise-free (clean_rollouts)
+    net, m1 = iteration(WorldSpec(), net, 1, dataclasses.replace(cfg, clean_rollouts=2), workers=1)
     for m in (m0, m1):
         assert m["pairs"] > 100 and np.isfinite(m["sample_cost"]) and np.isfinite(m["s_step_loss"])
         assert m["points"] > 50
     print(m0, m1)
+
+
+def test_a_clean_rollout_applies_the_controllers_actions_without_noise():
+    from toolchain.gps.train import _collect
+
+    ep = WorldSpec().build()
+    u = np.full(24, 0.55)
+    u[:6] = 0.4
+    clean = _collect(ep, ("quickstep", u), 3, 15, 0.0)
+    noisy = _collect(ep, ("quickstep", u), 3, 15)
+    assert np.array_equal(clean.action, np.broadcast_to(u, clean.action.shape))
+    assert not np.allclose(noisy.action, u)
+    with pytest.raises(ValueError, match="clean_rollouts"):
+        GpsConfig(rollouts=4, clean_rollouts=5)
 
 
 SMOKE = """

@@ -21,7 +21,7 @@ from toolchain.gps.cstep import CStepConfig, Improvement, fit_class_gmms, improv
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
 from toolchain.gps.reduce import SUBSPACES, Samples, reduce_rollouts
 from toolchain.pool import WorldSpec, run_parallel
-from toolchain.rollout import Rollout, collect
+from toolchain.rollout import NOISE_AMPLITUDE_B, Rollout, collect
 
 B = BAR_LENGTH_M
 
@@ -57,6 +57,10 @@ class GpsConfig:
     # old + s_step_blend (trained - old); 1 keeps the trained network (issue 16: the Fast policies
     # swing between iterations, and the weight average of a run's iterations rolled best)
     s_step_blend: float = 1.0
+    # how many of an iteration's rollouts (the last ones) run without exploration noise, as an
+    # evaluation trial does, so that the states a noise-free trial reaches (a stall on a face,
+    # results/ablation/README.md) reach the C-step too
+    clean_rollouts: NonNegInt = 0
     cstep: CStepConfig = field(default_factory=CStepConfig)
 
     def __post_init__(self) -> None:
@@ -68,14 +72,18 @@ class GpsConfig:
             raise ValueError("rollout_sensing must be 'true' or 'onboard'")
         if not 0.0 < self.s_step_blend <= 1.0:
             raise ValueError("s_step_blend must be in (0, 1]")
+        if self.clean_rollouts > self.rollouts:
+            raise ValueError("clean_rollouts must not exceed rollouts")
         if self.rollout_sensing == "onboard" and not self.symmetry:
             raise ValueError("rollout_sensing = 'onboard' needs the symmetry reduction")
 
 
-def _collect(ep: Any, spec: tuple[str, object], seed: int, steps: int) -> Rollout:
+def _collect(
+    ep: Any, spec: tuple[str, object], seed: int, steps: int, noise_b: float = NOISE_AMPLITUDE_B
+) -> Rollout:
     from toolchain.onboard_eval import controller_for
 
-    return collect(ep, controller_for(spec, ep), seed, steps)
+    return collect(ep, controller_for(spec, ep), seed, steps, noise_b=noise_b)
 
 
 def speed_to_goal(rollouts: list[Rollout], dt_s: float = 0.1) -> float:
@@ -261,7 +269,11 @@ def iteration(
     else:
         spec = ("onnx" if cfg.symmetry else "onnx-nosym", export_onnx(net))
     seeds = [10_000_000 + 100_000 * cfg.seed + 1000 * it + i for i in range(cfg.rollouts)]
-    rollouts = list(run_parallel(world, _collect, [(spec, s, cfg.steps) for s in seeds], workers))
+    clean = cfg.rollouts - cfg.clean_rollouts  # rollouts from here on run without noise
+    jobs = [
+        (spec, s, cfg.steps, 0.0 if i >= clean else NOISE_AMPLITUDE_B) for i, s in enumerate(seeds)
+    ]
+    rollouts = list(run_parallel(world, _collect, jobs, workers))
     t1 = time.perf_counter()
     # the first rollouts come from QuickStep, which always uses the selection
     samples = reduce_rollouts(
