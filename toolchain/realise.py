@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -47,9 +48,16 @@ from onboard.robot.layout import act, action_to_rest_lengths
 from onboard.robot.remap import Remap
 from sim.errors import SimulationDiverged
 from toolchain.controllers import ReducedController, frame
-from toolchain.gps.cstep import CStepConfig, improve
-from toolchain.gps.reduce import reduced_state
+from toolchain.gps.cstep import (
+    CStepConfig,
+    fit_class_gmms,
+    improve,
+    step_cost,
+    sub_trajectory_starts,
+)
+from toolchain.gps.reduce import reduce_rollouts, reduced_state
 from toolchain.gps.train import GpsConfig
+from toolchain.pool import default_workers, run_parallel
 from toolchain.rollout import Rollout, collect
 
 CONTROLLERS = ("replay", "improved", "improved-mean", "policy", "fitted")
@@ -101,8 +109,6 @@ class Job:
 def _run(ep: Any, job: Job, kind: str, frames: list[Remap], policy: Any) -> tuple[float, float]:
     """Cost per step of ``kind`` over the sub-trajectory from the restored start, and the CoM's
     mean speed along the commanded direction, m/s (nan: the simulation diverged)."""
-    from toolchain.gps.cstep import step_cost
-
     ph, b = ep.physics, ep.cfg.robot.b
     ph.restore(job.state)
     rng = np.random.default_rng(job.seed)
@@ -136,13 +142,19 @@ def _run(ep: Any, job: Job, kind: str, frames: list[Remap], policy: Any) -> tupl
     return float(np.mean(costs)), float(np.mean(forward))
 
 
-def realise(ep: Any, job: Job) -> dict[str, float]:
-    """Every controller of ``CONTROLLERS`` from one start point."""
+@functools.lru_cache(maxsize=2)
+def _policy(blob: bytes) -> Any:
+    """The ONNX policy, one inference session per worker (every job carries the same ones)."""
     from onboard.bundle import onnx_policy
 
+    return onnx_policy(blob)
+
+
+def realise(ep: Any, job: Job) -> dict[str, float]:
+    """Every controller of ``CONTROLLERS`` from one start point."""
     frames = [frame(job.node_pos[t], job.goal[t]) for t in range(len(job.node_pos))]
-    policy = onnx_policy(job.blob)
-    fitted = onnx_policy(job.fitted) if job.fitted is not None else None
+    policy = _policy(job.blob)
+    fitted = _policy(job.fitted) if job.fitted is not None else None
     out = {}
     for kind in CONTROLLERS:
         if kind != "fitted" or fitted is not None:
@@ -185,7 +197,6 @@ def main(argv: list[str] | None = None) -> int:
 
     from onboard.schema import ConfigError
     from toolchain.gps.run import parse_experiment, world_spec
-    from toolchain.pool import default_workers, run_parallel
 
     for path in (a.config, a.policy):
         if not Path(path).is_file():
@@ -249,10 +260,6 @@ def _variant(
     """One C-step on the rollouts, and its improved controllers run from ``points`` starts (the
     same ones for every variant: they depend on ``seed`` and the rollouts only). With
     ``s_step_from`` (the policy ONNX the rollouts ran), also the S-step's network."""
-    from toolchain.gps.cstep import fit_class_gmms, step_cost, sub_trajectory_starts
-    from toolchain.gps.reduce import reduce_rollouts
-    from toolchain.pool import run_parallel
-
     subspace, ccfg = cfg.subspace, cfg.cstep
     t0 = time.perf_counter()
     samples = reduce_rollouts(rollouts, subspace)
@@ -330,12 +337,8 @@ def _s_step(
     from toolchain.gps.train import s_step, s_step_pairs
 
     imp = improve(samples, gmms, cfg.cstep, max_points=cfg.max_points or None, workers=workers)
-    net = load_init(policy)
-    before = None
-    if cfg.s_step_blend < 1:
-        before = {k: v.detach().clone() for k, v in net.named_parameters()}
     y, u, lam, _ = s_step_pairs(rollouts, samples, imp, cfg)
-    net, _ = s_step(net, before, y, u, lam, cfg, 0)
+    net, _ = s_step(load_init(policy), y, u, lam, cfg, 0)
     return export_onnx(net)
 
 

@@ -212,16 +212,18 @@ def s_step_pairs(
 
 def s_step(
     net: PolicyNet | None,
-    before: dict[str, Any] | None,
     y: np.ndarray,
     u: np.ndarray,
     lam: np.ndarray | None,
     cfg: GpsConfig,
     it: int,
 ) -> tuple[PolicyNet, list[float]]:
-    """Fit ``net`` (None: a new network, normalised on ``y``) to the pairs, warm-started, then
-    blend it back toward the weights ``before`` (``s_step_blend``; None: no blend). Returns the
-    network and the loss of each epoch."""
+    """Fit ``net`` (None: a new network, normalised on ``y``, which is not blended) to the
+    pairs, warm-started, then blend it back toward the weights it started from
+    (``s_step_blend``). Returns the network and the loss of each epoch."""
+    before = None
+    if net is not None and cfg.s_step_blend < 1:
+        before = {k: v.detach().clone() for k, v in net.named_parameters()}
     if net is None:
         import torch
 
@@ -250,10 +252,6 @@ def iteration(
     from toolchain.pool import default_workers
 
     t0 = time.perf_counter()
-    # the weights the S-step starts from (a network made below for QuickStep's data is not blended)
-    before = None
-    if net is not None and cfg.s_step_blend < 1:
-        before = {k: v.detach().clone() for k, v in net.named_parameters()}
     spec: tuple[str, object]
     if net is None:
         # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
@@ -294,7 +292,7 @@ def iteration(
     stats = imp.stats
     t2 = time.perf_counter()
     y, u, lam_fit, onboard_pairs = s_step_pairs(rollouts, samples, imp, cfg)
-    net, losses = s_step(net, before, y, u, lam_fit, cfg, it)
+    net, losses = s_step(net, y, u, lam_fit, cfg, it)
     t3 = time.perf_counter()
     metrics = {
         "iteration": it,
