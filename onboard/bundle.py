@@ -23,6 +23,7 @@ from onboard.errors import BundleError
 from onboard.features import FEATURES_VERSION, N_FEATURES
 from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM
 from onboard.robot.selection import SelectionRule
+from onboard.robot.stall import StallRule
 
 BUNDLE_FORMAT = "superball-bundle"
 BUNDLE_FORMAT_VERSION = 1
@@ -84,6 +85,7 @@ class Manifest:
     system: str
     terrain: str
     selection: SelectionRule
+    stall: StallRule | None
     policy_file: str
     classifier_file: str
 
@@ -100,6 +102,7 @@ class Manifest:
             str(training.get("system", "")),
             str(training.get("terrain", "")),
             SelectionRule.from_dict(m.get("selection")),
+            StallRule.from_dict(m.get("stall")),
             str(m["files"]["policy"]["name"]),
             str(m["files"]["classifier"]["name"]),
         )
@@ -131,6 +134,12 @@ class Bundle:
     def selection(self) -> SelectionRule:
         """The frame rule the policy was made for (``selection`` in the manifest; absent: Eq. 10)."""
         return self.info.selection
+
+    @property
+    def stall(self) -> StallRule | None:
+        """The stall recovery to run above the policy (``stall`` in the manifest; absent: none,
+        the paper's controller; ``onboard.robot.stall``)."""
+        return self.info.stall
 
     def policy(self, y: np.ndarray) -> np.ndarray:
         """Observation ``[45]`` or ``[n, 45]`` -> reduced action ``[24]`` / ``[n, 24]`` (units of b)."""
@@ -296,6 +305,10 @@ def load_bundle(path: str | Path, bar_length_m: float | None = None) -> Bundle:
         SelectionRule.from_dict(manifest.get("selection"))
     except (ValueError, TypeError) as err:
         raise BundleError(f"bundle {root}: bad selection rule: {err}") from err
+    try:
+        StallRule.from_dict(manifest.get("stall"))
+    except (ValueError, TypeError) as err:
+        raise BundleError(f"bundle {root}: bad stall rule: {err}") from err
     files = manifest.get("files")
     _require(
         isinstance(files, dict) and {"policy", "classifier"} <= set(files),

@@ -226,6 +226,7 @@ def write_bundle(
     classifier_report: dict[str, Any] | None = None,
     command: str = "",
     selection: dict[str, float] | None = None,
+    stall: dict[str, float] | None = None,
 ) -> Path:
     """Write a bundle directory (replacing ``out`` atomically) and return its path."""
     out = Path(out)
@@ -245,6 +246,7 @@ def write_bundle(
         "controller": controller,
         "training": {"system": system, "terrain": terrain},
         **({"selection": selection} if selection else {}),
+        **({"stall": stall} if stall else {}),
         "evaluation": evaluation or {},
         "classifier_report": classifier_report or {},
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),

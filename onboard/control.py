@@ -1,4 +1,4 @@
-"""The 10 Hz policy step: classifier -> debouncer -> heading -> selection -> observation ->
+"""The 10 Hz policy step: classifier -> debouncer -> heading -> (stall kick) -> selection -> observation ->
 ONNX policy -> H^-1 -> bounds. Pure computation on fused sensor data; never raises (a failure
 comes back as a fault string and no targets)."""
 
@@ -14,6 +14,7 @@ from onboard.bundle import Bundle
 from onboard.robot.layout import action_to_rest_lengths, build_observation
 from onboard.robot.remap import Remap, candidates
 from onboard.robot.selection import Selector
+from onboard.robot.stall import StallKick
 from onboard.sensing import Fused
 from onboard.tracking import Debouncer, HeadingTracker, bar_rotations, estimated_nodes
 
@@ -44,6 +45,8 @@ class PolicyStep:
         self.stage_n = 0  # steps that ran the whole pipeline
         self._options: dict[int, tuple[Remap, ...]] = {}
         self.selector = Selector(bundle.selection)  # Eq. 10 unless the bundle says otherwise
+        # stall recovery above the policy, when the bundle asks for it (not the paper's)
+        self.stall = StallKick(bundle.stall) if bundle.stall is not None else None
 
     def _candidates(self, face: int) -> tuple[Remap, ...]:
         """J_mu for the estimated (neutral) shape on ``face``: a function of the face only."""
@@ -56,6 +59,8 @@ class PolicyStep:
         """After a safe hold: re-acquire the bottom triangle (the heading is kept)."""
         self.debouncer.reset()
         self.selector.reset()
+        if self.stall is not None:
+            self.stall.reset()
         self._rot = None
 
     def step(self, fused: Fused, heading_of: Callable[[int], float] | None = None) -> ControlResult:
@@ -81,6 +86,8 @@ class PolicyStep:
             self.tracker = HeadingTracker(face, self.heading_rad)
         self.tracker.on_face(face)
         goal = self.tracker.goal_world()
+        if self.stall is not None:
+            goal = self.stall.direction(face, goal)
         h = self.selector.choose(self._candidates(face), goal)
         t2 = time.perf_counter()
         self._rot = bar_rotations(face, fused.bar_up_body, self._rot)

@@ -129,6 +129,19 @@ def _cmd_steer(a: argparse.Namespace) -> int:
 
 
 def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
+    spec = _base_spec(a)
+    rule = getattr(a, "stall_kick", None)
+    if rule is None:
+        return spec
+    if spec[0] == "onboard-bundle":
+        raise cli.UsageError(
+            "--stall-kick runs on the simulator's state; with --onboard-sensing the service "
+            "runs the bundle's own rule (toolchain bundle --stall-kick)"
+        )
+    return ("stall", (rule.as_dict(), spec))
+
+
+def _base_spec(a: argparse.Namespace) -> tuple[str, object]:
     if getattr(a, "oracle", None) and not getattr(a, "onboard_sensing", False):
         raise cli.UsageError("--oracle needs --onboard-sensing")
     if getattr(a, "onboard_sensing", False):
@@ -308,6 +321,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         },
         command="python -m toolchain " + " ".join(sys.argv[1:]),
         selection=selection,
+        stall=a.stall_kick.as_dict() if a.stall_kick is not None else None,
     )
     load_bundle(out)
     print(f"bundle: wrote and verified {out}")

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from onboard import cli
+from onboard.robot.stall import StallRule
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain.backend import KINDS, BackendConfig, from_env
 
@@ -218,8 +219,30 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     e.set_defaults(fn=handlers["eval"])
 
 
+def stall_rule(text: str) -> StallRule:
+    """argparse type: ``AFTER_S,KICK_S,ANGLE_DEG`` (``onboard.robot.stall``)."""
+    try:
+        return StallRule.parse(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _add_stall_option(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--stall-kick",
+        type=stall_rule,
+        default=None,
+        metavar="AFTER,KICK,ANGLE",
+        help=f"{what} stall recovery above the policy: when the bottom face has not changed "
+        "for AFTER s, turn the commanded direction by ANGLE degrees for KICK s, the other way "
+        "each time (onboard.robot.stall, docs/onboard.md; not the paper's controller; "
+        "default: none)",
+    )
+
+
 def _add_eval_sensing_options(e: argparse.ArgumentParser) -> None:
     """``eval``'s options for running a bundle through the service's estimation path."""
+    _add_stall_option(e, "run the controller with")
     e.add_argument(
         "--onboard-sensing",
         action="store_true",
@@ -316,6 +339,7 @@ def _add_bundle(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int
     b.add_argument(
         "--evaluation", type=cli.existing_file, default=None, help="results.json from `eval`"
     )
+    _add_stall_option(b, "write into the manifest, for the service to run:")
     b.add_argument("--out", type=Path, required=True)
     b.set_defaults(fn=handlers["bundle"])
 

@@ -17,6 +17,7 @@ from onboard.robot.layout import ACT_DIM, act
 from onboard.robot.orientation import bottom_face
 from onboard.robot.remap import Remap, candidates, select
 from onboard.robot.selection import SelectionRule, Selector
+from onboard.robot.stall import StallKick, StallRule
 from onboard.robot.symmetry import symmetry_group
 from onboard.robot.topology import topology
 from sim.episode import Step
@@ -61,8 +62,9 @@ def frame(q: np.ndarray, goal_dir: np.ndarray, symmetry: bool = True) -> Remap:
 class ReducedController:
     """Runs a reduced-space policy ``y -> u`` on the simulator's state (ground-truth selection;
     ``symmetry=False``: the unreduced frame of the ablation). ``selection``: the frame rule
-    (``onboard.robot.selection``; default Eq. 10). Call ``reset`` at the start of each episode
-    (the rule's hysteresis remembers the last frame)."""
+    (``onboard.robot.selection``; default Eq. 10). ``stall``: stall recovery above the policy
+    (``onboard.robot.stall``; default none, the paper's controller), on the true bottom face. Call
+    ``reset`` at the start of each episode (the rule's hysteresis and the stall count remember)."""
 
     def __init__(
         self,
@@ -71,6 +73,7 @@ class ReducedController:
         name: str = "policy",
         symmetry: bool = True,
         selection: SelectionRule | None = None,
+        stall: StallRule | None = None,
     ) -> None:
         self.policy = policy
         self.b = bar_length_m
@@ -78,9 +81,21 @@ class ReducedController:
         self.symmetry = symmetry
         self.selection = selection or SelectionRule()
         self._selector = Selector(self.selection)
+        self.stall: StallKick | None = None
+        self.set_stall(stall)
+
+    def set_stall(self, rule: StallRule | None) -> None:
+        self.stall = StallKick(rule) if rule is not None else None
+
+    @property
+    def kicks(self) -> int:
+        """Stall kicks started since the last reset (0 without a stall rule)."""
+        return self.stall.kicks if self.stall is not None else 0
 
     def reset(self) -> None:
         self._selector.reset()
+        if self.stall is not None:
+            self.stall.reset()
 
     def _frame(self, q: np.ndarray, goal_dir: np.ndarray) -> Remap:
         if not self.symmetry:
@@ -89,6 +104,8 @@ class ReducedController:
 
     def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
         t = step.truth
+        if self.stall is not None:
+            goal_dir = self.stall.direction(t.bottom_face, goal_dir)
         h = self._frame(t.node_pos_m, goal_dir)
         y, u, targets = act(self.policy, h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b)
         return Decision(h, y, u, targets)
@@ -122,7 +139,7 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
 
     ``("quickstep", u_bar)`` (Eq. 10 selection), ``("quickstep-json", path)`` (with the file's
     selection rule), ``("onnx", bytes)``, ``("onnx-nosym", bytes)`` or ``("bundle", path)`` (with
-    the manifest's selection rule).
+    the manifest's selection and stall rules).
     """
     kind, payload = spec
     if kind == "quickstep":
@@ -145,5 +162,6 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
             bar_length_m,
             name=str(bundle.manifest.get("controller", "bundle")),
             selection=bundle.selection,
+            stall=bundle.stall,
         )
     raise ValueError(f"unknown controller kind {kind!r}")

@@ -53,6 +53,8 @@ class TrialResult:
     # of those had a face other than the true bottom face; 0 for the true-state controllers
     face_ticks: int = 0
     face_wrong: int = 0
+    # stall kicks the controller started (onboard.robot.stall); 0 without a stall rule
+    kicks: int = 0
 
     @property
     def lambda_lambda_share(self) -> float:
@@ -167,6 +169,7 @@ def run_trial(
         lambda_lambda_flicker=flicker,
         face_ticks=int(getattr(ctrl, "faces", 0)),
         face_wrong=int(getattr(ctrl, "wrong", 0)),
+        kicks=int(getattr(ctrl, "kicks", 0)),
     )
 
 
@@ -209,6 +212,9 @@ def summarise(results: list[TrialResult]) -> dict[str, dict[str, float]]:
             "mean": sum(r.face_wrong for r in results) / ticks,
             "std": 0.0,
         }
+    if any(r.kicks for r in results):  # stall recovery: kicks per trial
+        x = np.array([r.kicks for r in results], dtype=float)
+        out["stall_kicks"] = {"mean": float(x.mean()), "std": float(x.std())}
     return out
 
 

@@ -108,6 +108,11 @@ class OnboardSensingController:
         self.wrong = 0  # ... of which the debounced face was not the true bottom face
         self._sensed = False
 
+    @property
+    def kicks(self) -> int:
+        """Stall kicks the service's policy step started (its bundle's stall rule)."""
+        return self.policy.stall.kicks if self.policy.stall is not None else 0
+
     def sense(self, step: Step) -> None:
         s = step.sensors
         self.table.encoder_rad[:] = s.encoder_rad
@@ -158,10 +163,21 @@ def controller_for(spec: tuple[str, object], ep: Any) -> Any:
     """A controller from a picklable spec in a worker: ``("onboard-bundle", (path, debounce[,
     oracle]))`` (a bundle on onboard sensing), ``("onboard-onnx", (bundle path, policy ONNX
     bytes))`` (training: the policy behind the bundle's classifier), anything else
-    ``toolchain.controllers.from_spec``."""
-    from toolchain.controllers import from_spec
+    ``toolchain.controllers.from_spec``; ``("stall", (rule dict, spec))``: that controller with a
+    stall rule (``onboard.robot.stall``; simulator sensing only: a bundle on onboard sensing
+    carries its own in the manifest)."""
+    from onboard.robot.stall import StallRule
+    from toolchain.controllers import ReducedController, from_spec
 
     kind, payload = spec
+    if kind == "stall":
+        assert isinstance(payload, tuple | list)
+        rule, inner = payload
+        ctrl = controller_for(tuple(inner), ep)
+        if not isinstance(ctrl, ReducedController):
+            raise ValueError("a stall rule from the command line needs simulator sensing")
+        ctrl.set_stall(StallRule.from_dict(rule))
+        return ctrl
     bounds = ep.cfg.robot.rest_bounds_m
     if kind == "onboard-bundle":
         assert isinstance(payload, tuple | list)

@@ -240,6 +240,26 @@ def test_the_selection_rule_travels_in_the_manifest(bundle, tmp_path):
     assert PolicyStep(b, 0.0, 3, (0.5, 1.5)).selector.rule == b.selection
 
 
+def test_the_stall_rule_travels_in_the_manifest_and_a_bad_one_is_refused(bundle, tmp_path):
+    from onboard.control import PolicyStep
+
+    b = load_bundle(bundle)
+    assert b.stall is None and PolicyStep(b, 0.0, 3, (0.5, 1.5)).stall is None  # the paper's
+    rule = {"after_s": 3.0, "kick_s": 1.5, "angle_deg": 45.0}
+    kicked = write_bundle(
+        tmp_path / "k", quickstep_onnx(np.full(24, 0.5)), _graph(), bar_length_m=1.94,
+        controller="gps-sync", system="Fast", terrain="ascent", stall=rule,
+    )  # fmt: skip
+    b = load_bundle(kicked)
+    assert b.stall is not None and b.stall.as_dict() == rule
+    assert PolicyStep(b, 0.0, 3, (0.5, 1.5)).stall.rule == b.stall  # type: ignore[union-attr]
+    m = json.loads((kicked / "manifest.json").read_text())
+    m["stall"] = {"after_s": 3.0, "kick_s": 1.5}
+    (kicked / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(BundleError, match="bad stall rule: stall needs exactly the keys"):
+        load_bundle(kicked)
+
+
 def test_missing_or_garbled_manifest_and_directory(bundle, tmp_path):
     with pytest.raises(BundleError, match="does not exist"):
         load_bundle(tmp_path / "nope")

@@ -1,5 +1,7 @@
 """The evaluation on onboard sensing (toolchain.onboard_eval, issue 17)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -178,3 +180,24 @@ def test_the_shipped_bundle_on_onboard_sensing_beats_quickstep_with_its_own_clas
     print("face wrong", wrong(ship), wrong(p2_qs_knn), "forward", fwd)
     assert wrong(ship) < 0.85 * wrong(p2_qs_knn), (wrong(ship), wrong(p2_qs_knn))
     assert fwd[0] > 1.2 * fwd[1], fwd
+
+
+def test_a_bundle_stall_rule_runs_in_the_service_step(tmp_path):
+    """``toolchain bundle --stall-kick`` writes the rule; the service's policy step (here behind
+    onboard sensing) runs it: a constant neutral shape holds the robot, so it must kick."""
+    from toolchain.cli import main
+
+    q = tmp_path / "still.json"
+    q.write_text(json.dumps({"u_bar_b": [0.5] * 24, "system": "normal", "terrain": "flat"}))
+    b = tmp_path / "b"
+    assert main(["bundle", "--quickstep", str(q), "--classifier",
+                 "models/quickstep-flat-normal/classifier.onnx", "--stall-kick", "1,0.5,45",
+                 "--out", str(b)]) == 0  # fmt: skip
+    assert load_bundle(b).stall is not None
+    ctrl = OnboardSensingController(str(b), (0.5, 1.5))
+    assert ctrl.policy.stall is not None and ctrl.kicks == 0
+    out = tmp_path / "eval"
+    assert main(["eval", "--bundle", str(b), "--onboard-sensing", "--trials", "1", "--seconds",
+                 "5", "--workers", "1", "--no-progress", "--out", str(out)]) == 0  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert res["per_trial"][0]["kicks"] >= 2

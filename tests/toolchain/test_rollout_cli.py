@@ -351,3 +351,33 @@ def test_ctrl_c_on_eval_keeps_the_finished_trials_without_worker_tracebacks(tmp_
     assert 0 < res["trials"] < 40 and res["trials_asked"] == 40
     assert len(res["per_trial"]) == res["trials"] == len(res["seeds"])
     assert "interrupted after" in res["task"]
+
+
+def test_eval_with_a_stall_kick_records_it_and_refuses_it_where_it_cannot_run(tmp_path, capsys):
+    """``--stall-kick``: a constant neutral shape holds the robot on one face, so the rule must
+    kick; the kicks and the rule are in the results; onboard sensing takes the bundle's rule."""
+    q = tmp_path / "still.json"
+    q.write_text(json.dumps({"u_bar_b": [0.5] * 24}))
+    out = tmp_path / "eval"
+    args = ["eval", "--quickstep", str(q), "--stall-kick", "1,0.5,45", "--trials", "1"]
+    assert main([*args, "--seconds", "5", "--workers", "1", "--no-progress",
+                 "--out", str(out)]) == 0  # fmt: skip
+    res = json.loads((out / "results.json").read_text())
+    assert res["per_trial"][0]["kicks"] >= 2
+    assert res["summary"]["stall_kicks"]["mean"] >= 2
+    head = (out / "table.md").read_text().splitlines()[0]
+    assert "stall kick 45 degrees for 0.5 s after 1 s" in head
+    capsys.readouterr()
+    for bad, msg in [
+        (["--stall-kick", "1,0.5"], "AFTER_S,KICK_S,ANGLE_DEG"),
+        (["--stall-kick", "1,0.5,400"], "angle_deg 400.0 is outside"),
+        (["--stall-kick", "1,0.5,45", "--bundle", "models/gps-sync-flat-normal",
+          "--onboard-sensing"], "--stall-kick runs on the simulator's state"),
+    ]:  # fmt: skip
+        src = [] if "--bundle" in bad else ["--quickstep", str(q)]
+        try:  # argparse exits; a usage error is returned
+            code = main(["eval", *src, *bad, "--out", str(tmp_path / "x")])
+        except SystemExit as exc:
+            code = exc.code  # type: ignore[assignment]
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and msg in err and len(err.splitlines()) == 1, err
