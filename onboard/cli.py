@@ -121,6 +121,23 @@ def bundle_dir(text: str) -> Path:
     return p
 
 
+def stall_rule(text: str) -> Any:
+    """argparse type: ``AFTER_S,KICK_S,ANGLE_DEG``, a ``onboard.robot.stall.StallRule``."""
+    from onboard.robot.stall import StallRule
+
+    try:
+        return StallRule.parse(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+STALL_HELP = (
+    "stall recovery above the policy: when the bottom face has not changed for AFTER s, turn "
+    "the commanded direction by ANGLE degrees for KICK s, the other way each time "
+    "(onboard.robot.stall, docs/onboard.md; not the paper's controller; default: none)"
+)
+
+
 def log_level(text: str) -> str:
     if text.upper() not in LOG_LEVELS:
         raise argparse.ArgumentTypeError(f"must be one of {', '.join(LOG_LEVELS)}, got {text!r}")

@@ -199,12 +199,23 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
         from onboard.robot.layout import act
         from onboard.robot.remap import candidates
         from onboard.robot.selection import Selector
+        from onboard.robot.stall import StallKick
 
         policy, rule, name = _policy(a)
         selector = Selector(rule)
+        stall = getattr(a, "stall_kick", None)
+        if stall is None and a.bundle:
+            from onboard.bundle import load_bundle
+
+            stall = load_bundle(a.bundle).stall
+        kick = StallKick(stall) if stall is not None else None
+        if kick is not None:
+            name += ", stall kick"
 
         def drive(step: Any) -> np.ndarray:
             t, goal = step.truth, ep.goal_direction()
+            if kick is not None:
+                goal = kick.direction(t.bottom_face, goal)
             h = selector.choose(candidates(t.node_pos_m), goal)
             return act(policy, h, t.rest_length_m, t.bar_omega_rad_s, goal, b)[2]
 
@@ -260,6 +271,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     who.add_argument("--policy", type=cli.existing_file, help="drive it with a policy .onnx")
     who.add_argument("--quickstep", type=cli.existing_file, help="drive it with a QuickStep JSON")
+    p.add_argument(
+        "--stall-kick",
+        type=cli.stall_rule,
+        default=None,
+        metavar="AFTER,KICK,ANGLE",
+        help=f"with a controller: {cli.STALL_HELP}; a bundle's own rule is used without it",
+    )
     a = p.parse_args(argv)
     ep = Episode(
         SimConfig(system=system(a.system)), terrains.make(a.terrain, a.terrain_seed, a.slope)

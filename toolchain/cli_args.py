@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 from onboard import cli
-from onboard.robot.stall import StallRule
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain.backend import KINDS, BackendConfig, from_env
 
@@ -219,24 +218,13 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     e.set_defaults(fn=handlers["eval"])
 
 
-def stall_rule(text: str) -> StallRule:
-    """argparse type: ``AFTER_S,KICK_S,ANGLE_DEG`` (``onboard.robot.stall``)."""
-    try:
-        return StallRule.parse(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
 def _add_stall_option(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument(
         "--stall-kick",
-        type=stall_rule,
+        type=cli.stall_rule,
         default=None,
         metavar="AFTER,KICK,ANGLE",
-        help=f"{what} stall recovery above the policy: when the bottom face has not changed "
-        "for AFTER s, turn the commanded direction by ANGLE degrees for KICK s, the other way "
-        "each time (onboard.robot.stall, docs/onboard.md; not the paper's controller; "
-        "default: none)",
+        help=f"{what} {cli.STALL_HELP}",
     )
 
 

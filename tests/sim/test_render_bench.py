@@ -85,3 +85,41 @@ def test_a_recording_stops_when_every_waypoint_is_resolved():
     rec = record(ep, lambda _s: np.full(24, 0.56 * 1.94), seconds=30.0, every=5)
     assert ep.tracker.finished and len(rec.events) == 6
     assert rec.frames[-1].time_s < 3.0  # six 0.3 s timeouts, not 30 s
+
+
+def test_render_runs_the_stall_kick_as_the_toolchain_does(tmp_path):
+    """``sim.render --stall-kick``: the same kicks, step for step, as ``toolchain eval
+    --stall-kick`` (a constant shape holds the robot still, so it kicks; the shape is not
+    symmetric, so the turned direction picks other frames and moves the robot)."""
+    import argparse
+    import json
+
+    from onboard.robot.stall import StallRule
+    from sim.render import _driver
+    from toolchain.controllers import from_spec
+
+    q = tmp_path / "still.json"
+    q.write_text(json.dumps({"u_bar_b": np.linspace(0.4, 0.6, 24).tolist()}))  # asymmetric
+    rule = StallRule(1.0, 0.5, 45.0)
+    runs = []
+    for how in ("render", "toolchain", "no kick"):
+        ep = Episode(SimConfig(), T.make("flat", seed=3))
+        ep.reset(3)
+        if how != "toolchain":
+            kick = rule if how == "render" else None
+            a = argparse.Namespace(bundle=None, policy=None, quickstep=str(q), stall_kick=kick)
+            drive, name = _driver(a, ep)
+            assert name == ("still, stall kick" if kick else "still")
+        else:
+            ctrl = from_spec(("quickstep-json", str(q)), ep.cfg.robot.b)
+            ctrl.set_stall(rule)
+            ctrl.reset()
+
+            def drive(step, ctrl=ctrl, ep=ep):
+                return ctrl.decide(step, ep.goal_direction()).target_rest_m
+
+        rec = record(ep, drive, seconds=4.0, every=5)
+        runs.append(np.array([f.node_pos_m for f in rec.frames]))
+    assert ctrl.kicks >= 2
+    assert np.array_equal(runs[0], runs[1])
+    assert not np.array_equal(runs[0], runs[2])  # the kicks moved the robot
