@@ -289,6 +289,7 @@ class Service:
             # summarised by the writer thread (obs_summary)
             "obs": None if r is None else r.observation,
             "edge_crossings": None,
+            "stall_kicks": None,
             # the arrays are handed over, not copied: the controller only ever rebinds these to
             # new arrays (clip, setpoint + step, a new result), never writes into them
             "setpoint_m": out.setpoint_m,
@@ -302,6 +303,8 @@ class Service:
         policy = self.controller.policy
         if policy is not None and policy.tracker is not None:
             rec["edge_crossings"] = policy.tracker.crossings
+        if policy is not None and policy.stall is not None:
+            rec["stall_kicks"] = policy.stall.kicks
         tel.line(rec)
 
     # --- loop ------------------------------------------------------------------------------------

@@ -70,7 +70,9 @@ def _new_run_dir(root: Path) -> Path:
     raise OSError(f"cannot create a new run directory under {root}")
 
 
-TELEMETRY_VERSION = 1  # the "v" of every ticks.jsonl record (docs/telemetry.schema.json)
+TELEMETRY_VERSION = (
+    2  # the "v" of every ticks.jsonl record (2: stall_kicks) (docs/telemetry.schema.json)
+)
 
 
 def obs_summary(y: np.ndarray) -> dict[str, Any]:

@@ -91,3 +91,30 @@ def test_every_telemetry_record_follows_the_schema(demo_log):
         assert not errors, (rec["tick"], [e.message for e in errors[:3]])
     assert {tuple(r) for r in records} == {tuple(records[0])}, "the same keys in the same order"
     assert any(r["obs"] is not None for r in records) and records[0]["mu"] is None
+    assert all(r["stall_kicks"] is None for r in records)  # the demo bundle has no stall rule
+
+
+def test_a_bundle_stall_rule_reaches_the_telemetry(tmp_path):
+    """A bundle with a stall rule (onboard.robot.stall): the service runs it and every record
+    counts its kicks (null without a rule: the demo's records above)."""
+    import json
+    import shutil
+
+    import jsonschema
+
+    bundle = tmp_path / "kicking"
+    shutil.copytree(BUNDLE, bundle)
+    m = json.loads((bundle / "manifest.json").read_text())
+    m["stall"] = {"after_s": 0.2, "kick_s": 0.1, "angle_deg": 45.0}
+    (bundle / "manifest.json").write_text(json.dumps(m))
+    run_hil(seconds=2.0, bundle=str(bundle), transport="virtual", out_dir=tmp_path / "run")
+    ticks = latest_run(tmp_path / "run" / "telemetry") / "ticks.jsonl"
+    records = [json.loads(x) for x in ticks.read_text().splitlines()]
+    schema = json.loads(
+        (Path(__file__).resolve().parents[2] / "docs" / "telemetry.schema.json").read_text()
+    )
+    validator = jsonschema.Draft202012Validator(schema)
+    assert all(not list(validator.iter_errors(r)) for r in records)
+    kicks = [r["stall_kicks"] for r in records if r["mu"] is not None]
+    assert kicks and all(k is not None for k in kicks) and max(kicks) >= 1, kicks
+    assert kicks == sorted(kicks)  # a count: it only grows between resets
