@@ -131,11 +131,19 @@ def stall_rule(text: str) -> Any:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
-STALL_HELP = (
-    "stall recovery above the policy: when the bottom face has not changed for AFTER s, turn "
-    "the commanded direction by ANGLE degrees for KICK s, the other way each time "
-    "(onboard.robot.stall, docs/onboard.md; not the paper's controller; default: none)"
-)
+def add_stall_kick(p: argparse.ArgumentParser, before: str, after: str = "") -> None:
+    """``--stall-kick AFTER,KICK,ANGLE`` (``stall_rule``), its help between ``before`` and
+    ``after``."""
+    p.add_argument(
+        "--stall-kick",
+        type=stall_rule,
+        default=None,
+        metavar="AFTER,KICK,ANGLE",
+        help=f"{before} stall recovery above the policy: when the bottom face has not changed "
+        "for AFTER s, turn the commanded direction by ANGLE degrees for KICK s, the other way "
+        "each time (onboard.robot.stall, docs/onboard.md; not the paper's controller; "
+        f"default: none){after}",
+    )
 
 
 def log_level(text: str) -> str:

@@ -271,13 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     who.add_argument("--policy", type=cli.existing_file, help="drive it with a policy .onnx")
     who.add_argument("--quickstep", type=cli.existing_file, help="drive it with a QuickStep JSON")
-    p.add_argument(
-        "--stall-kick",
-        type=cli.stall_rule,
-        default=None,
-        metavar="AFTER,KICK,ANGLE",
-        help=f"with a controller: {cli.STALL_HELP}; a bundle's own rule is used without it",
-    )
+    cli.add_stall_kick(p, "with a controller:", "; a bundle's own rule is used without it")
     a = p.parse_args(argv)
     ep = Episode(
         SimConfig(system=system(a.system)), terrains.make(a.terrain, a.terrain_seed, a.slope)

@@ -218,19 +218,9 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     e.set_defaults(fn=handlers["eval"])
 
 
-def _add_stall_option(p: argparse.ArgumentParser, what: str) -> None:
-    p.add_argument(
-        "--stall-kick",
-        type=cli.stall_rule,
-        default=None,
-        metavar="AFTER,KICK,ANGLE",
-        help=f"{what} {cli.STALL_HELP}",
-    )
-
-
 def _add_eval_sensing_options(e: argparse.ArgumentParser) -> None:
     """``eval``'s options for running a bundle through the service's estimation path."""
-    _add_stall_option(e, "run the controller with")
+    cli.add_stall_kick(e, "run the controller with")
     e.add_argument(
         "--onboard-sensing",
         action="store_true",
@@ -327,7 +317,7 @@ def _add_bundle(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int
     b.add_argument(
         "--evaluation", type=cli.existing_file, default=None, help="results.json from `eval`"
     )
-    _add_stall_option(b, "write into the manifest, for the service to run:")
+    cli.add_stall_kick(b, "write into the manifest, for the service to run:")
     b.add_argument("--out", type=Path, required=True)
     b.set_defaults(fn=handlers["bundle"])
 
