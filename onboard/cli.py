@@ -14,6 +14,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
+from onboard.robot.stall import StallRule
+
 EXIT_ERROR, EXIT_USAGE = 1, 2
 # set to 1: every program stops, with status 0, right after its arguments parsed (the README test
 # runs each documented command this far: tests/test_readme.py)
@@ -121,10 +123,8 @@ def bundle_dir(text: str) -> Path:
     return p
 
 
-def stall_rule(text: str) -> Any:
+def stall_rule(text: str) -> StallRule:
     """argparse type: ``AFTER_S,KICK_S,ANGLE_DEG``, a ``onboard.robot.stall.StallRule``."""
-    from onboard.robot.stall import StallRule
-
     try:
         return StallRule.parse(text)
     except ValueError as err:

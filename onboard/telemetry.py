@@ -70,9 +70,8 @@ def _new_run_dir(root: Path) -> Path:
     raise OSError(f"cannot create a new run directory under {root}")
 
 
-TELEMETRY_VERSION = (
-    2  # the "v" of every ticks.jsonl record (2: stall_kicks) (docs/telemetry.schema.json)
-)
+# the "v" of every ticks.jsonl record (docs/telemetry.schema.json); 2 added stall_kicks
+TELEMETRY_VERSION = 2
 
 
 def obs_summary(y: np.ndarray) -> dict[str, Any]:

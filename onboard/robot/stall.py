@@ -1,16 +1,17 @@
 """Stall recovery: turn the commanded direction for a moment when the robot stops tipping.
 
 A learned policy is a deterministic map from observation to shape. Where its shape holds the
-robot still on a face (a static equilibrium: on a slope, or on a face whose frame flips with
-the goal), the next tick sees the same observation and answers the same shape, so the robot
-stays put until the higher layer changes the goal: on the waypoint task until the waypoint
-times out (paper Sec. 6.1). During training the exploration noise knocks it out of such
-states, so the policy rarely learns to leave them.
+robot still on a face (a static equilibrium, on a slope most often), the next tick sees the
+same observation and answers the same shape, so the robot stays put until the higher layer
+changes the goal: on the waypoint task until the waypoint times out (paper Sec. 6.1). During
+training the exploration noise knocks it out of such states, so the policy seldom learns to
+leave them.
 
 ``StallRule(after_s, kick_s, angle_deg)``: when the bottom face has not changed for
-``after_s`` seconds, the direction given to the policy (and to the frame selection) is turned by
-``angle_deg`` about the vertical for ``kick_s`` seconds (a face change does not end a kick; it
-restarts the count to the next one); the next kick turns the other way. The first kick turns clockwise seen from above (negative angle).
+``after_s`` seconds, the direction given to the policy (and to the frame selection) is turned
+by ``angle_deg`` about the vertical for ``kick_s`` seconds. A face change does not end a kick;
+it restarts the count to the next one, which also restarts when a kick begins. The first kick
+turns clockwise seen from above (a negative angle), and each later one the other way.
 This is a layer above the policy, between the waypoint system and the controller (the "higher
 layer of autonomy" of paper Sec. 3.2), and it is **not part of the paper's GPS-SyNC**: it is off
 unless a bundle's manifest or ``toolchain eval --stall-kick`` asks for it
