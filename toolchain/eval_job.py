@@ -94,7 +94,8 @@ def task_label(job: EvalJob, run: EvalRun, onboard_sensing: bool, oracle: Any, p
         task = "waypoints"
     if job.spec[0] == "stall":
         r = job.spec[1][0]  # type: ignore[index]
-        task += f", stall kick {r['angle_deg']:g} degrees for {r['kick_s']:g} s after {r['after_s']:g} s"
+        task += f", stall kick {r['angle_deg']:g} degrees for {r['kick_s']:g} s"
+        task += f" after {r['after_s']:g} s"
     if job.world.terrain == "rough" and job.world.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:
         task += f", rough with mean facet slope {job.world.rough_slope_deg:g} degrees"
     if onboard_sensing:
