@@ -170,10 +170,12 @@ def render(rec: Recording, out: Path, fps: int = 5) -> Path:
     return out
 
 
-def _policy(a: argparse.Namespace) -> tuple[Callable[[np.ndarray], np.ndarray], Any, str]:
-    """The reduced policy ``y -> u``, its frame rule and a name, of ``--bundle`` (its policy and
-    selection rule), ``--policy`` (an ONNX policy, Eq. 10) or ``--quickstep`` (a JSON shape and
-    its rule)."""
+def _policy(
+    a: argparse.Namespace,
+) -> tuple[Callable[[np.ndarray], np.ndarray], Any, Any, str]:
+    """The reduced policy ``y -> u``, its frame rule, its stall rule and a name, of ``--bundle``
+    (its policy and its manifest's rules), ``--policy`` (an ONNX policy, Eq. 10, no stall rule)
+    or ``--quickstep`` (a JSON shape and its frame rule, no stall rule)."""
     import json
 
     from onboard.bundle import load_bundle, onnx_policy
@@ -181,12 +183,14 @@ def _policy(a: argparse.Namespace) -> tuple[Callable[[np.ndarray], np.ndarray], 
 
     if a.bundle:
         bundle = load_bundle(a.bundle)
-        return bundle.policy, bundle.selection, Path(a.bundle).name
+        return bundle.policy, bundle.selection, bundle.stall, Path(a.bundle).name
     if a.policy:
-        return onnx_policy(Path(a.policy).read_bytes()), SelectionRule(), Path(a.policy).stem
+        policy = onnx_policy(Path(a.policy).read_bytes())
+        return policy, SelectionRule(), None, Path(a.policy).stem
     q = json.loads(Path(a.quickstep).read_text())
     u = np.asarray(q["u_bar_b"], dtype=np.float64)
-    return (lambda _y: u), SelectionRule.from_dict(q.get("selection")), Path(a.quickstep).stem
+    rule = SelectionRule.from_dict(q.get("selection"))
+    return (lambda _y: u), rule, None, Path(a.quickstep).stem
 
 
 def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray], str]:
@@ -201,13 +205,9 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
         from onboard.robot.selection import Selector
         from onboard.robot.stall import StallKick
 
-        policy, rule, name = _policy(a)
+        policy, rule, own_stall, name = _policy(a)
         selector = Selector(rule)
-        stall = getattr(a, "stall_kick", None)
-        if stall is None and a.bundle:
-            from onboard.bundle import load_bundle
-
-            stall = load_bundle(a.bundle).stall
+        stall = getattr(a, "stall_kick", None) or own_stall  # --stall-kick, or the bundle's
         kick = StallKick(stall) if stall is not None else None
         if kick is not None:
             name += ", stall kick"
