@@ -43,10 +43,12 @@ from typing import Any
 
 import numpy as np
 
+from onboard import cli
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import act, action_to_rest_lengths
 from onboard.robot.remap import Remap
 from sim.errors import SimulationDiverged
+from toolchain.cli_args import POSITIVE
 from toolchain.controllers import ReducedController, frame
 from toolchain.gps.cstep import (
     CStepConfig,
@@ -173,11 +175,23 @@ def main(argv: list[str] | None = None) -> int:
             "from the same start points."
         ),
     )
-    ap.add_argument("--config", required=True, help="the run's experiment TOML (C-step settings)")
-    ap.add_argument("--policy", required=True, help="the policy ONNX whose rollouts are improved")
-    ap.add_argument("--rollouts", type=int, default=None, help="default: the config's")
+    ap.add_argument(
+        "--config",
+        type=cli.existing_file,
+        required=True,
+        help="the run's experiment TOML (C-step settings)",
+    )
+    ap.add_argument(
+        "--policy",
+        type=cli.existing_file,
+        required=True,
+        help="the policy ONNX whose rollouts are improved",
+    )
+    ap.add_argument("--rollouts", type=POSITIVE, default=None, help="default: the config's")
     ap.add_argument("--steps", type=int, default=None, help="default: the config's")
-    ap.add_argument("--points", type=int, default=200, help="start points run in the simulator")
+    ap.add_argument(
+        "--points", type=POSITIVE, default=200, help="start points run in the simulator"
+    )
     ap.add_argument("--seed", type=int, default=20_000_000, help="first rollout seed")
     ap.add_argument(
         "--subspace", nargs="+", default=None, help="the C-step's dynamics state (config's)"
@@ -198,19 +212,14 @@ def main(argv: list[str] | None = None) -> int:
     from onboard.schema import ConfigError
     from toolchain.gps.run import parse_experiment, world_spec
 
-    for path in (a.config, a.policy):
-        if not Path(path).is_file():
-            ap.error(f"no such file: {path}")
     try:
-        exp = parse_experiment(Path(a.config).read_text(), a.config)
+        exp = parse_experiment(a.config.read_text(), str(a.config))
     except ConfigError as err:
         ap.error(str(err))
     cfg = exp.gps
     if cfg.rollout_sensing != "true" or not cfg.symmetry:
         ap.error("the check runs true-state rollouts with the symmetry reduction only")
-    if a.points < 1 or (a.rollouts is not None and a.rollouts < 1):
-        ap.error("--points and --rollouts must be at least 1")
-    blob = Path(a.policy).read_bytes()
+    blob = a.policy.read_bytes()
     n, steps = a.rollouts or cfg.rollouts, a.steps or cfg.steps
     workers = a.workers or default_workers()
     world = world_spec(exp)
@@ -232,8 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     cmd = " ".join(sys.argv[1:] if argv is None else argv)
     out = {
         "command": f"python -m toolchain.realise {cmd}",
-        "config": a.config,
-        "policy": a.policy,
+        "config": str(a.config),
+        "policy": str(a.policy),
         "rollouts": n,
         "steps": steps,
         "seed": a.seed,
@@ -255,7 +264,7 @@ def _variant(
     points: int,
     seed: int,
     workers: int,
-    s_step_from: str | None = None,
+    s_step_from: Path | None = None,
 ) -> dict[str, Any]:
     """One C-step on the rollouts, and its improved controllers run from ``points`` starts (the
     same ones for every variant: they depend on ``seed`` and the rollouts only). With
@@ -267,7 +276,7 @@ def _variant(
     fitted, s_step_s = None, 0.0
     if s_step_from is not None:
         t_fit = time.perf_counter()
-        fitted = _s_step(rollouts, samples, gmms, cfg, Path(s_step_from), workers)
+        fitted = _s_step(rollouts, samples, gmms, cfg, s_step_from, workers)
         s_step_s = time.perf_counter() - t_fit
     T = ccfg.t_sub
     every = sub_trajectory_starts(samples, T)

@@ -54,7 +54,7 @@ def test_restore_refuses_a_snapshot_of_the_wrong_size():
     [
         (["--config", "nope.toml", "--policy", "results/train/fast-blend/policy-010.onnx"], "no such file"),
         (["--config", "configs/gps-flat-normal-onboard.toml", "--policy", "results/train/fast-blend/policy-010.onnx"], "true-state"),
-        (["--config", "configs/ablation/fast-blend.toml", "--policy", "results/train/fast-blend/policy-010.onnx", "--points", "0"], "at least 1"),
+        (["--config", "configs/ablation/fast-blend.toml", "--policy", "results/train/fast-blend/policy-010.onnx", "--points", "0"], "--points: must be in [1, 1e+06]"),
     ],
 )  # fmt: skip
 def test_bad_arguments_are_one_clear_line(args, message, capsys):
