@@ -153,9 +153,17 @@ def _base_spec(a: argparse.Namespace) -> tuple[str, object]:
     if a.quickstep:
         return ("quickstep-json", str(a.quickstep))
     if getattr(a, "policy", None):
-        if not a.policy.is_file():
-            raise cli.UsageError(f"no policy file {a.policy}")
-        return ("onnx", a.policy.read_bytes())
+        for path in a.policy:
+            if not path.is_file():
+                raise cli.UsageError(f"no policy file {path}")
+        if len(a.policy) == 1:
+            return ("onnx", a.policy[0].read_bytes())
+        from toolchain.export import ensemble_policies
+
+        try:
+            return ("onnx", ensemble_policies([p.read_bytes() for p in a.policy]))
+        except ValueError as err:
+            raise cli.UsageError(f"--policy: {err}") from err
     if a.run:
         policy, cfg = run_policy(a.run, a.iteration, a.average, a.ensemble)
         return ("onnx" if cfg.get("symmetry", True) else "onnx-nosym", policy)
@@ -185,8 +193,10 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     if not run.results:
         print("eval: interrupted before any trial finished; nothing written", file=sys.stderr)
         return 130
-    source = a.bundle or a.run or a.policy or a.quickstep
+    source = a.bundle or a.run or (a.policy[0] if a.policy else None) or a.quickstep
     name = a.name or (Path(source).name if a.bundle or a.run else Path(source).stem)
+    if a.policy and len(a.policy) > 1 and not a.name:
+        name = f"ensemble of {len(a.policy)}"
     task = task_label(job, run, a.onboard_sensing, a.oracle, perturb)
     command = "python -m toolchain " + " ".join(sys.argv[1:])
     row, doc = write_job(

@@ -167,7 +167,10 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     e.add_argument(
         "--policy",
         type=cli.existing_file,
-        help="a policy ONNX file (input y [n, 45], output u [n, 24], with symmetry reduction)",
+        action="append",
+        help="a policy ONNX file (input y [n, 45], output u [n, 24], with symmetry reduction); "
+        "repeat it for one policy whose output is the mean of theirs (an output ensemble across "
+        "runs, toolchain.export.ensemble_policies)",
     )
     e.add_argument("--name", default=None, help="name in the table")
     e.add_argument("--system", type=str.lower, choices=SYSTEM_NAMES, default="normal")

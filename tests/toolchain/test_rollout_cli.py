@@ -276,6 +276,39 @@ def test_eval_takes_a_policy_file(tmp_path, capsys):
     assert exc.value.code == 2 and "no such file" in err and len(err.splitlines()) == 1
 
 
+def test_eval_runs_several_policy_files_as_one_output_ensemble(tmp_path, capsys):
+    """``--policy A --policy B``: the mean of their outputs, trial for trial the same as a file
+    holding ``ensemble_policies([A, B])``; a member without the policy interface is a usage
+    error, not a traceback."""
+    import onnx
+
+    from toolchain.export import ensemble_policies, linear_policy_onnx
+
+    a = linear_policy_onnx(np.zeros((45, 24)), np.full(24, 0.35))
+    b = linear_policy_onnx(np.zeros((45, 24)), np.full(24, 0.65))
+    for name, blob in (("a", a), ("b", b), ("ab", ensemble_policies([a, b]))):
+        (tmp_path / f"{name}.onnx").write_bytes(blob)
+    common = ["--trials", "1", "--seconds", "2", "--workers", "1", "--no-progress"]
+    two = ["eval", "--policy", str(tmp_path / "a.onnx"), "--policy", str(tmp_path / "b.onnx")]
+    assert main([*two, *common, "--out", str(tmp_path / "two")]) == 0
+    for name in ("ab", "a"):
+        one = ["eval", "--policy", str(tmp_path / f"{name}.onnx"), *common]
+        assert main([*one, "--out", str(tmp_path / ("one" if name == "ab" else "a"))]) == 0
+    res = {k: json.loads((tmp_path / k / "results.json").read_text()) for k in ("two", "one", "a")}
+    assert res["two"]["controller"] == "ensemble of 2"
+    assert res["two"]["per_trial"][0]["track_xy"] == res["one"]["per_trial"][0]["track_xy"]
+    assert res["two"]["per_trial"][0]["track_xy"] != res["a"]["per_trial"][0]["track_xy"]
+    bad = onnx.load_from_string(b)
+    bad.graph.input[0].name = "x"
+    (tmp_path / "bad.onnx").write_bytes(bad.SerializeToString())
+    capsys.readouterr()
+    pair = ["--policy", str(tmp_path / "a.onnx"), "--policy", str(tmp_path / "bad.onnx")]
+    assert main(["eval", *pair, *common, "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--policy: policy 1 is not a policy graph" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
+
+
 def test_eval_on_a_gentler_rough_says_so(tmp_path):
     from toolchain.gps.policy_net import PolicyNet, export_onnx
 
