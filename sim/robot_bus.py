@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 PERIOD_S = PID_PERIOD_S
 IMU_EVERY = 2  # periods: 25 Hz
 MOTOR_TAU_S = 0.05
+STOP_POLL_S = 0.1  # lock-step: how often a wait for commands looks at run()'s stop event
 STATUS_MOTOR_ENABLED, STATUS_ESTOP = int(Status.MOTOR_ENABLED), int(Status.ESTOP_LATCHED)
 STATUS_HB_LOST, STATUS_REJECTED = int(Status.HEARTBEAT_LOST), int(Status.COMMAND_REJECTED)
 
@@ -87,6 +88,7 @@ class RobotOnBus:
 
         self._pending: list[tuple[float, Callable[[RobotOnBus], None], threading.Event]] = []
         self._pending_lock = threading.Lock()
+        self._stop: Any = None  # run()'s stop event: a lock-step wait ends when it is set
 
     @property
     def time_s(self) -> float:
@@ -186,15 +188,19 @@ class RobotOnBus:
         return self.firmware.take(msg, self.time_s)
 
     def receive(self, lockstep: bool) -> None:
-        """Lock-step: block until a period's accepted MOTOR_CMD frames arrived (or the timeout);
-        else drain."""
+        """Lock-step: block until a period's accepted MOTOR_CMD frames arrived (or the timeout,
+        or ``run``'s stop event is set); else drain."""
         need = N_MODULES // CMD_GROUP if lockstep else 0
         got = 0
         deadline = time.monotonic() + self.command_timeout_s
         while True:
             wait = max(0.0, deadline - time.monotonic()) if got < need else 0.0
-            msg = self.bus.recv(timeout=wait)
+            msg = self.bus.recv(timeout=min(wait, STOP_POLL_S))
             if msg is None:
+                if got < need and wait > STOP_POLL_S:
+                    if self._stop is not None and self._stop.is_set():
+                        return  # stopped while waiting: no commands will come
+                    continue
                 if got < need:
                     log.warning(
                         "robot: no motor commands for %.1f s (t=%.2f s)",
@@ -239,6 +245,7 @@ class RobotOnBus:
         """Simulate ``seconds``: each 20 ms period publishes, receives (lock-step: waits for the
         commands) and advances; ``realtime`` paces it to the wall clock. The callbacks run before
         and after every period (fault injection, recording)."""
+        self._stop = stop
         self.start(wait_for_master_s)
         t0 = time.monotonic()
         for _ in range(round(seconds / PERIOD_S)):

@@ -131,9 +131,12 @@ def test_bus_send_errors_do_not_crash_the_service(tmp_path, monkeypatch, caplog)
         def __getattr__(self, name):
             return getattr(self.bus, name)
 
+    def impatient(robot):  # the lost commands are not coming: wait 0.1 s of wall, not 2
+        robot.command_timeout_s = 0.1
+
     monkeypatch.setattr(busio, "open_bus", lambda cfg: Flaky(real_open(cfg)))
     with caplog.at_level(logging.WARNING):
-        _run(tmp_path, 8.0, None)
+        _run(tmp_path, 8.0, impatient)
     ticks = _ticks(tmp_path)
     assert ticks[-1]["send_errors"] == 200
     assert any("send failed" in r.message for r in caplog.records)
