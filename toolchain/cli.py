@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shlex
 import sys
 import time
 from collections.abc import Callable
@@ -24,6 +25,12 @@ from toolchain.cli_args import build_parser
 from toolchain.runs import run_policy
 
 log = logging.getLogger("toolchain")
+
+
+def _command_line() -> str:
+    """The command as typed, for the records a command writes; quoted where an argument needs it
+    (a ``--name`` with spaces), so the line runs again as it reads."""
+    return "python -m toolchain " + shlex.join(sys.argv[1:])
 
 
 def _cmd_quickstep(a: argparse.Namespace) -> int:
@@ -62,7 +69,7 @@ def _cmd_quickstep(a: argparse.Namespace) -> int:
         "search": cfg.__dict__,
         "history": history,
         "wall_s": round(time.perf_counter() - t0, 1),
-        "command": "python -m toolchain " + " ".join(sys.argv[1:]),
+        "command": _command_line(),
     }
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1) + "\n")
@@ -115,7 +122,7 @@ def _cmd_steer(a: argparse.Namespace) -> int:
         "seed_base": a.seed_base,
         "grid": [p.as_dict() for p in points],
         "wall_s": round(wall, 1),
-        "command": "python -m toolchain " + " ".join(sys.argv[1:]),
+        "command": _command_line(),
     }
     out = a.out or a.quickstep
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -198,7 +205,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     if a.policy and len(a.policy) > 1 and not a.name:
         name = f"ensemble of {len(a.policy)}"
     task = task_label(job, run, a.onboard_sensing, a.oracle, perturb)
-    command = "python -m toolchain " + " ".join(sys.argv[1:])
+    command = _command_line()
     row, doc = write_job(
         a.out, job, run, name, f"{a.train_system or '?'}→{a.system}", task, perturb, command
     )
@@ -256,7 +263,7 @@ def _cmd_knn(a: argparse.Namespace) -> int:
             a.workers, bar,
         )  # fmt: skip
     rep["wall_s"] = round(time.perf_counter() - t0, 1)
-    rep["command"] = "python -m toolchain " + " ".join(sys.argv[1:])
+    rep["command"] = _command_line()
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "classifier.onnx").write_bytes(blob)
     (a.out / "report.json").write_text(json.dumps(rep, indent=1) + "\n")
@@ -329,7 +336,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         classifier_report={
             k: classifier_report.get(k) for k in ("accuracy", "samples", "k", "onnx_equals_sklearn")
         },
-        command="python -m toolchain " + " ".join(sys.argv[1:]),
+        command=_command_line(),
         selection=selection,
         stall=a.stall_kick.as_dict() if a.stall_kick is not None else None,
     )

@@ -35,6 +35,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import shlex
 import sys
 import time
 from dataclasses import dataclass
@@ -238,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                 v = _variant(world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit)
                 print(table(v), flush=True)
                 variants.append(v)
-    cmd = " ".join(sys.argv[1:] if argv is None else argv)
+    cmd = shlex.join(sys.argv[1:] if argv is None else argv)
     out = {
         "command": f"python -m toolchain.realise {cmd}",
         "config": str(a.config),

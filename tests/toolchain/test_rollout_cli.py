@@ -276,10 +276,13 @@ def test_eval_takes_a_policy_file(tmp_path, capsys):
     assert exc.value.code == 2 and "no such file" in err and len(err.splitlines()) == 1
 
 
-def test_eval_runs_several_policy_files_as_one_output_ensemble(tmp_path, capsys):
+def test_eval_runs_several_policy_files_as_one_output_ensemble(tmp_path, capsys, monkeypatch):
     """``--policy A --policy B``: the mean of their outputs, trial for trial the same as a file
     holding ``ensemble_policies([A, B])``; a member without the policy interface is a usage
-    error, not a traceback."""
+    error, not a traceback. The record's command line is quoted (a ``--name`` with spaces)."""
+    import shlex
+    import sys
+
     import onnx
 
     from toolchain.export import ensemble_policies, linear_policy_onnx
@@ -296,6 +299,12 @@ def test_eval_runs_several_policy_files_as_one_output_ensemble(tmp_path, capsys)
         assert main([*one, "--out", str(tmp_path / ("one" if name == "ab" else "a"))]) == 0
     res = {k: json.loads((tmp_path / k / "results.json").read_text()) for k in ("two", "one", "a")}
     assert res["two"]["controller"] == "ensemble of 2"
+    named = ["eval", "--policy", str(tmp_path / "a.onnx"), "--name", "a, with spaces", *common,
+             "--out", str(tmp_path / "named")]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["toolchain", *named])  # what the record is made from
+    assert main(named) == 0
+    command = json.loads((tmp_path / "named" / "results.json").read_text())["command"]
+    assert shlex.split(command)[3:] == named  # the recorded line runs again as typed
     assert res["two"]["per_trial"][0]["track_xy"] == res["one"]["per_trial"][0]["track_xy"]
     assert res["two"]["per_trial"][0]["track_xy"] != res["a"]["per_trial"][0]["track_xy"]
     bad = onnx.load_from_string(b)
