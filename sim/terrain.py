@@ -6,8 +6,11 @@ a height field directly; docs/platform-facts.md section 2). Flat is a large box.
 
 * Rough: a seeded Gaussian random field (correlation length 0.4 m, plus a finer 0.25 m component
   at 30 %) on a 0.25 m grid, its amplitude solved by bisection so the mean per-facet maximal slope
-  is 44 degrees; the standard deviation then comes out near 15 degrees (paper: 44 +- 16). Heights
-  vary by about b/2 between neighbouring hills and by up to about b at the extremes.
+  is 44 degrees; the standard deviation then comes out near 15 degrees (paper: 44 +- 16). Points
+  one bar length apart differ in height by 0.24 b at the median and 0.89 b at the 99th
+  percentile (terrain seed 0, ``scripts/rough_scale.py``): smaller hills than the paper's
+  "height changes on the order of b/2 and as high as b", because on this fine grid much of the
+  facet statistic comes from the small-scale roughness.
 * Ascent: flat for x < 0, then an incline of 20, 25 or 30 degrees rising along +x, with roughness
   of 4 cm amplitude at a 0.3 m correlation length (smaller than the robot).
 """
@@ -103,11 +106,18 @@ def flat() -> Terrain:
 
 
 def rough(
-    seed: int = 0, size_m: float = 40.0, mean_slope_deg: float = ROUGH_MEAN_SLOPE_DEG
+    seed: int = 0,
+    size_m: float = 40.0,
+    mean_slope_deg: float = ROUGH_MEAN_SLOPE_DEG,
+    spacing_m: float = ROUGH_SPACING_M,
+    correlation_m: float = ROUGH_CORRELATION_M,
+    fine_share: float = 0.3,
 ) -> Terrain:
     """The Rough terrain, centred on the origin, seeded. ``mean_slope_deg``: the mean per-facet
     maximal slope its amplitude is solved for (the paper's 44 degrees by default; a gentler
-    Rough of the same shape, scaled down in height, for a curriculum or a difficulty sweep)."""
+    Rough of the same shape, scaled down in height, for a curriculum or a difficulty sweep).
+    ``spacing_m``, ``correlation_m`` and ``fine_share`` (of the 0.25 m component) build another
+    field (``scripts/rough_scale.py`` compares coarser ones); the defaults are the shipped one."""
     if size_m < 5:
         raise ConfigError("rough terrain must be at least 5 m across")
     if not 0 < mean_slope_deg < 80:
@@ -115,20 +125,21 @@ def rough(
             f"rough mean facet slope must be in (0, 80) degrees, got {mean_slope_deg}"
         )
     rng = np.random.default_rng(seed)
-    n = int(round(size_m / ROUGH_SPACING_M)) + 1
-    base = _gaussian_field(n, ROUGH_SPACING_M, ROUGH_CORRELATION_M, rng)
-    base = base + 0.3 * _gaussian_field(n, ROUGH_SPACING_M, 0.25, rng)
+    n = int(round(size_m / spacing_m)) + 1
+    base = _gaussian_field(n, spacing_m, correlation_m, rng)
+    if fine_share:
+        base = base + fine_share * _gaussian_field(n, spacing_m, 0.25, rng)
     lo, hi = 0.0, 10.0
     for _ in range(60):  # amplitude giving the target mean slope (monotone in amplitude)
         mid = 0.5 * (lo + hi)
-        if facet_slopes_deg(base * mid, ROUGH_SPACING_M).mean() < mean_slope_deg:
+        if facet_slopes_deg(base * mid, spacing_m).mean() < mean_slope_deg:
             lo = mid
         else:
             hi = mid
     h = base * 0.5 * (lo + hi)
     h -= h[n // 2, n // 2]  # start area at height 0
-    half = (n - 1) * ROUGH_SPACING_M / 2
-    return Terrain("rough", h, (-half, -half), ROUGH_SPACING_M)
+    half = (n - 1) * spacing_m / 2
+    return Terrain("rough", h, (-half, -half), spacing_m)
 
 
 def ascent(
