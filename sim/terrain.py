@@ -105,6 +105,19 @@ def flat() -> Terrain:
     return Terrain("flat")
 
 
+def check_rough_field(spacing_m: float, correlation_m: float, fine_share: float) -> None:
+    """``ConfigError`` unless a Rough field's grid (0.1-2 m), correlation length (0.1-5 m, at
+    least the grid) and share of the 0.25 m component (0-1) are in range."""
+    if not 0.1 <= spacing_m <= 2.0:
+        raise ConfigError(f"rough grid spacing must be in [0.1, 2] m, got {spacing_m}")
+    if not spacing_m <= correlation_m <= 5.0:
+        raise ConfigError(
+            f"rough correlation length must be in [grid spacing, 5] m, got {correlation_m}"
+        )
+    if not 0.0 <= fine_share <= 1.0:
+        raise ConfigError(f"rough 0.25 m component share must be in [0, 1], got {fine_share}")
+
+
 def rough(
     seed: int = 0,
     size_m: float = 40.0,
@@ -124,6 +137,7 @@ def rough(
         raise ConfigError(
             f"rough mean facet slope must be in (0, 80) degrees, got {mean_slope_deg}"
         )
+    check_rough_field(spacing_m, correlation_m, fine_share)
     rng = np.random.default_rng(seed)
     n = int(round(size_m / spacing_m)) + 1
     base = _gaussian_field(n, spacing_m, correlation_m, rng)
@@ -170,14 +184,18 @@ def make(
     seed: int = 0,
     slope_deg: float = 25.0,
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG,
+    rough_field: tuple[float, float, float] | None = None,
 ) -> Terrain:
-    """A terrain by name: "flat", "rough" (mean facet slope ``rough_slope_deg``) or "ascent"
-    (incline ``slope_deg``)."""
+    """A terrain by name: "flat", "rough" (mean facet slope ``rough_slope_deg``; ``rough_field``:
+    another field's grid spacing, correlation length and 0.25 m share, default the shipped one)
+    or "ascent" (incline ``slope_deg``)."""
     kind = kind.lower()
     if kind == "flat":
         return flat()
     if kind == "rough":
-        return rough(seed, mean_slope_deg=rough_slope_deg)
+        spacing, corr, fine = rough_field or (ROUGH_SPACING_M, ROUGH_CORRELATION_M, 0.3)
+        return rough(seed, mean_slope_deg=rough_slope_deg, spacing_m=spacing,
+                     correlation_m=corr, fine_share=fine)  # fmt: skip
     if kind == "ascent":
         return ascent(slope_deg, seed)
     raise ConfigError(f"unknown terrain {kind!r}; choose flat, rough or ascent")

@@ -191,7 +191,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         raise cli.UsageError(f"--perturb: {err}") from err
     world = WorldSpec(
         system=a.system, terrain=a.terrain, terrain_seed=a.terrain_seed, slope_deg=a.slope,
-        rough_slope_deg=a.rough_slope, perturb=perturb.pairs(),
+        rough_slope_deg=a.rough_slope, rough_field=a.rough_field, perturb=perturb.pairs(),
     )  # fmt: skip
     job = EvalJob(spec, world, a.trials, a.seconds, a.seed_base, a.constant_heading)
     desc = f"eval {a.system}/{a.terrain}"

@@ -35,6 +35,24 @@ def _floats(text: str) -> list[float]:
     return [parse(x) for x in text.split(",") if x.strip()]
 
 
+def rough_field(text: str) -> tuple[float, float, float]:
+    """``--rough-field GRID,CORR,FINE`` (``sim.terrain.check_rough_field``'s ranges)."""
+    from sim.terrain import check_rough_field
+
+    parts = text.split(",")
+    try:
+        spacing, corr, fine = (float(x) for x in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not three numbers GRID,CORR,FINE (for example 0.5,0.8,0)"
+        ) from None
+    try:
+        check_rough_field(spacing, corr, fine)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return spacing, corr, fine
+
+
 def _perturb_pair(text: str) -> tuple[str, float]:
     """``--perturb NAME=SCALE`` (``sim.perturb``)."""
     from sim.perturb import parse_pair
@@ -198,6 +216,16 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
         metavar="DEG",
         help="rough: the mean per-facet slope the mesh's height is scaled to (default 44, the "
         "paper's Rough; lower gives the same hills, gentler: docs/sim.md)",
+    )
+    e.add_argument(
+        "--rough-field",
+        type=rough_field,
+        default=None,
+        metavar="GRID,CORR,FINE",
+        help="rough: another field, built as the shipped one on a GRID m grid with a CORR m "
+        "correlation length and FINE times the 0.25 m component, scaled to --rough-slope "
+        "(default: the shipped 0.25,0.4,0.3; coarser fields have bigger hills at the same "
+        "facet slopes: scripts/rough_scale.py, docs/sim.md)",
     )
     e.add_argument("--trials", type=POSITIVE, default=64)
     e.add_argument("--seconds", type=cli.seconds, default=100.0)

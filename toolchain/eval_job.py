@@ -98,6 +98,9 @@ def task_label(job: EvalJob, run: EvalRun, onboard_sensing: bool, oracle: Any, p
         task += f" after {r['after_s']:g} s"
     if job.world.terrain == "rough" and job.world.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:
         task += f", rough with mean facet slope {job.world.rough_slope_deg:g} degrees"
+    if job.world.terrain == "rough" and job.world.rough_field is not None:
+        spacing, corr, fine = job.world.rough_field
+        task += f", rough field on a {spacing:g} m grid, {corr:g} m correlation, {fine:g} fine"
     if onboard_sensing:
         task += ", onboard sensing"
         if oracle:
@@ -149,6 +152,10 @@ def write_job(
         doc["terrain_seed"] = w.terrain_seed
     if w.terrain == "rough":
         doc["rough_slope_deg"] = w.rough_slope_deg
+        if w.rough_field is not None:
+            doc["rough_field"] = dict(
+                zip(("spacing_m", "correlation_m", "fine_share"), w.rough_field, strict=True)
+            )
     if w.terrain == "ascent" and not job.constant_heading:
         from sim.waypoints import WaypointConfig
         from toolchain import ascent

@@ -27,6 +27,8 @@ class WorldSpec:
     terrain_seed: int = 0
     slope_deg: float = 25.0
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
+    # rough: another field's (grid spacing m, correlation length m, 0.25 m share); None: shipped
+    rough_field: tuple[float, float, float] | None = None
     # a robot whose IMUs are not mounted as designed (sim.sensors.mount_errors); None: as designed
     imu_mount_seed: int | None = None
     imu_clocking_deg: float = 20.0
@@ -49,7 +51,13 @@ class WorldSpec:
             mount = mount_errors(rng, self.imu_clocking_deg, self.imu_tilt_deg)
         return Episode(
             SimConfig(system=system(self.system)),
-            terrains.make(self.terrain, self.terrain_seed, self.slope_deg, self.rough_slope_deg),
+            terrains.make(
+                self.terrain,
+                self.terrain_seed,
+                self.slope_deg,
+                self.rough_slope_deg,
+                self.rough_field,
+            ),  # fmt: skip
             mount_error=mount,
             perturb=Perturbation.from_pairs(self.perturb) if self.perturb else None,
         )

@@ -331,6 +331,32 @@ def test_eval_on_a_gentler_rough_says_so(tmp_path):
     assert "mean facet slope 20 degrees" in (out / "table.md").read_text().splitlines()[0]
 
 
+def test_eval_on_another_rough_field_records_it_and_refuses_a_bad_one(tmp_path, capsys):
+    """``--rough-field GRID,CORR,FINE``: the trials run on that field (another mesh than the
+    shipped one), the table and results.json say which; out-of-range or malformed values are
+    one-line usage errors."""
+    from sim.terrain import make
+    from toolchain.gps.policy_net import PolicyNet, export_onnx
+
+    coarse = make("rough", 0, rough_field=(0.5, 0.8, 0.0))
+    assert coarse.spacing_m == 0.5 and coarse.heights_m.shape != make("rough").heights_m.shape
+    (tmp_path / "p.onnx").write_bytes(export_onnx(PolicyNet()))
+    out = tmp_path / "eval"
+    args = ["eval", "--policy", str(tmp_path / "p.onnx"), "--terrain", "rough", "--trials", "1",
+            "--seconds", "1", "--workers", "1", "--no-progress"]  # fmt: skip
+    assert main([*args, "--rough-field", "0.5,0.8,0", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["rough_field"] == {"spacing_m": 0.5, "correlation_m": 0.8, "fine_share": 0.0}
+    assert "rough field on a 0.5 m grid, 0.8 m correlation" in (out / "table.md").read_text()
+    for bad, why in (("0.5,0.8", "three numbers"), ("0.05,0.8,0", "grid spacing"),
+                     ("0.5,0.3,0", "correlation length"), ("0.5,0.8,2", "share")):  # fmt: skip
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exc:
+            main([*args, "--rough-field", bad, "--out", str(tmp_path / "bad")])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exc.value.code == 2 and why in err[-1], err
+
+
 def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
     """``toolchain knn --bundle``: the classifier's rows come from that bundle policy's rollouts
     (issue 17); ``--quickstep`` and ``--bundle`` exclude each other."""
