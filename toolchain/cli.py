@@ -184,6 +184,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     from toolchain.eval_job import EvalJob, run_job, task_label, write_job
     from toolchain.pool import WorldSpec
 
+    if a.rough_field is not None and a.terrain != "rough":
+        raise cli.UsageError("--rough-field needs --terrain rough")
     spec = _controller_spec(a)
     try:
         perturb = Perturbation.from_pairs(a.perturb)

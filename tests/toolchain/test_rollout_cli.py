@@ -355,6 +355,9 @@ def test_eval_on_another_rough_field_records_it_and_refuses_a_bad_one(tmp_path, 
             main([*args, "--rough-field", bad, "--out", str(tmp_path / "bad")])
         err = capsys.readouterr().err.strip().splitlines()
         assert exc.value.code == 2 and why in err[-1], err
+    flat = [a if a != "rough" else "flat" for a in args]
+    assert main([*flat, "--rough-field", "0.5,0.8,0", "--out", str(tmp_path / "flat")]) == 2
+    assert "--rough-field needs --terrain rough" in capsys.readouterr().err
 
 
 def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
