@@ -1,6 +1,6 @@
 """The 10 Hz policy step: classifier -> debouncer -> heading -> (stall kick) -> selection ->
-observation -> ONNX policy -> H^-1 -> bounds. Pure computation on fused sensor data; never raises (a failure
-comes back as a fault string and no targets)."""
+observation -> ONNX policy -> H^-1 -> bounds. Pure computation on fused sensor data; never
+raises (a failure comes back as a fault string and no targets)."""
 
 from __future__ import annotations
 

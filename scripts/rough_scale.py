@@ -21,7 +21,13 @@ import sys
 import numpy as np
 
 from sim.params import BAR_LENGTH_M
-from sim.terrain import ROUGH_CORRELATION_M, ROUGH_SPACING_M, facet_slopes_deg, rough
+from sim.terrain import (
+    ROUGH_CORRELATION_M,
+    ROUGH_FINE_SHARE,
+    ROUGH_SPACING_M,
+    facet_slopes_deg,
+    rough,
+)
 
 # (grid spacing m, correlation length m, share of a 0.25 m component): coarser alternatives
 ALTERNATIVES = ((0.4, 0.6, 0.0), (0.5, 0.8, 0.0), (0.5, 1.0, 0.0), (1.0, 1.2, 0.0))
@@ -45,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seed", type=int, default=0, help="terrain seed (default 0, the evaluations')")
     a = p.parse_args(argv)
-    fields = [("shipped", ROUGH_SPACING_M, ROUGH_CORRELATION_M, 0.3)]
+    fields = [("shipped", ROUGH_SPACING_M, ROUGH_CORRELATION_M, ROUGH_FINE_SHARE)]
     fields += [("coarser", s, c, f) for s, c, f in ALTERNATIVES]
     rows = []
     for name, s, c, f in fields:

@@ -29,6 +29,7 @@ from sim.errors import ConfigError
 
 ROUGH_SPACING_M = 0.25
 ROUGH_CORRELATION_M = 0.4
+ROUGH_FINE_SHARE = 0.3  # of the finer 0.25 m component
 ROUGH_MEAN_SLOPE_DEG = 44.0
 ASCENT_MAX_SLOPE_DEG = 60.0  # an Ascent incline is in (0, this)
 
@@ -124,7 +125,7 @@ def rough(
     mean_slope_deg: float = ROUGH_MEAN_SLOPE_DEG,
     spacing_m: float = ROUGH_SPACING_M,
     correlation_m: float = ROUGH_CORRELATION_M,
-    fine_share: float = 0.3,
+    fine_share: float = ROUGH_FINE_SHARE,
 ) -> Terrain:
     """The Rough terrain, centred on the origin, seeded. ``mean_slope_deg``: the mean per-facet
     maximal slope its amplitude is solved for (the paper's 44 degrees by default; a gentler
@@ -193,7 +194,8 @@ def make(
     if kind == "flat":
         return flat()
     if kind == "rough":
-        spacing, corr, fine = rough_field or (ROUGH_SPACING_M, ROUGH_CORRELATION_M, 0.3)
+        shipped = (ROUGH_SPACING_M, ROUGH_CORRELATION_M, ROUGH_FINE_SHARE)
+        spacing, corr, fine = rough_field or shipped
         return rough(seed, mean_slope_deg=rough_slope_deg, spacing_m=spacing,
                      correlation_m=corr, fine_share=fine)  # fmt: skip
     if kind == "ascent":
