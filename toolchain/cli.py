@@ -233,11 +233,9 @@ def _print_eval(a: argparse.Namespace, row: str, doc: dict[str, Any]) -> None:
             f"speed {100 * s['distance_m']['mean'] / a.seconds:.1f} cm/s, drift {s['drift_deg']['mean']:.1f} ± {s['drift_deg']['std']:.1f} deg"
         )
     if "ascent" in doc:
-        up = doc["ascent"]
-        print(
-            f"ascent {a.slope:g} deg: waypoints reached {up['counts']} (0..{up['waypoints']}), "
-            f"top {100 * up['top_share']:.0f} %, halfway {100 * up['halfway_share']:.0f} %"
-        )
+        from toolchain import ascent
+
+        print(f"ascent {a.slope:g} deg: {ascent.line(doc['ascent'])}")
     print(f"eval: trials={doc['trials']} wall_s={doc['wall_s']:.0f} out={a.out}")
 
 

@@ -161,7 +161,9 @@ def write_job(
         from toolchain import ascent
 
         doc["slope_deg"] = w.slope_deg
-        doc["ascent"] = ascent.summary([r.hits for r in run.results], WaypointConfig().uphill_count)
+        doc["ascent"] = ascent.summary(
+            [r.waypoints_hit for r in run.results], WaypointConfig().uphill_count
+        )
         ascent.plot_histograms([doc], out / "waypoints.png")
     (out / "results.json").write_text(json.dumps(doc, indent=1) + "\n")
     title = f"{name} on {w.system}/{w.terrain} ({task})"

@@ -111,7 +111,7 @@ def test_the_steered_quickstep_lambda_lambda_transitions_are_traverses_not_flick
     assert s["lambda_lambda_dwell_min_steps"]["mean"] >= 5, s["lambda_lambda_dwell_min_steps"]
 
 
-def test_an_ascent_trial_ends_when_every_waypoint_is_resolved_and_is_scored_by_hits():
+def test_an_ascent_trial_ends_when_every_waypoint_is_resolved_and_is_scored_both_ways():
     from sim.waypoints import WaypointConfig
     from toolchain import ascent
 
@@ -119,9 +119,17 @@ def test_an_ascent_trial_ends_when_every_waypoint_is_resolved_and_is_scored_by_h
     ep.waypoints = WaypointConfig(uphill_timeout_s=1.0)
     r = run_trial(ep, quickstep(np.full(24, 0.56), B), seed=1, duration_s=30.0, uphill=True)
     assert r.misses + r.hits == 6 and 5.5 < r.duration_s < 7.0  # six 1 s timeouts, then stop
-    s = ascent.summary([0, 6, 6, 3, 2, 9], 6)
-    assert s["counts"] == [1, 0, 1, 1, 0, 0, 3] and s["top_share"] == 0.5
-    assert s["halfway_share"] == 4 / 6  # 3 or more of 6
+    hit = [[], [0, 1, 2, 3, 4, 5], [0, 1, 2, 4, 5], [0, 1, 3], [0, 1], [0, 1, 2, 3, 4, 5]]
+    s = ascent.summary(hit, 6)
+    assert s["counts"] == [1, 0, 1, 1, 0, 1, 2] and s["top_share"] == 2 / 6  # all six hit
+    assert s["halfway_share"] == 4 / 6  # 3 or more of 6 hit
+    # the top waypoint hit: the trial that missed waypoint 4 (index 3) on the way reached the
+    # top, and the one that hit 1, 2 and 4 reached past halfway
+    assert s["highest_counts"] == [1, 0, 1, 0, 1, 0, 3] and s["top_reached_share"] == 3 / 6
+    assert s["halfway_reached_share"] == 4 / 6
+    doc = {"per_trial": [{"waypoints_hit": h} for h in hit], "ascent": {"waypoints": 6}}
+    assert ascent.summary_of(doc) == s
+    assert "top 33 %" in ascent.line(s) and "top 50 %" in ascent.line(s)
 
 
 def test_fig22_is_drawn_from_several_ascent_evaluations(tmp_path, capsys, monkeypatch):
@@ -130,14 +138,20 @@ def test_fig22_is_drawn_from_several_ascent_evaluations(tmp_path, capsys, monkey
     from toolchain import ascent
 
     dirs = []
-    for slope, hits in ((20.0, [6, 6, 3]), (25.0, [1, 2, 6])):
+    six, gap = [0, 1, 2, 3, 4, 5], [0, 1, 2, 4, 5]
+    for slope, hits in ((20.0, [six, six, [0, 1, 2]]), (25.0, [[0], gap, six])):
         d = tmp_path / f"a{slope:g}"
         d.mkdir()
         doc = {"controller": "p", "system": "fast", "trials": 3, "slope_deg": slope}
+        doc["per_trial"] = [{"waypoints_hit": h} for h in hits]
         doc["ascent"] = ascent.summary(hits, 6)
         (d / "results.json").write_text(json.dumps(doc))
         dirs.append(str(d))
     out = tmp_path / "fig22.png"
+    assert ascent.main(dirs) == 0 and not out.exists()  # without --out: both readings printed
+    said = capsys.readouterr().out
+    assert "3 trials at 25 deg; all hit: [0, 1, 0, 0, 0, 1, 1] (0..6), top 33 %" in said
+    assert "top waypoint hit: highest [0, 1, 0, 0, 0, 0, 2], top 67 %" in said
     assert ascent.main([*dirs, "--out", str(out)]) == 0
     assert out.stat().st_size > 10_000
     (tmp_path / "flat").mkdir()
