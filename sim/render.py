@@ -232,6 +232,15 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
     return random_shapes, "random shapes"
 
 
+def _rough_field(text: str) -> tuple[float, float, float]:
+    from sim.terrain import parse_rough_field
+
+    try:
+        return parse_rough_field(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     from onboard import cli
     from sim import terrain as terrains
@@ -246,6 +255,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--terrain", default="flat", choices=["flat", "rough", "ascent"])
     p.add_argument(
         "--slope", type=cli.number(0.0, 45.0), default=25.0, help="ascent incline, degrees"
+    )
+    p.add_argument(
+        "--rough-slope",
+        type=cli.number(0.0, 80.0, lo_open=True),
+        default=terrains.ROUGH_MEAN_SLOPE_DEG,
+        metavar="DEG",
+        help="rough: the mean facet slope (default 44, the paper's; as toolchain eval's)",
+    )
+    p.add_argument(
+        "--rough-field",
+        type=_rough_field,
+        default=None,
+        metavar="GRID,CORR,FINE",
+        help="rough: another field (grid m, correlation length m, share of the 0.25 m "
+        "component; default the shipped one; as toolchain eval's, docs/sim.md)",
     )
     p.add_argument("--system", type=str.lower, choices=sorted(SYSTEMS), default="normal")
     p.add_argument("--seconds", type=cli.number(0.0, 3600.0, lo_open=True), default=10.0)
@@ -273,9 +297,12 @@ def main(argv: list[str] | None = None) -> int:
     who.add_argument("--quickstep", type=cli.existing_file, help="drive it with a QuickStep JSON")
     cli.add_stall_kick(p, "with a controller:", "; a bundle's own rule is used without it")
     a = p.parse_args(argv)
-    ep = Episode(
-        SimConfig(system=system(a.system)), terrains.make(a.terrain, a.terrain_seed, a.slope)
-    )
+    if a.terrain != "rough" and (
+        a.rough_field is not None or a.rough_slope != terrains.ROUGH_MEAN_SLOPE_DEG
+    ):
+        p.error("--rough-slope and --rough-field need --terrain rough")
+    ground = terrains.make(a.terrain, a.terrain_seed, a.slope, a.rough_slope, a.rough_field)
+    ep = Episode(SimConfig(system=system(a.system)), ground)
     ep.reset(a.seed)  # the terrain's own task: on Ascent, the Ascent task as eval runs it
     drive, name = _driver(a, ep)
     rec = record(ep, drive, a.seconds, a.every)

@@ -119,6 +119,22 @@ def check_rough_field(spacing_m: float, correlation_m: float, fine_share: float)
         raise ConfigError(f"rough 0.25 m component share must be in [0, 1], got {fine_share}")
 
 
+ROUGH_FIELD_KEYS = ("spacing_m", "correlation_m", "fine_share")
+
+
+def parse_rough_field(text: str) -> tuple[float, float, float]:
+    """``"GRID,CORR,FINE"`` (the command-line form, e.g. ``"0.5,0.8,0"``) -> a checked field;
+    ``ConfigError`` names what is wrong."""
+    try:
+        spacing, corr, fine = (float(x) for x in text.split(","))
+    except ValueError:
+        raise ConfigError(
+            f"{text!r} is not three numbers GRID,CORR,FINE (for example 0.5,0.8,0)"
+        ) from None
+    check_rough_field(spacing, corr, fine)
+    return spacing, corr, fine
+
+
 def rough(
     seed: int = 0,
     size_m: float = 40.0,

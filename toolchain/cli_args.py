@@ -36,21 +36,13 @@ def _floats(text: str) -> list[float]:
 
 
 def rough_field(text: str) -> tuple[float, float, float]:
-    """``--rough-field GRID,CORR,FINE`` (``sim.terrain.check_rough_field``'s ranges)."""
-    from sim.terrain import check_rough_field
+    """``--rough-field GRID,CORR,FINE`` (``sim.terrain.parse_rough_field``)."""
+    from sim.terrain import parse_rough_field
 
-    parts = text.split(",")
     try:
-        spacing, corr, fine = (float(x) for x in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not three numbers GRID,CORR,FINE (for example 0.5,0.8,0)"
-        ) from None
-    try:
-        check_rough_field(spacing, corr, fine)
+        return parse_rough_field(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
-    return spacing, corr, fine
 
 
 def _perturb_pair(text: str) -> tuple[str, float]:

@@ -76,6 +76,30 @@ def test_render_replays_an_evaluation_trial_on_its_terrain(tmp_path, monkeypatch
     assert len(seen[0].waypoints) == 6 and np.all(np.diff(seen[0].waypoints[:, 0]) > 0)
 
 
+def test_render_draws_the_rough_field_eval_was_asked_for(tmp_path, monkeypatch, capsys):
+    """``--rough-slope`` and ``--rough-field`` build the ground as ``toolchain eval``'s do; they
+    are refused off Rough, and a bad field is a one-line usage error."""
+    import sim.render as render_mod
+
+    seen = []
+    monkeypatch.setattr(render_mod, "render", lambda rec, out: seen.append(rec) or out)
+    args = ["--terrain", "rough", "--seconds", "0.1", "--out", "x.gif"]
+    assert render_mod.main([*args, "--rough-slope", "25", "--rough-field", "0.5,0.8,0"]) == 0
+    want = T.make("rough", 0, rough_slope_deg=25.0, rough_field=(0.5, 0.8, 0.0)).heights_m
+    assert np.array_equal(seen[0].terrain.heights_m, want)
+    assert not np.array_equal(want, T.make("rough", 0, rough_slope_deg=25.0).heights_m)
+    for bad, says in (
+        (["--rough-field", "0.5,0.1,0"], "correlation length must be in"),
+        (["--rough-field", "0.5,0.8"], "is not three numbers"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            render_mod.main([*args, *bad])
+        assert exc.value.code == 2 and says in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        render_mod.main(["--terrain", "flat", "--rough-slope", "25", "--out", "x.gif"])
+    assert exc.value.code == 2 and "need --terrain rough" in capsys.readouterr().err
+
+
 def test_a_recording_stops_when_every_waypoint_is_resolved():
     from sim.waypoints import WaypointConfig
 

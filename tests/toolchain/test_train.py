@@ -121,6 +121,43 @@ def test_a_training_config_can_ask_for_a_gentler_rough():
         parse_experiment("rough_slope_deg = 90.0\n")
 
 
+def test_a_training_config_can_ask_for_another_rough_field():
+    """``rough_field`` builds the rollouts' ground as ``toolchain eval --rough-field`` does."""
+    import numpy as np
+
+    from sim import terrain as T
+    from toolchain.gps.run import curve_title, parse_experiment, world_spec
+
+    assert parse_experiment('terrain = "rough"\n').rough_field is None
+    text = (
+        'terrain = "rough"\nrough_field = {spacing_m = 0.5, correlation_m = 0.8, fine_share = 0}\n'
+    )
+    exp = parse_experiment(text)
+    assert exp.rough_field == (0.5, 0.8, 0.0)
+    w = world_spec(exp)
+    assert w.rough_field == (0.5, 0.8, 0.0)
+    want = T.make("rough", 0, rough_field=(0.5, 0.8, 0.0)).heights_m
+    assert np.array_equal(T.make("rough", 0, rough_field=w.rough_field).heights_m, want)
+    assert "field: 0.5 m grid, 0.8 m correlation" in curve_title(exp)
+    for bad, says in (
+        (
+            'terrain = "flat"\nrough_field = {spacing_m = 0.5, correlation_m = 0.8, fine_share = 0}',
+            "rough_field needs terrain",
+        ),
+        (
+            'terrain = "rough"\nrough_field = {spacing_m = 0.5, correlation_m = 0.8}',
+            "needs exactly the keys",
+        ),
+        (
+            'terrain = "rough"\nrough_field = {spacing_m = 0.5, correlation_m = 0.1, fine_share = 0}',
+            "correlation length must be in",
+        ),
+        ('terrain = "rough"\nrough_field = 1', "table"),
+    ):
+        with pytest.raises(ValueError, match=says):
+            parse_experiment(bad + "\n", "x.toml")
+
+
 def test_a_bad_config_is_one_line_and_makes_no_run_directory(tmp_path):
     """Issue 19: a wrong type or a negative count used to crash with a traceback after the run
     directory was made."""

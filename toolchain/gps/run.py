@@ -42,6 +42,9 @@ class Experiment:
     workers: Count | None = None
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
     slope_deg: float = 25.0  # ascent: the incline; its rollouts run the Ascent task (uphill)
+    # rough: another field (grid spacing, correlation length, 0.25 m share: sim.terrain.rough),
+    # None the shipped one; in TOML a table {spacing_m, correlation_m, fine_share}
+    rough_field: tuple[float, float, float] | None = None
     # the Rough or Ascent mesh's seed; evaluations climb mesh 0, so a run that must not train
     # on the ground it is tested on picks another
     terrain_seed: NonNegInt = 0
@@ -64,6 +67,12 @@ class Experiment:
             raise ValueError(
                 f"slope_deg must be in (0, {ASCENT_MAX_SLOPE_DEG:g}), got {self.slope_deg}"
             )
+        if self.rough_field is not None:
+            from sim.terrain import check_rough_field
+
+            if self.terrain != "rough":
+                raise ValueError(f'rough_field needs terrain = "rough", got {self.terrain!r}')
+            check_rough_field(*self.rough_field)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +86,7 @@ class _RunKeys:
     workers: Count | None = None
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG
     slope_deg: float = 25.0
+    rough_field: dict[str, float] = dataclasses.field(default_factory=dict)
     terrain_seed: NonNegInt = 0
     perturb: dict[str, float] = dataclasses.field(default_factory=dict)
 
@@ -98,8 +108,18 @@ def parse_experiment(text: str, source: str = "") -> Experiment:
     run = convert({k: v for k, v in doc.items() if k in run_keys}, _RunKeys, source)
     gps = convert({k: v for k, v in doc.items() if k in gps_keys}, GpsConfig, source)
     from sim.perturb import Perturbation
+    from sim.terrain import ROUGH_FIELD_KEYS
 
     pairs = tuple((str(n), float(x)) for n, x in sorted(run.perturb.items()))
+    field = None
+    if run.rough_field:
+        if set(run.rough_field) != set(ROUGH_FIELD_KEYS):
+            raise ConfigError(
+                f"{prefix}rough_field needs exactly the keys {list(ROUGH_FIELD_KEYS)}, "
+                f"got {sorted(run.rough_field)}"
+            )
+        spacing, corr, fine = (float(run.rough_field[k]) for k in ROUGH_FIELD_KEYS)
+        field = (spacing, corr, fine)
     try:
         Perturbation.from_pairs(pairs)  # names and scales checked here
         return Experiment(
@@ -109,6 +129,7 @@ def parse_experiment(text: str, source: str = "") -> Experiment:
             workers=run.workers,
             rough_slope_deg=run.rough_slope_deg,
             slope_deg=run.slope_deg,
+            rough_field=field,
             terrain_seed=run.terrain_seed,
             perturb=pairs,
             gps=gps,
@@ -305,6 +326,7 @@ def world_spec(exp: Experiment) -> WorldSpec:
         terrain_seed=exp.terrain_seed,
         slope_deg=exp.slope_deg,
         rough_slope_deg=exp.rough_slope_deg,
+        rough_field=exp.rough_field,
         perturb=exp.perturb,
     )
 
@@ -315,6 +337,9 @@ def curve_title(exp: Experiment) -> str:
     title = f"GPS-SyNC {exp.system}/{exp.terrain}"
     if exp.terrain == "rough" and exp.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:
         title += f" (mean facet slope {exp.rough_slope_deg:g} degrees)"
+    if exp.terrain == "rough" and exp.rough_field is not None:
+        spacing, corr, fine = exp.rough_field
+        title += f" (field: {spacing:g} m grid, {corr:g} m correlation, 0.25 m share {fine:g})"
     if exp.terrain == "ascent":
         title += f" ({exp.slope_deg:g} degrees)"
     return title
