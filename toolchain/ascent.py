@@ -71,7 +71,10 @@ def plot_histograms(docs: list[dict[str, Any]], out: Path) -> None:
     evaluation (its controller name and system)."""
     plt = plotting.pyplot()
     slopes = sorted({float(d["slope_deg"]) for d in docs})
-    fig, axes = plt.subplots(1, len(slopes), figsize=(5.0 * len(slopes), 3.6), squeeze=False)
+    most = max(sum(float(d["slope_deg"]) == slope for d in docs) for slope in slopes)
+    fig, axes = plt.subplots(  # the legend below each panel, clear of the bars
+        1, len(slopes), figsize=(5.0 * len(slopes), 3.6 + 0.18 * most), squeeze=False
+    )
     for ax, slope in zip(axes[0], slopes, strict=True):
         here = [d for d in docs if float(d["slope_deg"]) == slope]
         width = 0.8 / max(len(here), 1)
@@ -89,7 +92,7 @@ def plot_histograms(docs: list[dict[str, Any]], out: Path) -> None:
         ax.set_ylabel("occurrence rate")
         ax.set_ylim(0, 1)
         ax.grid(alpha=0.3, axis="y")
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2))
     fig.tight_layout()
     fig.savefig(out, dpi=90)
     plt.close(fig)
