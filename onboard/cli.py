@@ -12,7 +12,7 @@ import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
 from onboard.robot.stall import StallRule
 
@@ -123,12 +123,25 @@ def bundle_dir(text: str) -> Path:
     return p
 
 
-def stall_rule(text: str) -> StallRule:
-    """argparse type: ``AFTER_S,KICK_S,ANGLE_DEG``, a ``onboard.robot.stall.StallRule``."""
-    try:
-        return StallRule.parse(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
+T = TypeVar("T")
+
+
+def reasoned(parse: Callable[[str], T]) -> Callable[[str], T]:
+    """An argparse type from a parser that raises ``ValueError``: its message is the one-line
+    usage error (argparse alone would say only "invalid value")."""
+
+    def convert(text: str) -> T:
+        try:
+            return parse(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    convert.__name__ = getattr(parse, "__name__", "value")
+    return convert
+
+
+# argparse type: ``AFTER_S,KICK_S,ANGLE_DEG``, a ``onboard.robot.stall.StallRule``
+stall_rule = reasoned(StallRule.parse)
 
 
 def add_stall_kick(p: argparse.ArgumentParser, before: str, after: str = "") -> None:

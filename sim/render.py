@@ -232,15 +232,6 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
     return random_shapes, "random shapes"
 
 
-def _rough_field(text: str) -> tuple[float, float, float]:
-    from sim.terrain import parse_rough_field
-
-    try:
-        return parse_rough_field(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
 def main(argv: list[str] | None = None) -> int:
     from onboard import cli
     from sim import terrain as terrains
@@ -265,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--rough-field",
-        type=_rough_field,
+        type=cli.reasoned(terrains.parse_rough_field),
         default=None,
         metavar="GRID,CORR,FINE",
         help="rough: another field (grid m, correlation length m, share of the 0.25 m "

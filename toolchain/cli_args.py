@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from onboard import cli
-from sim.terrain import ROUGH_MEAN_SLOPE_DEG
+from sim.perturb import parse_pair
+from sim.terrain import ROUGH_MEAN_SLOPE_DEG, parse_rough_field
 from toolchain.backend import KINDS, BackendConfig, from_env
 
 TERRAINS = ("flat", "rough", "ascent")
@@ -35,24 +36,10 @@ def _floats(text: str) -> list[float]:
     return [parse(x) for x in text.split(",") if x.strip()]
 
 
-def rough_field(text: str) -> tuple[float, float, float]:
-    """``--rough-field GRID,CORR,FINE`` (``sim.terrain.parse_rough_field``)."""
-    from sim.terrain import parse_rough_field
-
-    try:
-        return parse_rough_field(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
+rough_field = cli.reasoned(parse_rough_field)  # --rough-field GRID,CORR,FINE
 
 
-def _perturb_pair(text: str) -> tuple[str, float]:
-    """``--perturb NAME=SCALE`` (``sim.perturb``)."""
-    from sim.perturb import parse_pair
-
-    try:
-        return parse_pair(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
+_perturb_pair = cli.reasoned(parse_pair)  # --perturb NAME=SCALE (sim.perturb)
 
 
 def _add_run_policy_options(p: argparse.ArgumentParser) -> None:

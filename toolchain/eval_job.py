@@ -153,9 +153,9 @@ def write_job(
     if w.terrain == "rough":
         doc["rough_slope_deg"] = w.rough_slope_deg
         if w.rough_field is not None:
-            doc["rough_field"] = dict(
-                zip(("spacing_m", "correlation_m", "fine_share"), w.rough_field, strict=True)
-            )
+            from sim.terrain import ROUGH_FIELD_KEYS
+
+            doc["rough_field"] = dict(zip(ROUGH_FIELD_KEYS, w.rough_field, strict=True))
     if w.terrain == "ascent" and not job.constant_heading:
         from sim.waypoints import WaypointConfig
         from toolchain import ascent
