@@ -193,7 +193,12 @@ class Episode:
             h = rng.uniform(-np.pi, np.pi) if heading_rad is None else heading_rad
             pts = straight_path(com, h, b, self.waypoints)
         else:
-            pts = meandering_path(com, b, rng, self.waypoints, heading_rad)
+            bounds = None
+            if self.terrain.heights_m is not None:  # keep the path on the mesh
+                m = self.waypoints.edge_margin_b * b
+                x0, x1, y0, y1 = self.terrain.extent_m
+                bounds = (x0 + m, x1 - m, y0 + m, y1 - m)
+            pts = meandering_path(com, b, rng, self.waypoints, heading_rad, bounds)
         self.tracker = WaypointTracker(pts, b, self.waypoints, timeout)
         self._acc = np.zeros((12, 3))  # at rest after settling
         self.last = self._observe(None)

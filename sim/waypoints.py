@@ -2,7 +2,12 @@
 
 Meandering paths start at the robot's CoM, with b/2 between neighbouring waypoints; the heading of
 each leg turns by a random amount (Gaussian, 25 degrees by default) pulled back toward the path's
-initial heading so the path meanders instead of curling up. A waypoint is hit when the CoM comes
+initial heading so the path meanders instead of curling up. On a mesh terrain the path stays
+``edge_margin_b`` bar lengths inside the mesh's edge: a leg that would cross that line is
+mirrored off it (the heading and the heading it is pulled back toward, both), so the path turns
+back instead of leading the robot off the mesh (the Rough mesh is 40 m square, and half of the
+paths from its centre would leave it within 26 waypoints; a path that never reaches the line is
+unchanged, draw for draw). A waypoint is hit when the CoM comes
 within b/4 (ground-plane distance); it is missed when ``timeout_s`` (10 s) passes since the last
 hit or miss (or the start); either way the next one becomes active.
 
@@ -31,12 +36,15 @@ class WaypointConfig:
     count: int = 400
     uphill_count: int = 6  # the Ascent task's waypoints
     uphill_timeout_s: float = 20.0
+    edge_margin_b: float = 1.5  # meandering paths keep this far inside a mesh terrain's edge
 
     def __post_init__(self) -> None:
         if self.spacing_b <= 0 or self.hit_radius_b <= 0 or self.timeout_s <= 0 or self.count < 1:
             raise ValueError("waypoint spacing, hit radius, timeout and count must be positive")
         if self.uphill_count < 1 or self.uphill_timeout_s <= 0:
             raise ValueError("the ascent task's waypoint count and timeout must be positive")
+        if self.edge_margin_b < 0:
+            raise ValueError("the waypoints' edge margin must be >= 0")
 
 
 def meandering_path(
@@ -45,15 +53,31 @@ def meandering_path(
     rng: np.random.Generator,
     cfg: WaypointConfig = WaypointConfig(),
     heading_rad: float | None = None,
+    bounds: tuple[float, float, float, float] | None = None,
 ) -> np.ndarray:
-    """``[count, 2]`` waypoints; the first is ``spacing`` away from ``start_xy``."""
+    """``[count, 2]`` waypoints; the first is ``spacing`` away from ``start_xy``.
+
+    ``bounds`` (xmin, xmax, ymin, ymax): a leg that would end outside it, heading out, is
+    mirrored off the side it would cross (module docstring); a path that starts outside heads in
+    and then stays. None: unbounded.
+    """
     h0 = rng.uniform(-np.pi, np.pi) if heading_rad is None else heading_rad
     h = h0
     pts = np.empty((cfg.count, 2))
     p = np.asarray(start_xy, dtype=np.float64)[:2].copy()
+    step = cfg.spacing_b * b
     for k in range(cfg.count):
         h += np.radians(cfg.turn_sigma_deg) * rng.normal() - cfg.pull_back * (h - h0)
-        p = p + cfg.spacing_b * b * np.array([np.cos(h), np.sin(h)])
+        d = np.array([np.cos(h), np.sin(h)])
+        if bounds is not None:  # mirror a component that leads out across a side
+            q = p + step * d
+            xmin, xmax, ymin, ymax = bounds
+            if (q[0] < xmin and d[0] < 0) or (q[0] > xmax and d[0] > 0):
+                h, h0 = np.pi - h, np.pi - h0  # x component mirrored
+            if (q[1] < ymin and d[1] < 0) or (q[1] > ymax and d[1] > 0):
+                h, h0 = -h, -h0  # y component mirrored
+            d = np.array([np.cos(h), np.sin(h)])
+        p = p + step * d
         pts[k] = p
     return pts
 

@@ -239,3 +239,56 @@ def test_a_bar_does_not_pass_through_a_rough_hill():
         depth.append(_bar_depth_m(ep))
     tube = ep.cfg.robot.bar.tube_radius_m
     assert max(depth) < -0.5 * tube, max(depth)  # the axis stays about a tube radius above
+
+
+def test_a_bounded_meander_turns_back_at_the_edge_and_is_unchanged_before_it():
+    """Issue 18: the Rough mesh is 40 m square and half the meanders from its centre leave it
+    within 26 waypoints (the paper's Rough/Fast gets 25.8 hits), so a good policy would roll off
+    the mesh (a trial that ends "diverged"). A bounded path mirrors off the box instead; until
+    its first mirrored leg it is the unbounded path, draw for draw."""
+    from sim.waypoints import meandering_path
+
+    b, box = 1.94, (-17.0, 17.0, -17.0, 17.0)
+    left = 0
+    for seed in range(200):
+        free = meandering_path(np.zeros(2), b, np.random.default_rng(seed))
+        kept = meandering_path(np.zeros(2), b, np.random.default_rng(seed), bounds=box)
+        assert np.all(np.abs(kept) <= 17.0)
+        np.testing.assert_allclose(np.hypot(*np.diff(kept, axis=0).T), b / 2)  # legs b/2
+        out = np.flatnonzero(np.abs(free).max(axis=1) > 17.0)
+        if len(out):
+            left += 1
+            np.testing.assert_array_equal(kept[: out[0]], free[: out[0]])
+            assert not np.allclose(kept[out[0]], free[out[0]])
+        else:
+            np.testing.assert_array_equal(kept, free)
+    assert left > 150  # the case is common, not a corner
+
+
+def test_a_reset_on_rough_keeps_the_meander_on_the_mesh_and_flat_unbounded():
+    from sim.waypoints import WaypointConfig
+
+    cfg = SimConfig()
+    ep = Episode(cfg, T.rough(0, mean_slope_deg=1.0))
+    ep.reset(seed=4_000_000)
+    x0, x1, y0, y1 = ep.terrain.extent_m
+    m = WaypointConfig().edge_margin_b * cfg.robot.b
+    pts = ep.tracker.points
+    assert pts[:, 0].min() >= x0 + m and pts[:, 0].max() <= x1 - m
+    assert pts[:, 1].min() >= y0 + m and pts[:, 1].max() <= y1 - m
+    flat = Episode(cfg, T.flat())
+    flat.reset(seed=4_000_000)
+    assert np.abs(flat.tracker.points).max() > x1  # Flat's path is the paper's meander
+
+
+def test_a_bounded_meander_that_starts_outside_its_box_heads_in_and_stays():
+    """On Ascent the start line (x = -2.5 m) lies outside the meander's box (1.5 b inside the
+    mesh's edge at x = -5 m): the path must not be mirrored away from the box."""
+    from sim.waypoints import meandering_path
+
+    box = (-2.1, 27.1, -7.1, 7.1)
+    for seed in range(50):
+        pts = meandering_path(np.array([-2.5, 0.0]), 1.94, np.random.default_rng(seed), bounds=box)
+        first_in = int(np.argmax(pts[:, 0] >= box[0]))
+        assert first_in <= 2 and np.all(pts[first_in:, 0] >= box[0])
+        assert np.all(np.abs(pts[:, 1]) <= 7.1) and pts[:, 0].max() <= 27.1
