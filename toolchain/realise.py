@@ -202,6 +202,13 @@ def main(argv: list[str] | None = None) -> int:
         "--v-star", type=float, nargs="+", default=None, help="the cost's v*, m/s (config's)"
     )
     ap.add_argument(
+        "--components",
+        type=POSITIVE,
+        nargs="+",
+        default=None,
+        help="GMM components per class of the local models' prior (config's)",
+    )
+    ap.add_argument(
         "--s-step",
         action="store_true",
         help="also run the network after the S-step this C-step gives (all start points)",
@@ -233,12 +240,15 @@ def main(argv: list[str] | None = None) -> int:
     for sub in a.subspace or [cfg.subspace]:
         for kl in a.step_kl or [cfg.cstep.step_kl]:
             for vs in a.v_star or [cfg.cstep.v_star_m_s]:
-                ccfg = dataclasses.replace(cfg.cstep, step_kl=kl, v_star_m_s=vs)
-                gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg)
-                fit = a.policy if a.s_step else None
-                v = _variant(world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit)
-                print(table(v), flush=True)
-                variants.append(v)
+                for nc in a.components or [cfg.cstep.components]:
+                    ccfg = dataclasses.replace(cfg.cstep, step_kl=kl, v_star_m_s=vs, components=nc)
+                    gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg)
+                    fit = a.policy if a.s_step else None
+                    v = _variant(
+                        world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit
+                    )
+                    print(table(v), flush=True)
+                    variants.append(v)
     cmd = shlex.join(sys.argv[1:] if argv is None else argv)
     out = {
         "command": f"python -m toolchain.realise {cmd}",
@@ -322,6 +332,7 @@ def _variant(
             "t_sub": T,
             "step_kl": ccfg.step_kl,
             "v_star_m_s": ccfg.v_star_m_s,
+            "components": ccfg.components,
             "sample_cost": float(step_cost(samples.x_next, samples.goal, ccfg).mean()),
             "mean_change_b": imp.stats["mean_change_b"],
             "c_step_s": t1 - t0 - s_step_s,  # reduction, GMMs, the chosen points' LQG
@@ -421,8 +432,9 @@ def table(out: dict[str, Any]) -> str:
         )  # fmt: skip
     lines = [
         f"{out['subspace']}, KL step {out['step_kl']}, v* {out['v_star_m_s']} m/s, t_sub"
-        f" {out['t_sub']}, {out['points']} start"
-        f" points (mean change of the action {out['mean_change_b']:.3f} b): cost per step, Eq. 15",
+        f" {out['t_sub']}, {out.get('components', '?')} GMM components per class,"
+        f" {out['points']} start points (mean change of the action {out['mean_change_b']:.3f} b):"
+        " cost per step, Eq. 15",
         f"{'controller':54s} {'local models predict':>21s} {'simulator':>21s} {'minus network':>21s}"
         f" {'forward (m/s)':>21s} {'minus network':>21s}",
     ]

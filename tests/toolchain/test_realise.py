@@ -16,7 +16,7 @@ def test_a_restored_state_replays_the_recorded_actions_exactly_and_every_control
             "--config", "configs/ablation/fast-blend.toml",
             "--policy", "results/train/fast-blend/policy-010.onnx",
             "--rollouts", "3", "--steps", "30", "--points", "4", "--workers", "1",
-            "--step-kl", "3", "1", "--s-step", "--out", str(tmp_path),
+            "--step-kl", "3", "1", "--components", "4", "1", "--s-step", "--out", str(tmp_path),
         ]
     )  # fmt: skip
     assert rc == 0
@@ -30,10 +30,14 @@ def test_a_restored_state_replays_the_recorded_actions_exactly_and_every_control
     assert v["forward"]["replay"]["mean"] == pytest.approx(v["recorded_forward"]["mean"], abs=1e-9)
     for kind in CONTROLLERS:  # "fitted" too: the S-step ran
         assert np.isfinite(v["realised"][kind]["mean"]) and np.isfinite(v["forward"][kind]["mean"])
-    # the second KL step's C-step ran from the same start points
-    a, b = out["variants"]
-    assert (a["step_kl"], b["step_kl"]) == (3.0, 1.0)
-    assert a["recorded"] == b["recorded"] and a["replay_abs_diff"] == b["replay_abs_diff"]
+    # every (KL step, components) pair's C-step ran from the same start points
+    got = [(v["step_kl"], v["components"]) for v in out["variants"]]
+    assert got == [(3.0, 4), (3.0, 1), (1.0, 4), (1.0, 1)]
+    a, b = out["variants"][:2]
+    assert all(v["recorded"] == a["recorded"] for v in out["variants"])
+    assert a["replay_abs_diff"] == b["replay_abs_diff"]
+    # the components reach the local models' prior: one Gaussian per class predicts otherwise
+    assert a["predicted_sampling"]["mean"] != b["predicted_sampling"]["mean"]
     assert out["command"].startswith("python -m toolchain.realise --config")
 
 

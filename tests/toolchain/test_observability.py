@@ -1,0 +1,43 @@
+"""scripts/observability.py: how much of the C-step's change the policy's observation explains
+(issue 18)."""
+
+import importlib.util
+import json
+
+import numpy as np
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("observability", "scripts/observability.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_hidden_input_shows_as_the_gap_between_the_fits():
+    obs = _script()
+    rng = np.random.default_rng(0)
+    x, z = rng.normal(size=(3000, 5)), rng.normal(size=(3000, 2))
+    d = np.column_stack([np.sin(x[:, 0]) + z[:, 0], x[:, 1] * z[:, 1]])
+    train = np.arange(3000) < 2400
+    seen, _ = obs.explained(x, d, train, 0)
+    full, _ = obs.explained(np.hstack([x, z]), d, train, 0)
+    assert full > 0.8 and seen < 0.4  # what x cannot see is the gap
+
+
+def test_the_script_runs_on_a_few_flat_rollouts(tmp_path, capsys):
+    obs = _script()
+    rc = obs.main(
+        [
+            "--config", "configs/ablation/fast-blend.toml",
+            "--policy", "results/train/fast-blend/policy-010.onnx",
+            "--rollouts", "5", "--steps", "30", "--workers", "1", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    out = json.loads((tmp_path / "results.json").read_text())
+    assert out["terrain"] == "flat" and out["points"] > 50 and 0 < out["held_out_points"]
+    assert list(out["fits"]) == list(obs.FEATURES)
+    for fit in out["fits"].values():
+        assert fit["held_out_r2"] <= 1 and fit["train_r2"] <= 1
+    assert "y + x-breve" in capsys.readouterr().out
