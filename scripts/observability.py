@@ -2,27 +2,28 @@
 
 On Rough, ``toolchain.realise`` finds that the network after the S-step keeps a small part of
 what the improved local controllers gain (results/ablation/README.md). The S-step regresses the
-improved action u* on the observation y (paper Sec. 6.5: bottom triangle type, reduced rest
-lengths, bar angular velocities, waypoint direction), which holds no position and no tilt. On
-Flat the bottom triangle's pose relative to the CoM follows from the shape, so y nearly carries
-it; on Rough the same shape sits on ground tilted any way, and u* (a function of the C-step's
-state x-breve: the CoM velocity and the bottom nodes' CoM-relative positions, gravity-up) may
-depend on what y cannot see.
+improved action u* on the observation y (paper Sec. 3.2, 6.3: bottom triangle type, reduced
+rest lengths, bar angular velocities, waypoint direction), which holds no position and no
+tilt. On Flat the bottom triangle's pose relative to the CoM nearly follows from the shape, so
+y nearly carries it; on Rough the same shape sits on ground tilted any way, and u* (a function
+of the C-step's state x-breve: the CoM velocity and the bottom nodes' CoM-relative positions,
+gravity-up) may depend on what y cannot see.
 
 This measures it. It collects one training iteration's rollouts of a policy (the run's config:
 world, exploration noise, rollouts x steps), runs that config's C-step on every start point, and
 fits the same regressor to the change the C-step asks for, d = u* - pi(y) (pi: the policy
-network without noise), from three inputs: y; y plus the bottom nodes' CoM-relative positions
-(9 numbers: the support's tilt and where the CoM sits over it); y plus the whole x-breve (also
-the CoM velocity). Each fit trains on 80 % of the rollouts and is scored on the other 20 %: the
-share of d's variance it explains there (R^2, over all 24 outputs). A gap between the first row
-and the others that is larger on Rough than on Flat is what the observation cannot see there.
-u* is built from x-breve, so the x-breve rows have an advantage on both terrains; the comparison
-is the gap's size on one against the other.
+network without noise), from four inputs: y; y plus the support's tilt (the bottom triangle's
+upward normal, forward and left: 2 numbers, what accelerometers can measure); y plus the bottom
+nodes' CoM-relative positions (9 numbers: the tilt, the triangle's shape and where the CoM sits
+over it); y plus the whole x-breve (also the CoM velocity). Each fit trains on 80 % of the
+rollouts and is scored on the other 20 %: the share of d's variance it explains there (R^2, over
+all 24 outputs). A gap between the first row and the others that is larger on Rough than on
+Flat is what the observation cannot see there. u* is built from x-breve, so the x-breve rows
+have an advantage on both terrains; the comparison is the gap's size on one against the other.
 
     python scripts/observability.py --config configs/ablation/rough44-long.toml \\
         --policy results/train/rough44-long/policy-002.onnx --rollouts 100 --steps 250
-    # 6-8 minutes on the 2-core dev machine (rollouts, C-step, three MLP fits)
+    # 8-13 minutes on the 2-core dev machine (rollouts, C-step, four MLP fits)
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ from onboard import cli
 from toolchain.cli_args import POSITIVE
 from toolchain.pool import default_workers, run_parallel
 
-FEATURES = ("y", "y + bottom nodes", "y + x-breve")
+FEATURES = ("y", "y + support tilt", "y + bottom nodes", "y + x-breve")
 
 
 def collect_one(ep: Any, blob: bytes, seed: int, steps: int) -> Any:
@@ -50,6 +51,16 @@ def collect_one(ep: Any, blob: bytes, seed: int, steps: int) -> Any:
     from toolchain.rollout import collect
 
     return collect(ep, ReducedController(onnx_policy(blob), ep.cfg.robot.b), seed, steps)
+
+
+def support_tilt(bottom: np.ndarray) -> np.ndarray:
+    """The bottom triangle's upward unit normal, its x and y components (forward and left in
+    the reduced frame, which is gravity-up), from its nodes' CoM-relative positions ``[n, 9]``:
+    how the support is tilted, what the robot's accelerometers can tell it."""
+    p = bottom.reshape(-1, 3, 3)
+    nrm = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    nrm *= np.sign(nrm[:, 2:3]) / np.linalg.norm(nrm, axis=1, keepdims=True)
+    return nrm[:, :2]
 
 
 def explained(x: np.ndarray, d: np.ndarray, train: np.ndarray, seed: int) -> tuple[float, float]:
@@ -126,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("the config's subspace must start with bottom3, lower6 or all12")
     inputs = {
         "y": y,
+        "y + support tilt": np.hstack([y, support_tilt(xb[:, 3:12])]),
         "y + bottom nodes": np.hstack([y, xb[:, 3:12]]),
         "y + x-breve": np.hstack([y, xb]),
     }

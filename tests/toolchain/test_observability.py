@@ -5,6 +5,7 @@ import importlib.util
 import json
 
 import numpy as np
+import pytest
 
 
 def _script():
@@ -23,6 +24,15 @@ def test_a_hidden_input_shows_as_the_gap_between_the_fits():
     seen, _ = obs.explained(x, d, train, 0)
     full, _ = obs.explained(np.hstack([x, z]), d, train, 0)
     assert full > 0.8 and seen < 0.4  # what x cannot see is the gap
+
+
+def test_the_support_tilt_is_the_bottom_triangles_upward_normal():
+    obs = _script()
+    flat = np.array([[0, 0, -1, 1, 0, -1, 0, 1, -1.0]])
+    assert obs.support_tilt(flat) == pytest.approx(np.zeros((1, 2)))
+    # the same triangle, nodes in the other order, on ground rising 45 degrees toward +x
+    ramp = np.array([[0, 0, -1, 0, 1, -1, 1, 0, 0.0]])
+    assert obs.support_tilt(ramp) == pytest.approx(np.array([[-np.sqrt(0.5), 0.0]]))
 
 
 def test_the_script_runs_on_a_few_flat_rollouts(tmp_path, capsys):
