@@ -101,18 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
 
     from onboard.bundle import run_onnx
-    from onboard.schema import ConfigError
     from toolchain.gps.cstep import fit_class_gmms, improve
     from toolchain.gps.reduce import reduce_rollouts
-    from toolchain.gps.run import parse_experiment, world_spec
+    from toolchain.gps.run import world_spec
+    from toolchain.realise import check_experiment
 
-    try:
-        exp = parse_experiment(a.config.read_text(), str(a.config))
-    except ConfigError as err:
-        ap.error(str(err))
+    exp = check_experiment(ap, a.config)
     cfg = exp.gps
-    if cfg.rollout_sensing != "true" or not cfg.symmetry:
-        ap.error("this runs true-state rollouts with the symmetry reduction only")
     blob = a.policy.read_bytes()
     n, steps = a.rollouts or cfg.rollouts, a.steps or cfg.steps
     workers = a.workers or default_workers()

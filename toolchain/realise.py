@@ -166,6 +166,22 @@ def realise(ep: Any, job: Job) -> dict[str, float]:
     return out
 
 
+def check_experiment(ap: argparse.ArgumentParser, path: Path) -> Any:
+    """A run's experiment TOML for a check of its C-step on fresh rollouts (this module,
+    ``scripts/observability.py``): a usage error unless it parses and its rollouts run on the
+    true state with the symmetry reduction."""
+    from onboard.schema import ConfigError
+    from toolchain.gps.run import parse_experiment
+
+    try:
+        exp = parse_experiment(path.read_text(), str(path))
+    except ConfigError as err:
+        ap.error(str(err))
+    if exp.gps.rollout_sensing != "true" or not exp.gps.symmetry:
+        ap.error("the check runs true-state rollouts with the symmetry reduction only")
+    return exp
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m toolchain.realise",
@@ -217,16 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write results.json here")
     a = ap.parse_args(argv)
 
-    from onboard.schema import ConfigError
-    from toolchain.gps.run import parse_experiment, world_spec
+    from toolchain.gps.run import world_spec
 
-    try:
-        exp = parse_experiment(a.config.read_text(), str(a.config))
-    except ConfigError as err:
-        ap.error(str(err))
+    exp = check_experiment(ap, a.config)
     cfg = exp.gps
-    if cfg.rollout_sensing != "true" or not cfg.symmetry:
-        ap.error("the check runs true-state rollouts with the symmetry reduction only")
     blob = a.policy.read_bytes()
     n, steps = a.rollouts or cfg.rollouts, a.steps or cfg.steps
     workers = a.workers or default_workers()

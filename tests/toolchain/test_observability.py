@@ -51,3 +51,15 @@ def test_the_script_runs_on_a_few_flat_rollouts(tmp_path, capsys):
     for fit in out["fits"].values():
         assert fit["held_out_r2"] <= 1 and fit["train_r2"] <= 1
     assert "y + x-breve" in capsys.readouterr().out
+
+
+def test_a_config_on_onboard_sensing_is_one_clear_line(capsys):
+    obs = _script()
+    with pytest.raises(SystemExit) as stop:
+        obs.main(
+            [
+                "--config", "configs/gps-flat-normal-onboard.toml",
+                "--policy", "results/train/fast-blend/policy-010.onnx",
+            ]
+        )  # fmt: skip
+    assert stop.value.code == 2 and "true-state" in capsys.readouterr().err
