@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import itertools
 import json
 import shlex
 import sys
@@ -247,18 +248,18 @@ def main(argv: list[str] | None = None) -> int:
     rollouts, states = [r for r, _ in got], [s for _, s in got]
     rollout_s = time.perf_counter() - t0
     variants = []
-    for sub in a.subspace or [cfg.subspace]:
-        for kl in a.step_kl or [cfg.cstep.step_kl]:
-            for vs in a.v_star or [cfg.cstep.v_star_m_s]:
-                for nc in a.components or [cfg.cstep.components]:
-                    ccfg = dataclasses.replace(cfg.cstep, step_kl=kl, v_star_m_s=vs, components=nc)
-                    gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg)
-                    fit = a.policy if a.s_step else None
-                    v = _variant(
-                        world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit
-                    )
-                    print(table(v), flush=True)
-                    variants.append(v)
+    fit = a.policy if a.s_step else None
+    for sub, kl, vs, nc in itertools.product(
+        a.subspace or [cfg.subspace],
+        a.step_kl or [cfg.cstep.step_kl],
+        a.v_star or [cfg.cstep.v_star_m_s],
+        a.components or [cfg.cstep.components],
+    ):
+        ccfg = dataclasses.replace(cfg.cstep, step_kl=kl, v_star_m_s=vs, components=nc)
+        gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg)
+        v = _variant(world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit)
+        print(table(v), flush=True)
+        variants.append(v)
     cmd = shlex.join(sys.argv[1:] if argv is None else argv)
     out = {
         "command": f"python -m toolchain.realise {cmd}",
@@ -442,7 +443,7 @@ def table(out: dict[str, Any]) -> str:
         )  # fmt: skip
     lines = [
         f"{out['subspace']}, KL step {out['step_kl']}, v* {out['v_star_m_s']} m/s, t_sub"
-        f" {out['t_sub']}, {out.get('components', '?')} GMM components per class,"
+        f" {out['t_sub']}, {out['components']} GMM components per class,"
         f" {out['points']} start points (mean change of the action {out['mean_change_b']:.3f} b):"
         " cost per step, Eq. 15",
         f"{'controller':54s} {'local models predict':>21s} {'simulator':>21s} {'minus network':>21s}"
