@@ -26,7 +26,7 @@ import numpy as np
 from onboard.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, MANIFEST, sha256_file
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.features import FEATURES_VERSION, N_FEATURES
-from onboard.robot.layout import LAYOUT_VERSION
+from onboard.robot.layout import LAYOUT_VERSION, OBS_DIM
 
 OPSET = 17
 
@@ -228,7 +228,18 @@ def write_bundle(
     selection: dict[str, float] | None = None,
     stall: dict[str, float] | None = None,
 ) -> Path:
-    """Write a bundle directory (replacing ``out`` atomically) and return its path."""
+    """Write a bundle directory (replacing ``out`` atomically) and return its path. A policy
+    that does not read the service's observation (layout ``LAYOUT_VERSION``, ``[n, 45]``: a
+    layout 2 policy is for the simulator only, ``docs/layout.md``) is refused first."""
+    from onboard.bundle import inference_session
+
+    shape = inference_session(policy_onnx).get_inputs()[0].shape
+    if len(shape) != 2 or shape[1] != OBS_DIM:
+        raise ValueError(
+            f"the policy reads an input of shape {shape}; the onboard service gives it "
+            f"[n, {OBS_DIM}] (observation layout {LAYOUT_VERSION}, docs/layout.md): a layout 2 "
+            "policy runs in the simulator only"
+        )
     out = Path(out)
     tmp = out.with_name(out.name + ".tmp")
     if tmp.exists():

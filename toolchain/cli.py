@@ -324,22 +324,26 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         if (a.classifier.parent / "report.json").exists()
         else {}
     )
-    out = write_bundle(
-        a.out,
-        policy,
-        a.classifier.read_bytes(),
-        bar_length_m=BAR_LENGTH_M,
-        controller=controller,
-        system=system,
-        terrain=terrain,
-        evaluation=evaluation,
-        classifier_report={
-            k: classifier_report.get(k) for k in ("accuracy", "samples", "k", "onnx_equals_sklearn")
-        },
-        command=_command_line(),
-        selection=selection,
-        stall=a.stall_kick.as_dict() if a.stall_kick is not None else None,
-    )
+    try:
+        out = write_bundle(
+            a.out,
+            policy,
+            a.classifier.read_bytes(),
+            bar_length_m=BAR_LENGTH_M,
+            controller=controller,
+            system=system,
+            terrain=terrain,
+            evaluation=evaluation,
+            classifier_report={
+                k: classifier_report.get(k)
+                for k in ("accuracy", "samples", "k", "onnx_equals_sklearn")
+            },
+            command=_command_line(),
+            selection=selection,
+            stall=a.stall_kick.as_dict() if a.stall_kick is not None else None,
+        )
+    except ValueError as err:  # a policy the service cannot run
+        raise cli.UsageError(f"bundle: {err}") from err
     load_bundle(out)
     print(f"bundle: wrote and verified {out}")
     return 0

@@ -13,7 +13,7 @@ from functools import cache
 
 import numpy as np
 
-from onboard.robot.layout import ACT_DIM, act
+from onboard.robot.layout import ACT_DIM, OBS_DIMS, act, layout_of, support_tilt
 from onboard.robot.orientation import bottom_face
 from onboard.robot.remap import Remap, candidates, select
 from onboard.robot.selection import SelectionRule, Selector
@@ -22,7 +22,7 @@ from onboard.robot.symmetry import symmetry_group
 from onboard.robot.topology import topology
 from sim.episode import Step
 
-ReducedPolicy = Callable[[np.ndarray], np.ndarray]  # y [45] -> u [24] (units of b)
+ReducedPolicy = Callable[[np.ndarray], np.ndarray]  # y [45] (layout 2: [47]) -> u [24] (units of b)
 
 
 @dataclass(frozen=True, eq=False)
@@ -30,7 +30,7 @@ class Decision:
     """What a controller decided on one tick."""
 
     remap: Remap
-    observation: np.ndarray  # [45]
+    observation: np.ndarray  # [45] (layout 2: [47])
     reduced_action: np.ndarray  # [24], units of b
     target_rest_m: np.ndarray  # [24], physical order
     # whether the policy ran on an observation this tick (onboard sensing: not while the
@@ -63,8 +63,10 @@ class ReducedController:
     """Runs a reduced-space policy ``y -> u`` on the simulator's state (ground-truth selection;
     ``symmetry=False``: the unreduced frame of the ablation). ``selection``: the frame rule
     (``onboard.robot.selection``; default Eq. 10). ``stall``: stall recovery above the policy
-    (``onboard.robot.stall``; default none, the paper's controller), on the true bottom face. Call
-    ``reset`` at the start of each episode (the rule's hysteresis and the stall count remember)."""
+    (``onboard.robot.stall``; default none, the paper's controller), on the true bottom face.
+    ``layout``: the observation layout the policy reads (``docs/layout.md``; 2 adds the support
+    tilt, from the true bottom face). Call ``reset`` at the start of each episode (the rule's
+    hysteresis and the stall count remember)."""
 
     def __init__(
         self,
@@ -74,8 +76,12 @@ class ReducedController:
         symmetry: bool = True,
         selection: SelectionRule | None = None,
         stall: StallRule | None = None,
+        layout: int = 1,
     ) -> None:
+        if layout not in OBS_DIMS:
+            raise ValueError(f"observation layout {layout} is none of {sorted(OBS_DIMS)}")
         self.policy = policy
+        self.layout = layout
         self.b = bar_length_m
         self.name = name
         self.symmetry = symmetry
@@ -107,19 +113,40 @@ class ReducedController:
         if self.stall is not None:
             goal_dir = self.stall.direction(t.bottom_face, goal_dir)
         h = self._frame(t.node_pos_m, goal_dir)
-        y, u, targets = act(self.policy, h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b)
+        tilt = support_tilt(h, t.node_pos_m) if self.layout == 2 else None
+        y, u, targets = act(
+            self.policy, h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b, tilt
+        )
         return Decision(h, y, u, targets)
 
 
 def quickstep(
-    u_bar: np.ndarray, bar_length_m: float, selection: SelectionRule | None = None
+    u_bar: np.ndarray,
+    bar_length_m: float,
+    selection: SelectionRule | None = None,
+    layout: int = 1,
 ) -> ReducedController:
     """QuickStep (paper Sec. 6.6): one constant reduced shape applied through H_j^-1 every tick,
-    the frame j chosen by ``selection`` (default Eq. 10)."""
+    the frame j chosen by ``selection`` (default Eq. 10). ``layout``: the observation it records
+    (a training run's first rollouts record the layout the run trains)."""
     u = np.asarray(u_bar, dtype=np.float64).copy()
     if u.shape != (ACT_DIM,):
         raise ValueError(f"QuickStep shape must have {ACT_DIM} values, got {u.shape}")
-    return ReducedController(lambda y: u, bar_length_m, name="quickstep", selection=selection)
+    return ReducedController(
+        lambda y: u, bar_length_m, name="quickstep", selection=selection, layout=layout
+    )
+
+
+def policy_layout(blob: bytes) -> int:
+    """The observation layout a policy ONNX reads, from its input "y" ``[n, 45 or 47]``."""
+    import onnx
+
+    try:
+        dims = onnx.load_model_from_string(blob).graph.input[0].type.tensor_type.shape.dim
+        width = int(dims[-1].dim_value)
+    except Exception as err:  # not an ONNX model, or no input
+        raise ValueError(f"not a policy ONNX: {err}") from None
+    return layout_of(width)
 
 
 def load_quickstep(path: str, bar_length_m: float) -> ReducedController:
@@ -137,13 +164,14 @@ def load_quickstep(path: str, bar_length_m: float) -> ReducedController:
 def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedController:
     """Build a controller from a picklable spec (for worker processes).
 
-    ``("quickstep", u_bar)`` (Eq. 10 selection), ``("quickstep-json", path)`` (with the file's
-    selection rule), ``("onnx", bytes)``, ``("onnx-nosym", bytes)`` or ``("bundle", path)`` (with
-    the manifest's selection and stall rules).
+    ``("quickstep", u_bar)`` (Eq. 10 selection), ``("quickstep-v2", u_bar)`` (the same, recording
+    layout 2's observation), ``("quickstep-json", path)`` (with the file's selection rule),
+    ``("onnx", bytes)``, ``("onnx-nosym", bytes)`` (the observation layout from the model's input
+    size) or ``("bundle", path)`` (with the manifest's selection and stall rules).
     """
     kind, payload = spec
-    if kind == "quickstep":
-        return quickstep(np.asarray(payload), bar_length_m)
+    if kind in ("quickstep", "quickstep-v2"):
+        return quickstep(np.asarray(payload), bar_length_m, layout=2 if kind.endswith("v2") else 1)
     if kind == "quickstep-json":
         return load_quickstep(str(payload), bar_length_m)
     if kind in ("onnx", "onnx-nosym"):  # policy ONNX bytes (training workers)
@@ -151,7 +179,11 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
 
         assert isinstance(payload, bytes)
         return ReducedController(
-            onnx_policy(payload), bar_length_m, name="policy", symmetry=kind == "onnx"
+            onnx_policy(payload),
+            bar_length_m,
+            name="policy",
+            symmetry=kind == "onnx",
+            layout=policy_layout(payload),
         )
     if kind == "bundle":
         from onboard.bundle import load_bundle

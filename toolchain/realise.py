@@ -170,7 +170,7 @@ def realise(ep: Any, job: Job) -> dict[str, float]:
 def check_experiment(ap: argparse.ArgumentParser, path: Path) -> Any:
     """A run's experiment TOML for a check of its C-step on fresh rollouts (this module,
     ``scripts/observability.py``): a usage error unless it parses and its rollouts run on the
-    true state with the symmetry reduction."""
+    true state with the symmetry reduction, on observation layout 1."""
     from onboard.schema import ConfigError
     from toolchain.gps.run import parse_experiment
 
@@ -180,6 +180,8 @@ def check_experiment(ap: argparse.ArgumentParser, path: Path) -> Any:
         ap.error(str(err))
     if exp.gps.rollout_sensing != "true" or not exp.gps.symmetry:
         ap.error("the check runs true-state rollouts with the symmetry reduction only")
+    if exp.gps.observation_layout != 1:
+        ap.error("the check runs observation layout 1 runs only (docs/layout.md)")
     return exp
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.features import FILTER_RATE_HZ, GravityFilter
-from onboard.robot.layout import action_to_rest_lengths
+from onboard.robot.layout import OBS_DIMS, action_to_rest_lengths
 from sim.episode import Episode
 from sim.errors import SimulationDiverged
 from toolchain.controllers import ReducedController
@@ -44,7 +44,7 @@ class Rollout:
 
     seed: int
     noise_scale: float
-    obs: np.ndarray  # [T, 45]
+    obs: np.ndarray  # [T, 45] (layout 2: [T, 47])
     action: np.ndarray  # [T, 24] reduced action applied (policy + noise), units of b
     j: np.ndarray  # [T] selected relabeling
     face: np.ndarray  # [T + 1] true bottom face
@@ -128,7 +128,7 @@ def collect(
     return Rollout(
         seed=seed,
         noise_scale=scale,
-        obs=np.array(obs, dtype=np.float32).reshape(-1, 45),
+        obs=np.array(obs, dtype=np.float32).reshape(-1, OBS_DIMS[getattr(ctrl, "layout", 1)]),
         action=np.array(act).reshape(-1, 24),
         j=np.array(js, dtype=np.int64),
         face=np.array([t.bottom_face for t in truths]),

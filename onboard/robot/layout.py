@@ -14,6 +14,13 @@ index  count meaning
 43-44  2     reduced direction to the active waypoint: cos nu, sin nu
 ====== ===== ================================================================
 
+Version 2 (training and simulation only; the onboard service runs version 1 and refuses any other)
+appends 2 values:
+
+====== ===== ================================================================
+45-46  2     support tilt: the bottom triangle's upward unit normal in the vehicle frame, x and y
+====== ===== ================================================================
+
 Action ``u`` (24 values): reduced rest-length targets in units of b. ``action_to_rest_lengths``
 applies H^-1 (relabel back to physical cables), scales by b and clips to the bounds.
 """
@@ -26,17 +33,40 @@ import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.remap import Remap, reduce_bar_pseudovectors, reduce_cables, restore_cables
-from onboard.robot.topology import DELTA, N_BARS, N_CABLES, FloatArray
+from onboard.robot.topology import DELTA, N_BARS, N_CABLES, FloatArray, topology
 
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 1  # the layout the onboard service runs
 OBS_DIM = 1 + N_CABLES + 3 * N_BARS + 2
+TILT_DIM = 2
+OBS_DIMS = {1: OBS_DIM, 2: OBS_DIM + TILT_DIM}  # layout version -> observation size
 ACT_DIM = N_CABLES
 OBS_SLICES = {
     "triangle_type": slice(0, 1),
     "rest_length_b": slice(1, 1 + N_CABLES),
     "bar_omega_rad_s": slice(1 + N_CABLES, 1 + N_CABLES + 3 * N_BARS),
     "waypoint_dir": slice(OBS_DIM - 2, OBS_DIM),
+    "support_tilt": slice(OBS_DIM, OBS_DIM + TILT_DIM),  # version 2 only
 }
+
+
+def layout_of(obs_dim: int) -> int:
+    """The layout version of a policy from its input size (45: 1, 47: 2); ValueError otherwise."""
+    for version, dim in OBS_DIMS.items():
+        if dim == obs_dim:
+            return version
+    raise ValueError(f"a policy input of {obs_dim} values is no observation layout ({OBS_DIMS})")
+
+
+def support_tilt(h: Remap, node_pos_m: FloatArray) -> FloatArray:
+    """Layout version 2's extra input: the upward unit normal of the bottom face ``h.face`` in
+    the vehicle frame, its x and y, ``[2]`` (0 on level ground; it points where the support
+    falls away). A polar vector, so ``A`` applies as it is (its reflection included)."""
+    q = np.asarray(node_pos_m, dtype=np.float64)[list(topology().faces[h.face])]
+    n = np.cross(q[1] - q[0], q[2] - q[0])
+    n = n / max(float(np.linalg.norm(n)), 1e-12)
+    if n[2] < 0.0:
+        n = -n
+    return (h.A @ n)[:2]
 
 
 def build_observation(
@@ -45,8 +75,10 @@ def build_observation(
     bar_omega_rad_s: FloatArray,
     goal_dir: FloatArray,
     bar_length_m: float,
+    tilt: FloatArray | None = None,
 ) -> np.ndarray:
-    """The policy input y for one instant, ``[45]`` float32.
+    """The policy input y for one instant, ``[45]`` float32 (with ``tilt``, ``support_tilt``'s
+    ``[2]``: layout version 2, ``[47]``).
 
     Args:
         h: the selected remapping (``onboard.robot.remap.select``, or the robot's estimate).
@@ -55,13 +87,15 @@ def build_observation(
         goal_dir: ``[2]`` or ``[3]`` direction to the active waypoint in that same frame.
         bar_length_m: b.
     """
-    y = np.empty(OBS_DIM, dtype=np.float32)
+    y = np.empty(OBS_DIM if tilt is None else OBS_DIM + TILT_DIM, dtype=np.float32)
     y[0] = 1.0 if h.face_type == DELTA else 0.0
     y[OBS_SLICES["rest_length_b"]] = reduce_cables(rest_length_m, h) / bar_length_m
     y[OBS_SLICES["bar_omega_rad_s"]] = reduce_bar_pseudovectors(bar_omega_rad_s, h).ravel()
     d = h.reduce_direction(goal_dir)
     n = float(np.hypot(d[0], d[1]))
     y[OBS_SLICES["waypoint_dir"]] = d / n if n > 0.0 else (1.0, 0.0)
+    if tilt is not None:
+        y[OBS_SLICES["support_tilt"]] = tilt
     return y
 
 
@@ -90,10 +124,12 @@ def act(
     bar_omega_rad_s: FloatArray,
     goal_dir: FloatArray,
     bar_length_m: float,
+    tilt: FloatArray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, FloatArray]:
     """One step of a reduced policy ``y -> u`` in frame ``h`` on a known state: the observation
-    ``[45]``, the reduced action ``[24]`` (units of b) and the physical targets, m ``[24]``
-    (the toolchain's controllers, and ``sim.render``, on the simulator's true state)."""
-    y = build_observation(h, rest_length_m, bar_omega_rad_s, goal_dir, bar_length_m)
+    ``[45]`` (``[47]`` with ``tilt``), the reduced action ``[24]`` (units of b) and the physical
+    targets, m ``[24]`` (the toolchain's controllers, and ``sim.render``, on the simulator's true
+    state)."""
+    y = build_observation(h, rest_length_m, bar_omega_rad_s, goal_dir, bar_length_m, tilt)
     u = np.asarray(policy(y), dtype=np.float64).reshape(ACT_DIM)
     return y, u, action_to_rest_lengths(u, h, bar_length_m)

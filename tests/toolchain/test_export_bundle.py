@@ -281,3 +281,15 @@ def test_a_valid_onnx_of_the_wrong_shape_is_refused(bundle):
     (bundle / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(BundleError):
         load_bundle(bundle)
+
+
+def test_a_layout_2_policy_is_refused_before_anything_is_written(tmp_path):
+    from toolchain.gps.policy_net import PolicyNet, export_onnx
+
+    wide = export_onnx(PolicyNet(47))  # reads the support tilt: simulator only
+    with pytest.raises(ValueError, match="layout 2 policy runs in the simulator only"):
+        write_bundle(
+            tmp_path / "b", wide, _graph(), bar_length_m=1.94, controller="gps-sync",
+            system="fast", terrain="rough",
+        )  # fmt: skip
+    assert not (tmp_path / "b").exists() and not (tmp_path / "b.tmp").exists()

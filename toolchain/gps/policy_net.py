@@ -1,5 +1,5 @@
 """The policy network (paper Sec. 6.3): 4 hidden layers of 128 ReLU units, observation (layout v1,
-45 values) -> reduced rest-length targets (24, units of b), with the input normalisation and the
+45 values; v2, 47, ``docs/layout.md``) -> reduced rest-length targets (24, units of b), with the input normalisation and the
 output squashing into the actuation bounds inside the network, so the exported ONNX is the whole
 policy. S-step (Sec. 5): precision-weighted regression onto the improved actions with Adam,
 warm-started from the previous iteration's weights.
@@ -21,12 +21,15 @@ LAYERS = 4
 
 
 class PolicyNet(nn.Module):
-    def __init__(self) -> None:
+    def __init__(self, obs_dim: int = OBS_DIM) -> None:
         super().__init__()
-        self.register_buffer("obs_mean", torch.zeros(OBS_DIM))
-        self.register_buffer("obs_std", torch.ones(OBS_DIM))
+        self.obs_dim = obs_dim
+        # inputs added by ``widened`` whose normalisation the next S-step sets from its pairs
+        self.fresh_inputs: list[int] = []
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
         layers: list[nn.Module] = []
-        width = OBS_DIM
+        width = obs_dim
         for _ in range(LAYERS):
             layers += [nn.Linear(width, HIDDEN), nn.ReLU()]
             width = HIDDEN
@@ -36,10 +39,37 @@ class PolicyNet(nn.Module):
     obs_mean: torch.Tensor  # buffers (register_buffer), typed for the checker
     obs_std: torch.Tensor
 
-    def set_normalisation(self, obs: np.ndarray) -> None:
-        """Fix the input normalisation from training observations ``[n, 45]``."""
-        self.obs_mean.copy_(torch.as_tensor(obs.mean(axis=0), dtype=torch.float32))
-        self.obs_std.copy_(torch.as_tensor(obs.std(axis=0) + 1e-3, dtype=torch.float32))
+    def set_normalisation(self, obs: np.ndarray, inputs: list[int] | None = None) -> None:
+        """Fix the input normalisation from training observations ``[n, obs_dim]`` (of the
+        ``inputs`` only, when given; those are no longer fresh)."""
+        idx = list(range(self.obs_dim)) if inputs is None else list(inputs)
+        mean = torch.as_tensor(obs[:, idx].mean(axis=0), dtype=torch.float32)
+        std = torch.as_tensor(obs[:, idx].std(axis=0) + 1e-3, dtype=torch.float32)
+        self.obs_mean[idx] = mean
+        self.obs_std[idx] = std
+        self.fresh_inputs = [i for i in self.fresh_inputs if i not in idx]
+
+    @staticmethod
+    def dim_of(state_dict: dict[str, torch.Tensor]) -> int:
+        """The input size of a saved network (its ``obs_mean``)."""
+        return int(state_dict["obs_mean"].shape[0])
+
+    def widened(self, obs_dim: int) -> PolicyNet:
+        """This network with inputs appended up to ``obs_dim``, their first-layer weights zero:
+        the same function of the old inputs (a layout 1 policy starting a layout 2 run). The
+        new inputs are ``fresh_inputs`` until an S-step normalises them."""
+        if obs_dim < self.obs_dim:
+            raise ValueError(f"cannot narrow a {self.obs_dim}-input network to {obs_dim}")
+        out = PolicyNet(obs_dim)
+        state = {k: v.clone() for k, v in self.state_dict().items()}
+        extra = obs_dim - self.obs_dim
+        first = "body.0.weight"
+        state[first] = torch.cat([state[first], torch.zeros(HIDDEN, extra)], dim=1)
+        state["obs_mean"] = torch.cat([state["obs_mean"], torch.zeros(extra)])
+        state["obs_std"] = torch.cat([state["obs_std"], torch.ones(extra)])
+        out.load_state_dict(state)
+        out.fresh_inputs = list(range(self.obs_dim, obs_dim))
+        return out
 
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         z = self.body((y - self.obs_mean) / self.obs_std)
@@ -93,14 +123,14 @@ def train(
 
 
 def export_onnx(net: PolicyNet) -> bytes:
-    """The whole policy as ONNX: input "y" [n, 45] float32, output "u" [n, 24]."""
+    """The whole policy as ONNX: input "y" [n, 45] (layout 2: [n, 47]) float32, output "u" [n, 24]."""
     import io
 
     net.eval()
     buf = io.BytesIO()
     torch.onnx.export(
         net,
-        (torch.zeros(1, OBS_DIM),),
+        (torch.zeros(1, net.obs_dim),),
         buf,  # type: ignore[arg-type]  # torch.onnx.export writes to a file-like object too
         input_names=["y"],
         output_names=["u"],

@@ -138,6 +138,21 @@ def parse_experiment(text: str, source: str = "") -> Experiment:
         raise ConfigError(f"{prefix}{err}") from None
 
 
+def for_layout(net: Any, layout: int) -> Any:
+    """A start network for a run of observation ``layout``: as it is, or widened with zero
+    weights on the inputs the layout adds (a layout 1 network starting a layout 2 run)."""
+    from onboard.robot.layout import OBS_DIMS
+
+    want = OBS_DIMS[layout]
+    if net.obs_dim == want:
+        return net
+    if net.obs_dim > want:
+        raise ValueError(
+            f"init_checkpoint reads {net.obs_dim} inputs, more than layout {layout}'s {want}"
+        )
+    return net.widened(want)
+
+
 def _save_checkpoint(path: Path, net: Any, finished: int, elapsed_s: float) -> None:
     import torch
 
@@ -164,7 +179,7 @@ def _load_checkpoint(path: Path) -> tuple[Any, int, float]:
         raise ValueError(
             f"{path}: checkpoint format {ck.get('format')!r}, expected {RUN_FORMAT_VERSION}"
         )
-    net = PolicyNet()
+    net = PolicyNet(PolicyNet.dim_of(ck["state_dict"]))
     net.load_state_dict(ck["state_dict"])
     return net, int(ck["finished_iterations"]), float(ck["elapsed_s"])
 
@@ -198,14 +213,14 @@ def load_init(path: Path) -> Any:
 
     from toolchain.gps.policy_net import PolicyNet
 
-    net = PolicyNet()
     weights = {
         i.name: torch.as_tensor(numpy_helper.to_array(i).copy())
         for i in onnx.load(path).graph.initializer
     }
     try:
+        net = PolicyNet(PolicyNet.dim_of(weights))
         net.load_state_dict(weights)
-    except RuntimeError as err:  # another network's file: names or shapes differ
+    except (RuntimeError, KeyError) as err:  # another network's file: names or shapes differ
         raise ValueError(f"{path}: not a policy of this network ({err})") from None
     return net
 
@@ -279,7 +294,7 @@ def train_run(
         cfg_path.write_text(config_text)
         metrics_path.unlink(missing_ok=True)
         if exp.gps.init_checkpoint:  # fine-tuning: another run's network, this run's iterations
-            net = load_init(Path(exp.gps.init_checkpoint))
+            net = for_layout(load_init(Path(exp.gps.init_checkpoint)), exp.gps.observation_layout)
     metrics = (
         [json.loads(x) for x in metrics_path.read_text().splitlines()]
         if metrics_path.exists()

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from onboard.constants import BAR_LENGTH_M
-from onboard.robot.layout import build_observation
+from onboard.robot.layout import OBS_DIMS, build_observation, support_tilt
 from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
 from onboard.schema import Count, NonNegInt, Positive
 from toolchain.gps.cstep import CStepConfig, Improvement, fit_class_gmms, improve, step_cost
@@ -61,6 +61,10 @@ class GpsConfig:
     # evaluation trial does, so that the states a noise-free trial reaches (a stall on a face,
     # results/ablation/README.md) reach the C-step too
     clean_rollouts: NonNegInt = 0
+    # the policy's observation layout (docs/layout.md): 1, the paper's; 2 adds the support tilt
+    # (simulator only: the onboard service runs layout 1). A run that starts from a layout 1
+    # network gets the new inputs with zero weights, so it starts as the same policy
+    observation_layout: int = 1
     cstep: CStepConfig = field(default_factory=CStepConfig)
 
     def __post_init__(self) -> None:
@@ -76,6 +80,12 @@ class GpsConfig:
             raise ValueError("clean_rollouts must not exceed rollouts")
         if self.rollout_sensing == "onboard" and not self.symmetry:
             raise ValueError("rollout_sensing = 'onboard' needs the symmetry reduction")
+        if self.observation_layout not in OBS_DIMS:
+            raise ValueError(f"observation_layout must be one of {sorted(OBS_DIMS)}")
+        if self.observation_layout != 1 and (self.rollout_sensing != "true" or not self.symmetry):
+            raise ValueError(
+                "observation_layout 2 runs on the true state with the symmetry reduction only"
+            )
 
 
 def _collect(
@@ -107,10 +117,12 @@ def duplicates(
     precision: np.ndarray | None = None,
     same: bool = True,
     neighbor: bool = False,
+    layout: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Each (y, u*) again in other frames (Eq. 14): SameTri (the other frames of the same
     triangle) and/or NeighborTri (the frames of the neighbouring triangle nearest the CoM).
-    ``precision`` ``[m, 24, 24]`` is relabelled with its action. Returns (y, u, precision)."""
+    ``precision`` ``[m, 24, 24]`` is relabelled with its action; ``layout``: the observation's
+    (2: with the support tilt of each frame's face). Returns (y, u, precision)."""
     ys, us, ps = [], [], []
     order = np.arange(24)
     for i, (r, t, u) in enumerate(zip(r_idx, t_idx, u_star, strict=True)):
@@ -121,11 +133,12 @@ def duplicates(
         frames = (same_tri(q, h) if same else ()) + (neighbor_tri(q, h) if neighbor else ())
         for h2 in frames:
             perm = reduce_cables(phys, h2)  # slot of u behind each slot of the duplicate
-            ys.append(build_observation(h2, ro.rest[t], ro.bar_omega[t], g, B))
+            tilt = support_tilt(h2, q) if layout == 2 else None
+            ys.append(build_observation(h2, ro.rest[t], ro.bar_omega[t], g, B, tilt))
             us.append(u[perm])
             if precision is not None:
                 ps.append(precision[i][np.ix_(perm, perm)])
-    y = np.array(ys, dtype=np.float32).reshape(-1, 45)
+    y = np.array(ys, dtype=np.float32).reshape(-1, OBS_DIMS[layout])
     return y, np.array(us).reshape(-1, 24), (np.array(ps).reshape(-1, 24, 24) if ps else None)
 
 
@@ -201,7 +214,7 @@ def s_step_pairs(
     if (cfg.same_tri or cfg.neighbor_tri) and cfg.symmetry and len(idx):
         y2, u2, lam2 = duplicates(
             rollouts, samples.rollout[idx], samples.step[idx], u_star, lam,
-            same=cfg.same_tri, neighbor=cfg.neighbor_tri,
+            same=cfg.same_tri, neighbor=cfg.neighbor_tri, layout=cfg.observation_layout,
         )  # fmt: skip
         # (in the true state's frames: the other frames of the true bottom triangle)
         y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
@@ -228,8 +241,10 @@ def s_step(
         import torch
 
         torch.manual_seed(cfg.seed)  # the initial weights: a resumed run repeats them
-        net = PolicyNet()
+        net = PolicyNet(OBS_DIMS[cfg.observation_layout])
         net.set_normalisation(y)
+    elif net.fresh_inputs:  # inputs added to a trained network: normalise them on these pairs
+        net.set_normalisation(y, net.fresh_inputs)
     losses = train(
         net, y, u, lam, cfg=TrainConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + it)
     )
@@ -257,7 +272,7 @@ def iteration(
         # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
         # reduced in Eq. 10 frames and must match the frames the rollouts used
         spec = (
-            "quickstep",
+            "quickstep" if cfg.observation_layout == 1 else "quickstep-v2",
             np.asarray(json.loads(Path(cfg.init_quickstep).read_text())["u_bar_b"])
             if cfg.init_quickstep
             else np.full(24, cfg.initial_shape_b),
