@@ -57,10 +57,9 @@ def support_tilt(bottom: np.ndarray) -> np.ndarray:
     """The bottom triangle's upward unit normal, its x and y components (forward and left in
     the reduced frame, which is gravity-up), from its nodes' CoM-relative positions ``[n, 9]``:
     how the support is tilted, what the robot's accelerometers can tell it."""
-    p = bottom.reshape(-1, 3, 3)
-    nrm = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    nrm *= np.sign(nrm[:, 2:3]) / np.linalg.norm(nrm, axis=1, keepdims=True)
-    return nrm[:, :2]
+    from onboard.robot.layout import upward_normals
+
+    return upward_normals(bottom.reshape(-1, 3, 3))[:, :2]
 
 
 def explained(x: np.ndarray, d: np.ndarray, train: np.ndarray, seed: int) -> tuple[float, float]:

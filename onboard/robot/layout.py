@@ -62,11 +62,15 @@ def support_tilt(h: Remap, node_pos_m: FloatArray) -> FloatArray:
     the vehicle frame, its x and y, ``[2]`` (0 on level ground; it points where the support
     falls away). A polar vector, so ``A`` applies as it is (its reflection included)."""
     q = np.asarray(node_pos_m, dtype=np.float64)[list(topology().faces[h.face])]
-    n = np.cross(q[1] - q[0], q[2] - q[0])
-    n = n / max(float(np.linalg.norm(n)), 1e-12)
-    if n[2] < 0.0:
-        n = -n
-    return (h.A @ n)[:2]
+    return (h.A @ upward_normals(q))[:2]
+
+
+def upward_normals(tri: FloatArray) -> FloatArray:
+    """Unit normals, pointing up (z >= 0), of triangles ``[..., 3, 3]`` (three corners each)."""
+    p = np.asarray(tri, dtype=np.float64)
+    n = np.cross(p[..., 1, :] - p[..., 0, :], p[..., 2, :] - p[..., 0, :])
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return np.where(n[..., 2:3] < 0.0, -n, n)
 
 
 def build_observation(

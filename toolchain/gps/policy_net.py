@@ -1,8 +1,8 @@
 """The policy network (paper Sec. 6.3): 4 hidden layers of 128 ReLU units, observation (layout v1,
-45 values; v2, 47, ``docs/layout.md``) -> reduced rest-length targets (24, units of b), with the input normalisation and the
-output squashing into the actuation bounds inside the network, so the exported ONNX is the whole
-policy. S-step (Sec. 5): precision-weighted regression onto the improved actions with Adam,
-warm-started from the previous iteration's weights.
+45 values; v2, 47, ``docs/layout.md``) -> reduced rest-length targets (24, units of b), with the
+input normalisation and the output squashing into the actuation bounds inside the network, so the
+exported ONNX is the whole policy. S-step (Sec. 5): precision-weighted regression onto the
+improved actions with Adam, warm-started from the previous iteration's weights.
 """
 
 from __future__ import annotations
@@ -123,7 +123,8 @@ def train(
 
 
 def export_onnx(net: PolicyNet) -> bytes:
-    """The whole policy as ONNX: input "y" [n, 45] (layout 2: [n, 47]) float32, output "u" [n, 24]."""
+    """The whole policy as ONNX: input "y" [n, 45] (layout 2: [n, 47]) float32, output "u"
+    [n, 24]."""
     import io
 
     net.eval()
