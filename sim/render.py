@@ -194,7 +194,7 @@ def _policy(
 
 
 def _policy_width(blob: bytes) -> int:
-    """How many inputs a policy ONNX reads (45: observation layout 1; 47: layout 2)."""
+    """How many inputs a policy ONNX reads (45, 47, 57: observation layouts 1, 2, 3)."""
     from onboard.bundle import inference_session
 
     return int(inference_session(blob).get_inputs()[0].shape[1])
@@ -207,13 +207,13 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
     one every 2 s)."""
     b = ep.cfg.robot.b
     if a.bundle or a.policy or a.quickstep:
-        from onboard.robot.layout import act, support_tilt
+        from onboard.robot.layout import act, extra_inputs, layout_of
         from onboard.robot.remap import candidates
         from onboard.robot.selection import Selector
         from onboard.robot.stall import StallKick
 
         policy, rule, own_stall, name = _policy(a)
-        tilted = bool(a.policy) and _policy_width(Path(a.policy).read_bytes()) > 45  # layout 2
+        layout = layout_of(_policy_width(Path(a.policy).read_bytes())) if a.policy else 1
         selector = Selector(rule)
         stall = getattr(a, "stall_kick", None) or own_stall  # --stall-kick, or the bundle's
         kick = StallKick(stall) if stall is not None else None
@@ -225,8 +225,8 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
             if kick is not None:
                 goal = kick.direction(t.bottom_face, goal)
             h = selector.choose(candidates(t.node_pos_m), goal)
-            tilt = support_tilt(h, t.node_pos_m) if tilted else None
-            return act(policy, h, t.rest_length_m, t.bar_omega_rad_s, goal, b, tilt)[2]
+            extra = extra_inputs(layout, h, t.node_pos_m, t.node_vel_m_s)
+            return act(policy, h, t.rest_length_m, t.bar_omega_rad_s, goal, b, extra)[2]
 
         return drive, name
     rng = np.random.default_rng(a.seed)

@@ -13,7 +13,7 @@ from functools import cache
 
 import numpy as np
 
-from onboard.robot.layout import ACT_DIM, OBS_DIMS, act, layout_of, support_tilt
+from onboard.robot.layout import ACT_DIM, OBS_DIMS, act, extra_inputs, layout_of
 from onboard.robot.orientation import bottom_face
 from onboard.robot.remap import Remap, candidates, select
 from onboard.robot.selection import SelectionRule, Selector
@@ -22,7 +22,8 @@ from onboard.robot.symmetry import symmetry_group
 from onboard.robot.topology import topology
 from sim.episode import Step
 
-ReducedPolicy = Callable[[np.ndarray], np.ndarray]  # y [45] (layout 2: [47]) -> u [24] (units of b)
+# y [45] (layouts 2 and 3: [47], [57]) -> u [24] (units of b)
+ReducedPolicy = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True, eq=False)
@@ -30,7 +31,7 @@ class Decision:
     """What a controller decided on one tick."""
 
     remap: Remap
-    observation: np.ndarray  # [45] (layout 2: [47])
+    observation: np.ndarray  # [45] (layouts 2 and 3: [47], [57])
     reduced_action: np.ndarray  # [24], units of b
     target_rest_m: np.ndarray  # [24], physical order
     # whether the policy ran on an observation this tick (onboard sensing: not while the
@@ -65,8 +66,8 @@ class ReducedController:
     (``onboard.robot.selection``; default Eq. 10). ``stall``: stall recovery above the policy
     (``onboard.robot.stall``; default none, the paper's controller), on the true bottom face.
     ``layout``: the observation layout the policy reads (``docs/layout.md``; 2 adds the support
-    tilt, from the true bottom face). Call ``reset`` at the start of each episode (the rule's
-    hysteresis and the stall count remember)."""
+    tilt, 3 the C-step's state, from the true state). Call ``reset`` at the start of each
+    episode (the rule's hysteresis and the stall count remember)."""
 
     def __init__(
         self,
@@ -113,9 +114,9 @@ class ReducedController:
         if self.stall is not None:
             goal_dir = self.stall.direction(t.bottom_face, goal_dir)
         h = self._frame(t.node_pos_m, goal_dir)
-        tilt = support_tilt(h, t.node_pos_m) if self.layout == 2 else None
+        extra = extra_inputs(self.layout, h, t.node_pos_m, t.node_vel_m_s)
         y, u, targets = act(
-            self.policy, h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b, tilt
+            self.policy, h, t.rest_length_m, t.bar_omega_rad_s, goal_dir, self.b, extra
         )
         return Decision(h, y, u, targets)
 
@@ -138,7 +139,7 @@ def quickstep(
 
 
 def policy_layout(blob: bytes) -> int:
-    """The observation layout a policy ONNX reads, from its input "y" ``[n, 45 or 47]``."""
+    """The observation layout a policy ONNX reads, from its input "y" ``[n, 45, 47 or 57]``."""
     import onnx
 
     try:
@@ -164,14 +165,15 @@ def load_quickstep(path: str, bar_length_m: float) -> ReducedController:
 def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedController:
     """Build a controller from a picklable spec (for worker processes).
 
-    ``("quickstep", u_bar)`` (Eq. 10 selection), ``("quickstep-v2", u_bar)`` (the same, recording
-    layout 2's observation), ``("quickstep-json", path)`` (with the file's selection rule),
+    ``("quickstep", u_bar)`` (Eq. 10 selection), ``("quickstep-vN", u_bar)`` (the same, recording
+    layout N's observation), ``("quickstep-json", path)`` (with the file's selection rule),
     ``("onnx", bytes)``, ``("onnx-nosym", bytes)`` (the observation layout from the model's input
     size) or ``("bundle", path)`` (with the manifest's selection and stall rules).
     """
     kind, payload = spec
-    if kind in ("quickstep", "quickstep-v2"):
-        return quickstep(np.asarray(payload), bar_length_m, layout=2 if kind.endswith("v2") else 1)
+    if kind == "quickstep" or kind.startswith("quickstep-v"):
+        layout = int(kind.removeprefix("quickstep-v")) if kind != "quickstep" else 1
+        return quickstep(np.asarray(payload), bar_length_m, layout=layout)
     if kind == "quickstep-json":
         return load_quickstep(str(payload), bar_length_m)
     if kind in ("onnx", "onnx-nosym"):  # policy ONNX bytes (training workers)

@@ -4,9 +4,11 @@ import pytest
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot import ACT_DIM, LAYOUT_VERSION, OBS_DIM, build_observation, select
 from onboard.robot.layout import (
+    EXTRA_SLICES,
     OBS_DIMS,
     OBS_SLICES,
     action_to_rest_lengths,
+    extra_inputs,
     layout_of,
     support_tilt,
 )
@@ -18,11 +20,13 @@ from tests.onboard.states import B, random_state
 def test_dimensions():
     assert LAYOUT_VERSION == 1
     assert OBS_DIM == 45 and ACT_DIM == 24
-    assert OBS_DIMS == {1: 45, 2: 47} and layout_of(45) == 1 and layout_of(47) == 2
-    covered = np.zeros(OBS_DIMS[2], dtype=int)
-    for sl in OBS_SLICES.values():
-        covered[sl] += 1
-    assert np.all(covered == 1)
+    assert OBS_DIMS == {1: 45, 2: 47, 3: 57}
+    assert [layout_of(n) for n in (45, 47, 57)] == [1, 2, 3]
+    for version, dim in OBS_DIMS.items():
+        covered = np.zeros(dim, dtype=int)
+        for sl in (*OBS_SLICES.values(), *EXTRA_SLICES.get(version, {}).values()):
+            covered[sl] += 1
+        assert np.all(covered == 1)
     with pytest.raises(ValueError, match="no observation layout"):
         layout_of(46)
 
@@ -55,9 +59,19 @@ def test_layout_2_appends_the_tilt_to_the_layout_1_observation():
     h = select(s.node_pos_m, d)
     y1 = build_observation(h, s.rest_length_m, s.bar_omega_rad_s, d, B)
     tilt = support_tilt(h, s.node_pos_m)
-    y2 = build_observation(h, s.rest_length_m, s.bar_omega_rad_s, d, B, tilt)
+    y2 = build_observation(
+        h,
+        s.rest_length_m,
+        s.bar_omega_rad_s,
+        d,
+        B,
+        extra_inputs(2, h, s.node_pos_m, s.node_vel_m_s),
+    )
     assert y2.shape == (47,) and np.array_equal(y2[:45], y1)
-    assert np.allclose(y2[OBS_SLICES["support_tilt"]], tilt)
+    assert np.allclose(y2[EXTRA_SLICES[2]["support_tilt"]], tilt)
+    assert extra_inputs(1, h, s.node_pos_m, s.node_vel_m_s) is None
+    with pytest.raises(ValueError, match="layout 4"):
+        extra_inputs(4, h, s.node_pos_m, s.node_vel_m_s)
 
 
 def test_observation_content():

@@ -34,8 +34,9 @@ def test_a_widened_network_is_the_same_policy_whatever_the_new_inputs():
     after = run_onnx(export_onnx(wide), np.hstack([y, 3.0 * extra]))
     assert np.allclose(before, after, atol=1e-6)
     assert for_layout(net, 1) is net
-    with pytest.raises(ValueError, match="more than layout 1"):
-        for_layout(wide, 1)
+    for narrow in (1, 3):  # layout 2's inputs are not layout 3's first ones
+        with pytest.raises(ValueError, match="starts from its own layout or from layout 1"):
+            for_layout(wide, narrow)
 
 
 def test_the_first_s_step_normalises_the_fresh_inputs_only():
@@ -71,6 +72,8 @@ def test_controllers_read_the_layout_from_the_policy_and_record_it():
     assert r.obs[4, 45:] == pytest.approx(support_tilt(h, r.node_pos[4]), abs=1e-6)
     qs = from_spec(("quickstep-v2", np.full(24, 0.55)), ep.cfg.robot.b)
     assert qs.layout == 2
+    r3 = _collect(ep, ("quickstep-v3", np.full(24, 0.55)), 5, 3)
+    assert r3.obs.shape == (3, 57)
 
 
 def test_a_layout_2_iteration_from_quickstep_and_from_a_widened_network():
@@ -91,8 +94,26 @@ def test_a_layout_2_iteration_from_quickstep_and_from_a_widened_network():
 
 def test_layout_2_is_refused_where_it_is_not_supported():
     with pytest.raises(ValueError, match="observation_layout must be one of"):
-        GpsConfig(observation_layout=3)
-    with pytest.raises(ValueError, match="true state with the symmetry"):
+        GpsConfig(observation_layout=4)
+    with pytest.raises(ValueError, match="runs on the true state with the symmetry"):
         GpsConfig(observation_layout=2, rollout_sensing="onboard")
-    with pytest.raises(ValueError, match="true state with the symmetry"):
+    with pytest.raises(ValueError, match="runs on the true state with the symmetry"):
         dataclasses.replace(GpsConfig(symmetry=False), observation_layout=2)
+
+
+def test_layout_3_is_the_c_steps_bottom3_state():
+    from onboard.robot.layout import build_observation, extra_inputs
+    from onboard.robot.remap import select
+    from tests.onboard.states import B, random_state
+    from toolchain.gps.reduce import reduced_state
+
+    rng = np.random.default_rng(6)
+    for _ in range(10):
+        s = random_state(rng, 0.2)
+        d = rng.normal(size=2)
+        h = select(s.node_pos_m, d)
+        extra = extra_inputs(3, h, s.node_pos_m, s.node_vel_m_s)
+        y3 = build_observation(h, s.rest_length_m, s.bar_omega_rad_s, d, B, extra)
+        assert y3.shape == (57,)
+        x = reduced_state(s.node_pos_m, s.node_vel_m_s, h, "bottom3")
+        assert np.allclose(y3[45:], x, atol=1e-5)

@@ -139,16 +139,17 @@ def parse_experiment(text: str, source: str = "") -> Experiment:
 
 
 def for_layout(net: Any, layout: int) -> Any:
-    """A start network for a run of observation ``layout``: as it is, or widened with zero
-    weights on the inputs the layout adds (a layout 1 network starting a layout 2 run)."""
-    from onboard.robot.layout import OBS_DIMS
+    """A start network for a run of observation ``layout``: as it is, or, from layout 1,
+    widened with zero weights on the inputs the layout adds (it starts as the same policy)."""
+    from onboard.robot.layout import OBS_DIM, OBS_DIMS
 
     want = OBS_DIMS[layout]
     if net.obs_dim == want:
         return net
-    if net.obs_dim > want:
+    if net.obs_dim != OBS_DIM:
         raise ValueError(
-            f"init_checkpoint reads {net.obs_dim} inputs, more than layout {layout}'s {want}"
+            f"init_checkpoint reads {net.obs_dim} inputs; a layout {layout} run ({want} inputs) "
+            f"starts from its own layout or from layout 1 ({OBS_DIM})"
         )
     return net.widened(want)
 

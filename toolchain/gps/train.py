@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from onboard.constants import BAR_LENGTH_M
-from onboard.robot.layout import OBS_DIMS, build_observation, support_tilt
+from onboard.robot.layout import OBS_DIMS, build_observation, extra_inputs
 from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
 from onboard.schema import Count, NonNegInt, Positive
 from toolchain.gps.cstep import CStepConfig, Improvement, fit_class_gmms, improve, step_cost
@@ -61,9 +61,10 @@ class GpsConfig:
     # evaluation trial does, so that the states a noise-free trial reaches (a stall on a face,
     # results/ablation/README.md) reach the C-step too
     clean_rollouts: NonNegInt = 0
-    # the policy's observation layout (docs/layout.md): 1, the paper's; 2 adds the support tilt
-    # (simulator only: the onboard service runs layout 1). A run that starts from a layout 1
-    # network gets the new inputs with zero weights, so it starts as the same policy
+    # the policy's observation layout (docs/layout.md): 1, the paper's; 2 adds the support tilt,
+    # 3 the C-step's own state (a diagnostic; simulator only: the onboard service runs layout 1).
+    # A run that starts from a layout 1 network gets the new inputs with zero weights, so it
+    # starts as the same policy
     observation_layout: int = 1
     cstep: CStepConfig = field(default_factory=CStepConfig)
 
@@ -84,7 +85,7 @@ class GpsConfig:
             raise ValueError(f"observation_layout must be one of {sorted(OBS_DIMS)}")
         if self.observation_layout != 1 and (self.rollout_sensing != "true" or not self.symmetry):
             raise ValueError(
-                "observation_layout 2 runs on the true state with the symmetry reduction only"
+                "observation_layout 2 or 3 runs on the true state with the symmetry reduction only"
             )
 
 
@@ -122,7 +123,7 @@ def duplicates(
     """Each (y, u*) again in other frames (Eq. 14): SameTri (the other frames of the same
     triangle) and/or NeighborTri (the frames of the neighbouring triangle nearest the CoM).
     ``precision`` ``[m, 24, 24]`` is relabelled with its action; ``layout``: the observation's
-    (2: with the support tilt of each frame's face). Returns (y, u, precision)."""
+    (2 and 3: with each frame's extra inputs). Returns (y, u, precision)."""
     ys, us, ps = [], [], []
     order = np.arange(24)
     for i, (r, t, u) in enumerate(zip(r_idx, t_idx, u_star, strict=True)):
@@ -133,8 +134,8 @@ def duplicates(
         frames = (same_tri(q, h) if same else ()) + (neighbor_tri(q, h) if neighbor else ())
         for h2 in frames:
             perm = reduce_cables(phys, h2)  # slot of u behind each slot of the duplicate
-            tilt = support_tilt(h2, q) if layout == 2 else None
-            ys.append(build_observation(h2, ro.rest[t], ro.bar_omega[t], g, B, tilt))
+            extra = extra_inputs(layout, h2, q, ro.node_vel[t])
+            ys.append(build_observation(h2, ro.rest[t], ro.bar_omega[t], g, B, extra))
             us.append(u[perm])
             if precision is not None:
                 ps.append(precision[i][np.ix_(perm, perm)])
@@ -272,7 +273,7 @@ def iteration(
         # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
         # reduced in Eq. 10 frames and must match the frames the rollouts used
         spec = (
-            "quickstep" if cfg.observation_layout == 1 else "quickstep-v2",
+            "quickstep" if cfg.observation_layout == 1 else f"quickstep-v{cfg.observation_layout}",
             np.asarray(json.loads(Path(cfg.init_quickstep).read_text())["u_bar_b"])
             if cfg.init_quickstep
             else np.full(24, cfg.initial_shape_b),
