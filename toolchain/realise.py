@@ -191,8 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         description=(
             "Run the C-step's improved local controllers in the simulator and compare their "
             "cost with the local models' prediction (docs/training.md). One set of rollouts; "
-            "every combination of --subspace, --step-kl and --v-star is a C-step on it, run "
-            "from the same start points."
+            "every combination of --subspace, --step-kl, --v-star and --components is a C-step "
+            "on it, run from the same start points."
         ),
     )
     ap.add_argument(

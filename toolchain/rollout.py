@@ -44,7 +44,7 @@ class Rollout:
 
     seed: int
     noise_scale: float
-    obs: np.ndarray  # [T, 45] (layout 2: [T, 47])
+    obs: np.ndarray  # [T, 45] (layouts 2 and 3: [T, 47], [T, 57])
     action: np.ndarray  # [T, 24] reduced action applied (policy + noise), units of b
     j: np.ndarray  # [T] selected relabeling
     face: np.ndarray  # [T + 1] true bottom face

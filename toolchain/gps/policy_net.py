@@ -1,8 +1,9 @@
 """The policy network (paper Sec. 6.3): 4 hidden layers of 128 ReLU units, observation (layout v1,
-45 values; v2, 47, ``docs/layout.md``) -> reduced rest-length targets (24, units of b), with the
-input normalisation and the output squashing into the actuation bounds inside the network, so the
-exported ONNX is the whole policy. S-step (Sec. 5): precision-weighted regression onto the
-improved actions with Adam, warm-started from the previous iteration's weights.
+45 values; v2 and v3, 47 and 57, ``docs/layout.md``) -> reduced rest-length targets (24, units
+of b), with the input normalisation and the output squashing into the actuation bounds inside
+the network, so the exported ONNX is the whole policy. S-step (Sec. 5): precision-weighted
+regression onto the improved actions with Adam, warm-started from the previous iteration's
+weights.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ class PolicyNet(nn.Module):
 
     def widened(self, obs_dim: int) -> PolicyNet:
         """This network with inputs appended up to ``obs_dim``, their first-layer weights zero:
-        the same function of the old inputs (a layout 1 policy starting a layout 2 run). The
+        the same function of the old inputs (a layout 1 policy starting a layout 2 or 3 run). The
         new inputs are ``fresh_inputs`` until an S-step normalises them."""
         if obs_dim < self.obs_dim:
             raise ValueError(f"cannot narrow a {self.obs_dim}-input network to {obs_dim}")
@@ -123,8 +124,8 @@ def train(
 
 
 def export_onnx(net: PolicyNet) -> bytes:
-    """The whole policy as ONNX: input "y" [n, 45] (layout 2: [n, 47]) float32, output "u"
-    [n, 24]."""
+    """The whole policy as ONNX: input "y" [n, 45] (layouts 2 and 3: [n, 47], [n, 57]) float32,
+    output "u" [n, 24]."""
     import io
 
     net.eval()
