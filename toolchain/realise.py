@@ -191,8 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         description=(
             "Run the C-step's improved local controllers in the simulator and compare their "
             "cost with the local models' prediction (docs/training.md). One set of rollouts; "
-            "every combination of --subspace, --step-kl, --v-star and --components is a C-step "
-            "on it, run from the same start points."
+            "every combination of --subspace, --step-kl, --v-star, --components and --t-sub is "
+            "a C-step on it, run from the same start points (for one --t-sub)."
         ),
     )
     ap.add_argument(
@@ -228,6 +228,14 @@ def main(argv: list[str] | None = None) -> int:
         help="GMM components per class of the local models' prior (config's)",
     )
     ap.add_argument(
+        "--t-sub",
+        type=POSITIVE,
+        nargs="+",
+        default=None,
+        help="sub-trajectory length, control steps (config's); another length has other start "
+        "points (those that start a whole sub-trajectory) and its costs are over its own length",
+    )
+    ap.add_argument(
         "--s-step",
         action="store_true",
         help="also run the network after the S-step this C-step gives (all start points)",
@@ -251,13 +259,14 @@ def main(argv: list[str] | None = None) -> int:
     rollout_s = time.perf_counter() - t0
     variants = []
     fit = a.policy if a.s_step else None
-    for sub, kl, vs, nc in itertools.product(
+    for sub, kl, vs, nc, ts in itertools.product(
         a.subspace or [cfg.subspace],
         a.step_kl or [cfg.cstep.step_kl],
         a.v_star or [cfg.cstep.v_star_m_s],
         a.components or [cfg.cstep.components],
+        a.t_sub or [cfg.cstep.t_sub],
     ):
-        ccfg = dataclasses.replace(cfg.cstep, step_kl=kl, v_star_m_s=vs, components=nc)
+        ccfg = dataclasses.replace(cfg.cstep, step_kl=kl, v_star_m_s=vs, components=nc, t_sub=ts)
         gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg)
         v = _variant(world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit)
         print(table(v), flush=True)

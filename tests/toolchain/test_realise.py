@@ -41,6 +41,23 @@ def test_a_restored_state_replays_the_recorded_actions_exactly_and_every_control
     assert out["command"].startswith("python -m toolchain.realise --config")
 
 
+def test_each_t_sub_is_a_c_step_over_its_own_sub_trajectories(tmp_path):
+    rc = main(
+        [
+            "--config", "configs/ablation/fast-blend.toml",
+            "--policy", "results/train/fast-blend/policy-010.onnx",
+            "--rollouts", "3", "--steps", "30", "--points", "4", "--workers", "1",
+            "--t-sub", "10", "4", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    a, b = json.loads((tmp_path / "results.json").read_text())["variants"]
+    assert (a["t_sub"], b["t_sub"]) == (10, 4)
+    # the recorded actions' cost is a mean over each variant's own sub-trajectories
+    assert a["recorded"] != b["recorded"]
+    assert a["replay_abs_diff"]["mean"] < 1e-6 and b["replay_abs_diff"]["mean"] < 1e-6
+
+
 def test_restore_refuses_a_snapshot_of_the_wrong_size():
     ep = WorldSpec().build()
     state = ep.physics.snapshot()
@@ -59,6 +76,8 @@ def test_restore_refuses_a_snapshot_of_the_wrong_size():
         (["--config", "nope.toml", "--policy", "results/train/fast-blend/policy-010.onnx"], "no such file"),
         (["--config", "configs/gps-flat-normal-onboard.toml", "--policy", "results/train/fast-blend/policy-010.onnx"], "true-state"),
         (["--config", "configs/ablation/fast-blend.toml", "--policy", "results/train/fast-blend/policy-010.onnx", "--points", "0"], "--points: must be in [1, 1e+06]"),
+        (["--config", "configs/ablation/rough44-tilt.toml", "--policy", "results/train/rough44-tilt/policy-005.onnx"], "observation layout 1 runs only"),
+        (["--config", "configs/ablation/fast-blend.toml", "--policy", "results/train/fast-blend/policy-010.onnx", "--t-sub", "0"], "--t-sub"),
     ],
 )  # fmt: skip
 def test_bad_arguments_are_one_clear_line(args, message, capsys):
