@@ -117,3 +117,36 @@ def test_layout_3_is_the_c_steps_bottom3_state():
         assert y3.shape == (57,)
         x = reduced_state(s.node_pos_m, s.node_vel_m_s, h, "bottom3")
         assert np.allclose(y3[45:], x, atol=1e-5)
+
+
+@pytest.mark.parametrize("run", ["rough44-tilt", "rough44-privileged"])
+def test_render_drives_a_layout_2_or_3_policy_as_the_toolchain_does(run):
+    """``sim.render --policy`` builds the layout the policy reads, step for step what an
+    evaluation rollout (``from_spec(("onnx", ...))``) does."""
+    import argparse
+    from pathlib import Path
+
+    from sim import terrain as T
+    from sim.episode import Episode
+    from sim.params import SimConfig
+    from sim.render import _driver, record
+
+    path = Path(__file__).resolve().parents[2] / "results" / "train" / run / "policy-005.onnx"
+    blob = path.read_bytes()
+    assert policy_layout(blob) == (2 if run.endswith("tilt") else 3)
+    tracks = []
+    for how in ("render", "toolchain"):
+        ep = Episode(SimConfig(), T.make("flat", seed=3))
+        ep.reset(3)
+        if how == "render":
+            a = argparse.Namespace(bundle=None, policy=str(path), quickstep=None, seed=3)
+            drive, _ = _driver(a, ep)
+        else:
+            ctrl = from_spec(("onnx", blob), ep.cfg.robot.b)
+
+            def drive(step, ctrl=ctrl, ep=ep):
+                return ctrl.decide(step, ep.goal_direction()).target_rest_m
+
+        rec = record(ep, drive, seconds=1.0, every=5)
+        tracks.append(np.array([f.node_pos_m for f in rec.frames]))
+    assert np.array_equal(tracks[0], tracks[1])
