@@ -39,7 +39,6 @@ import numpy as np
 
 from onboard import cli
 from toolchain.cli_args import POSITIVE
-from toolchain.pool import default_workers, run_parallel
 
 FEATURES = ("y", "y + support tilt", "y + bottom nodes", "y + x-breve")
 
@@ -102,18 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     from onboard.bundle import run_onnx
     from toolchain.gps.cstep import fit_class_gmms, improve
     from toolchain.gps.reduce import reduce_rollouts
-    from toolchain.gps.run import world_spec
-    from toolchain.realise import check_experiment
+    from toolchain.realise import check_rollouts
 
-    exp = check_experiment(ap, a.config)
-    cfg = exp.gps
-    blob = a.policy.read_bytes()
-    n, steps = a.rollouts or cfg.rollouts, a.steps or cfg.steps
-    workers = a.workers or default_workers()
+    check = check_rollouts(ap, a)
     t0 = time.perf_counter()
-    args = [(blob, a.seed + i, steps) for i in range(n)]
-    rollouts = list(run_parallel(world_spec(exp), collect_one, args, workers))
-    rollout_s = time.perf_counter() - t0
+    exp, cfg, blob, n, workers = check.exp, check.exp.gps, check.blob, check.rollouts, check.workers
+    rollouts, rollout_s = check.collect(collect_one, a.seed)
     samples = reduce_rollouts(rollouts, cfg.subspace)
     imp = improve(
         samples,
@@ -150,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         "policy": str(a.policy),
         "terrain": exp.terrain,
         "rollouts": n,
-        "steps": steps,
+        "steps": check.steps,
         "seed": a.seed,
         "points": int(idx.size),
         "held_out_points": int((~train).sum()),

@@ -185,6 +185,45 @@ def check_experiment(ap: argparse.ArgumentParser, path: Path) -> Any:
     return exp
 
 
+@dataclass(frozen=True, eq=False)
+class CheckRollouts:
+    """What a check of a run's C-step on fresh rollouts (this module,
+    ``scripts/observability.py``) runs: the experiment, the policy ONNX, how many rollouts of
+    how many steps, on how many workers, in which world."""
+
+    exp: Any
+    blob: bytes
+    rollouts: int
+    steps: int
+    workers: int
+    world: Any
+
+    def collect(self, worker: Any, seed: int) -> tuple[list[Any], float]:
+        """``worker(ep, blob, seed, steps)`` on each rollout seed ``seed + i`` in parallel: its
+        results in seed order, and the seconds they took."""
+        t0 = time.perf_counter()
+        args = [(self.blob, seed + i, self.steps) for i in range(self.rollouts)]
+        got = list(run_parallel(self.world, worker, args, self.workers))
+        return got, time.perf_counter() - t0
+
+
+def check_rollouts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> CheckRollouts:
+    """``CheckRollouts`` from the arguments ``--config``, ``--policy``, ``--rollouts``,
+    ``--steps`` and ``--workers`` (the config's rollouts and steps, one worker per core, when
+    not given); the config is checked by ``check_experiment``."""
+    from toolchain.gps.run import world_spec
+
+    exp = check_experiment(ap, a.config)
+    return CheckRollouts(
+        exp=exp,
+        blob=a.policy.read_bytes(),
+        rollouts=a.rollouts or exp.gps.rollouts,
+        steps=a.steps or exp.gps.steps,
+        workers=a.workers or default_workers(),
+        world=world_spec(exp),
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m toolchain.realise",
@@ -244,19 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="write results.json here")
     a = ap.parse_args(argv)
 
-    from toolchain.gps.run import world_spec
-
-    exp = check_experiment(ap, a.config)
-    cfg = exp.gps
-    blob = a.policy.read_bytes()
-    n, steps = a.rollouts or cfg.rollouts, a.steps or cfg.steps
-    workers = a.workers or default_workers()
-    world = world_spec(exp)
-    t0 = time.perf_counter()
-    args = [(blob, a.seed + i, steps) for i in range(n)]
-    got = list(run_parallel(world, collect_with_states, args, workers))
+    check = check_rollouts(ap, a)
+    cfg, blob, world, workers = check.exp.gps, check.blob, check.world, check.workers
+    got, rollout_s = check.collect(collect_with_states, a.seed)
     rollouts, states = [r for r, _ in got], [s for _, s in got]
-    rollout_s = time.perf_counter() - t0
     variants = []
     fit = a.policy if a.s_step else None
     for sub, kl, vs, nc, ts in itertools.product(
@@ -276,8 +306,8 @@ def main(argv: list[str] | None = None) -> int:
         "command": f"python -m toolchain.realise {cmd}",
         "config": str(a.config),
         "policy": str(a.policy),
-        "rollouts": n,
-        "steps": steps,
+        "rollouts": check.rollouts,
+        "steps": check.steps,
         "seed": a.seed,
         "rollout_s": rollout_s,
         "variants": variants,
