@@ -21,7 +21,7 @@ import numpy as np
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.errors import BundleError
 from onboard.features import FEATURES_VERSION, N_FEATURES
-from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM
+from onboard.robot.layout import ACT_DIM, LAYOUT_VERSION, OBS_DIM, layout_of
 from onboard.robot.selection import SelectionRule
 from onboard.robot.stall import StallRule
 
@@ -167,6 +167,19 @@ def inference_session(model: str | Path | bytes) -> Any:
     opts.log_severity_level = 3
     source = model if isinstance(model, bytes) else str(model)
     return ort.InferenceSession(source, opts, providers=["CPUExecutionProvider"])
+
+
+def policy_layout(blob: bytes) -> int:
+    """The observation layout (``docs/layout.md``) a policy ONNX reads, from its input "y":
+    ``[n, 45]`` is layout 1, ``[n, 47]`` 2, ``[n, 57]`` 3. ValueError for bytes that are no ONNX
+    model, or an input of another shape."""
+    try:
+        shape = inference_session(blob).get_inputs()[0].shape
+    except Exception as err:  # onnxruntime's errors for a file that is no model
+        raise ValueError(f"not a policy ONNX: {err}") from None
+    if len(shape) != 2 or not isinstance(shape[1], int):
+        raise ValueError(f"a policy input of shape {shape} is no observation layout")
+    return layout_of(shape[1])
 
 
 def onnx_policy(blob: bytes) -> Callable[[np.ndarray], np.ndarray]:

@@ -231,14 +231,14 @@ def write_bundle(
     """Write a bundle directory (replacing ``out`` atomically) and return its path. A policy
     that does not read the service's observation (layout ``LAYOUT_VERSION``, ``[n, 45]``: a
     layout 2 policy is for the simulator only, ``docs/layout.md``) is refused first."""
-    from onboard.bundle import inference_session
+    from onboard.bundle import policy_layout
 
-    shape = inference_session(policy_onnx).get_inputs()[0].shape
-    if len(shape) != 2 or shape[1] != OBS_DIM:
+    layout = policy_layout(policy_onnx)
+    if layout != LAYOUT_VERSION:
         raise ValueError(
-            f"the policy reads an input of shape {shape}; the onboard service gives it "
-            f"[n, {OBS_DIM}] (observation layout {LAYOUT_VERSION}, docs/layout.md): a layout 2 "
-            "policy runs in the simulator only"
+            f"the policy reads observation layout {layout}; the onboard service gives it "
+            f"[n, {OBS_DIM}] (observation layout {LAYOUT_VERSION}, docs/layout.md): a layout "
+            f"{layout} policy runs in the simulator only"
         )
     out = Path(out)
     tmp = out.with_name(out.name + ".tmp")

@@ -193,13 +193,6 @@ def _policy(
     return (lambda _y: u), rule, None, Path(a.quickstep).stem
 
 
-def _policy_width(blob: bytes) -> int:
-    """How many inputs a policy ONNX reads (45, 47, 57: observation layouts 1, 2, 3)."""
-    from onboard.bundle import inference_session
-
-    return int(inference_session(blob).get_inputs()[0].shape[1])
-
-
 def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray], str]:
     """What drives the rendered robot: a bundle, policy or QuickStep on the simulator's true
     state (``onboard.robot.layout.act`` in the frame its rule selects, the goal from the
@@ -207,13 +200,14 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
     one every 2 s)."""
     b = ep.cfg.robot.b
     if a.bundle or a.policy or a.quickstep:
-        from onboard.robot.layout import act, extra_inputs, layout_of
+        from onboard.bundle import policy_layout
+        from onboard.robot.layout import act, extra_inputs
         from onboard.robot.remap import candidates
         from onboard.robot.selection import Selector
         from onboard.robot.stall import StallKick
 
         policy, rule, own_stall, name = _policy(a)
-        layout = layout_of(_policy_width(Path(a.policy).read_bytes())) if a.policy else 1
+        layout = policy_layout(Path(a.policy).read_bytes()) if a.policy else 1
         selector = Selector(rule)
         stall = getattr(a, "stall_kick", None) or own_stall  # --stall-kick, or the bundle's
         kick = StallKick(stall) if stall is not None else None

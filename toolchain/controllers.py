@@ -13,7 +13,7 @@ from functools import cache
 
 import numpy as np
 
-from onboard.robot.layout import ACT_DIM, OBS_DIMS, act, extra_inputs, layout_of
+from onboard.robot.layout import ACT_DIM, OBS_DIMS, act, extra_inputs
 from onboard.robot.orientation import bottom_face
 from onboard.robot.remap import Remap, candidates, select
 from onboard.robot.selection import SelectionRule, Selector
@@ -138,18 +138,6 @@ def quickstep(
     )
 
 
-def policy_layout(blob: bytes) -> int:
-    """The observation layout a policy ONNX reads, from its input "y" ``[n, 45, 47 or 57]``."""
-    import onnx
-
-    try:
-        dims = onnx.load_model_from_string(blob).graph.input[0].type.tensor_type.shape.dim
-        width = int(dims[-1].dim_value)
-    except Exception as err:  # not an ONNX model, or no input
-        raise ValueError(f"not a policy ONNX: {err}") from None
-    return layout_of(width)
-
-
 def load_quickstep(path: str, bar_length_m: float) -> ReducedController:
     """A QuickStep JSON (``toolchain quickstep``) as a controller, with its ``selection`` rule
     when it has one (``toolchain steer``)."""
@@ -177,7 +165,7 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
     if kind == "quickstep-json":
         return load_quickstep(str(payload), bar_length_m)
     if kind in ("onnx", "onnx-nosym"):  # policy ONNX bytes (training workers)
-        from onboard.bundle import onnx_policy
+        from onboard.bundle import onnx_policy, policy_layout
 
         assert isinstance(payload, bytes)
         return ReducedController(

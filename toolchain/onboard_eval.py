@@ -187,7 +187,7 @@ def controller_for(spec: tuple[str, object], ep: Any) -> Any:
     if kind == "onboard-onnx":
         assert isinstance(payload, tuple | list)
         path, blob = payload
-        from toolchain.controllers import policy_layout
+        from onboard.bundle import policy_layout
 
         if policy_layout(bytes(blob)) != 1:
             raise ValueError("onboard sensing runs observation layout 1 policies only")

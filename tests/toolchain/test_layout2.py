@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from onboard.bundle import run_onnx
-from toolchain.controllers import from_spec, policy_layout
+from onboard.bundle import policy_layout, run_onnx
+from toolchain.controllers import from_spec
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.policy_net import PolicyNet, export_onnx
 from toolchain.gps.run import for_layout
