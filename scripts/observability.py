@@ -100,14 +100,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from onboard.bundle import run_onnx
     from toolchain.gps.cstep import fit_class_gmms, improve
-    from toolchain.gps.reduce import reduce_rollouts
+    from toolchain.gps.reduce import ground_of, reduce_rollouts
     from toolchain.realise import check_rollouts
 
     check = check_rollouts(ap, a)
     t0 = time.perf_counter()
     exp, cfg, blob, n, workers = check.exp, check.exp.gps, check.blob, check.rollouts, check.workers
     rollouts, rollout_s = check.collect(collect_one, a.seed)
-    samples = reduce_rollouts(rollouts, cfg.subspace)
+    samples = reduce_rollouts(rollouts, cfg.subspace, ground=ground_of(check.world, cfg.subspace))
     imp = improve(
         samples,
         fit_class_gmms(samples, cfg.cstep),

@@ -36,10 +36,17 @@ class WorldSpec:
     # reality-gap perturbations, (name, scale) pairs of sim.perturb.Perturbation; (): none
     perturb: tuple[tuple[str, float], ...] = ()
 
+    def ground(self) -> Any:
+        """The terrain (``sim.terrain.Terrain``) every episode of this world runs on."""
+        from sim import terrain as terrains
+
+        return terrains.make(
+            self.terrain, self.terrain_seed, self.slope_deg, self.rough_slope_deg, self.rough_field
+        )
+
     def build(self) -> Any:
         import numpy as np
 
-        from sim import terrain as terrains
         from sim.episode import Episode
         from sim.params import SimConfig, system
         from sim.perturb import Perturbation
@@ -51,13 +58,7 @@ class WorldSpec:
             mount = mount_errors(rng, self.imu_clocking_deg, self.imu_tilt_deg)
         return Episode(
             SimConfig(system=system(self.system)),
-            terrains.make(
-                self.terrain,
-                self.terrain_seed,
-                self.slope_deg,
-                self.rough_slope_deg,
-                self.rough_field,
-            ),  # fmt: skip
+            self.ground(),
             mount_error=mount,
             perturb=Perturbation.from_pairs(self.perturb) if self.perturb else None,
         )

@@ -59,7 +59,7 @@ from toolchain.gps.cstep import (
     step_cost,
     sub_trajectory_starts,
 )
-from toolchain.gps.reduce import reduce_rollouts, reduced_state
+from toolchain.gps.reduce import ground_of, reduce_rollouts, reduced_state
 from toolchain.gps.train import GpsConfig
 from toolchain.pool import default_workers, run_parallel
 from toolchain.rollout import Rollout, collect
@@ -128,7 +128,7 @@ def _run(ep: Any, job: Job, kind: str, frames: list[Remap], policy: Any) -> tupl
             h = frame(q, job.goal[t])
             u = act(policy, h, ph.rest_m.copy(), omega, job.goal[t], b)[1]
         else:
-            x = reduced_state(q, v, h, job.subspace, ph.rest_m.copy(), b)
+            x = reduced_state(q, v, h, job.subspace, ph.rest_m.copy(), b, ep.terrain.height)
             u = job.K[t] @ x + job.k[t]
             if kind == "improved":
                 w, V = np.linalg.eigh(0.5 * (job.cov[t] + job.cov[t].T))
@@ -139,7 +139,9 @@ def _run(ep: Any, job: Job, kind: str, frames: list[Remap], policy: Any) -> tupl
         except SimulationDiverged:
             return float("nan"), float("nan")
         q1, v1 = ph.nodes()
-        x1 = reduced_state(q1, v1, frames[t + 1], job.subspace, ph.rest_m.copy(), b)
+        x1 = reduced_state(
+            q1, v1, frames[t + 1], job.subspace, ph.rest_m.copy(), b, ep.terrain.height
+        )
         g = frames[t].reduce_direction(job.goal[t])
         costs.append(float(step_cost(x1[None], g[None], job.cstep)[0]))
         forward.append(float(v1.mean(axis=0)[:2] @ job.goal[t]))
@@ -334,7 +336,7 @@ def _variant(
     ``s_step_from`` (the policy ONNX the rollouts ran), also the S-step's network."""
     subspace, ccfg = cfg.subspace, cfg.cstep
     t0 = time.perf_counter()
-    samples = reduce_rollouts(rollouts, subspace)
+    samples = reduce_rollouts(rollouts, subspace, ground=ground_of(world, subspace))
     gmms = fit_class_gmms(samples, ccfg)
     fitted, s_step_s = None, 0.0
     if s_step_from is not None:

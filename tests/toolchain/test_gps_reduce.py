@@ -39,9 +39,12 @@ def test_all_subspaces(rollouts):
         "all12+vel": 75,
         "bottom3+rest": 36,
         "all12+rest": 63,
+        "bottom3+ground": 21,
+        "bottom3+rest+ground": 45,
     }
+    flat = WorldSpec().ground().height
     for sub in SUBSPACES:
-        assert reduce_rollouts(rollouts[:1], sub).x.shape[1] == dims[sub]
+        assert reduce_rollouts(rollouts[:1], sub, ground=flat).x.shape[1] == dims[sub]
     with pytest.raises(ValueError):
         reduce_rollouts(rollouts, "cables")
 
@@ -83,3 +86,37 @@ def test_symmetry_off_ablation_keeps_the_applied_physical_actions(rollouts):
     # the CoM speed is frame-independent
     sym = reduce_rollouts(rollouts, "bottom3")
     assert np.allclose(np.linalg.norm(s.x[:, :3], axis=1), np.linalg.norm(sym.x[:, :3], axis=1))
+
+
+def test_the_ground_subspace_appends_the_heights_under_a_grid_in_the_vehicle_frame(rollouts):
+    from onboard.robot.remap import select
+    from toolchain.gps.reduce import GROUND_GRID_B, ground_heights, reduced_state
+
+    r = rollouts[0]
+    asked: list[np.ndarray] = []
+
+    def ramp(x, y):  # a plane rising along world x and falling along y
+        asked.append(np.stack([x, y], axis=1))
+        return 0.3 * x - 0.1 * y + 0.05
+
+    for t in (0, 17, r.steps - 1):
+        q = r.node_pos[t]
+        h = select(q, r.goal[t])
+        asked.clear()
+        got = ground_heights(q, h, ramp, 1.94)
+        com = q.mean(axis=0)
+        world = np.concatenate([asked[0], np.full((9, 1), com[2])], axis=1)
+        # each point asked lies at its grid place in the vehicle frame, level with the CoM
+        assert np.allclose((world - com) @ h.A.T, np.c_[GROUND_GRID_B * 1.94, np.zeros(9)])
+        assert np.allclose(got, 0.3 * world[:, 0] - 0.1 * world[:, 1] + 0.05 - com[2])
+        # the grid's centre is under the CoM, and the ramp's heights differ across it
+        assert got[4] == pytest.approx(0.3 * com[0] - 0.1 * com[1] + 0.05 - com[2])
+        assert np.ptp(got) > 0.1
+        x = reduced_state(q, r.node_vel[t], h, "bottom3+ground", ground=ramp)
+        assert np.array_equal(x[:12], reduced_state(q, r.node_vel[t], h, "bottom3"))
+        assert np.allclose(x[12:], got)
+    s = reduce_rollouts(rollouts[:1], "bottom3+rest+ground", ground=ramp)
+    rest = reduce_rollouts(rollouts[:1], "bottom3+rest")
+    assert np.array_equal(s.x[:, :36], rest.x) and np.array_equal(s.x_next[:, :36], rest.x_next)
+    with pytest.raises(ValueError, match="terrain"):
+        reduced_state(r.node_pos[0], r.node_vel[0], h, "bottom3+ground")

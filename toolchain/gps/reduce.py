@@ -5,8 +5,10 @@ Every step t of a rollout becomes one sample (x_t, u_t, x'_t) in the reduced fra
 * x: the dimension-reduced state x-breve — the CoM velocity followed by the CoM-relative positions of
   a node subset (Sec. 6.4: ``bottom3`` = the bottom triangle's nodes, ``lower6``, ``all12``; ``+vel``
   appends those nodes' velocities, ``+rest`` the 24 cables' rest lengths in units of b, in the
-  frame's cable order: the actuators' state, which the paper's "nodes+cables" adds, Fig. 16),
-  all in the frame of step t;
+  frame's cable order: the actuators' state, which the paper's "nodes+cables" adds, Fig. 16;
+  ``+ground``, beyond the paper, the ground's height under a 3 x 3 grid of points b/2 apart
+  around the CoM, in the frame's axes, relative to the CoM's height: the terrain the robot is
+  on and rolls onto, which the paper's state does not hold), all in the frame of step t;
 * u: the reduced action actually applied at t (units of b);
 * x': the same quantities at t + 1, in the frame chosen at t + 1 (across a frame change this is
   what the class's model has to learn, Fig. 12);
@@ -17,7 +19,9 @@ Shapes: ``[n, dim]``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -35,7 +39,35 @@ SUBSPACES = (
     "all12+vel",
     "bottom3+rest",
     "all12+rest",
+    "bottom3+ground",
+    "bottom3+rest+ground",
 )
+# ``+ground``: the grid's points in the vehicle frame, units of b (x, y)
+GROUND_GRID_B = np.array([(x, y) for x in (-0.5, 0.0, 0.5) for y in (-0.5, 0.0, 0.5)])
+
+# the ground's height under world points (x, y), m: ``sim.terrain.Terrain.height``
+Ground = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def needs_ground(subspace: str) -> bool:
+    """Whether a subspace's state holds the ground's heights (``+ground``)."""
+    return "ground" in subspace.split("+")[1:]
+
+
+def ground_of(world: Any, subspace: str) -> Ground | None:
+    """The height function a ``+ground`` subspace's reduction needs, from the run's world
+    (``toolchain.pool.WorldSpec``); None for any other subspace."""
+    return world.ground().height if needs_ground(subspace) else None
+
+
+def ground_heights(q: np.ndarray, h: Remap, ground: Ground, bar_length_m: float) -> np.ndarray:
+    """The ``+ground`` part of x-breve, m: the ground's height under ``GROUND_GRID_B`` (in the
+    vehicle frame of ``h``, around the CoM of ``q`` ``[12, 3]``) minus the CoM's height."""
+    com = np.asarray(q).mean(axis=0)
+    offsets = np.zeros((len(GROUND_GRID_B), 3))
+    offsets[:, :2] = GROUND_GRID_B * bar_length_m
+    world = com[:2] + (offsets @ h.A)[:, :2]  # A is orthogonal: world = A^T p; A keeps z
+    return np.asarray(ground(world[:, 0], world[:, 1])) - com[2]
 
 
 def _node_subset(kind: str, face_type: int) -> np.ndarray:
@@ -60,18 +92,25 @@ def reduced_state(
     subspace: str,
     rest_m: np.ndarray | None = None,
     bar_length_m: float = BAR_LENGTH_M,
+    ground: Ground | None = None,
 ) -> np.ndarray:
     """x-breve for node positions/velocities ``[12, 3]`` in frame ``h`` (a ``+rest`` subspace
-    also needs the rest lengths ``[24]``, m, in physical cable order)."""
+    also needs the rest lengths ``[24]``, m, in physical cable order, a ``+ground`` one the
+    terrain's height function)."""
     nodes = _node_subset(subspace, h.face_type)
+    extras = subspace.split("+")[1:]
     com_vel = h.A @ v.mean(axis=0)
     parts = [com_vel, reduce_positions(q, h)[nodes].ravel()]
-    if subspace.endswith("+vel"):
+    if "vel" in extras:
         parts.append(reduce_node_vectors(v, h)[nodes].ravel())
-    if subspace.endswith("+rest"):
+    if "rest" in extras:
         if rest_m is None:
             raise ValueError(f"the {subspace!r} state needs the rest lengths")
         parts.append(reduce_cables(np.asarray(rest_m) / bar_length_m, h))
+    if "ground" in extras:
+        if ground is None:
+            raise ValueError(f"the {subspace!r} state needs the terrain's heights")
+        parts.append(ground_heights(q, h, ground, bar_length_m))
     return np.concatenate(parts)
 
 
@@ -100,9 +139,11 @@ def reduce_rollouts(
     symmetry: bool = True,
     behaviour_symmetric: bool = True,
     bar_length_m: float = BAR_LENGTH_M,
+    ground: Ground | None = None,
 ) -> Samples:
     """All steps of ``rollouts`` as reduced dynamics samples (``symmetry=False``: in the
-    unreduced frame of the ablation, ``toolchain.controllers.unreduced_frame``).
+    unreduced frame of the ablation, ``toolchain.controllers.unreduced_frame``; ``ground``: the
+    terrain's height function the rollouts ran on, for a ``+ground`` subspace).
     ``behaviour_symmetric``: whether the rollouts' controller used the selection (its recorded
     actions and observations are in those frames) or the unreduced frame."""
     from onboard.robot.layout import build_observation
@@ -126,11 +167,19 @@ def reduce_rollouts(
         for t in range(r.steps):
             h, h1 = frames[t], frames[t + 1]
             xs.append(
-                reduced_state(r.node_pos[t], r.node_vel[t], h, subspace, r.rest[t], bar_length_m)
+                reduced_state(
+                    r.node_pos[t], r.node_vel[t], h, subspace, r.rest[t], bar_length_m, ground
+                )
             )
             xn.append(
                 reduced_state(
-                    r.node_pos[t + 1], r.node_vel[t + 1], h1, subspace, r.rest[t + 1], bar_length_m
+                    r.node_pos[t + 1],
+                    r.node_vel[t + 1],
+                    h1,
+                    subspace,
+                    r.rest[t + 1],
+                    bar_length_m,
+                    ground,
                 )
             )
             if r.policy_frames is not None:  # onboard sensing: the frame the service chose

@@ -19,7 +19,7 @@ from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, sam
 from onboard.schema import Count, NonNegInt, Positive
 from toolchain.gps.cstep import CStepConfig, Improvement, fit_class_gmms, improve, step_cost
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
-from toolchain.gps.reduce import SUBSPACES, Samples, reduce_rollouts
+from toolchain.gps.reduce import SUBSPACES, Samples, ground_of, reduce_rollouts
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import NOISE_AMPLITUDE_B, Rollout, collect
 
@@ -291,7 +291,11 @@ def iteration(
     t1 = time.perf_counter()
     # the first rollouts come from QuickStep, which always uses the selection
     samples = reduce_rollouts(
-        rollouts, cfg.subspace, cfg.symmetry, behaviour_symmetric=net is None or cfg.symmetry
+        rollouts,
+        cfg.subspace,
+        cfg.symmetry,
+        behaviour_symmetric=net is None or cfg.symmetry,
+        ground=ground_of(world, cfg.subspace),
     )
     cost = float(step_cost(samples.x_next, samples.goal, cfg.cstep).mean())
     ccfg = dataclasses.replace(cfg.cstep, step_kl=adapted_step(prev, cost, cfg))
