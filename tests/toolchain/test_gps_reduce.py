@@ -120,3 +120,13 @@ def test_the_ground_subspace_appends_the_heights_under_a_grid_in_the_vehicle_fra
     assert np.array_equal(s.x[:, :36], rest.x) and np.array_equal(s.x_next[:, :36], rest.x_next)
     with pytest.raises(ValueError, match="terrain"):
         reduced_state(r.node_pos[0], r.node_vel[0], h, "bottom3+ground")
+
+
+def test_a_worlds_ground_is_the_terrain_its_episodes_run_on():
+    from sim.terrain import rough
+
+    spec = WorldSpec(terrain="rough", terrain_seed=3, rough_slope_deg=25.0)
+    want = rough(seed=3, mean_slope_deg=25.0)
+    assert np.array_equal(spec.ground().heights_m, want.heights_m)
+    assert spec.ground().origin_m == want.origin_m
+    assert WorldSpec().ground().heights_m is None  # flat

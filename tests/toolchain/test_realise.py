@@ -84,3 +84,22 @@ def test_bad_arguments_are_one_clear_line(args, message, capsys):
     with pytest.raises(SystemExit) as stop:
         main(args)
     assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_ground_aware_c_step_runs_on_rough(tmp_path):
+    """``+ground``: the improved controllers read the ground's heights from the simulator's
+    terrain, the C-step from the run's world; on Rough a replay still gives the recorded cost."""
+    rc = main(
+        [
+            "--config", "configs/ablation/rough44-fast.toml",
+            "--policy", "results/train/rough44-fast/policy-005.onnx",
+            "--rollouts", "2", "--steps", "25", "--points", "3", "--workers", "1",
+            "--subspace", "bottom3+ground", "--t-sub", "5", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    (v,) = json.loads((tmp_path / "results.json").read_text())["variants"]
+    assert v["subspace"] == "bottom3+ground" and v["points"] == 3
+    assert v["replay_abs_diff"]["mean"] < 0.01
+    for kind in ("improved", "improved-mean", "policy"):
+        assert np.isfinite(v["realised"][kind]["mean"])
