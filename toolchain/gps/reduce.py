@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from onboard.constants import BAR_LENGTH_M
+from onboard.robot.orientation import centre_of_mass
 from onboard.robot.remap import Remap, reduce_cables, reduce_node_vectors, reduce_positions
 from onboard.robot.topology import DELTA, reference_face, topology
 from toolchain.rollout import Rollout
@@ -63,7 +64,7 @@ def ground_of(world: Any, subspace: str) -> Ground | None:
 def ground_heights(q: np.ndarray, h: Remap, ground: Ground, bar_length_m: float) -> np.ndarray:
     """The ``+ground`` part of x-breve, m: the ground's height under ``GROUND_GRID_B`` (in the
     vehicle frame of ``h``, around the CoM of ``q`` ``[12, 3]``) minus the CoM's height."""
-    com = np.asarray(q).mean(axis=0)
+    com = centre_of_mass(q)
     offsets = np.zeros((len(GROUND_GRID_B), 3))
     offsets[:, :2] = GROUND_GRID_B * bar_length_m
     world = com[:2] + (offsets @ h.A)[:, :2]  # A is orthogonal: world = A^T p; A keeps z
