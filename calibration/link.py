@@ -17,15 +17,17 @@ from typing import Any
 import numpy as np
 
 from calibration.errors import LinkError
-from onboard.bus import codec
+from onboard.bus.commander import Commander
 from onboard.busio import BusIO
 from onboard.clock import BusClock, MonotonicClock
 from onboard.config import ServiceConfig
-from onboard.constants import PID_PERIOD_S, HeartbeatState
+from onboard.constants import PID_PERIOD_S, HeartbeatState, Status
 from onboard.sensing import SensorTable
 
 PERIOD_S = PID_PERIOD_S
-STATE_RUN, STATE_HOLD = int(HeartbeatState.RUN), int(HeartbeatState.HOLD)
+STATE_INIT, STATE_RUN = int(HeartbeatState.INIT), int(HeartbeatState.RUN)
+STATE_HOLD = int(HeartbeatState.HOLD)
+HEARTBEAT_LOST = int(Status.HEARTBEAT_LOST)
 
 Motion = Callable[[float, SensorTable], tuple[np.ndarray, np.ndarray] | None]
 
@@ -37,6 +39,8 @@ class RobotLink:
             BusClock(PERIOD_S) if cfg.control.clock == "bus" else MonotonicClock()
         )
         self.io = BusIO(cfg.bus, self.table, None, self.clock.stamp)
+        self.commander = Commander()  # the wizard's own run: nonce and counters
+        self.io.nonce = self.commander.nonce
         self.stop = threading.Event()
         self._motion: Motion | None = None
         self._done = threading.Event()
@@ -48,8 +52,9 @@ class RobotLink:
     def start(self) -> RobotLink:
         if not self.io.ensure_open():
             raise LinkError(f"cannot open the bus: {self.io.last_error}")
-        # announce ourselves: a lock-step robot waits for a heartbeat before its first frames
-        self.io.send([codec.encode_heartbeat(STATE_HOLD, 0, 0)], 0.0)
+        # announce ourselves: a lock-step robot waits for a heartbeat before its first frames,
+        # and the modules follow a run from its INIT heartbeat (onboard.bus.commander)
+        self.io.send([self.commander.announce()], 0.0)
         self._thread.start()
         return self
 
@@ -83,8 +88,10 @@ class RobotLink:
                 else:
                     vel, hold_now = out
                     state = STATE_RUN
-            frames = codec.encode_motor_cmds(vel, hold_now, self.ticks)
-            frames.append(codec.encode_heartbeat(state, self.ticks, 0))
+            if np.any(self.table.status & HEARTBEAT_LOST):
+                state = STATE_INIT  # a module that does not follow this run joins it again
+            frames = self.commander.motor_cmds(vel, hold_now, self.ticks)
+            frames.append(self.commander.heartbeat(state, 0))
             self.io.send(frames, t)
             self.ticks += 1
 

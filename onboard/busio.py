@@ -4,8 +4,12 @@ and mirror all traffic into the raw bus log. Never raises on the control path.
 
 Reading is bounded: ``drain`` stops at its time budget, whatever is still arriving, so a flood
 cannot starve the control tick (what it leaves waits in the transport's queue). A frame on an
-identifier only the service sends (MOTOR_CMD, HEARTBEAT, or an ESTOP naming the service's
-source) is counted as foreign in the table: someone else is commanding the robot."""
+identifier only the service sends that the modules would act on (a MOTOR_CMD that checks under
+the service's run nonce, a HEARTBEAT with a valid CRC, an ESTOP of the service's source under its
+nonce) is counted as foreign in the table: someone else is commanding the robot. Frames the
+modules reject (bad CRC, wrong length, remote frames) are only counted and logged: they move
+nothing, so they must not stop the robot either. ESTOP frames go to the table's latches by the
+modules' own rule (``onboard.bus.estop``), malformed activations included."""
 
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ from typing import Any
 
 from onboard.bus import codec, e2e
 from onboard.bus.transport import BusConfig, open_bus
+from onboard.constants import ID_ESTOP, ONBOARD_SOURCE
 from onboard.sensing import SensorTable
 
 log = logging.getLogger(__name__)
@@ -77,6 +82,7 @@ class BusIO:
         self.frames_out = 0
         self.last_error = ""
         self._next_open = 0.0
+        self.nonce: int | None = None  # the run nonce of the frames the service sends
 
     def ensure_open(self) -> bool:
         if self.bus is not None:
@@ -118,29 +124,25 @@ class BusIO:
         self._log(msg, True)
         d = codec.decode(msg)
         if isinstance(d, codec.BadFrame):
-            if d.arbitration_id in codec.COMMAND_IDS and not getattr(msg, "is_extended_id", False):
-                self.table.note_foreign(d.arbitration_id)  # even malformed: not ours
-            self.bad_frames += 1
-            self.rl.warning(
-                "bad:" + d.reason.split(":")[0],
-                "bus: ignored frame 0x%03X: %s",
-                d.arbitration_id,
-                d.reason,
-            )
+            if d.arbitration_id == ID_ESTOP and _plain(msg):  # the modules latch it: so do we
+                self.table.estop_frame(bytes(msg.data), self.nonce)
+            self._bad(d.arbitration_id, d.reason)
             return
+        fid, data = int(msg.arbitration_id), bytes(msg.data)
         if d.kind in ("motor_cmd", "heartbeat"):
-            self.table.note_foreign(int(msg.arbitration_id))
+            if not e2e.check(fid, data, self.nonce if d.kind == "motor_cmd" else None):
+                self._bad(fid, f"{d.kind} that fails its end-to-end check (the modules reject it)")
+                return
+            self.table.note_foreign(fid)
             self.rl.warning(
-                "foreign:" + d.kind,
-                "bus: a %s frame 0x%03X the service did not send",
-                d.kind,
-                int(msg.arbitration_id),
+                "foreign:" + d.kind, "bus: a %s frame 0x%03X the service did not send", d.kind, fid
             )
             return
         if d.kind == "estop":
-            v = d.values
-            valid = e2e.check(int(msg.arbitration_id), bytes(msg.data))
-            self.table.estop(int(v["source"]), bool(v["active"]), bool(v["release_all"]), valid)
+            if int(d.values["source"]) == ONBOARD_SOURCE and e2e.check(fid, data, self.nonce):
+                self.table.note_foreign(fid)  # the service's own e-stop frame, not sent by it
+                self.rl.warning("foreign:estop", "bus: an ESTOP frame the service did not send")
+            self.table.estop_frame(data, self.nonce)
             return
         reason = self.table.update(d, self.stamp(d))
         if reason is not None:
@@ -152,6 +154,10 @@ class BusIO:
                 self.rl.log(logging.INFO, "saturated", "bus: rejected value: %s", reason)
             else:
                 self.rl.warning(f"value:module {reason.module}", "bus: rejected value: %s", reason)
+
+    def _bad(self, fid: int, reason: str) -> None:
+        self.bad_frames += 1
+        self.rl.warning("bad:" + reason.split(":")[0], "bus: ignored frame 0x%03X: %s", fid, reason)
 
     def poll(self, timeout_s: float = 0.0) -> Any:
         """Receive one frame (waiting up to ``timeout_s``), process it and return it, or None."""
@@ -215,3 +221,12 @@ class BusIO:
             except Exception:  # noqa: BLE001 - shutting down anyway
                 pass
             self.bus = None
+
+
+def _plain(msg: Any) -> bool:
+    """A data frame with an 11-bit identifier (what the modules act on)."""
+    return not (
+        getattr(msg, "is_extended_id", False)
+        or getattr(msg, "is_remote_frame", False)
+        or getattr(msg, "is_error_frame", False)
+    )

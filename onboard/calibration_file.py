@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.constants import MOTOR_MAX_VELOCITY_RAD_S
 from onboard.errors import CalibrationFileError
 from onboard.robot.orientation import matrix_to_rotvec, rotvecs_to_matrices
 from onboard.schema import from_toml
@@ -27,14 +28,21 @@ CALIBRATION_FORMAT_VERSION = 1
 NOMINAL = "calibration-nominal.toml"
 
 
-# Ranges of the PID gains: an order of magnitude around what the wizard computes for SBv2's
-# motors (kp about 8, ki about 1, kd 0; docs/calibration.md); a motor's top speed is about
-# 34 rad/s (30 cm/s on a 8.9 mm spool, Fast). Outside them a value is a typo, not a tuning.
+# Ranges of the PID gains, from the loop they close (docs/calibration.md): the spool angle is the
+# integral of the motor's velocity, behind 1.5 control periods (30 ms at 50 Hz) of delay.
+# * kp: above 40 rad/s per rad even a motor with no lag of its own has under 20 degrees of
+#   phase margin (90 - 40 * 0.03 rad = 21 degrees): it rings or oscillates. The wizard computes
+#   7.5-19.6 for motor time constants of 120-20 ms.
+# * ki: at most 40 (the wizard's rule ki = kp^2 / 40 at the largest kp; it computes 1.4-9.6).
+# * kd: under 0.5. The derivative term feeds the spool's velocity back with gain kd; with the
+#   delay that loop is unstable from kd = 1 (the wizard computes 0: the motor's lag damps).
+# * max_velocity_rad_s: the motors' top speed (onboard.constants.MOTOR_MAX_VELOCITY_RAD_S).
+# Outside them a value is a typo or a wrong unit, not a tuning, and the file is refused.
 PID_RANGES = {
-    "kp": (0.0, 100.0),  # (0, 100]
-    "ki": (0.0, 100.0),
-    "kd": (0.0, 10.0),
-    "max_velocity_rad_s": (0.0, 100.0),  # (0, 100]
+    "kp": (0.0, 40.0),  # (0, 40]
+    "ki": (0.0, 40.0),
+    "kd": (0.0, 0.5),
+    "max_velocity_rad_s": (0.0, MOTOR_MAX_VELOCITY_RAD_S),  # (0, 34]
 }
 
 

@@ -109,6 +109,22 @@ def existing_dir(text: str) -> Path:
     return p
 
 
+def output_dir(text: str) -> Path:
+    """An ``--out`` folder: created if missing (with its parents), and writable; else one line
+    naming it (before a long job starts, not a traceback at its end)."""
+    p = Path(text)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise argparse.ArgumentTypeError(
+            f"cannot write to output folder {text}: {err.strerror or err}"
+        ) from None
+    return p
+
+
 def bundle_dir(text: str) -> Path:
     """A ``--bundle`` argument: a directory, or the name of a shipped bundle
     (``onboard.bundle.resolve_bundle``)."""

@@ -14,6 +14,10 @@ from enum import IntEnum, IntFlag
 BAR_LENGTH_M = 1.94  # b of SBv2 (paper Table 1)
 REST_MIN_B = 0.25  # a cable's rest length, units of b: the actuators' range (paper Table 1)
 REST_MAX_B = 0.75
+# The spool motors' top speed: the Fast system's actuation rate, 30 cm/s (paper Table 1, the
+# fastest SBv2's cables are specified to move), on the hardware's 8.9 mm effective spool radius
+# (the nominal spool model, onboard.spool): 0.30 / 0.0089 = 33.7 rad/s.
+MOTOR_MAX_VELOCITY_RAD_S = 34.0
 
 # --- the bus -------------------------------------------------------------------------------
 N_MODULES = 24  # one per cable; module id = cable id (docs/numbering.md)

@@ -24,7 +24,7 @@ import numpy as np
 
 from onboard.bundle import Bundle
 from onboard.calibration_file import Calibration
-from onboard.constants import HeartbeatState
+from onboard.constants import HeartbeatState, Status
 from onboard.control import ControlResult, PolicyStep
 from onboard.pid import SpoolPid
 from onboard.safety import Bounds, Fault, FaultKind, modules_where
@@ -35,6 +35,9 @@ log = logging.getLogger(__name__)
 
 STATE_INIT, STATE_RUN, STATE_HOLD, STATE_ESTOP = (int(s) for s in HeartbeatState)  # docs/bus.md
 N = 24
+FOREIGN_QUIET_S = 1.0  # a foreign commander must have been quiet this long for a release
+DISABLED_TICKS = 3  # run ticks before a module's "motor off" status means it is not following
+ESTOP_LATCHED, MOTOR_ENABLED = int(Status.ESTOP_LATCHED), int(Status.MOTOR_ENABLED)
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,8 @@ class Controller:
         self.last_result: ControlResult | None = None
         self.foreign_seen = 0  # the table's foreign-frame count already acted on
         self.foreign_latched = False
+        self.foreign_last_t = -np.inf  # when the last foreign frame was seen (tick time)
+        self.run_ticks = 0  # consecutive ticks the service commanded the motors to run
         self.sections = Sections()
 
     # --- configuration (files loaded by the service) ---------------------------------------------
@@ -133,15 +138,38 @@ class Controller:
                 None, None,
             )  # fmt: skip
 
+    def release_refusal(self, t: float) -> str | None:
+        """Why the operator's release must be refused now (None: it may go ahead): a foreign
+        commander that is still sending holds the robot until it has been quiet for
+        ``FOREIGN_QUIET_S``."""
+        ago = t - self.foreign_last_t
+        if self.foreign_latched and ago < FOREIGN_QUIET_S:
+            return (
+                f"a foreign commander is still on the bus (its last frame {ago:.1f} s ago); "
+                f"the robot stays held until it has been quiet for {FOREIGN_QUIET_S:.0f} s "
+                "and the operator releases again"
+            )
+        return None
+
     def _update(self, inp: TickInput, table: SensorTable) -> TickOutput:
         t0 = time.perf_counter()
-        if inp.operator_release:
-            self.foreign_latched = False
         if table.foreign_frames > self.foreign_seen:
             self.foreign_seen = table.foreign_frames
             self.foreign_latched = True
+            self.foreign_last_t = inp.t
+        if inp.operator_release and self.release_refusal(inp.t) is None:
+            self.foreign_latched = False
         faults = list(inp.file_faults)
         faults += self.watchdog.sensor_faults(table, inp.t)
+        disabled = self._disabled(table, inp.t)
+        if disabled.any():
+            faults.append(
+                Fault(
+                    FaultKind.MODULE_DISABLED,
+                    modules_where(disabled),
+                    "motor off while commanded to run (the module is not taking our commands)",
+                )
+            )
         if inp.local_estop:
             faults.append(Fault(FaultKind.ESTOP_LOCAL))
         if self.foreign_latched:
@@ -195,8 +223,11 @@ class Controller:
             theta_target = self.calib.spools.angle(self.setpoint_m)
             velocity = self.pid.update(theta_target, table.encoder_rad, self.period)
             velocity = self.bounds.guard(np.where(np.isfinite(velocity), velocity, 0.0), measured)
+        self.run_ticks = 0 if hold else self.run_ticks + 1
         estop = inp.local_estop or self.foreign_latched
-        state = STATE_ESTOP if (estop or table.estop_sources) else STATE_HOLD if hold else STATE_RUN
+        modules_latched = bool(np.any(table.status & ESTOP_LATCHED))
+        stopped = estop or bool(table.estop_sources) or modules_latched
+        state = STATE_ESTOP if stopped else STATE_HOLD if hold else STATE_RUN
         t3 = time.perf_counter()
         if inp.control:
             s = self.sections
@@ -208,6 +239,14 @@ class Controller:
             velocity, hold, tuple(faults), state, estop, self.setpoint_m, self.targets_m,
             measured, result,
         )  # fmt: skip
+
+    def _disabled(self, table: SensorTable, t: float) -> np.ndarray:
+        """``[24]`` bool: fresh modules reporting their motor off although the service has
+        commanded them to run for ``DISABLED_TICKS`` ticks (their status lags a period)."""
+        if self.run_ticks < DISABLED_TICKS:
+            return np.zeros(N, dtype=bool)
+        fresh = t - table.state_time <= self.watchdog.stale_s
+        return fresh & ((table.status & MOTOR_ENABLED) == 0)
 
     def _enter_hold(self, measured: np.ndarray | None, reset_policy: bool) -> None:
         """Safe hold: the setpoint follows the measured lengths (within the bounds; invalid

@@ -1,23 +1,83 @@
-"""``superball-onboard`` (``python -m onboard.service``): the onboard service as a process. Parses
-the command line, loads the configuration, wires the signals (SIGTERM/SIGINT stop, SIGUSR1
-latches the service's e-stop, SIGUSR2 is the operator's release), runs ``onboard.service.Service``
-and prints and writes its summary."""
+"""``superball-onboard`` (``python -m onboard.daemon``): the onboard service as a process. Takes
+the signals first (SIGTERM/SIGINT stop, SIGUSR1 latches the service's e-stop, SIGUSR2 is the
+operator's release; ``Signals``), then parses the command line, loads the configuration, runs
+``onboard.service.Service`` and prints and writes its summary. (``python -m onboard.service``
+runs the same, but only after importing the service: a signal in its first second kills it.)"""
 
 from __future__ import annotations
 
-import argparse
-import logging
-import os
 import signal
-import sys
-from dataclasses import replace
+import threading
 from typing import Any
 
-from onboard import cli, service
-from onboard.config import load_config
+SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)
+
+
+class Signals:
+    """The service's signals from the first moment of ``main``, before the configuration, the
+    bundle and the heavy imports (which take a second or two): until the service exists each
+    signal is recorded, then replayed to it in order, so an operator's e-stop sent during
+    start-up is latched once running and no signal's default action kills the process."""
+
+    def __init__(self) -> None:
+        self.pending: list[int] = []
+        self.svc: Any = None
+        self.stop_requested = False
+
+    def install(self) -> dict[int, Any]:
+        """Take the signals; returns the handlers they had (``restore``)."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}  # signal handlers can only be set from the main thread (tests call main)
+        return {sig: signal.signal(sig, self._on) for sig in SIGNALS}
+
+    @staticmethod
+    def restore(previous: dict[int, Any]) -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    def _on(self, signum: int, *_: Any) -> None:
+        if signum in (signal.SIGTERM, signal.SIGINT):
+            self.stop_requested = True
+        if self.svc is None:
+            self.pending.append(signum)
+        else:
+            deliver(self.svc, signum)
+
+    def attach(self, svc: Any) -> None:
+        self.svc = svc
+        pending, self.pending = self.pending, []
+        for signum in pending:
+            deliver(svc, signum)
+
+
+def deliver(svc: Any, signum: int) -> None:
+    if signum in (signal.SIGTERM, signal.SIGINT):
+        svc.stop.set()
+    elif signum == signal.SIGUSR1:
+        svc.latch_estop()
+    elif signum == signal.SIGUSR2:
+        svc.operator_release()
 
 
 def main(argv: list[str] | None = None) -> int:
+    signals = Signals()
+    previous = signals.install()  # before anything else (the imports below take a second)
+    try:
+        return _main(argv, signals)
+    finally:
+        Signals.restore(previous)
+
+
+def _main(argv: list[str] | None, signals: Signals) -> int:
+    import argparse
+    import logging
+    import os
+    import sys
+    from dataclasses import replace
+
+    from onboard import cli, service
+    from onboard.config import load_config
+
     p = cli.ArgumentParser(
         prog="superball-onboard",
         description=service.__doc__,
@@ -45,30 +105,19 @@ def main(argv: list[str] | None = None) -> int:
         return cli.EXIT_USAGE
     if a.duration is not None:
         cfg = replace(cfg, duration_s=a.duration)
+    if signals.stop_requested:  # SIGTERM while starting: nothing was commanded yet
+        return 0
     svc = service.Service(cfg)
-
-    def on_term(*_: Any) -> None:
-        svc.stop.set()
-
-    def on_estop(signum: int, *_: Any) -> None:
-        if signum == signal.SIGUSR1:
-            svc.latch_estop()
-        else:
-            svc.operator_release()
-
-    signal.signal(signal.SIGTERM, on_term)
-    signal.signal(signal.SIGINT, on_term)
-    signal.signal(signal.SIGUSR1, on_estop)
-    signal.signal(signal.SIGUSR2, on_estop)
+    signals.attach(svc)
     rc = svc.run()
     s = svc.summary()
-    svc.telemetry.write_summary(s)
+    wrote = svc.telemetry.write_summary(s)
     print(
         "onboard: "
         + " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()),
         flush=True,
     )
-    if not svc.telemetry_closed:  # a stuck telemetry writer must not keep the process alive
+    if not (svc.telemetry_closed and wrote):  # a stuck disk must not keep the process alive
         logging.shutdown()
         sys.stderr.flush()
         os._exit(rc)

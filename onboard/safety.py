@@ -20,9 +20,14 @@ class FaultKind(StrEnum):
     IMU_STALE = "imu_stale"  # its IMU frames are older than 3 stale_s
     INVALID = "invalid"  # an out-of-range or physically impossible reading
     MODULE_FAULT = "module_fault"  # the module reports overcurrent, encoder or IMU fault bits
+    MODULE_ESTOP = "module_estop"  # the module reports an e-stop latched (status bit 4)
+    MODULE_HEARTBEAT_LOST = "module_heartbeat_lost"  # it does not follow our heartbeat (bit 5)
+    MODULE_DISABLED = "module_disabled"  # its motor is off while the service commands it to run
+    COMMAND_REJECTED = "command_rejected"  # it rejected a commanding frame (bit 6; report only)
+    IMPLAUSIBLE_SHAPE = "implausible_shape"  # measured lengths and IMUs disagree at start-up
     ESTOP = "estop"  # a node on the bus latched an e-stop (modules: the sources)
     ESTOP_LOCAL = "estop_local"  # SIGUSR1 on the service
-    FOREIGN_COMMAND = "foreign_command"  # a MOTOR_CMD/HEARTBEAT the service did not send
+    FOREIGN_COMMAND = "foreign_command"  # a frame the modules act on that the service did not send
     DEADLINE = "deadline"  # a tick started far too late
     BUNDLE = "bundle"  # the policy bundle is missing, corrupt or made for another robot
     CALIBRATION = "calibration"  # the calibration file is missing or corrupt
@@ -32,7 +37,10 @@ class FaultKind(StrEnum):
     TELEMETRY = "telemetry"  # telemetry cannot be written (report only: never stops control)
 
 
-REPORT_ONLY = frozenset({FaultKind.BUS, FaultKind.TELEMETRY})
+# a rejected frame may be anyone's garbage (it moves nothing): reported, counted, never a hold,
+# so that garbage on the bus cannot hold the robot (a module that stops following the service
+# shows as module_disabled or module_heartbeat_lost, which hold)
+REPORT_ONLY = frozenset({FaultKind.BUS, FaultKind.TELEMETRY, FaultKind.COMMAND_REJECTED})
 
 
 @dataclass(frozen=True)

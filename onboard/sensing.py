@@ -2,27 +2,36 @@
 
 ``SensorTable`` keeps the latest value and bus timestamp of every module's encoder, motor
 velocity, status, accelerometer and gyro, rejecting implausible values (counted, never raised);
-the e-stop latches of the bus's nodes (per source: only the node that latched one releases it,
-or the operator, ``docs/safety.md``); and the commanding frames the service did not send.
+the e-stop latches of the bus's nodes (``onboard.bus.estop``, the modules' own rule: only the
+node that latched one releases it, or the operator, ``docs/safety.md``); and the commanding
+frames the service did not send.
 ``fuse`` turns it into what the policy path needs: rest lengths through the calibrated spool model,
 per-bar "up" direction and angular velocity in each bar's body frame, and classifier features.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from onboard.bus.codec import Decoded
-from onboard.constants import ONBOARD_SOURCE
+from onboard.bus.estop import EstopEvent, EstopLatches
 from onboard.features import GravityFilter
 from onboard.spool import SpoolParams
 
 N = 24
 ENCODER_RANGE_RAD = (-50.0, 400.0)
-ACCEL_MAX = 65.0
-GYRO_MAX = 32.0
+ACCEL_MAX = 65.0  # the accelerometer's range: a bar end striking the ground saturates it
+GYRO_MAX = 32.0  # the gyro's range
+# A bar of SBv2 cannot tumble faster than this (about an axis across it, the module's x and y):
+# a bar falling flat from the robot's full height (1.5 m) strikes the ground with its end at
+# sqrt(2 g h) = 5.4 m/s, 5.6 rad/s over half a bar; the simulated robot rolling with the Fast
+# system's QuickStep on Flat and Rough reached 2.9 rad/s (results/safety/README.md). A reading
+# above it is a broken sensor, rejected and counted. (About the bar's own axis the simulator's
+# bars spin at up to 31 rad/s, a limit of its roll model, so that axis keeps the sensor's range.)
+GYRO_TRANSVERSE_MAX = 10.0
 
 
 def module_mounts() -> tuple[np.ndarray, np.ndarray]:
@@ -69,33 +78,29 @@ class SensorTable:
     gyro_time: np.ndarray = field(default_factory=lambda: np.full(N, -np.inf))
     invalid: np.ndarray = field(default_factory=lambda: np.zeros(N, dtype=np.int64))
     invalid_now: np.ndarray = field(default_factory=lambda: np.zeros(N, dtype=bool))
-    estop_sources: set[int] = field(default_factory=set)  # nodes whose e-stop is latched
-    foreign_frames: int = 0  # commanding frames (MOTOR_CMD, HEARTBEAT, our ESTOP) not ours
+    estops: EstopLatches = field(default_factory=EstopLatches)  # the bus's e-stop latches
+    foreign_frames: int = 0  # frames the modules would act on that the service did not send
     foreign_ids: set[int] = field(default_factory=set)
 
     @property
+    def estop_sources(self) -> set[int]:
+        """The nodes whose e-stop is latched (``onboard.bus.estop.MALFORMED``: a malformed one)."""
+        return self.estops.sources
+
+    @property
     def estop_active(self) -> bool:
-        return bool(self.estop_sources)
+        return bool(self.estops)
 
     def note_foreign(self, arbitration_id: int) -> None:
-        """A frame on an identifier only the service sends (or an ESTOP claiming its source)."""
+        """A frame only the service may send, that the modules would act on."""
         self.foreign_frames += 1
         if len(self.foreign_ids) < 64:
             self.foreign_ids.add(arbitration_id)
 
-    def estop(self, source: int, active: bool, release_all: bool, valid: bool) -> None:
-        """An ESTOP frame from ``source``: an activation always latches; a release (``valid``:
-        its CRC holds) clears only that source. ``release_all`` is for the service itself to
-        send (the operator's release); from the bus it is a foreign frame."""
-        if source == ONBOARD_SOURCE:
-            self.note_foreign(0x010)
-            if active:
-                self.estop_sources.add(source)
-            return
-        if active:
-            self.estop_sources.add(source)
-        elif valid:
-            self.estop_sources.discard(source)
+    def estop_frame(self, data: bytes, nonce: int | None) -> EstopEvent:
+        """An ESTOP frame's payload, taken as the modules take it (``EstopLatches``) under the
+        service's run ``nonce``."""
+        return self.estops.take(data, nonce)
 
     def update(self, d: Decoded, t: float) -> Rejected | None:
         """Take one decoded frame received at time ``t`` (the clock's time base); says why when
@@ -125,6 +130,9 @@ class SensorTable:
             if np.max(np.abs(w)) >= GYRO_MAX:
                 self.invalid[m] += 1
                 return Rejected(m, "gyro saturated", saturated=True)
+            if math.hypot(w[0], w[1]) > GYRO_TRANSVERSE_MAX:
+                self.invalid[m] += 1
+                return Rejected(m, f"gyro {math.hypot(w[0], w[1]):.1f} rad/s across the bar")
             self.gyro[m] = w
             self.gyro_time[m] = t
         return None

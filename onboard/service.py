@@ -25,12 +25,12 @@ from typing import Any
 import numpy as np
 
 from onboard.bundle import Bundle, load_bundle
-from onboard.bus import codec
+from onboard.bus.commander import Commander
 from onboard.busio import BusIO, RateLimitedLog
 from onboard.calibration_file import Calibration, load_calibration
 from onboard.clock import BusClock, MonotonicClock
 from onboard.config import ServiceConfig
-from onboard.constants import ONBOARD_SOURCE
+from onboard.constants import Status
 from onboard.control import PolicyStep
 from onboard.controller import STATE_INIT, Controller, TickInput, TickOutput
 from onboard.errors import BundleError, CalibrationFileError
@@ -45,6 +45,7 @@ from onboard.watchdog import Watchdog
 
 log = logging.getLogger("onboard.service")
 
+HEARTBEAT_LOST = int(Status.HEARTBEAT_LOST)
 RESYNC_PERIODS = 5  # further behind than this, the scheduler skips ticks rather than bursting
 
 
@@ -68,6 +69,8 @@ class Service:
             retry_s=cfg.files.retry_s,
         )
         self.io = BusIO(cfg.bus, self.table, self.telemetry.frame, self.clock.stamp, self.clock.now)
+        self.commander = Commander()  # this run's nonce and counters (docs/bus.md)
+        self.io.nonce = self.commander.nonce
         lim = cfg.limits
         self.bounds = Bounds.for_robot(
             cfg.robot.bar_length_m, lim.rest_min_b, lim.rest_max_b, lim.reading_margin_b
@@ -106,8 +109,6 @@ class Service:
         self.late_ticks = 0  # started more than half a period after their deadline
         self.send_failures = 0
         self._sent_ok = True
-        self._hb_count = 0
-        self._estop_count = 0
         # bounded: the service runs for days; percentiles come from the last 100k ticks
         self.compute_s: deque[float] = deque(maxlen=100_000)
         self.control_compute_s: deque[float] = deque(maxlen=20_000)
@@ -183,8 +184,13 @@ class Service:
         release = self._release_pending
         if release:
             self._release_pending = False
-            self.table.estop_sources.clear()
-            self._release_announce = True
+            refusal = self.controller.release_refusal(t)
+            if refusal is not None:
+                log.error("e-stop: operator release refused: %s", refusal)
+                release = False
+            else:
+                self.table.estops.clear()
+                self._release_announce = True
         report = []
         why = self.telemetry.fault()
         if why:
@@ -216,35 +222,19 @@ class Service:
             )
         t_write = time.perf_counter()
         self._sent_ok = self.io.send(
-            codec.encode_motor_cmds(out.velocity_rad_s, np.full(24, out.hold), self.ticks), t
+            self.commander.motor_cmds(out.velocity_rad_s, np.full(24, out.hold), self.ticks), t
         )
         if not self._sent_ok:
             self.send_failures += 1
             self.rl.warning("send", "bus: commands not sent")
         t_send = time.perf_counter()
         if control:
-            self.io.send(
-                [
-                    codec.encode_heartbeat(
-                        out.state, self.control_ticks, len(out.faults), self._hb_count
-                    )
-                ],
-                t,
-            )
-            self._hb_count += 1
+            state = STATE_INIT if self._announcing() else out.state
+            self.io.send([self.commander.heartbeat(state, len(out.faults))], t)
             if out.estop:  # repeated at 10 Hz while latched
-                self.io.send([codec.encode_estop(True, ONBOARD_SOURCE, self._estop_count)], t)
-                self._estop_count += 1
+                self.io.send([self.commander.estop(True)], t)
             elif self._release_announce:  # the operator's release, told to the modules once
-                self.io.send(
-                    [
-                        codec.encode_estop(
-                            False, ONBOARD_SOURCE, self._estop_count, release_all=True
-                        )
-                    ],
-                    t,
-                )
-                self._estop_count += 1
+                self.io.send([self.commander.estop(False, release_all=True)], t)
                 self._release_announce = False
             self._telemetry(t, out, late)
             self.control_ticks += 1
@@ -309,13 +299,20 @@ class Service:
 
     # --- loop ------------------------------------------------------------------------------------
 
+    def _announcing(self) -> bool:
+        """Whether the heartbeat says INIT: the run's first heartbeat, and while no module has
+        reported yet or any reports that it does not follow this run (one that restarted: the
+        modules follow a run only from an INIT heartbeat, ``onboard.bus.commander``)."""
+        if self.commander.heartbeats == 0 or not np.isfinite(self.table.state_time).any():
+            return True
+        return bool(np.any(self.table.status & HEARTBEAT_LOST))
+
     def _announce(self) -> None:
         """Lock-step: send INIT heartbeats until the modules start talking (they wait for one)."""
         next_hb = 0.0
         while not self.stop.is_set() and not np.isfinite(self.table.state_time).any():
             if time.monotonic() >= next_hb:
-                self.io.send([codec.encode_heartbeat(STATE_INIT, 0, 0, self._hb_count)], 0.0)
-                self._hb_count += 1
+                self.io.send([self.commander.announce()], 0.0)
                 next_hb = time.monotonic() + 0.2
             self.io.poll(0.01)
 
@@ -346,7 +343,7 @@ class Service:
         finally:
             sd_notify("STOPPING=1")
             self.io.send(
-                codec.encode_motor_cmds(np.zeros(24), np.ones(24, bool), self.ticks),
+                self.commander.motor_cmds(np.zeros(24), np.ones(24, bool), self.ticks),
                 self.clock.now(),
             )
             self.io.close()

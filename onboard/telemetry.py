@@ -22,7 +22,7 @@ import queue
 import threading
 import time
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
@@ -115,6 +115,32 @@ def candump_line(ts: float, channel: str, fid: int, data: bytes, flags: int, rx:
     return f"({ts:.6f}) {channel} {ident}#{body} {'R' if rx else 'T'}\n"
 
 
+class LineFile:
+    """An append-only file written in whole lines: each ``write`` lands whole or not at all. A
+    short or failed write (a full disk) is cut back to the end of the last whole write, so a
+    reader never sees a truncated JSON line (``os.write`` on an ``O_APPEND`` descriptor, no
+    buffer in between)."""
+
+    def __init__(self, path: Path) -> None:
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        self.size = os.fstat(self.fd).st_size
+
+    def write(self, text: str) -> None:
+        data = text.encode()
+        done = 0
+        try:
+            while done < len(data):
+                done += os.write(self.fd, data[done:])
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self.fd, self.size)
+            raise
+        self.size += len(data)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
 class Telemetry:
     def __init__(
         self,
@@ -137,9 +163,10 @@ class Telemetry:
         self.dropped_frames = 0
         self.write_errors = 0
         self.error = ""  # the last error, while it lasts
+        self._dropped_since_write = False  # records or frames lost since the last good write
         self._progress = time.monotonic()
-        self._ticks: IO[str] | None = None
-        self._bus: IO[str] | None = None
+        self._ticks: LineFile | None = None
+        self._bus: LineFile | None = None
         self._writer = threading.Thread(target=self._write_loop, name="telemetry", daemon=True)
         self._writer.start()
 
@@ -152,6 +179,7 @@ class Telemetry:
             return
         if len(self._frames) >= BATCH_FRAMES:
             self.dropped_frames += 1
+            self._dropped_since_write = True
             return
         self._frames.append((ts, fid, data, flags, rx))
 
@@ -163,13 +191,18 @@ class Telemetry:
         try:
             self._queue.put_nowait(("f", batch))
         except queue.Full:
-            self.dropped_frames += len(batch)
+            self._drop(0, len(batch))
 
     def line(self, record: dict[str, Any]) -> None:
         try:
             self._queue.put_nowait(("t", record))
         except queue.Full:
-            self.dropped_records += 1
+            self._drop(1, 0)
+
+    def _drop(self, records: int, frames: int) -> None:
+        self.dropped_records += records
+        self.dropped_frames += frames
+        self._dropped_since_write = True
 
     def fault(self) -> str | None:
         """Why telemetry is failing now, or None."""
@@ -177,7 +210,7 @@ class Telemetry:
             return self.error
         if not self._queue.empty() and time.monotonic() - self._progress > STUCK_S:
             return f"writer stuck for {time.monotonic() - self._progress:.0f} s"
-        if self.dropped_records or self.dropped_frames:
+        if self._dropped_since_write:  # clears with the next record written whole
             return f"dropped {self.dropped_records} tick lines, {self.dropped_frames} frames"
         return None
 
@@ -199,9 +232,9 @@ class Telemetry:
                     "pid": os.getpid(),
                 }
                 (self.run_dir / "run.json").write_text(json.dumps(info, indent=1) + "\n")
-            self._ticks = open(self.run_dir / "ticks.jsonl", "a", buffering=1)  # noqa: SIM115
+            self._ticks = LineFile(self.run_dir / "ticks.jsonl")
             if self.bus_log:
-                self._bus = open(self.run_dir / "bus.log", "a")  # noqa: SIM115
+                self._bus = LineFile(self.run_dir / "bus.log")
             if self.error:
                 log.warning("telemetry: writing again to %s", self.run_dir)
             self.error = ""
@@ -235,10 +268,7 @@ class Telemetry:
                 if not self._open():
                     next_try = time.monotonic() + self.retry_s
             if self._ticks is None:
-                if item[0] == "t":
-                    self.dropped_records += 1
-                else:
-                    self.dropped_frames += len(item[1])
+                self._drop(int(item[0] == "t"), len(item[1]) if item[0] == "f" else 0)
                 continue
             try:
                 if item[0] == "t":
@@ -246,6 +276,7 @@ class Telemetry:
                     if isinstance(record.get("obs"), np.ndarray):
                         record["obs"] = obs_summary(record["obs"])
                     self._ticks.write(json.dumps(jsonable(record), separators=(",", ":")) + "\n")
+                    self._dropped_since_write = False
                 elif self._bus is not None:
                     ch = self.channel
                     self._bus.write(
@@ -255,27 +286,35 @@ class Telemetry:
                         )
                     )
             except Exception as err:  # a full disk must not stop the robot
-                self.dropped_records += item[0] == "t"
-                self.dropped_frames += len(item[1]) if item[0] == "f" else 0
+                self._drop(int(item[0] == "t"), len(item[1]) if item[0] == "f" else 0)
                 self._fail(f"cannot write to {self.run_dir}: {err}")
                 self._close_files()
                 next_try = time.monotonic() + self.retry_s
-        if self._bus is not None:
-            with contextlib.suppress(Exception):
-                self._bus.flush()
         self._close_files()
 
-    def write_summary(self, summary: dict[str, Any]) -> None:
+    def write_summary(self, summary: dict[str, Any], timeout_s: float = 0.5) -> bool:
         """``summary.json`` in the run directory (the service's counters and timings at exit,
-        for programs that started it: ``sim.hil``); a failure is logged, never raised."""
-        if self.run_dir is None:
-            return
-        try:
-            (self.run_dir / "summary.json").write_text(
-                json.dumps(jsonable(summary), indent=1) + "\n"
-            )
-        except OSError as err:
-            log.warning("telemetry: cannot write the summary: %s", err)
+        for programs that started it: ``sim.hil``); a failure is logged, never raised, and a
+        disk that does not answer within ``timeout_s`` is given up on (False): a hung disk must
+        not keep the process from exiting."""
+        run_dir = self.run_dir
+        if run_dir is None:
+            return True
+        text = json.dumps(jsonable(summary), indent=1) + "\n"
+
+        def write() -> None:
+            try:
+                (run_dir / "summary.json").write_text(text)
+            except OSError as err:
+                log.warning("telemetry: cannot write the summary: %s", err)
+
+        th = threading.Thread(target=write, name="telemetry-summary", daemon=True)
+        th.start()
+        th.join(timeout_s)
+        if th.is_alive():
+            log.error("telemetry: the summary could not be written within %.1f s", timeout_s)
+            return False
+        return True
 
     def close(self, timeout_s: float = 1.0) -> bool:
         """Let the writer finish what is queued; False when it did not within ``timeout_s`` in

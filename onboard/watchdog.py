@@ -12,9 +12,30 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from onboard.constants import FAULT_BITS
+from onboard.constants import FAULT_BITS, Status
 from onboard.safety import Fault, FaultKind, modules_where
 from onboard.sensing import SensorTable
+
+
+# the modules' own state (their STATE status bits) as faults, with what the operator should know
+MODULE_STATUS_FAULTS = (
+    (
+        int(Status.ESTOP_LATCHED),
+        FaultKind.MODULE_ESTOP,
+        "the modules latched an e-stop (a node's, a second commander's, or from an earlier run); "
+        "the operator's release (SIGUSR2) clears it",
+    ),
+    (
+        int(Status.HEARTBEAT_LOST),
+        FaultKind.MODULE_HEARTBEAT_LOST,
+        "the modules do not follow this run's heartbeat (yet)",
+    ),
+    (
+        int(Status.COMMAND_REJECTED),
+        FaultKind.COMMAND_REJECTED,
+        "the modules rejected a commanding frame (bad CRC, repeat or out of sequence)",
+    ),
+)
 
 
 class Watchdog:
@@ -41,6 +62,10 @@ class Watchdog:
         faulted = (table.status & FAULT_BITS) != 0
         if faulted.any():
             f.append(Fault(FaultKind.MODULE_FAULT, modules_where(faulted)))
+        for bit, kind, why in MODULE_STATUS_FAULTS:
+            on = (table.status & bit) != 0
+            if on.any():
+                f.append(Fault(kind, modules_where(on), why))
         if table.estop_sources:
             f.append(Fault(FaultKind.ESTOP, tuple(sorted(table.estop_sources))))
         return f

@@ -312,7 +312,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="calibration file for the service (default nominal)",
     )
-    p.add_argument("--out", default="out/hil", help="output folder (make demo writes out/demo)")
+    p.add_argument(
+        "--out",
+        type=cli.output_dir,
+        default="out/hil",
+        help="output folder, created if missing (make demo writes out/demo)",
+    )
     p.add_argument("--prefix", default="hil", help="name on the result line (make demo: demo)")
     p.add_argument(
         "--realtime",

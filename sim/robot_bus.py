@@ -48,15 +48,16 @@ STATUS_MOTOR_ENABLED, STATUS_ESTOP = int(Status.MOTOR_ENABLED), int(Status.ESTOP
 STATUS_HB_LOST, STATUS_REJECTED = int(Status.HEARTBEAT_LOST), int(Status.COMMAND_REJECTED)
 
 
-def wait_for_heartbeat(bus: Any, timeout_s: float) -> bool:
-    """Receive until the onboard service's first HEARTBEAT (True) or ``timeout_s`` of wall time."""
+def wait_for_heartbeat(bus: Any, timeout_s: float) -> Any:
+    """Receive until the onboard service's first HEARTBEAT (the frame) or ``timeout_s`` of wall
+    time (None)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         msg = bus.recv(timeout=0.1)
         d = codec.decode(msg) if msg is not None else None
         if isinstance(d, codec.Decoded) and d.kind == "heartbeat":
-            return True
-    return False
+            return msg
+    return None
 
 
 @dataclass
@@ -133,8 +134,9 @@ class RobotOnBus:
         self.period = 0
         if wait_for_master_s <= 0:
             return
-        if wait_for_heartbeat(self.bus, wait_for_master_s):
-            self.firmware.last_heartbeat = 0.0
+        first = wait_for_heartbeat(self.bus, wait_for_master_s)
+        if first is not None:
+            self.firmware.take(first, 0.0)  # the run's INIT heartbeat: the modules follow it
         else:
             log.warning(
                 "robot: no heartbeat from the onboard service within %.0f s; starting anyway",

@@ -27,6 +27,7 @@ from onboard.constants import (
     ID_STATE,
     N_MODULES,
     N_MOTOR_FRAMES,
+    ONBOARD_SOURCE,
 )
 
 
@@ -151,10 +152,13 @@ def _motor_cmd_scale() -> float | None:
     return scales.pop() if len(scales) == 1 else None
 
 
-def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray, counter: int) -> list[Any]:
+def encode_motor_cmds(
+    velocity_rad_s: np.ndarray, hold: np.ndarray, counter: int, nonce: int | None = None
+) -> list[Any]:
     """24 spool velocity commands (``hold`` True: motor off) -> 8 MOTOR_CMD frames, each with the
     E2E ``counter`` (mod 16; the sender must advance it by one per period: modules reject a
-    repeated counter) and CRC (``e2e``).
+    repeated counter) and CRC (``e2e``) under the run ``nonce`` (the modules take commands only
+    under the nonce of the heartbeat they follow; ``onboard.bus.commander``).
 
     Non-finite velocities are sent as 0 and others are clipped to the slot's range. The frames
     are packed with numpy (three int16 per frame, layout checked against the DBC by
@@ -164,7 +168,7 @@ def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray, counter: int
     """
     scale = _motor_cmd_scale()
     if scale is None:
-        return encode_motor_cmds_cantools(velocity_rad_s, hold, counter)
+        return encode_motor_cmds_cantools(velocity_rad_s, hold, counter, nonce)
     v = np.asarray(velocity_rad_s, dtype=np.float64)
     v = np.where(np.isfinite(v), v, 0.0)
     raw = np.rint(np.clip(v, -327.67, 327.67) / scale)
@@ -172,13 +176,16 @@ def encode_motor_cmds(velocity_rad_s: np.ndarray, hold: np.ndarray, counter: int
     data = raw.astype("<i2").tobytes()
     n = 2 * CMD_GROUP
     return [
-        _frame(ID_MOTOR_CMD + g, e2e.protect(ID_MOTOR_CMD + g, data[n * g : n * g + n], counter))
+        _frame(
+            ID_MOTOR_CMD + g,
+            e2e.protect(ID_MOTOR_CMD + g, data[n * g : n * g + n], counter, nonce),
+        )
         for g in range(N_MOTOR_FRAMES)
     ]
 
 
 def encode_motor_cmds_cantools(
-    velocity_rad_s: np.ndarray, hold: np.ndarray, counter: int
+    velocity_rad_s: np.ndarray, hold: np.ndarray, counter: int, nonce: int | None = None
 ) -> list[Any]:
     """``encode_motor_cmds`` through cantools' encoder (the reference; slower)."""
     frames = []
@@ -190,32 +197,46 @@ def encode_motor_cmds_cantools(
             m = g * CMD_GROUP + k
             v = HOLD_VELOCITY if hold[m] else _clip(float(velocity_rad_s[m]), -327.67, 327.67)
             vals[f"velocity_{m:02d}"] = v
-        frames.append(_frame(fid, _with_crc(fid, table[fid][2].encode(vals, strict=False))))
+        frames.append(
+            _frame(fid, _with_crc(fid, table[fid][2].encode(vals, strict=False), nonce))
+        )
     return frames
 
 
-def _with_crc(fid: int, data: bytes) -> bytes:
+def _with_crc(fid: int, data: bytes, nonce: int | None = None) -> bytes:
     """``data`` (encoded with crc 0) with its E2E CRC byte filled in."""
-    return e2e.protect(fid, data[:-2], e2e.counter_of(data))
+    return e2e.protect(fid, data[:-2], e2e.counter_of(data), nonce)
 
 
-def encode_heartbeat(state: int, tick: int, faults: int, counter: int | None = None) -> Any:
-    """The onboard heartbeat; the E2E counter defaults to ``tick`` mod 16 (one per heartbeat)."""
+def encode_heartbeat(
+    state: int, tick: int, faults: int, counter: int | None = None, nonce: int = 0
+) -> Any:
+    """The onboard heartbeat: ``tick`` is the heartbeat's sequence number in its run (+1 per
+    heartbeat; the modules take a heartbeat only when it advanced), ``nonce`` the run's nonce
+    (sent in the frame; ``onboard.bus.commander``); the E2E counter defaults to ``tick`` mod 16."""
     msg = _by_id()[ID_HEARTBEAT][2]
     c = tick if counter is None else counter
     values = {
         "state": state & 0xFF,
         "tick": tick & 0xFFFF,
         "faults": min(max(faults, 0), 255),
+        "nonce": nonce & 0xFFFF,
         "counter": c % e2e.COUNTER_MODULO,
         "crc": 0,
     }
     return _frame(ID_HEARTBEAT, _with_crc(ID_HEARTBEAT, msg.encode(values)))
 
 
-def encode_estop(active: bool, source: int = 0, counter: int = 0, release_all: bool = False) -> Any:
+def encode_estop(
+    active: bool,
+    source: int = 0,
+    counter: int = 0,
+    release_all: bool = False,
+    nonce: int | None = None,
+) -> Any:
     """An ESTOP frame from node ``source``: ``active`` latches, a release clears ``source``'s
-    latch only; ``release_all`` (from ``ONBOARD_SOURCE``, the operator's release) clears all."""
+    latch only; ``release_all`` (from ``ONBOARD_SOURCE``, the operator's release) clears all.
+    The onboard service's frames fold its run ``nonce`` into the CRC (``onboard.bus.estop``)."""
     values = {
         "active": int(active),
         "release_all": int(release_all and not active),
@@ -223,7 +244,8 @@ def encode_estop(active: bool, source: int = 0, counter: int = 0, release_all: b
         "counter": counter % e2e.COUNTER_MODULO,
         "crc": 0,
     }
-    return _frame(ID_ESTOP, _with_crc(ID_ESTOP, _by_id()[ID_ESTOP][2].encode(values)))
+    n = nonce if source == ONBOARD_SOURCE else None
+    return _frame(ID_ESTOP, _with_crc(ID_ESTOP, _by_id()[ID_ESTOP][2].encode(values), n))
 
 
 # --- module side (the simulated robot, bench tools) ---------------------------------------------

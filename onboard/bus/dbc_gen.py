@@ -33,7 +33,7 @@ from onboard.constants import (
     Status,
 )
 
-DBC_VERSION = "superball-bus-3"
+DBC_VERSION = "superball-bus-4"
 MODULES = [f"MODULE_{m:02d}" for m in range(N_MODULES)]
 STATUS_SIGNALS = {flag.name.lower(): flag for flag in Status}  # type: ignore[union-attr]
 
@@ -110,19 +110,22 @@ def database() -> Any:
              *_e2e(16, MODULES)],
             "ONBOARD", "ESTOP",
             "Emergency stop: sent on change and repeated at 10 Hz while active. Modules latch "
-            "motors off per source; a release (active 0) with a valid CRC clears only its own "
-            f"source; release_all from source {ONBOARD_SOURCE} (the onboard service, on the "
-            "operator's command) clears every source. E2E: counter, CRC-8 SAE J1850.",
+            "motors off per source, whatever the CRC; a release (active 0) with a valid CRC and "
+            "an advanced counter clears only its own source; release_all from source "
+            f"{ONBOARD_SOURCE} (the onboard service, on the operator's command) clears every "
+            "source. E2E: counter, CRC-8 SAE J1850 (source 1: under the run nonce).",
         ),
         _message(
-            ID_HEARTBEAT, "HEARTBEAT", 6,
+            ID_HEARTBEAT, "HEARTBEAT", 8,
             [_signal("state", 0, 8, MODULES, choices={s.value: s.name for s in HeartbeatState}),
-             _signal("tick", 8, 16, MODULES),
+             _signal("tick", 8, 16, MODULES, comment="sequence number in the run, +1 each"),
              _signal("faults", 24, 8, MODULES, comment="how many faults the service has now"),
-             *_e2e(32, MODULES)],
+             _signal("nonce", 32, 16, MODULES, comment="the run nonce, in every command's CRC"),
+             *_e2e(48, MODULES)],
             "ONBOARD", "HEARTBEAT",
-            "Onboard heartbeat, 10 Hz. Modules stop their motors when no valid one (CRC, counter "
-            "advanced) arrived for 250 ms.",
+            "Onboard heartbeat, 10 Hz. Modules follow a run from an INIT heartbeat whose nonce "
+            "they never saw lost; they stop their motors while it says ESTOP or INIT and when no "
+            "valid one (CRC, tick advanced, their run's nonce) arrived for 250 ms.",
         ),
     ]  # fmt: skip
     for g in range(N_MOTOR_FRAMES):

@@ -191,7 +191,7 @@ def test_estop_from_another_node_holds_until_released(tmp_path, caplog):
         if robot.period == 200:  # t = 4 s: someone presses the e-stop
             robot.bus.send(codec.encode_estop(True, 7))
         if robot.period == 300:  # t = 6 s: released
-            robot.bus.send(codec.encode_estop(False, 7))
+            robot.bus.send(codec.encode_estop(False, 7, 1))  # its next counter
 
     with caplog.at_level(logging.WARNING):
         _run(tmp_path, 10.0, inject)

@@ -54,7 +54,7 @@ def test_an_impossible_encoder_reading_is_invalid_and_never_becomes_a_setpoint(t
         rig.run(20, encoders=bad)
         rig.period(encoders=bad, extra=[codec.encode_estop(True, 7)])
         rig.run(20, encoders=bad)
-        rig.period(encoders=bad, extra=[codec.encode_estop(False, 7)])
+        rig.period(encoders=bad, extra=[codec.encode_estop(False, 7, 1)])
         rig.run(60, encoders=bad)
     finally:
         rig.stop()
@@ -103,7 +103,7 @@ def test_an_estop_is_released_only_by_the_node_that_latched_it(tmp_path):
         rig.run(20)
         rig.period(extra=[codec.encode_estop(False, 9)])  # another node "releases" it
         rig.run(40)
-        rig.period(extra=[codec.encode_estop(False, 7)])  # the node that pressed it
+        rig.period(extra=[codec.encode_estop(False, 7, 1)])  # the node that pressed it
         rig.run(60)
     finally:
         rig.stop()
@@ -117,12 +117,15 @@ def test_an_estop_is_released_only_by_the_node_that_latched_it(tmp_path):
 
 @pytest.mark.parametrize("what", ["motor_cmd", "heartbeat"])
 def test_a_command_the_service_did_not_send_is_a_fault_and_an_estop(tmp_path, what):
-    foreign = (
-        codec.encode_motor_cmds(np.full(24, 10.0), np.zeros(24, bool), 0)
-        if what == "motor_cmd"
-        else [codec.encode_heartbeat(1, 5, 0)]
-    )
+    """Frames the modules would act on (checked under the service's run nonce, which anyone on
+    the bus can read from its heartbeat)."""
     rig = Rig(tmp_path)
+    nonce = rig.svc.commander.nonce
+    foreign = (
+        codec.encode_motor_cmds(np.full(24, 10.0), np.zeros(24, bool), 0, nonce=nonce)
+        if what == "motor_cmd"
+        else [codec.encode_heartbeat(1, 5, 0, nonce=nonce)]
+    )
     try:
         rig.run(40)
         rig.period(extra=foreign)
@@ -301,6 +304,11 @@ def test_a_non_finite_or_out_of_range_config_value_is_refused_by_name(toml, key)
         ("ki = 1", "ki = 1e6", "ki"),
         ("kd = 0", "kd = nan", "kd"),
         ("max_velocity_rad_s = 34", "max_velocity_rad_s = 1e5", "max_velocity_rad_s"),
+        # physically wrong though finite: beyond the motor and the loop
+        ("kp = 8", "kp = 100", "kp"),
+        ("ki = 1", "ki = 100", "ki"),
+        ("kd = 0", "kd = 10", "kd"),
+        ("max_velocity_rad_s = 34", "max_velocity_rad_s = 100", "max_velocity_rad_s"),
         ("radius_m = 0.0089", "radius_m = inf", "radius_m"),
         ("radius_m = 0.0089", 'radius_m = "0.0089"', "radius_m"),
         ("length_at_zero_m = 1.5", "length_at_zero_m = nan", "length_at_zero_m"),
@@ -576,6 +584,7 @@ CLI_CASES = [
     ("sim.hil", ["--bundle", "/nonexistent", "--seconds", "1"]),
     ("sim.hil", ["--calibration", "/nonexistent.toml", "--seconds", "1"]),
     ("sim.hil", ["--heading-deg", "inf", "--seconds", "1"]),
+    ("sim.hil", ["--out", "/proc/x", "--seconds", "1"]),
     ("sim.bench", ["--steps", "0"]),
     ("sim.bench", ["--physics-dt", "-0.001"]),
     ("sim.render", ["--seconds", "nan"]),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from onboard.calibration_file import load_calibration
+from onboard.constants import Status
 from onboard.controller import STATE_ESTOP, STATE_HOLD, STATE_RUN, Controller, TickInput
 from onboard.safety import Bounds, Fault, FaultKind
 from onboard.sensing import SensorTable
@@ -36,6 +37,7 @@ def _fresh(table: SensorTable, t: float, encoders: np.ndarray | None = None) -> 
     table.accel[:] = [0.0, 0.0, 9.81]
     table.state_time[:] = table.accel_time[:] = table.gyro_time[:] = t
     table.invalid_now[:] = False
+    table.status[:] = int(Status.MOTOR_ENABLED)  # the modules follow the commands
 
 
 def _run(c: Controller, table: SensorTable, ticks: range, **inp):

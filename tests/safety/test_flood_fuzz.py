@@ -45,7 +45,10 @@ def test_flood_at_line_rate_for_ten_seconds(tmp_path):
 def test_fuzzed_frames_through_the_hil_short(tmp_path):
     r = fuzz_hil(3000, 6.0, tmp_path)
     assert r.tracebacks == 0 and r.contiguous, r
-    assert r.control_ticks >= 55 and r.foreign_frames > 0 and r.bad_frames > 100, r
+    assert r.control_ticks >= 55 and r.bad_frames > 100, r
+    # garbage is not a foreign command: only a frame the modules would act on is (a random
+    # 8-byte HEARTBEAT passes its CRC and counter nibble about once in 4,096)
+    assert r.foreign_frames <= 3, r
     assert r.modules_rejected > 0, r
 
 
