@@ -20,7 +20,8 @@ tested on its own. Pure Python and numpy: no simulator.
 * ESTOP: ``onboard.bus.estop.EstopLatches``, the rule the service applies too: an activation is
   honoured from any node, whatever its CRC or length; a release needs a valid CRC and an advanced
   counter, and is taken once; ``release_all`` from ``ONBOARD_SOURCE`` (the operator's release
-  through the onboard service) clears every latch, the second-sender latch included.
+  through the onboard service) clears every latch, and the second-sender latch once no
+  conflict was seen for ``QUIET_S`` (a forger that goes on cannot release itself).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from onboard.constants import (
 
 CMD_TIMEOUT_S = 0.1
 HEARTBEAT_TIMEOUT_S = 0.25
+QUIET_S = 1.0  # the second-sender latch is released only after this long without a conflict
 HEARTBEAT_LENGTH = 8
 TICK_MODULO = 1 << 16
 _STOPPING_STATES = (int(HeartbeatState.ESTOP), int(HeartbeatState.INIT))
@@ -65,6 +67,7 @@ class ModuleFirmware:
         self.rejected = np.zeros(N_MODULES, dtype=bool)  # since the last status report
         self.rejected_frames = 0
         self.conflicts = 0
+        self.last_conflict = -np.inf
         self._cmd_check = {fid: e2e.CounterCheck() for fid in codec.MOTOR_CMD_IDS}
 
     @property
@@ -113,15 +116,16 @@ class ModuleFirmware:
             self._heartbeat(data, now)
         elif fid == ID_ESTOP:
             event = self.latches.take(data, self.nonce)
-            if event is EstopEvent.RELEASED_ALL:
-                self.second_sender = False
+            if event is EstopEvent.RELEASED_ALL and now - self.last_conflict >= QUIET_S:
+                self.second_sender = False  # the operator's release, once the forger is quiet
             elif event is EstopEvent.REJECTED:
                 self.rejected_frames += 1
         return False
 
-    def _conflict(self) -> None:
+    def _conflict(self, now: float) -> None:
         self.second_sender = True
         self.conflicts += 1
+        self.last_conflict = now
 
     def _heartbeat(self, data: bytes, now: float) -> None:
         if len(data) != HEARTBEAT_LENGTH or not e2e.check(ID_HEARTBEAT, data):
@@ -137,12 +141,12 @@ class ModuleFirmware:
             for check in self._cmd_check.values():
                 check.reset()
         elif nonce != self.nonce:  # another commander's heartbeat beside the followed one
-            self._conflict()
+            self._conflict(now)
             return
         elif self._tick is not None:
             delta = (tick - self._tick) % TICK_MODULO
             if delta == 0 and data != self._hb_data or delta > TICK_MODULO // 2:
-                self._conflict()  # the same tick with another payload, or the tick went back
+                self._conflict(now)  # the same tick with another payload, or the tick went back
                 return
             if not 1 <= delta <= e2e.MAX_DELTA:
                 self.rejected_frames += 1  # a repeat (replay) or a jump
@@ -164,7 +168,7 @@ class ModuleFirmware:
             else e2e.Verdict.BAD_CRC
         )
         if verdict is e2e.Verdict.CONFLICT:
-            self._conflict()
+            self._conflict(now)
         if verdict is not e2e.Verdict.OK:
             self.rejected[mods] = True
             self.rejected_frames += 1

@@ -190,8 +190,8 @@ class RobotOnBus:
         return self.firmware.take(msg, self.time_s)
 
     def receive(self, lockstep: bool) -> None:
-        """Lock-step: block until a period's accepted MOTOR_CMD frames arrived (or the timeout,
-        or ``run``'s stop event is set); else drain."""
+        """Lock-step: block until a period's MOTOR_CMD frames arrived, taken by the modules or
+        not (or the timeout, or ``run``'s stop event is set); else drain."""
         need = N_MODULES // CMD_GROUP if lockstep else 0
         got = 0
         deadline = time.monotonic() + self.command_timeout_s
@@ -210,8 +210,8 @@ class RobotOnBus:
                         self.time_s,
                     )
                 return
-            if self.take(msg):
-                got += 1
+            self.take(msg)
+            got += int(msg.arbitration_id) in codec.MOTOR_CMD_IDS
 
     def advance(self) -> None:
         """Motors and physics over one 20 ms period."""

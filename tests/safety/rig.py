@@ -84,6 +84,7 @@ class Rig:
         self.bus = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         self.k = 0
         self.received: list[tuple[int, Any]] = []  # (period, decoded frame) sent by the service
+        self.raw: list[Any] = []  # the same frames as they were on the bus
         self.svc: Service | None = None
         self.thread: threading.Thread | None = None
         self.error: BaseException | None = None
@@ -119,6 +120,7 @@ class Rig:
         encoders: np.ndarray | None = None,
         silent: set[int] | frozenset[int] = frozenset(),
         accel: np.ndarray | None = None,
+        gyro: np.ndarray | None = None,
         status: int = 1,
         extra: list[Any] | None = None,
         wait: bool = True,
@@ -127,13 +129,14 @@ class Rig:
         service's answer (until its motor commands; ``wait=False``: do not wait)."""
         enc = nominal_encoders() if encoders is None else encoders
         a = np.tile([0.0, 0.0, 9.81], (24, 1)) if accel is None else accel
+        w = np.zeros((24, 3)) if gyro is None else gyro
         c = self.k & 0xFF
         for m in range(24):
             if m in silent:
                 continue
             if self.k % 2 == 0:
                 self.bus.send(codec.encode_accel(m, a[m], c))
-                self.bus.send(codec.encode_gyro(m, np.zeros(3), c))
+                self.bus.send(codec.encode_gyro(m, w[m], c))
             self.bus.send(codec.encode_state(m, float(enc[m]), 0.0, status, c))
         for msg in extra or []:
             self.bus.send(msg)
@@ -149,6 +152,7 @@ class Rig:
             if isinstance(d, codec.Decoded):
                 got.append(d)
                 self.received.append((self.k, d))
+                self.raw.append(msg)
                 motor += d.kind == "motor_cmd"
         self.k += 1
         return got

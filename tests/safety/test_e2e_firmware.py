@@ -18,7 +18,7 @@ from onboard.constants import (
     ONBOARD_SOURCE,
     HeartbeatState,
 )
-from sim.module_firmware import CMD_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, ModuleFirmware
+from sim.module_firmware import CMD_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, QUIET_S, ModuleFirmware
 
 
 def test_crc8_is_sae_j1850():
@@ -139,9 +139,13 @@ def test_a_second_sender_on_a_commanding_identifier_latches_the_modules():
         svc.period(fw, 0.06)  # the service's own next frames
         svc.period(fw, 0.08)
         assert fw.second_sender and fw.stopped(0.08).all(), ahead
-    # the operator's release (through the service) clears it
+    # the operator's release (through the service) clears it once the second sender is quiet
     fw.take(svc.cmd.estop(False, release_all=True), 0.1)
-    assert not fw.second_sender
+    assert fw.second_sender
+    for k in range(1, 12):  # the service's heartbeat goes on; the forger is quiet
+        fw.take(svc.cmd.heartbeat(3, 1), 0.08 + 0.1 * k)
+    fw.take(svc.cmd.estop(False, release_all=True), 0.08 + 1.1)
+    assert QUIET_S <= 1.1 and not fw.second_sender
 
 
 def test_a_second_heartbeat_latches_the_modules():

@@ -1,0 +1,150 @@
+"""The service knows what the modules are doing (``docs/safety.md``, "The modules' own state"):
+a stop it did not order (a malformed e-stop frame the modules latch, a latch kept from the
+previous run) holds the service too, its setpoints follow the measured lengths while the modules
+are stopped, and the release resumes without a lurch. And sensor readings no SBv2 can produce
+are rejected."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from onboard.constants import ID_ESTOP, ID_MOTOR_CMD, N_MOTOR_FRAMES, VELOCITY_SCALE
+from tests.safety.attackers import frame
+from tests.safety.rig import Rig
+
+PERIOD_S = 0.02
+# the largest spool speed the service commands in normal running: 23.0 rad/s over a 30 s HIL run
+# with the shipped QuickStep bundle, Normal system (14.1 in its first 5 s; results/safety)
+PEAK_RAD_S = 23.0
+
+
+def _ticks(out: Path) -> list[dict[str, Any]]:
+    return [json.loads(x) for p in (out / "telemetry").rglob("ticks.jsonl") for x in p.open()]
+
+
+class _Watch:
+    """``on_period``: runs ``act(robot, service)`` once per period and records the largest
+    spool speed the service commands in each period (its MOTOR_CMD frames, HOLD excluded)."""
+
+    def __init__(self, act: Any, services: list[Any]) -> None:
+        self.act, self.services = act, services
+        self.speed: dict[int, float] = {}
+        self.wrapped = False
+
+    def __call__(self, robot: Any) -> None:
+        if not self.wrapped:
+            self.wrapped = True
+            take = robot.take
+
+            def watching_take(msg: Any) -> bool:
+                fid, data = int(msg.arbitration_id), bytes(msg.data)
+                if ID_MOTOR_CMD <= fid < ID_MOTOR_CMD + N_MOTOR_FRAMES and len(data) == 8:
+                    raw = np.frombuffer(data[:6], "<i2").astype(float)
+                    v = np.abs(raw[raw != -0x8000]) * VELOCITY_SCALE
+                    k = robot.period
+                    self.speed[k] = max(self.speed.get(k, 0.0), float(v.max(initial=0.0)))
+                return take(msg)
+
+            robot.take = watching_take
+        self.act(robot, self.services[0] if self.services else None)
+
+    def peak(self, t0: float, t1: float) -> float:
+        ks = range(round(t0 / PERIOD_S), round(t1 / PERIOD_S))
+        return max((self.speed.get(k, 0.0) for k in ks), default=0.0)
+
+
+def _hil(tmp_path: Path, act: Any, seconds: float, monkeypatch: Any) -> _Watch:
+    pytest.importorskip("dartpy")
+    import onboard.service
+    from sim.hil import run_hil
+
+    services: list[Any] = []
+
+    class Recorded(onboard.service.Service):
+        def __init__(self, *a: Any, **k: Any) -> None:
+            super().__init__(*a, **k)
+            services.append(self)
+
+    monkeypatch.setattr(onboard.service, "Service", Recorded)
+    watch = _Watch(act, services)
+    run_hil(seconds=seconds, transport="virtual", out_dir=tmp_path, on_period=watch)
+    return watch
+
+
+def _setpoint_gap_m(ticks: list[dict[str, Any]], t0: float, t1: float) -> float:
+    gaps = [
+        np.abs(np.array(t["setpoint_m"], float) - np.array(t["measured_m"], float)).max()
+        for t in ticks
+        if t0 <= t["t"] < t1 and t["setpoint_m"] is not None and t["measured_m"] is not None
+    ]
+    assert gaps, (t0, t1)
+    return float(max(gaps))
+
+
+def test_a_malformed_estop_the_modules_latch_holds_the_service_and_resumes_smoothly(
+    tmp_path, monkeypatch
+):
+    """An ESTOP frame of two bytes: the firmware latched it and the service threw it away, so
+    the service ran on (setpoints 25 cm from the stopped cables) and, released, commanded
+    34 rad/s to catch up."""
+
+    def act(robot: Any, svc: Any) -> None:
+        if robot.period == round(2.0 / PERIOD_S):
+            msg = frame(ID_ESTOP, bytes([1, 7]))
+            robot.bus.send(msg)
+            robot.take(msg)
+        if robot.period == round(4.0 / PERIOD_S):
+            svc.operator_release()
+
+    watch = _hil(tmp_path, act, 7.0, monkeypatch)
+    ticks = _ticks(tmp_path)
+    assert all(t["hold"] for t in ticks if 2.1 <= t["t"] < 4.0), "the service holds too"
+    gap = _setpoint_gap_m(ticks, 2.1, 4.0)
+    assert gap <= 0.02, f"setpoint {100 * gap:.1f} cm from a stopped module's measured length"
+    assert any(not t["hold"] for t in ticks if t["t"] >= 5.0), "released: it runs again"
+    after = watch.peak(4.0, 7.0)
+    assert after <= PEAK_RAD_S, f"{after:.1f} rad/s after the release"
+
+
+def test_a_latch_kept_from_the_previous_run_holds_the_new_service(tmp_path, monkeypatch):
+    """The modules still hold the previous service's e-stop when a new one starts: it used to
+    show RUN with no fault while its setpoints drifted (57 cm) from the stopped cables."""
+
+    def act(robot: Any, svc: Any) -> None:
+        if robot.period == 0:
+            robot.firmware.estop_sources.add(1)  # latched before this run started
+        if robot.period == round(3.0 / PERIOD_S):
+            svc.operator_release()
+
+    watch = _hil(tmp_path, act, 6.0, monkeypatch)
+    ticks = _ticks(tmp_path)
+    latched = [t for t in ticks if 0.5 <= t["t"] < 3.0]
+    assert latched and all(
+        t["hold"] and any(f.startswith("module_estop") for f in t["faults"]) for t in latched
+    )
+    gap = _setpoint_gap_m(ticks, 0.5, 3.0)
+    assert gap <= 0.02, f"setpoint {100 * gap:.1f} cm from a stopped module's measured length"
+    assert any(not t["hold"] for t in ticks if t["t"] >= 4.0), "released: it runs"
+    after = watch.peak(3.0, 6.0)
+    assert after <= PEAK_RAD_S, f"{after:.1f} rad/s after the release"
+
+
+def test_a_gyro_rate_no_rolling_superball_reaches_is_rejected_and_holds(tmp_path):
+    """31 rad/s across a bar (its end would move at 30 m/s) was taken as a reading."""
+    rig = Rig(tmp_path)
+    broken = np.zeros((24, 3))
+    broken[5] = [31.0, -31.0, 0.0]
+    try:
+        rig.run(60)
+        rig.run(60, gyro=broken)
+    finally:
+        rig.stop()
+    ticks = [t for t in rig.ticks() if t["t"] >= 1.6]
+    assert ticks and all(t["hold"] for t in ticks)
+    assert all(any(f.split(":")[0] in ("imu_stale", "invalid") for f in t["faults"]) for t in ticks)
+    assert rig.svc.io.rejected_values >= 25
