@@ -111,7 +111,8 @@ def _main(argv: list[str] | None, signals: Signals) -> int:
     signals.attach(svc)
     rc = svc.run()
     s = svc.summary()
-    wrote = svc.telemetry.write_summary(s)
+    # a writer that did not finish in time means a stuck disk: the summary would hang too
+    wrote = svc.telemetry_closed and svc.telemetry.write_summary(s)
     print(
         "onboard: "
         + " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in s.items()),

@@ -16,7 +16,6 @@ from onboard.constants import FAULT_BITS, Status
 from onboard.safety import Fault, FaultKind, modules_where
 from onboard.sensing import SensorTable
 
-
 # the modules' own state (their STATE status bits) as faults, with what the operator should know
 MODULE_STATUS_FAULTS = (
     (

@@ -92,9 +92,7 @@ class ModuleFirmware:
         """``[24]`` bool: motors that must be off now."""
         self._expire(now)
         timed_out = now - self.last_command > CMD_TIMEOUT_S
-        halted = (
-            self.estop or self.nonce is None or self.heartbeat_state in _STOPPING_STATES
-        )
+        halted = self.estop or self.nonce is None or self.heartbeat_state in _STOPPING_STATES
         return self.hold | timed_out | halted
 
     def take_status(self) -> np.ndarray:

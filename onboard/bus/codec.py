@@ -197,9 +197,7 @@ def encode_motor_cmds_cantools(
             m = g * CMD_GROUP + k
             v = HOLD_VELOCITY if hold[m] else _clip(float(velocity_rad_s[m]), -327.67, 327.67)
             vals[f"velocity_{m:02d}"] = v
-        frames.append(
-            _frame(fid, _with_crc(fid, table[fid][2].encode(vals, strict=False), nonce))
-        )
+        frames.append(_frame(fid, _with_crc(fid, table[fid][2].encode(vals, strict=False), nonce)))
     return frames
 
 

@@ -18,7 +18,6 @@ import numpy as np
 from onboard.bus import codec, e2e
 from onboard.constants import ID_ESTOP, ONBOARD_SOURCE, HeartbeatState
 
-
 # the identifiers whose CRC folds the nonce in
 NONCE_IDS = (*codec.MOTOR_CMD_IDS, ID_ESTOP)
 

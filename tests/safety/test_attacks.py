@@ -4,7 +4,6 @@ safe outcome (``docs/safety.md``). Most run against the DART-free rig (``tests/s
 
 from __future__ import annotations
 
-import builtins
 import json
 import resource
 import shutil
@@ -342,15 +341,14 @@ def test_an_unusable_telemetry_directory_does_not_stop_control(tmp_path):
 
 
 def test_a_full_disk_does_not_stop_control(tmp_path, monkeypatch):
-    tel = tmp_path / "telemetry"
-    real_open = builtins.open
+    import onboard.telemetry as telemetry
 
-    def full_open(file, mode="r", *args, **kwargs):
-        if str(tel) in str(file) and any(c in mode for c in "wax"):
-            return real_open("/dev/full", mode.replace("x", "w").replace("a", "w"), *args, **kwargs)
-        return real_open(file, mode, *args, **kwargs)
+    real_init = telemetry.LineFile.__init__
 
-    monkeypatch.setattr(builtins, "open", full_open)
+    def full(self, path):  # every telemetry file is /dev/full: each write fails, ENOSPC
+        real_init(self, Path("/dev/full"))
+
+    monkeypatch.setattr(telemetry.LineFile, "__init__", full)
     rig = Rig(tmp_path)
     try:
         for _ in range(150):  # ~10,000 frames, more than any write buffer
