@@ -26,6 +26,7 @@ from onboard.bundle import Bundle
 from onboard.calibration_file import Calibration
 from onboard.constants import HeartbeatState, Status
 from onboard.control import ControlResult, PolicyStep
+from onboard.last_state import LastState, changed_spools, describe
 from onboard.pid import SpoolPid
 from onboard.safety import Bounds, Fault, FaultKind, modules_where
 from onboard.sensing import Fusion, SensorTable
@@ -108,12 +109,16 @@ class Controller:
         self.foreign_latched = False
         self.foreign_last_t = -np.inf  # when the last foreign frame was seen (tick time)
         self.run_ticks = 0  # consecutive ticks the service commanded the motors to run
+        self.reference: LastState | None = None  # the last run's spools (onboard.last_state)
+        self.reference_checked = False
+        self.calibration_changed: dict[int, float] = {}  # latched until the operator accepts
         self.sections = Sections()
 
     # --- configuration (files loaded by the service) ---------------------------------------------
 
     def set_calibration(self, calib: Calibration) -> None:
         self.calib = calib
+        self.reference_checked = False  # check this calibration against the last run
         self.fusion = Fusion(calib.spools, calib.imu_rotation)
         self.pid = SpoolPid(**calib.pid_arrays())
 
@@ -159,6 +164,7 @@ class Controller:
             self.foreign_last_t = inp.t
         if inp.operator_release and self.release_refusal(inp.t) is None:
             self.foreign_latched = False
+            self.calibration_changed = {}  # the operator accepts the new calibration
         faults = list(inp.file_faults)
         faults += self.watchdog.sensor_faults(table, inp.t)
         disabled = self._disabled(table, inp.t)
@@ -189,6 +195,16 @@ class Controller:
                         "measured rest length outside the physical range",
                     )
                 )
+        if measured is not None and self.calib is not None:
+            self._check_reference(table, measured, faults)
+        if self.calibration_changed:
+            faults.append(
+                Fault(
+                    FaultKind.CALIBRATION_CHANGED,
+                    tuple(sorted(self.calibration_changed)),
+                    describe(self.calibration_changed, self.calib.source if self.calib else ""),
+                )
+            )
         t1 = time.perf_counter()
         ok = sensors_ok(faults)
         if self.fusion is not None:
@@ -239,6 +255,26 @@ class Controller:
             velocity, hold, tuple(faults), state, estop, self.setpoint_m, self.targets_m,
             measured, result,
         )  # fmt: skip
+
+    def _check_reference(
+        self, table: SensorTable, measured: np.ndarray, faults: list[Fault]
+    ) -> None:
+        """Once per calibration, with every module's data fresh and valid: the spools that did
+        not turn since the last run must give the same rest lengths (``onboard.last_state``)."""
+        if self.reference_checked or not sensors_ok(faults):
+            return
+        self.reference_checked = True
+        if self.reference is not None:
+            self.calibration_changed = changed_spools(self.reference, table.encoder_rad, measured)
+
+    def state_to_save(self, table: SensorTable, measured: np.ndarray | None) -> LastState | None:
+        """What to keep for the next run's check: None until this calibration was checked (and,
+        if it changed resting cables, accepted), so a restart never accepts it silently."""
+        if measured is None or self.calib is None or not self.reference_checked:
+            return None
+        if self.calibration_changed or self.bounds.implausible(measured).any():
+            return None
+        return LastState(table.encoder_rad.copy(), measured.copy(), self.calib.source)
 
     def _disabled(self, table: SensorTable, t: float) -> np.ndarray:
         """``[24]`` bool: fresh modules reporting their motor off although the service has

@@ -24,7 +24,7 @@ class FaultKind(StrEnum):
     MODULE_HEARTBEAT_LOST = "module_heartbeat_lost"  # it does not follow our heartbeat (bit 5)
     MODULE_DISABLED = "module_disabled"  # its motor is off while the service commands it to run
     COMMAND_REJECTED = "command_rejected"  # it rejected a commanding frame (bit 6; report only)
-    IMPLAUSIBLE_SHAPE = "implausible_shape"  # measured lengths and IMUs disagree at start-up
+    CALIBRATION_CHANGED = "calibration_changed"  # resting cables moved by a new calibration
     ESTOP = "estop"  # a node on the bus latched an e-stop (modules: the sources)
     ESTOP_LOCAL = "estop_local"  # SIGUSR1 on the service
     FOREIGN_COMMAND = "foreign_command"  # a frame the modules act on that the service did not send

@@ -35,6 +35,7 @@ from onboard.control import PolicyStep
 from onboard.controller import STATE_INIT, Controller, TickInput, TickOutput
 from onboard.errors import BundleError, CalibrationFileError
 from onboard.features import FILTER_RATE_HZ
+from onboard.last_state import read_last_state
 from onboard.latency import LatencyRequest
 from onboard.process import peak_rss_mib, sd_notify
 from onboard.robot.topology import DELTA
@@ -46,7 +47,8 @@ from onboard.watchdog import Watchdog
 log = logging.getLogger("onboard.service")
 
 HEARTBEAT_LOST = int(Status.HEARTBEAT_LOST)
-RESYNC_PERIODS = 5  # further behind than this, the scheduler skips ticks rather than bursting
+RESYNC_PERIODS = 5
+SAVE_STATE_EVERY = 10  # control ticks: the spools' state for the next start's check, 1 Hz  # further behind than this, the scheduler skips ticks rather than bursting
 
 
 class Service:
@@ -85,6 +87,7 @@ class Service:
             heading_rad=math.radians(cfg.control.heading_deg),
             debounce=cfg.control.debounce,
         )
+        self.controller.reference = read_last_state(cfg.telemetry.dir)
         self.rl = RateLimitedLog(log)
         self.stop = threading.Event()
         self.local_estop = False
@@ -237,6 +240,10 @@ class Service:
                 self.io.send([self.commander.estop(False, release_all=True)], t)
                 self._release_announce = False
             self._telemetry(t, out, late)
+            if self.control_ticks % SAVE_STATE_EVERY == 0:
+                spools = self.controller.state_to_save(self.table, out.measured_m)
+                if spools is not None:
+                    self.telemetry.save_state(spools.to_json())
             self.control_ticks += 1
             sd_notify("WATCHDOG=1")
         self.telemetry.flush()

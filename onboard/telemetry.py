@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.last_state import FILE as LAST_STATE_FILE
 from onboard.robot.layout import OBS_SLICES
 
 log = logging.getLogger(__name__)
@@ -199,6 +200,13 @@ class Telemetry:
         except queue.Full:
             self._drop(1, 0)
 
+    def save_state(self, doc: dict[str, Any]) -> None:
+        """The spools' state for the next run's start-up check (``onboard.last_state``),
+        written by the writer thread to ``<dir>/last-state.json`` (atomically: whole or the
+        previous one)."""
+        with contextlib.suppress(queue.Full):  # the next one a second later will do
+            self._queue.put_nowait(("s", doc))
+
     def _drop(self, records: int, frames: int) -> None:
         self.dropped_records += records
         self.dropped_frames += frames
@@ -264,6 +272,9 @@ class Telemetry:
             if item is None:
                 break
             self._progress = time.monotonic()
+            if item[0] == "s":
+                self._write_state(item[1])
+                continue
             if self._ticks is None and time.monotonic() >= next_try:
                 if not self._open():
                     next_try = time.monotonic() + self.retry_s
@@ -291,6 +302,14 @@ class Telemetry:
                 self._close_files()
                 next_try = time.monotonic() + self.retry_s
         self._close_files()
+
+    def _write_state(self, doc: dict[str, Any]) -> None:
+        try:
+            tmp = self.root / f".last-state-{os.getpid()}.json"
+            tmp.write_text(json.dumps(doc) + "\n")
+            os.replace(tmp, self.root / LAST_STATE_FILE)
+        except Exception as err:  # noqa: BLE001 - the next start then checks against older
+            self._fail(f"cannot write {LAST_STATE_FILE} in {self.root}: {err}")
 
     def write_summary(self, summary: dict[str, Any], timeout_s: float = 0.5) -> bool:
         """``summary.json`` in the run directory (the service's counters and timings at exit,

@@ -201,6 +201,8 @@ def flood_metrics(
     gaps = np.diff(pings) if len(pings) > 1 else np.array([np.inf])
     window = [p for p in pings if w.start - 1.0 <= p <= w.start + w.seconds + 2.0]
     gap = float(np.max(np.diff(window))) if len(window) > 1 else float("inf")
+    lead = [t for t in ticks if f0 - w.lead_s + 1.0 <= t["t"] < f0]  # the service settled
+    lead_pings = [p for p in pings if w.start - w.lead_s + 1.0 <= p < w.start]
     after = [t for t in ticks if t["t"] >= f1]
     ok_from = None
     for k in range(len(after)):  # from here on: on time and not held for anything but before
@@ -217,4 +219,14 @@ def flood_metrics(
         "max_ping_gap_whole_run_s": float(np.max(gaps)),
         "recovery_s": (ok_from - f1) if ok_from is not None else float("inf"),
         "held_ticks_in_flood": sum(1 for t in in_flood if t["hold"]),
+        # the same numbers before the flood: what the machine itself manages (a loaded machine
+        # misses deadlines with no flood at all)
+        "lead_on_time_share": (
+            sum(1 for t in lead if t.get("late_ms", 0.0) <= late_ok_ms) / len(lead)
+            if lead
+            else float("nan")
+        ),
+        "lead_max_ping_gap_s": (
+            float(np.max(np.diff(lead_pings))) if len(lead_pings) > 1 else float("inf")
+        ),
     }

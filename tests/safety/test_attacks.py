@@ -219,12 +219,17 @@ def test_the_modules_ignore_an_attacker_while_the_service_holds(tmp_path):
 
 
 class _FloodBus:
-    """A bus that always has another garbage frame waiting (faster than any real bus)."""
+    """A bus that, from ``start`` (monotonic) on, always has another garbage frame waiting
+    (faster than any real bus); before it, an idle bus."""
 
-    def __init__(self) -> None:
+    def __init__(self, start: float) -> None:
         self.n = 0
+        self.start = start
 
     def recv(self, timeout=None):
+        if time.monotonic() < self.start:
+            time.sleep(min(timeout or 0.0, 0.002))
+            return None
         self.n += 1
         return can.Message(
             arbitration_id=0x700 + self.n % 16, data=b"\xff" * 8, is_extended_id=False
@@ -238,10 +243,15 @@ class _FloodBus:
 
 
 def test_a_flood_does_not_starve_the_control_tick_or_the_watchdog(tmp_path, monkeypatch):
+    """1 s idle (the machine's own pace), then 2 s of a bus that always has another frame: the
+    flood keeps at least 90 % of the ticks the same service made idle, and the watchdog pings
+    never pause 0.5 s. Skipped, with the numbers, when the machine cannot keep the service's
+    deadlines even before the flood (the test then says nothing about the flood)."""
     import onboard.busio as busio
     import onboard.service as service
 
-    monkeypatch.setattr(busio, "open_bus", lambda cfg: _FloodBus())
+    start = time.monotonic() + 1.5
+    monkeypatch.setattr(busio, "open_bus", lambda cfg: _FloodBus(start))
     pings: list[float] = []
     monkeypatch.setattr(
         service,
@@ -256,13 +266,26 @@ def test_a_flood_does_not_starve_the_control_tick_or_the_watchdog(tmp_path, monk
     )
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
+    time.sleep(max(0.0, start - 1.0 - time.monotonic()))
+    idle0 = svc.ticks
+    time.sleep(max(0.0, start - time.monotonic()))
+    idle = svc.ticks - idle0  # ticks in the 1 s before the flood
     time.sleep(2.0)
+    flooded = svc.ticks - idle0 - idle
     svc.stop.set()
     th.join(5)
     assert not th.is_alive()
-    assert svc.ticks >= 90, f"{svc.ticks} PID ticks in 2 s (50 Hz)"
-    gaps = np.diff(pings)
-    assert len(pings) >= 18 and gaps.max() < 0.5, (len(pings), gaps.max() if len(gaps) else None)
+    before = [p for p in pings if start - 1.0 <= p < start]
+    idle_gap = np.diff(before).max() if len(before) > 1 else np.inf
+    if idle < 45 or idle_gap >= 0.25:
+        pytest.skip(
+            f"the machine keeps no deadlines before the flood: {idle} of 50 PID ticks "
+            f"in 1 s, pings {idle_gap:.2f} s apart"
+        )
+    assert flooded >= 0.9 * 2 * idle, f"{flooded} PID ticks in 2 s of flood, {idle} in 1 s idle"
+    during = [p for p in pings if start - 0.1 <= p <= start + 2.0]
+    gaps = np.diff(during)
+    assert len(during) >= 18 and gaps.max() < 0.5, (len(during), gaps.max() if len(gaps) else None)
 
 
 # --- 4. NaN/inf configuration values switch safety off --------------------------------------

@@ -148,3 +148,46 @@ def test_a_gyro_rate_no_rolling_superball_reaches_is_rejected_and_holds(tmp_path
     assert ticks and all(t["hold"] for t in ticks)
     assert all(any(f.split(":")[0] in ("imu_stale", "invalid") for f in t["faults"]) for t in ticks)
     assert rig.svc.io.rejected_values >= 25
+
+
+def _calibration_with(path: Path, module: int, delta_m: float) -> None:
+    from importlib import resources
+
+    text = resources.files("onboard.data").joinpath("calibration-nominal.toml").read_text()
+    parts = text.split("[[spool]]")
+    key = "length_at_zero_m = "
+    head, _, rest = parts[module + 1].partition(key)
+    value, _, tail = rest.partition("\n")
+    parts[module + 1] = f"{head}{key}{float(value) + delta_m:.7g}\n{tail}"
+    path.write_text("[[spool]]".join(parts))
+
+
+@pytest.mark.parametrize(("delta_m", "holds"), [(0.10, True), (0.005, False)])
+def test_a_calibration_that_moves_resting_cables_holds_until_the_operator_accepts_it(
+    tmp_path, delta_m, holds
+):
+    """``length_at_zero_m`` 10 cm off on one spool passed every check and ran, its bounds
+    enforced on a cable 10 cm away from the real one. A wizard's refinement of a few mm runs."""
+    calib, tel = tmp_path / "calibration.toml", tmp_path / "tel"
+    _calibration_with(calib, 3, 0.0)
+    first = Rig(tmp_path, calibration=calib, telemetry_dir=tel)
+    try:
+        first.run(60)  # the robot at rest; its spools' state is kept for the next start
+    finally:
+        first.stop()
+    _calibration_with(calib, 3, delta_m)  # then the file changes; the spools did not turn
+    rig = Rig(tmp_path, calibration=calib, telemetry_dir=tel)
+    try:
+        rig.run(60)
+        held = rig.ticks()[-1]
+        rig.svc.operator_release()  # the operator checked it and accepts it
+        rig.run(60)
+    finally:
+        rig.stop()
+    changed = [f for f in held["faults"] if f.startswith("calibration_changed")]
+    if holds:
+        assert held["hold"] and changed == ["calibration_changed:3"], held["faults"]
+        assert "+10.0 cm" in held["fault_detail"]["calibration_changed:3"]
+    else:
+        assert not held["hold"] and not changed, held["faults"]
+    assert not rig.ticks()[-1]["hold"], "accepted: it runs"
