@@ -39,6 +39,8 @@ N = 24
 FOREIGN_QUIET_S = 1.0  # a foreign commander must have been quiet this long for a release
 DISABLED_TICKS = 3  # run ticks before a module's "motor off" status means it is not following
 ESTOP_LATCHED, MOTOR_ENABLED = int(Status.ESTOP_LATCHED), int(Status.MOTOR_ENABLED)
+NONE = np.zeros(N, dtype=bool)
+NONE.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -241,7 +243,7 @@ class Controller:
             velocity = self.bounds.guard(np.where(np.isfinite(velocity), velocity, 0.0), measured)
         self.run_ticks = 0 if hold else self.run_ticks + 1
         estop = inp.local_estop or self.foreign_latched
-        modules_latched = bool(np.any(table.status & ESTOP_LATCHED))
+        modules_latched = bool(int(np.bitwise_or.reduce(table.status)) & ESTOP_LATCHED)
         stopped = estop or bool(table.estop_sources) or modules_latched
         state = STATE_ESTOP if stopped else STATE_HOLD if hold else STATE_RUN
         t3 = time.perf_counter()
@@ -279,8 +281,11 @@ class Controller:
     def _disabled(self, table: SensorTable, t: float) -> np.ndarray:
         """``[24]`` bool: fresh modules reporting their motor off although the service has
         commanded them to run for ``DISABLED_TICKS`` ticks (their status lags a period)."""
-        if self.run_ticks < DISABLED_TICKS:
-            return np.zeros(N, dtype=bool)
+        if (
+            self.run_ticks < DISABLED_TICKS
+            or int(np.bitwise_and.reduce(table.status)) & MOTOR_ENABLED
+        ):
+            return NONE  # (the common case: every module reports its motor on)
         fresh = t - table.state_time <= self.watchdog.stale_s
         return fresh & ((table.status & MOTOR_ENABLED) == 0)
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from onboard.constants import FAULT_BITS, Status
 from onboard.safety import Fault, FaultKind, modules_where
 from onboard.sensing import SensorTable
@@ -58,13 +60,13 @@ class Watchdog:
             f.append(Fault(FaultKind.IMU_STALE, modules_where(imu_stale)))
         if table.invalid_now.any():
             f.append(Fault(FaultKind.INVALID, modules_where(table.invalid_now)))
-        faulted = (table.status & FAULT_BITS) != 0
-        if faulted.any():
+        ored = int(np.bitwise_or.reduce(table.status))  # every bit any module reports
+        if ored & FAULT_BITS:
+            faulted = (table.status & FAULT_BITS) != 0
             f.append(Fault(FaultKind.MODULE_FAULT, modules_where(faulted)))
         for bit, kind, why in MODULE_STATUS_FAULTS:
-            on = (table.status & bit) != 0
-            if on.any():
-                f.append(Fault(kind, modules_where(on), why))
+            if ored & bit:
+                f.append(Fault(kind, modules_where((table.status & bit) != 0), why))
         if table.estop_sources:
             f.append(Fault(FaultKind.ESTOP, tuple(sorted(table.estop_sources))))
         return f

@@ -2,7 +2,7 @@
 simulated CAN bus. ``python -m sim.hil`` (and ``make demo``).
 
 * ``--transport tcp`` (default): two processes. This process runs the TCP loopback hub and the
-  simulated robot; the onboard service runs as its own process (``python -m onboard.service``)
+  simulated robot; the onboard service runs as its own process (``python -m onboard.daemon``)
   with a generated config (bus = the hub, clock = bus lock-step). SIGTERM ends it at the end.
 * ``--transport virtual``: one process, python-can's virtual bus, the service in a thread.
 

@@ -1,6 +1,6 @@
 """The unchanged onboard service as the thing under test: its configuration for a run against
 the simulated robot (built with the config API, written with ``onboard.config.to_toml``), and the
-service as its own process (``python -m onboard.service``), started and stopped with its summary.
+service as its own process (``python -m onboard.daemon``), started and stopped with its summary.
 Used by ``sim.hil``, ``sim.bench_onboard``, ``sim.bus_flood`` and ``sim.fuzz``."""
 
 from __future__ import annotations
@@ -86,14 +86,14 @@ def start_service_process(
     env: dict[str, str] | None = None,
     stderr: Any = None,
 ) -> subprocess.Popen[str]:
-    """The unchanged onboard service as its own process (``python -m onboard.service``);
+    """The unchanged onboard service as its own process (``python -m onboard.daemon``);
     ``env``: variables to set for it (``NOTIFY_SOCKET``, ...); ``stderr``: a file for its
     stderr (default: ours)."""
     return subprocess.Popen(
         [
             sys.executable,
             "-m",
-            "onboard.service",
+            "onboard.daemon",
             "--config",
             str(config),
             "--log-level",
