@@ -123,3 +123,7 @@ def _main(argv: list[str] | None, signals: Signals) -> int:
         sys.stderr.flush()
         os._exit(rc)
     return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
