@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         truth = ep.reset(4_000_100 + i).truth
         measured = tilts_deg(truth.node_pos_m, np.array([0.0, 0.0, 1.0]), b)
 
-        def err(rest: np.ndarray) -> float:
+        def err(rest: np.ndarray, measured: np.ndarray = measured) -> float:
             x = form_find(rest, b, cable.stiffness_n_m, cable.pretension_n)
             return best_face_error_deg(x, measured, b)
 
