@@ -30,9 +30,9 @@ NOMINAL = "calibration-nominal.toml"
 
 # Ranges of the PID gains, from the loop they close (docs/calibration.md): the spool angle is the
 # integral of the motor's velocity, behind 1.5 control periods (30 ms at 50 Hz) of delay.
-# * kp: above 40 rad/s per rad even a motor with no lag of its own has under 20 degrees of
-#   phase margin (90 - 40 * 0.03 rad = 21 degrees): it rings or oscillates. The wizard computes
-#   7.5-19.6 for motor time constants of 120-20 ms.
+# * kp: above 40 rad/s per rad even a motor with no lag of its own has about 20 degrees of phase
+#   margin left (crossover at kp: 90 deg - 40 rad/s * 0.03 s = 90 - 69 = 21 deg): it rings or
+#   oscillates. The wizard computes 7.5-19.6 for motor time constants of 120-20 ms.
 # * ki: at most 40 (the wizard's rule ki = kp^2 / 40 at the largest kp; it computes 1.4-9.6).
 # * kd: under 0.5. The derivative term feeds the spool's velocity back with gain kd; with the
 #   delay that loop is unstable from kd = 1 (the wizard computes 0: the motor's lag damps).

@@ -47,8 +47,8 @@ from onboard.watchdog import Watchdog
 log = logging.getLogger("onboard.service")
 
 HEARTBEAT_LOST = int(Status.HEARTBEAT_LOST)
-RESYNC_PERIODS = 5
-SAVE_STATE_EVERY = 10  # control ticks: the spools' state for the next start's check, 1 Hz  # further behind than this, the scheduler skips ticks rather than bursting
+RESYNC_PERIODS = 5  # further behind than this, the scheduler skips ticks rather than bursting
+SAVE_STATE_EVERY = 10  # control ticks: the spools' state for the next start's check, 1 Hz
 
 
 class Service:

@@ -165,6 +165,7 @@ class Telemetry:
         self.write_errors = 0
         self.error = ""  # the last error, while it lasts
         self._dropped_since_write = False  # records or frames lost since the last good write
+        self._state_failed = False
         self._progress = time.monotonic()
         self._ticks: LineFile | None = None
         self._bus: LineFile | None = None
@@ -308,8 +309,13 @@ class Telemetry:
             tmp = self.root / f".last-state-{os.getpid()}.json"
             tmp.write_text(json.dumps(doc) + "\n")
             os.replace(tmp, self.root / LAST_STATE_FILE)
-        except Exception as err:  # noqa: BLE001 - the next start then checks against older
-            self._fail(f"cannot write {LAST_STATE_FILE} in {self.root}: {err}")
+        except Exception as err:  # noqa: BLE001 - the next start then checks an older state
+            self.write_errors += 1
+            if not self._state_failed:  # once: it is retried every second
+                log.warning("telemetry: cannot write %s in %s: %s", LAST_STATE_FILE, self.root, err)
+            self._state_failed = True
+        else:
+            self._state_failed = False
 
     def write_summary(self, summary: dict[str, Any], timeout_s: float = 0.5) -> bool:
         """``summary.json`` in the run directory (the service's counters and timings at exit,

@@ -49,9 +49,6 @@ def crc8(data: bytes, crc: int = 0xFF) -> int:
     return _register(data, crc) ^ 0xFF
 
 
-NONCE_BITS = 16
-
-
 def _crc_of(frame_id: int, body: bytes, nonce: int | None) -> int:
     return crc8(_data_id(frame_id, nonce) + body)
 

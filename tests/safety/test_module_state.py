@@ -191,3 +191,19 @@ def test_a_calibration_that_moves_resting_cables_holds_until_the_operator_accept
     else:
         assert not held["hold"] and not changed, held["faults"]
     assert not rig.ticks()[-1]["hold"], "accepted: it runs"
+
+
+def test_the_last_state_check_skips_spools_that_turned_and_torn_files(tmp_path):
+    from onboard.last_state import FILE, LastState, changed_spools, read_last_state
+
+    last = LastState(np.zeros(24), np.full(24, 1.0), "nominal")
+    enc, rest = np.zeros(24), np.full(24, 1.0)
+    enc[4], rest[4] = 1.0, 1.5  # spool 4 turned: nothing is known of it
+    rest[7] = 1.03  # spool 7 did not turn, and its length moved 3 cm
+    assert changed_spools(last, enc, rest) == {7: pytest.approx(0.03)}
+    (tmp_path / FILE).write_text(json.dumps(last.to_json()))
+    again = read_last_state(tmp_path)
+    assert again is not None and np.allclose(again.rest_length_m, 1.0)
+    (tmp_path / FILE).write_text(json.dumps(last.to_json())[:50])  # torn
+    assert read_last_state(tmp_path) is None
+    assert read_last_state(tmp_path / "missing") is None
