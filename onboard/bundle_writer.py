@@ -26,6 +26,7 @@ import numpy as np
 from onboard.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, MANIFEST, sha256_file
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.features import FEATURES_VERSION, N_FEATURES
+from onboard.provenance import provenance
 from onboard.robot.layout import LAYOUT_VERSION, OBS_DIM
 
 OPSET = 17
@@ -262,6 +263,7 @@ def write_bundle(
         "classifier_report": classifier_report or {},
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "command": command,
+        "provenance": provenance(),
         "files": {
             "policy": {"name": "policy.onnx", "sha256": sha256_file(tmp / "policy.onnx")},
             "classifier": {

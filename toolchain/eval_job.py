@@ -14,8 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from onboard.provenance import provenance
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
+from toolchain.fingerprint import trial_fingerprint
 from toolchain.pool import WorldSpec, run_parallel
 
 HEADING_SEED = 0  # the constant-heading trials' headings: one fixed draw for every controller
@@ -147,6 +149,12 @@ def write_job(
         "summary": s,
         "per_trial": [r.as_dict() for r in run.results],
         "command": command,
+        "provenance": provenance(
+            seed_base=seeds[0],  # the first seed is the base (None: the standard seeds)
+            fingerprint=trial_fingerprint(
+                w, seeds[0], job.constant_heading, float(job.args()[0][4])
+            ),
+        ),
     }
     if w.terrain != "flat":
         doc["terrain_seed"] = w.terrain_seed

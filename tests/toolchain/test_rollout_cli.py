@@ -124,6 +124,9 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
     )
     res = json.loads((ev / "results.json").read_text())
     assert res["seeds"] == [1_000_000, 1_000_001] and len(res["per_trial"]) == 2
+    prov = res["provenance"]  # what made it: the commit, the libraries, the seeds, the trials
+    assert prov["seed_base"] == 1_000_000 and prov["libraries"]["dartpy"]
+    assert set(prov["fingerprint"]) == {"sim", "terrain", "start", "task"}
     assert (ev / "tracks.png").stat().st_size > 5000
     bundle = tmp_path / "bundle"
     assert (

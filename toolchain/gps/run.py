@@ -25,6 +25,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from onboard.provenance import provenance
 from onboard.schema import ConfigError, Count, NonNegInt, convert
 from sim.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
 from toolchain import runs
@@ -324,8 +325,11 @@ def train_run(
         ]
         m["wall_s"] = elapsed
         metrics.append(m)
+        # what made it (onboard.provenance); the rollouts' seeds are 10,000,000 + 100,000 seed +
+        # 1,000 iteration + i (toolchain.gps.train)
+        record = {**m, "provenance": provenance(training_seed=exp.gps.seed)}
         with metrics_path.open("a") as f:
-            f.write(json.dumps(m) + "\n")
+            f.write(json.dumps(record) + "\n")
         blob = export_onnx(net)
         (out / runs.policy_name(it)).write_bytes(blob)  # each iteration's, for evaluations
         (out / runs.LATEST_POLICY).write_bytes(blob)

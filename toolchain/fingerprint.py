@@ -1,0 +1,48 @@
+"""A fingerprint of what an evaluation's trials depend on (``docs/results.md``): the simulator's
+parameters, the terrain every trial runs on, and the first trial's start (the randomised reset)
+and task (its waypoints), each as a short hash. A change to the simulator, the terrain field,
+the reset or the task generator changes it, so a committed result that such a change made stale
+shows without re-running it (``onboard.provenance``)."""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import numpy as np
+
+from toolchain.pool import WorldSpec
+
+
+def _h(*parts: bytes) -> str:
+    d = hashlib.sha256()
+    for p in parts:
+        d.update(p)
+    return d.hexdigest()[:16]
+
+
+def _array(x: Any) -> bytes:
+    return np.ascontiguousarray(np.round(np.asarray(x, dtype=np.float64), 9)).tobytes()
+
+
+def trial_fingerprint(
+    world: WorldSpec, seed: int, constant_heading: bool = False, heading_rad: float = 0.0
+) -> dict[str, str]:
+    """``{sim, terrain, start, task}`` for the trial ``seed`` of ``world`` (reset as
+    ``toolchain.evaluate.run_trial`` resets it)."""
+    ep = world.build()
+    step = ep.reset(
+        seed,
+        heading_rad=heading_rad if constant_heading else None,
+        constant_heading=constant_heading,
+    )
+    t = ep.terrain
+    heights = b"" if t.heights_m is None else _array(t.heights_m)
+    return {
+        "sim": _h(repr(ep.cfg).encode()),
+        "terrain": _h(
+            t.kind.encode(), heights, _array(t.origin_m), _array([t.spacing_m, t.slope_deg])
+        ),
+        "start": _h(_array(step.truth.node_pos_m), _array(step.truth.rest_length_m)),
+        "task": _h(_array(ep.tracker.points)),
+    }
