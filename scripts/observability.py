@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from onboard import cli
+from onboard.provenance import provenance
 from toolchain.cli_args import POSITIVE
 
 FEATURES = ("y", "y + support tilt", "y + bottom nodes", "y + x-breve")
@@ -151,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         "rollout_s": rollout_s,
         "wall_s": time.perf_counter() - t0,
         "fits": rows,
+        "provenance": provenance(seed_base=a.seed),
     }
     print(f"|u* - pi(y)| rms {out['change_rms_b']:.4f} b over {idx.size} points", flush=True)
     if a.out is not None:

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from onboard import cli
+from onboard.provenance import provenance
 
 DEFAULT_OUT = Path("results/robustness")
 
@@ -171,6 +172,7 @@ def merge(dirs: list[Path], out: Path) -> int:
     merged = {**r0, "command": commands, "bundles": [b for r in recs for b in r["bundles"]]}
     merged["rows"] = done
     merged["wall_s"] = sum(r["wall_s"] for r in recs)
+    merged["provenance"] = provenance(seed_base=r0["seeds"][0], merged_from=len(recs))
     (out / "results.json").write_text(json.dumps(merged, indent=1) + "\n")
     print((out / "table.md").read_text(), end="")
     return 0
@@ -263,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
             footer += f" (incomplete: {len(done)} of {len(todo)} rows)"
         (a.out / "table.md").write_text(table(head, bundles, done, footer))
         record = _record(a, command, complete, names, seeds, done, wall)
+        record["provenance"] = provenance(seed_base=seeds[0])
         (a.out / "results.json").write_text(json.dumps(record, indent=1) + "\n")
 
     jobs = [(spec, s, a.seconds, False, 0.0) for spec in specs for s in seeds]

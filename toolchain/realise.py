@@ -47,6 +47,7 @@ import numpy as np
 
 from onboard import cli
 from onboard.constants import REST_MAX_B, REST_MIN_B
+from onboard.provenance import provenance
 from onboard.robot.layout import act, action_to_rest_lengths
 from onboard.robot.remap import Remap
 from sim.errors import SimulationDiverged
@@ -313,6 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": a.seed,
         "rollout_s": rollout_s,
         "variants": variants,
+        "provenance": provenance(seed_base=a.seed),
     }
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)
