@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup test test-all lint demo clean
+.PHONY: setup test test-all lint demo clean size
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +37,10 @@ lint: $(STAMP)
 ## simulated CAN bus (TCP loopback hub), 60 s simulated, the shipped GPS-SyNC bundle, constant heading.
 demo: $(STAMP)
 	$(PY) -m sim.hil --seconds 60 --transport tcp --bundle models/gps-sync-flat-normal --out out/demo --prefix demo
+
+## make size: what results/ and models/ hold, what the working tree would add there, and .git.
+size:
+	python3 scripts/repo_size.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

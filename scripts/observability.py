@@ -39,6 +39,7 @@ import numpy as np
 
 from onboard import cli
 from onboard.provenance import provenance
+from toolchain import seeds
 from toolchain.cli_args import POSITIVE
 
 FEATURES = ("y", "y + support tilt", "y + bottom nodes", "y + x-breve")
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", type=cli.existing_file, required=True, help="the policy ONNX")
     ap.add_argument("--rollouts", type=POSITIVE, default=None, help="default: the config's")
     ap.add_argument("--steps", type=POSITIVE, default=None, help="default: the config's")
-    ap.add_argument("--seed", type=int, default=30_000_000, help="first rollout seed")
+    ap.add_argument("--seed", type=int, default=seeds.OBSERVABILITY, help="first rollout seed")
     ap.add_argument("--workers", type=POSITIVE, default=None)
     ap.add_argument("--out", type=Path, default=None, help="write results.json here")
     a = ap.parse_args(argv)

@@ -28,6 +28,7 @@ from onboard import cli
 from toolchain import backend
 from toolchain.backend import BackendConfig
 from toolchain.pool import WorldSpec, run_parallel
+from toolchain.seeds import TRAINING
 
 ROUGH_RATE = 0.60  # Rough's control steps/s relative to Flat's (results/sim/README.md)
 
@@ -37,7 +38,7 @@ def _batch(workers: int, rollouts: int, steps: int) -> float:
 
     u = np.asarray(json.loads(Path("results/quickstep/normal.json").read_text())["u_bar_b"])
     spec = ("quickstep", u)
-    seeds = [10_000_000 + i for i in range(rollouts)]
+    seeds = [TRAINING + i for i in range(rollouts)]
     t0 = time.perf_counter()
     out = list(run_parallel(WorldSpec(), _collect, [(spec, s, steps) for s in seeds], workers))
     assert len(out) == rollouts

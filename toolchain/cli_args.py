@@ -22,6 +22,7 @@ from typing import Any
 from onboard import cli
 from sim.perturb import parse_pair
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG, parse_rough_field
+from toolchain import seeds
 from toolchain.backend import KINDS, BackendConfig, from_env
 
 TERRAINS = ("flat", "rough", "ascent")
@@ -128,7 +129,9 @@ def _add_steer(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]
     )  # fmt: skip
     st.add_argument("--trials", type=POSITIVE, default=24, help="validation trials per setting")
     st.add_argument("--seconds", type=cli.seconds, default=100.0, help="length of each trial")
-    st.add_argument("--seed-base", type=SEED, default=4_000_000, help="first validation seed")
+    st.add_argument(
+        "--seed-base", type=SEED, default=seeds.VALIDATION, help="first validation seed"
+    )
     st.add_argument(
         "--system",
         type=str.lower,

@@ -22,6 +22,7 @@ import numpy as np
 from onboard.robot.topology import LAMBDA, topology
 from sim.episode import Episode
 from sim.errors import SimulationDiverged
+from toolchain import seeds
 from toolchain.controllers import ReducedController
 
 FLICKER_STEPS = 3  # control steps (0.3 s): a shorter visit that returns is a flicker, not a roll
@@ -218,7 +219,7 @@ def summarise(results: list[TrialResult]) -> dict[str, dict[str, float]]:
     return out
 
 
-EVAL_SEED_BASE = 1_000_000  # trial i of every evaluation uses reset seed EVAL_SEED_BASE + i
+EVAL_SEED_BASE = seeds.STANDARD  # trial i of every evaluation uses reset seed EVAL_SEED_BASE + i
 
 
 def eval_seeds(trials: int, base: int | None = None) -> list[int]:

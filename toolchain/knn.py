@@ -18,11 +18,12 @@ from onboard.robot.topology import topology
 from toolchain.controllers import quickstep
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import SENSE_SUBSTEPS, collect
+from toolchain.seeds import KNN_TEST, KNN_TRAIN
 
 DEFAULT_K = 5  # the CLI's default and the shipped classifier's
 # reset seeds of the classifier's rollouts: training and held-out sets disjoint from each other,
 # from the evaluation's (1,000,000 + i), the validation's (4,000,000 + i) and training's
-TRAIN_SEED_BASE, TEST_SEED_BASE = 2_000_000, 3_000_000
+TRAIN_SEED_BASE, TEST_SEED_BASE = KNN_TRAIN, KNN_TEST
 CONTROL_DT_S = 0.1
 
 

@@ -51,6 +51,7 @@ from onboard.provenance import provenance
 from onboard.robot.layout import act, action_to_rest_lengths
 from onboard.robot.remap import Remap
 from sim.errors import SimulationDiverged
+from toolchain import seeds
 from toolchain.cli_args import POSITIVE
 from toolchain.controllers import ReducedController, frame
 from toolchain.gps.cstep import (
@@ -254,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--points", type=POSITIVE, default=200, help="start points run in the simulator"
     )
-    ap.add_argument("--seed", type=int, default=20_000_000, help="first rollout seed")
+    ap.add_argument("--seed", type=int, default=seeds.REALISE, help="first rollout seed")
     ap.add_argument(
         "--subspace", nargs="+", default=None, help="the C-step's dynamics state (config's)"
     )

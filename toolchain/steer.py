@@ -18,8 +18,9 @@ from onboard.robot.selection import SelectionRule
 from toolchain.controllers import quickstep
 from toolchain.evaluate import run_trial
 from toolchain.pool import WorldSpec, run_parallel
+from toolchain.seeds import VALIDATION
 
-VALIDATION_SEED_BASE = 4_000_000  # the validation seeds used elsewhere (results/README.md)
+VALIDATION_SEED_BASE = VALIDATION
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
 from toolchain.gps.reduce import SUBSPACES, Samples, ground_of, reduce_rollouts
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import NOISE_AMPLITUDE_B, Rollout, collect
+from toolchain.seeds import training_rollout
 
 B = BAR_LENGTH_M
 
@@ -282,7 +283,7 @@ def iteration(
         spec = ("onboard-onnx", (cfg.onboard_bundle, export_onnx(net)))
     else:
         spec = ("onnx" if cfg.symmetry else "onnx-nosym", export_onnx(net))
-    seeds = [10_000_000 + 100_000 * cfg.seed + 1000 * it + i for i in range(cfg.rollouts)]
+    seeds = [training_rollout(cfg.seed, it, i) for i in range(cfg.rollouts)]
     clean = cfg.rollouts - cfg.clean_rollouts  # rollouts from here on run without noise
     jobs = [
         (spec, s, cfg.steps, 0.0 if i >= clean else NOISE_AMPLITUDE_B) for i, s in enumerate(seeds)
