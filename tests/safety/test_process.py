@@ -60,6 +60,15 @@ def _ticks(tel: Path) -> list[dict]:
     return [json.loads(x) for p in tel.rglob("ticks.jsonl") for x in p.read_text().splitlines()]
 
 
+def _wait_for_ticks(
+    tel: Path, n: int, proc: subprocess.Popen[bytes], limit_s: float = 30.0
+) -> None:
+    """Until the service has written ``n`` control ticks (a loaded machine starts it slowly)."""
+    end = time.monotonic() + limit_s
+    while len(_ticks(tel)) < n and proc.poll() is None and time.monotonic() < end:
+        time.sleep(0.2)
+
+
 # --- signals during start-up -------------------------------------------------------------------
 
 
@@ -71,7 +80,7 @@ def test_an_estop_signalled_during_start_up_is_latched_once_running(tmp_path, wh
     proc = _start(_daemon(_config(tmp_path, tel)))
     time.sleep(when_s)
     proc.send_signal(signal.SIGUSR1)
-    time.sleep(3.0)
+    _wait_for_ticks(tel, 20, proc)
     assert proc.poll() is None, f"the service died: rc {proc.returncode}"
     rc, _ = _stop(proc)
     assert rc == 0
@@ -87,7 +96,7 @@ def test_a_release_signalled_during_start_up_does_not_kill_the_service(tmp_path)
     for when in (0.3, 1.2):
         time.sleep(when)
         proc.send_signal(signal.SIGUSR2)
-    time.sleep(2.0)
+    _wait_for_ticks(tel, 5, proc)
     assert proc.poll() is None, f"the service died: rc {proc.returncode}"
     rc, _ = _stop(proc)
     assert rc == 0 and _ticks(tel)
