@@ -80,7 +80,7 @@ def test_an_estop_signalled_during_start_up_is_latched_once_running(tmp_path, wh
     proc = _start(_daemon(_config(tmp_path, tel)))
     time.sleep(when_s)
     proc.send_signal(signal.SIGUSR1)
-    _wait_for_ticks(tel, 20, proc)
+    _wait_for_ticks(tel, len(_ticks(tel)) + 20, proc)  # 2 s of ticks after the signal
     assert proc.poll() is None, f"the service died: rc {proc.returncode}"
     rc, _ = _stop(proc)
     assert rc == 0
