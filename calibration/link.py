@@ -88,7 +88,7 @@ class RobotLink:
                 else:
                     vel, hold_now = out
                     state = STATE_RUN
-            if np.any(self.table.status & HEARTBEAT_LOST):
+            if self.table.reports(HEARTBEAT_LOST):
                 state = STATE_INIT  # a module that does not follow this run joins it again
             frames = self.commander.motor_cmds(vel, hold_now, self.ticks)
             frames.append(self.commander.heartbeat(state, 0))

@@ -243,8 +243,7 @@ class Controller:
             velocity = self.bounds.guard(np.where(np.isfinite(velocity), velocity, 0.0), measured)
         self.run_ticks = 0 if hold else self.run_ticks + 1
         estop = inp.local_estop or self.foreign_latched
-        modules_latched = bool(int(np.bitwise_or.reduce(table.status)) & ESTOP_LATCHED)
-        stopped = estop or bool(table.estop_sources) or modules_latched
+        stopped = estop or bool(table.estop_sources) or table.reports(ESTOP_LATCHED)
         state = STATE_ESTOP if stopped else STATE_HOLD if hold else STATE_RUN
         t3 = time.perf_counter()
         if inp.control:

@@ -22,7 +22,11 @@ class Signals:
     def __init__(self) -> None:
         self.pending: list[int] = []
         self.svc: Any = None
-        self.stop_requested = False
+
+    @property
+    def stop_requested(self) -> bool:
+        """SIGTERM or SIGINT arrived before the service existed."""
+        return any(s in (signal.SIGTERM, signal.SIGINT) for s in self.pending)
 
     def install(self) -> dict[int, Any]:
         """Take the signals; returns the handlers they had (``restore``)."""
@@ -36,8 +40,6 @@ class Signals:
             signal.signal(sig, handler)
 
     def _on(self, signum: int, *_: Any) -> None:
-        if signum in (signal.SIGTERM, signal.SIGINT):
-            self.stop_requested = True
         if self.svc is None:
             self.pending.append(signum)
         else:

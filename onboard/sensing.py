@@ -91,6 +91,10 @@ class SensorTable:
     def estop_active(self) -> bool:
         return bool(self.estops)
 
+    def reports(self, bit: int) -> bool:
+        """Whether any module's last STATE has status ``bit`` set (``onboard.constants.Status``)."""
+        return bool(int(np.bitwise_or.reduce(self.status)) & bit)
+
     def note_foreign(self, arbitration_id: int) -> None:
         """A frame only the service may send, that the modules would act on."""
         self.foreign_frames += 1

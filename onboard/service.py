@@ -312,7 +312,7 @@ class Service:
         modules follow a run only from an INIT heartbeat, ``onboard.bus.commander``)."""
         if self.commander.heartbeats == 0 or not np.isfinite(self.table.state_time).any():
             return True
-        return bool(int(np.bitwise_or.reduce(self.table.status)) & HEARTBEAT_LOST)
+        return self.table.reports(HEARTBEAT_LOST)
 
     def _announce(self) -> None:
         """Lock-step: send INIT heartbeats until the modules start talking (they wait for one)."""

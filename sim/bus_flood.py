@@ -197,7 +197,10 @@ def flood_metrics(
     late_ok_ms = 1000 * PID_PERIOD_S / 2
     in_flood = [t for t in ticks if f0 <= t["t"] < f1]
     expected = round(w.seconds * 10)
-    on_time = sum(1 for t in in_flood if t.get("late_ms", 0.0) <= late_ok_ms)
+
+    def on_time(window: list[dict[str, Any]]) -> int:
+        return sum(1 for t in window if t.get("late_ms", 0.0) <= late_ok_ms)
+
     gaps = np.diff(pings) if len(pings) > 1 else np.array([np.inf])
     window = [p for p in pings if w.start - 1.0 <= p <= w.start + w.seconds + 2.0]
     gap = float(np.max(np.diff(window))) if len(window) > 1 else float("inf")
@@ -214,18 +217,14 @@ def flood_metrics(
         "flood_s": w.seconds,
         "control_ticks_in_flood": len(in_flood),
         "expected_ticks": expected,
-        "on_time_share": on_time / expected if expected else float("nan"),
+        "on_time_share": on_time(in_flood) / expected if expected else float("nan"),
         "max_ping_gap_s": gap,
         "max_ping_gap_whole_run_s": float(np.max(gaps)),
         "recovery_s": (ok_from - f1) if ok_from is not None else float("inf"),
         "held_ticks_in_flood": sum(1 for t in in_flood if t["hold"]),
         # the same numbers before the flood: what the machine itself manages (a loaded machine
         # misses deadlines with no flood at all)
-        "lead_on_time_share": (
-            sum(1 for t in lead if t.get("late_ms", 0.0) <= late_ok_ms) / len(lead)
-            if lead
-            else float("nan")
-        ),
+        "lead_on_time_share": on_time(lead) / len(lead) if lead else float("nan"),
         "lead_max_ping_gap_s": (
             float(np.max(np.diff(lead_pings))) if len(lead_pings) > 1 else float("inf")
         ),

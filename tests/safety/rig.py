@@ -171,10 +171,42 @@ class Rig:
 
     def ticks(self) -> list[dict[str, Any]]:
         """Every telemetry line written under the telemetry directory (any run layout)."""
-        out = []
-        for path in sorted(self.telemetry_dir.rglob("ticks*.jsonl")):
-            out += [json.loads(x) for x in path.read_text().splitlines()]
-        return out
+        return telemetry_ticks(self.telemetry_dir)
+
+
+def telemetry_ticks(directory: Path) -> list[dict[str, Any]]:
+    """Every telemetry line written under ``directory``, run by run (any run layout)."""
+    out = []
+    for path in sorted(Path(directory).rglob("ticks*.jsonl")):
+        out += [json.loads(x) for x in path.read_text().splitlines()]
+    return out
+
+
+def record_services(monkeypatch: Any) -> list[Service]:
+    """Every ``Service`` started from now on (``sim.hil`` starts one in a thread), in order, so a
+    test can act as its operator (``operator_release``)."""
+    import onboard.service
+
+    services: list[Service] = []
+
+    class Recorded(onboard.service.Service):
+        def __init__(self, *a: Any, **k: Any) -> None:
+            super().__init__(*a, **k)
+            services.append(self)
+
+    monkeypatch.setattr(onboard.service, "Service", Recorded)
+    return services
+
+
+def hil(out: Path, on_period: Any, seconds: float) -> None:
+    """``sim.hil`` with the service in a thread on the virtual bus, ``on_period(robot)`` before
+    every 20 ms period; telemetry under ``out / "telemetry"`` (skipped without dartpy)."""
+    import pytest
+
+    pytest.importorskip("dartpy")
+    from sim.hil import run_hil
+
+    run_hil(seconds=seconds, transport="virtual", out_dir=out, on_period=on_period)
 
 
 def motor_velocities(frames: list[Any]) -> tuple[np.ndarray, np.ndarray]:

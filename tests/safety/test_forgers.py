@@ -15,7 +15,7 @@ import pytest
 
 from onboard.constants import ID_MOTOR_CMD
 from tests.safety.attackers import Forger, Sniffer, cable_motion_m, frame
-from tests.safety.rig import Rig
+from tests.safety.rig import Rig, hil, telemetry_ticks
 
 PERIOD_S = 0.02
 
@@ -55,30 +55,6 @@ class _Attack:
         return cable_motion_m(self.rest, self.start, self.end)
 
 
-def _hil(tmp_path: Path, attack: _Attack, seconds: float, monkeypatch: Any = None) -> list[Any]:
-    pytest.importorskip("dartpy")
-    import onboard.service
-    from sim.hil import run_hil
-
-    services: list[Any] = []
-    if monkeypatch is not None:
-
-        class Recorded(onboard.service.Service):
-            def __init__(self, *a: Any, **k: Any) -> None:
-                super().__init__(*a, **k)
-                services.append(self)
-
-        monkeypatch.setattr(onboard.service, "Service", Recorded)
-    run_hil(seconds=seconds, transport="virtual", out_dir=tmp_path, on_period=attack)
-    return services
-
-
-def _ticks(out: Path) -> list[dict[str, Any]]:
-    import json
-
-    return [json.loads(x) for p in (out / "telemetry").rglob("ticks.jsonl") for x in p.open()]
-
-
 def test_a_forger_with_the_protocol_moves_no_cable_while_the_service_runs(tmp_path):
     """One counter ahead of the service on every MOTOR_CMD, a forged release of every e-stop
     after each period and a forged RUN heartbeat: before the run nonce, the heartbeat's state
@@ -96,11 +72,11 @@ def test_a_forger_with_the_protocol_moves_no_cable_while_the_service_runs(tmp_pa
             self.running.append(bool((~robot.firmware.stopped(robot.time_s)).any()))
 
     attack = Forging()
-    _hil(tmp_path, attack, 5.5)
+    hil(tmp_path, attack, 5.5)
     moved = attack.moved_m()
     assert moved < 0.01, f"a cable moved {100 * moved:.1f} cm under the forger"
     assert sum(attack.running) <= 1, "a motor ran during the attack (beyond its first period)"
-    ticks = _ticks(tmp_path)
+    ticks = telemetry_ticks(tmp_path / "telemetry")
     assert all(
         t["hold"] and any(f.startswith("foreign_command") for f in t["faults"])
         for t in ticks
@@ -150,7 +126,7 @@ def _recording_then_replay(tmp_path: Path, fixed: bool) -> float:
                 self._take(msg)
 
     attack = Replaying()
-    _hil(tmp_path, attack, 5.5)
+    hil(tmp_path, attack, 5.5)
     assert len(attack.recorded) == 16
     return attack.moved_m()
 

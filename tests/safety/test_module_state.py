@@ -15,16 +15,12 @@ import pytest
 
 from onboard.constants import ID_ESTOP, ID_MOTOR_CMD, N_MOTOR_FRAMES, VELOCITY_SCALE
 from tests.safety.attackers import frame
-from tests.safety.rig import Rig
+from tests.safety.rig import Rig, hil, record_services, telemetry_ticks
 
 PERIOD_S = 0.02
 # the largest spool speed the service commands in normal running: 23.0 rad/s over a 30 s HIL run
 # with the shipped QuickStep bundle, Normal system (14.1 in its first 5 s; results/safety)
 PEAK_RAD_S = 23.0
-
-
-def _ticks(out: Path) -> list[dict[str, Any]]:
-    return [json.loads(x) for p in (out / "telemetry").rglob("ticks.jsonl") for x in p.open()]
 
 
 class _Watch:
@@ -59,20 +55,8 @@ class _Watch:
 
 
 def _hil(tmp_path: Path, act: Any, seconds: float, monkeypatch: Any) -> _Watch:
-    pytest.importorskip("dartpy")
-    import onboard.service
-    from sim.hil import run_hil
-
-    services: list[Any] = []
-
-    class Recorded(onboard.service.Service):
-        def __init__(self, *a: Any, **k: Any) -> None:
-            super().__init__(*a, **k)
-            services.append(self)
-
-    monkeypatch.setattr(onboard.service, "Service", Recorded)
-    watch = _Watch(act, services)
-    run_hil(seconds=seconds, transport="virtual", out_dir=tmp_path, on_period=watch)
+    watch = _Watch(act, record_services(monkeypatch))
+    hil(tmp_path, watch, seconds)
     return watch
 
 
@@ -102,7 +86,7 @@ def test_a_malformed_estop_the_modules_latch_holds_the_service_and_resumes_smoot
             svc.operator_release()
 
     watch = _hil(tmp_path, act, 7.0, monkeypatch)
-    ticks = _ticks(tmp_path)
+    ticks = telemetry_ticks(tmp_path / "telemetry")
     assert all(t["hold"] for t in ticks if 2.1 <= t["t"] < 4.0), "the service holds too"
     gap = _setpoint_gap_m(ticks, 2.1, 4.0)
     assert gap <= 0.02, f"setpoint {100 * gap:.1f} cm from a stopped module's measured length"
@@ -122,7 +106,7 @@ def test_a_latch_kept_from_the_previous_run_holds_the_new_service(tmp_path, monk
             svc.operator_release()
 
     watch = _hil(tmp_path, act, 6.0, monkeypatch)
-    ticks = _ticks(tmp_path)
+    ticks = telemetry_ticks(tmp_path / "telemetry")
     latched = [t for t in ticks if 0.5 <= t["t"] < 3.0]
     assert latched and all(
         t["hold"] and any(f.startswith("module_estop") for f in t["faults"]) for t in latched

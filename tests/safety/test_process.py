@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.safety.rig import BUNDLE, Rig
+from tests.safety.rig import BUNDLE, Rig, telemetry_ticks
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -56,16 +56,12 @@ def _stop(proc: subprocess.Popen[bytes], timeout: float = 10.0) -> tuple[int, fl
     return rc, time.monotonic() - t0
 
 
-def _ticks(tel: Path) -> list[dict]:
-    return [json.loads(x) for p in tel.rglob("ticks.jsonl") for x in p.read_text().splitlines()]
-
-
 def _wait_for_ticks(
     tel: Path, n: int, proc: subprocess.Popen[bytes], limit_s: float = 30.0
 ) -> None:
     """Until the service has written ``n`` control ticks (a loaded machine starts it slowly)."""
     end = time.monotonic() + limit_s
-    while len(_ticks(tel)) < n and proc.poll() is None and time.monotonic() < end:
+    while len(telemetry_ticks(tel)) < n and proc.poll() is None and time.monotonic() < end:
         time.sleep(0.2)
 
 
@@ -80,11 +76,11 @@ def test_an_estop_signalled_during_start_up_is_latched_once_running(tmp_path, wh
     proc = _start(_daemon(_config(tmp_path, tel)))
     time.sleep(when_s)
     proc.send_signal(signal.SIGUSR1)
-    _wait_for_ticks(tel, len(_ticks(tel)) + 20, proc)  # 2 s of ticks after the signal
+    _wait_for_ticks(tel, len(telemetry_ticks(tel)) + 20, proc)  # 2 s of ticks after the signal
     assert proc.poll() is None, f"the service died: rc {proc.returncode}"
     rc, _ = _stop(proc)
     assert rc == 0
-    ticks = _ticks(tel)
+    ticks = telemetry_ticks(tel)
     assert len(ticks) >= 15 and all("estop_local" in t["faults"] for t in ticks[-15:])
     if when_s < 1.0:  # before the service existed: latched from its first tick on
         assert all("estop_local" in t["faults"] for t in ticks)
@@ -99,7 +95,7 @@ def test_a_release_signalled_during_start_up_does_not_kill_the_service(tmp_path)
     _wait_for_ticks(tel, 5, proc)
     assert proc.poll() is None, f"the service died: rc {proc.returncode}"
     rc, _ = _stop(proc)
-    assert rc == 0 and _ticks(tel)
+    assert rc == 0 and telemetry_ticks(tel)
 
 
 # --- a full disk ------------------------------------------------------------------------------
