@@ -313,15 +313,26 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         controller, system, terrain = "quickstep", q["system"], q["terrain"]
         selection = q.get("selection")
         SelectionRule.from_dict(selection)  # refuse a bad rule before writing anything
+    elif a.policy:
+        from toolchain.export import ensemble_policies
+
+        selection = None
+        blobs = [p.read_bytes() for p in a.policy]
+        policy = blobs[0] if len(blobs) == 1 else ensemble_policies(blobs)
+        controller, system, terrain = "gps-sync", a.train_system, a.train_terrain
     else:
         selection = None
         policy, run_cfg = run_policy(a.run, a.iteration, a.average, a.ensemble)
         controller = "gps-sync"
         system, terrain = str(run_cfg.get("system", "normal")), str(run_cfg.get("terrain", "flat"))
     evaluation = json.loads(a.evaluation.read_text())["summary"] if a.evaluation else {}
+    # the classifier's report: from `knn`'s report.json beside it, or from the bundle it is in
+    here = a.classifier.parent
     classifier_report = (
-        json.loads((a.classifier.parent / "report.json").read_text())
-        if (a.classifier.parent / "report.json").exists()
+        json.loads((here / "report.json").read_text())
+        if (here / "report.json").exists()
+        else json.loads((here / "manifest.json").read_text()).get("classifier_report", {})
+        if (here / "manifest.json").exists()
         else {}
     )
     try:
@@ -349,6 +360,12 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_results(a: argparse.Namespace) -> int:
+    from toolchain import results_cmd
+
+    return results_cmd.run(a)
+
+
 HANDLERS: dict[str, Callable[[argparse.Namespace], int]] = {
     "quickstep": _cmd_quickstep,
     "steer": _cmd_steer,
@@ -356,6 +373,7 @@ HANDLERS: dict[str, Callable[[argparse.Namespace], int]] = {
     "knn": _cmd_knn,
     "train": _cmd_train,
     "bundle": _cmd_bundle,
+    "results": _cmd_results,
 }
 
 

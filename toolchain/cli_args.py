@@ -8,6 +8,7 @@ Subcommands:
   knn        train and export the bottom-triangle classifier from simulated rollouts
   train      GPS-SyNC training from a config file (resumable)
   bundle     package a policy and a classifier as a verified bundle for the onboard service
+  results    query the results index, compare two evaluations, check that results still hold
 """
 
 # (this module: the CLI's arguments, one function per subcommand; the handlers: toolchain.cli)
@@ -145,16 +146,39 @@ def _add_steer(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]
     st.set_defaults(fn=handlers["steer"])
 
 
+def run_ref(text: str) -> Path:
+    """``--run``: a training run directory, or a run id from the store (``toolchain.store``)."""
+    from toolchain.store import cli_path
+
+    return cli.existing_dir(str(cli_path(text, "run")))
+
+
+def quickstep_ref(text: str) -> Path:
+    """``--quickstep``: a QuickStep JSON, or a search's name from the store (``toolchain.store``)."""
+    from toolchain.store import cli_path
+
+    return cli.existing_file(str(cli_path(text, "quickstep")))
+
+
+def evaluation_ref(text: str) -> Path:
+    """An evaluation's ``results.json``, or its index id (``eval/NAME``, ``toolchain.store``)."""
+    from toolchain.store import evaluation_file
+
+    return cli.existing_file(str(evaluation_file(text)))
+
+
 def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]) -> None:
     from sim.perturb import Perturbation  # light: dataclasses and sim.errors
 
     e = sub.add_parser("eval", help="evaluate a controller with the paper's metrics")
     e.add_argument("--bundle", type=cli.bundle_dir, help="bundle directory")
-    e.add_argument("--quickstep", type=cli.existing_file, help="QuickStep JSON from `quickstep`")
+    e.add_argument(
+        "--quickstep", type=quickstep_ref, help="QuickStep JSON from `quickstep`, or its name"
+    )
     e.add_argument(
         "--run",
-        type=cli.existing_dir,
-        help="training run directory (its policy.onnx; symmetry-off runs too)",
+        type=run_ref,
+        help="training run directory or run id (its policy.onnx; symmetry-off runs too)",
     )
     _add_run_policy_options(e)
     e.add_argument(
@@ -319,20 +343,71 @@ def _add_train(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]
 def _add_bundle(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]) -> None:
     b = sub.add_parser("bundle", help="package policy + classifier as a verified bundle")
     src = b.add_mutually_exclusive_group(required=True)
-    src.add_argument("--quickstep", type=cli.existing_file, help="QuickStep JSON from `quickstep`")
     src.add_argument(
-        "--run", type=cli.existing_dir, help="training run directory from `train` (its policy.onnx)"
+        "--quickstep", type=quickstep_ref, help="QuickStep JSON from `quickstep`, or its name"
+    )
+    src.add_argument(
+        "--run", type=run_ref, help="training run directory or id from `train` (its policy.onnx)"
+    )
+    src.add_argument(
+        "--policy",
+        type=cli.existing_file,
+        action="append",
+        help="a policy ONNX file; repeat it for one policy whose output is the mean of theirs "
+        "(an output ensemble across runs); give --train-system and --train-terrain with it",
     )
     _add_run_policy_options(b)
+    b.add_argument("--train-system", type=str.lower, choices=SYSTEM_NAMES, default="normal")
+    b.add_argument("--train-terrain", choices=["flat", "rough", "ascent"], default="flat")
     b.add_argument(
         "--classifier", type=cli.existing_file, required=True, help="classifier.onnx from `knn`"
     )
     b.add_argument(
-        "--evaluation", type=cli.existing_file, default=None, help="results.json from `eval`"
+        "--evaluation",
+        type=evaluation_ref,
+        default=None,
+        help="results.json from `eval`, or its index id (`toolchain results`)",
     )
     cli.add_stall_kick(b, "write into the manifest, for the service to run:")
     b.add_argument("--out", type=Path, required=True)
     b.set_defaults(fn=handlers["bundle"])
+
+
+def _add_results(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]) -> None:
+    r = sub.add_parser(
+        "results",
+        help="query the results index; compare two evaluations; check they still reproduce",
+        description="The index of every committed evaluation (results/index.tsv, docs/results.md). "
+        "`results [filters]` prints the matching rows; `results --compare A B` two evaluations "
+        "side by side, paired on their shared seeds; `results check [filters]` re-runs the first "
+        "--trials trials of each matching row with today's code and records reproduced / stale / "
+        "cannot-run (results/checks.jsonl); `results check --bundles` runs each registry bundle "
+        "(models/registry.toml) on its row's trials; `results index` regenerates the index and "
+        "`results page` the page of current numbers (results/README.md) from it.",
+    )
+    r.add_argument("action", nargs="?", choices=["list", "check", "index", "page"], default="list")
+    r.add_argument("--id", dest="text", default=None, help="rows whose id or controller has TEXT")
+    r.add_argument("--terrain", default=None, help="flat, rough, ascent, 'rough 25', ...")
+    r.add_argument(
+        "--system", type=str.lower, choices=SYSTEM_NAMES, default=None, help="test system"
+    )
+    r.add_argument("--status", choices=["reproduced", "stale", "cannot-run", "unchecked"])
+    r.add_argument("--seeds", choices=sorted(seeds.BASES), default=None, help="seed range")
+    r.add_argument("--compare", nargs=2, metavar=("A", "B"), help="two index ids side by side")
+    r.add_argument(
+        "--trials", type=POSITIVE, default=2, help="check: trials re-run per row (default 2)"
+    )
+    r.add_argument(
+        "--seconds", type=cli.number(0.5, 1e4), default=None,
+        help="check: run the trials this long and compare their tracks (default: the row's own "
+        "length, compared trial for trial)",
+    )  # fmt: skip
+    r.add_argument(
+        "--bundles", action="store_true", help="check: each registry bundle against its row"
+    )
+    r.add_argument("--no-record", action="store_true", help="check: do not write checks.jsonl")
+    r.add_argument("--workers", type=POSITIVE, default=None, help="check: worker processes")
+    r.set_defaults(fn=handlers["results"])
 
 
 def backend_from_args(a: argparse.Namespace) -> BackendConfig:
@@ -387,4 +462,5 @@ def build_parser(
     _add_knn(sub, handlers)
     _add_train(sub, handlers)
     _add_bundle(sub, handlers)
+    _add_results(sub, handlers)
     return p

@@ -1,6 +1,6 @@
 """An evaluation as ``toolchain eval`` runs it (paper Sec. 7.1 metrics, ``toolchain.evaluate``):
 the trials of one controller on one world, in worker processes, and the files written from them
-(``table.md``, ``results.json``, ``tracks.png``). ``scripts/robustness.py`` runs the same
+(``table.md``, ``results.json``, ``tracks.npz``, ``tracks.png``). ``scripts/robustness.py`` runs the same
 trials."""
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
 from toolchain.fingerprint import trial_fingerprint
 from toolchain.pool import WorldSpec, run_parallel
+from toolchain.store import write_tracks
 
 HEADING_SEED = 0  # the constant-heading trials' headings: one fixed draw for every controller
 
@@ -124,7 +125,7 @@ def write_job(
     perturb: Any,
     command: str,
 ) -> tuple[str, dict[str, Any]]:
-    """``table.md``, ``results.json`` and ``tracks.png`` (on Ascent also ``waypoints.png``) in
+    """``table.md``, ``results.json``, ``tracks.npz`` and ``tracks.png`` (on Ascent also ``waypoints.png``) in
     ``out``; returns the table row and what ``results.json`` holds."""
     seeds = job.seeds[: len(run.results)]
     s = summarise(run.results)
@@ -147,7 +148,10 @@ def write_job(
         "seeds": seeds,
         "wall_s": round(run.wall_s, 1),
         "summary": s,
-        "per_trial": [r.as_dict() for r in run.results],
+        # the tracks go to tracks.npz (toolchain.store): a 64-trial evaluation stays small
+        "per_trial": [
+            {k: v for k, v in r.as_dict().items() if k != "track_xy"} for r in run.results
+        ],
         "command": command,
         "provenance": provenance(
             seed_base=seeds[0],  # the first seed is the base (None: the standard seeds)
@@ -174,6 +178,7 @@ def write_job(
         )
         ascent.plot_histograms([doc], out / "waypoints.png")
     (out / "results.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_tracks(out, seeds, [r.track_xy for r in run.results])
     title = f"{name} on {w.system}/{w.terrain} ({task})"
     plot_tracks(run.results, run.paths, out / "tracks.png", title)
     return row, doc

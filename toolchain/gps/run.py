@@ -31,6 +31,7 @@ from sim.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
 from toolchain import runs
 from toolchain.gps.train import GpsConfig
 from toolchain.pool import WorldSpec
+from toolchain.store import resolve
 
 RUN_FORMAT_VERSION = 1
 
@@ -296,7 +297,9 @@ def train_run(
         cfg_path.write_text(config_text)
         metrics_path.unlink(missing_ok=True)
         if exp.gps.init_checkpoint:  # fine-tuning: another run's network, this run's iterations
-            net = for_layout(load_init(Path(exp.gps.init_checkpoint)), exp.gps.observation_layout)
+            net = for_layout(
+                load_init(resolve(exp.gps.init_checkpoint)), exp.gps.observation_layout
+            )
     metrics = (
         [json.loads(x) for x in metrics_path.read_text().splitlines()]
         if metrics_path.exists()

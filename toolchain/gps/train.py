@@ -8,7 +8,6 @@ import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,6 +22,7 @@ from toolchain.gps.reduce import SUBSPACES, Samples, ground_of, reduce_rollouts
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.rollout import NOISE_AMPLITUDE_B, Rollout, collect
 from toolchain.seeds import training_rollout
+from toolchain.store import resolve
 
 B = BAR_LENGTH_M
 
@@ -37,7 +37,8 @@ class GpsConfig:
     epochs: Count = 40
     seed: NonNegInt = 0
     initial_shape_b: Positive = 0.55
-    init_quickstep: str = ""  # QuickStep JSON to start from (the first rollouts), else the constant
+    # the first rollouts' QuickStep shape (quickstep:NAME or a JSON path), else the constant
+    init_quickstep: str = ""
     max_points: NonNegInt | None = 1500  # C-step start points per iteration (0 or None: all)
     lr: Positive = 1e-3
     neighbor_tri: bool = False  # NeighborTri duplication too (Sec. 5.3, Eq. 14)
@@ -51,8 +52,8 @@ class GpsConfig:
     # ``onboard_bundle``); the C-step always uses the true state
     rollout_sensing: str = "true"
     onboard_bundle: str = "models/gps-sync-flat-normal"
-    # start from another run's network (its checkpoint.pt, or one iteration's policy-NNN.onnx)
-    # instead of QuickStep's rollouts
+    # start from another run's network instead of QuickStep's rollouts: run:ID (its checkpoint.pt),
+    # run:ID@N (iteration N's policy-NNN.onnx) or a path (toolchain.store)
     init_checkpoint: str = ""
     # a trust region on the S-step in weight space: the new weights are
     # old + s_step_blend (trained - old); 1 keeps the trained network (issue 16: the Fast policies
@@ -275,7 +276,7 @@ def iteration(
         # reduced in Eq. 10 frames and must match the frames the rollouts used
         spec = (
             "quickstep" if cfg.observation_layout == 1 else f"quickstep-v{cfg.observation_layout}",
-            np.asarray(json.loads(Path(cfg.init_quickstep).read_text())["u_bar_b"])
+            np.asarray(json.loads(resolve(cfg.init_quickstep).read_text())["u_bar_b"])
             if cfg.init_quickstep
             else np.full(24, cfg.initial_shape_b),
         )

@@ -1,0 +1,66 @@
+"""``toolchain results``: the results index as tables, two evaluations compared, and the check
+that committed results still hold (``toolchain.index``, ``toolchain.check``, ``toolchain.page``;
+``docs/results.md``)."""
+
+from __future__ import annotations
+
+import argparse
+
+from onboard import cli
+from toolchain import check, index, page
+from toolchain.store import RESULTS
+
+
+def _rows(a: argparse.Namespace) -> list[index.Row]:
+    return index.select(index.build(), a.text, a.terrain, a.system, a.status, a.seeds)
+
+
+def run(a: argparse.Namespace) -> int:
+    if a.compare:
+        try:
+            print(index.compare(*a.compare))
+        except FileNotFoundError as err:
+            raise cli.UsageError(str(err)) from err
+        return 0
+    if a.action == "list":
+        rows = _rows(a)
+        print(index.format_table(rows))
+        print(f"{len(rows)} rows")
+        return 0
+    if a.action == "index":
+        path = index.write(index.build())
+        print(f"results: wrote {path}")
+        return 0
+    if a.action == "page":
+        path = page.write(index.build())
+        print(f"results: wrote {path}")
+        return 0
+    return _check(a)
+
+
+def _check(a: argparse.Namespace) -> int:
+    from onboard.registry import load_registry
+
+    jobs: list[tuple[str, str | None]]
+    if a.bundles:
+        reg = load_registry()
+        jobs = [(e.row, name) for name, e in reg.items() if not a.text or a.text in name]
+    else:
+        jobs = [(r.id, None) for r in _rows(a)]
+    if not jobs:
+        raise cli.UsageError("results check: no row matches")
+    counts: dict[str, int] = {}
+    for k, (id_, bundle) in enumerate(jobs, 1):
+        o = check.check(id_, a.trials, a.seconds, bundle, workers=a.workers)
+        counts[o.status] = counts.get(o.status, 0) + 1
+        label = f"{bundle} on {id_}" if bundle else id_
+        print(f"[{k}/{len(jobs)}] {label}: {o.status} ({o.note}; {o.wall_s:.0f} s)", flush=True)
+        if not a.no_record:
+            check.record(o)
+    if not a.no_record and not a.bundles:
+        index.write(index.build())
+    print("check: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())))
+    return 0 if set(counts) <= {"reproduced"} else 1
+
+
+__all__ = ["run", "RESULTS"]
