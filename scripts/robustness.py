@@ -24,8 +24,9 @@ from typing import Any
 
 from onboard import cli
 from onboard.provenance import provenance
+from toolchain.store import RESULTS
 
-DEFAULT_OUT = Path("results/robustness")
+DEFAULT_OUT = RESULTS / "robustness"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -179,9 +180,14 @@ def merge(dirs: list[Path], out: Path) -> int:
 
 
 def _merge_main(args: list[str]) -> int:
-    """``python scripts/robustness.py merge DIR DIR ... --out OUT``."""
+    """``python scripts/robustness.py merge DIR DIR ... --out OUT``; a DIR is a folder, or the id of
+    a committed run in the results store (``robustness/NAME``)."""
     m = cli.ArgumentParser(prog="python scripts/robustness.py merge", description=merge.__doc__)
-    m.add_argument("dirs", type=cli.existing_dir, nargs="+")
+    m.add_argument(
+        "dirs",
+        type=lambda t: cli.existing_dir(t if Path(t).is_dir() else str(RESULTS / t)),
+        nargs="+",
+    )
     m.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ma = m.parse_args(args)
     return merge([Path(d) for d in ma.dirs], ma.out)

@@ -20,7 +20,6 @@ import logging
 import math
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -29,6 +28,7 @@ from toolchain import backend
 from toolchain.backend import BackendConfig
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.seeds import TRAINING
+from toolchain.store import quickstep_file
 
 ROUGH_RATE = 0.60  # Rough's control steps/s relative to Flat's (results/sim/README.md)
 
@@ -36,7 +36,7 @@ ROUGH_RATE = 0.60  # Rough's control steps/s relative to Flat's (results/sim/REA
 def _batch(workers: int, rollouts: int, steps: int) -> float:
     from toolchain.gps.train import _collect
 
-    u = np.asarray(json.loads(Path("results/quickstep/normal.json").read_text())["u_bar_b"])
+    u = np.asarray(json.loads(quickstep_file("normal").read_text())["u_bar_b"])
     spec = ("quickstep", u)
     seeds = [TRAINING + i for i in range(rollouts)]
     t0 = time.perf_counter()

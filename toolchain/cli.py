@@ -27,10 +27,13 @@ from toolchain.runs import run_policy
 log = logging.getLogger("toolchain")
 
 
+_ARGV: list[str] = []  # the arguments `main` runs (sys.argv's, or the ones it was called with)
+
+
 def _command_line() -> str:
     """The command as typed, for the records a command writes; quoted where an argument needs it
     (a ``--name`` with spaces), so the line runs again as it reads."""
-    return "python -m toolchain " + shlex.join(sys.argv[1:])
+    return "python -m toolchain " + shlex.join(_ARGV)
 
 
 def _cmd_quickstep(a: argparse.Namespace) -> int:
@@ -382,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
     from toolchain.cli_args import backend_from_args
 
     p = build_parser(HANDLERS)
+    _ARGV[:] = sys.argv[1:] if argv is None else argv
     a = p.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if a.verbose else logging.INFO,

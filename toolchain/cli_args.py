@@ -186,7 +186,7 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
         type=SEED,
         default=None,
         help="trial i resets with seed BASE + i (default 1,000,000: the seeds every result in "
-        "results/ uses; pick another base for a validation set)",
+        "reported result uses; pick another base for a validation set)",
     )
     e.add_argument(
         "--policy",

@@ -5,6 +5,7 @@ import pytest
 
 from sim.hil import run_hil
 from sim.technician import perturbed_robot, run_wizard
+from tests import shipped as fixtures
 
 
 @pytest.mark.slow
@@ -33,7 +34,6 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
     classifier fails on it, the wizard's retrained one does not (held-out rollouts of the
     QuickStep controller, the knn CLI's held-out seeds); with spools and motors perturbed too,
     the unchanged service with the wizard's file and bundle rolls like the unperturbed robot."""
-    import json
 
     import numpy as np
 
@@ -46,7 +46,7 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
     mounts = perturbed_imus(7)
     rc, tech = run_wizard(tmp_path / "w", spools, tau, repeats=4, faces=20, mount_error=mounts)
     assert rc == 0, "\n".join(tech.transcript)[-2000:]
-    u = np.asarray(json.loads(open("results/quickstep/normal.json").read())["u_bar_b"])
+    u = fixtures.quickstep_shape()
     spec = WorldSpec(imu_mount_seed=7, imu_clocking_deg=180.0, imu_tilt_deg=3.0)
     x, y = knn.collect_samples(spec, u, list(range(3_000_000, 3_000_016)), 600)
     shipped = float(np.mean(load_bundle("models/quickstep-flat-normal").classify(x) == y))

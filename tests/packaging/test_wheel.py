@@ -40,7 +40,7 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     assert files.returncode == 0, files.stderr
     src = tmp / "src"
     for name in filter(None, files.stdout.split("\0")):
-        if (ROOT / name).is_file() and not name.startswith(("results/", "tests/")):
+        if (ROOT / name).is_file() and name.split("/")[0] not in ("results", "tests"):
             (src / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / name, src / name)
     build = _run(

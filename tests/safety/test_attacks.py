@@ -24,6 +24,7 @@ import pytest
 from onboard.bus import codec
 from onboard.bus.tcphub import Hub, TcpHubBus
 from onboard.config import parse_config
+from tests import shipped
 from tests.safety.rig import BUNDLE, MOTOR_FRAMES, B, Rig, motor_velocities, nominal_encoders
 
 LO_M, HI_M = 0.25 * B, 0.75 * B
@@ -618,7 +619,7 @@ CLI_CASES = [
         [
             "eval",
             "--quickstep",
-            "results/quickstep/normal.json",
+            shipped.quickstep_json(),
             "--trials",
             "0",
             "--out",
@@ -630,7 +631,7 @@ CLI_CASES = [
         [
             "eval",
             "--quickstep",
-            "results/quickstep/normal.json",
+            shipped.quickstep_json(),
             "--seconds",
             "-1",
             "--out",
@@ -642,7 +643,7 @@ CLI_CASES = [
         [
             "eval",
             "--quickstep",
-            "results/quickstep/normal.json",
+            shipped.quickstep_json(),
             "--system",
             "bogus",
             "--trials",
@@ -690,7 +691,7 @@ CLI_CASES = [
         [
             "eval",
             "--quickstep",
-            "results/quickstep/normal.json",
+            shipped.quickstep_json(),
             "--seconds",
             "1e12",
             "--trials",

@@ -19,7 +19,7 @@ from tests.safety.rig import Rig, hil, record_services, telemetry_ticks
 
 PERIOD_S = 0.02
 # the largest spool speed the service commands in normal running: 23.0 rad/s over a 30 s HIL run
-# with the shipped QuickStep bundle, Normal system (14.1 in its first 5 s; results/safety)
+# with the shipped QuickStep bundle, Normal system (14.1 in its first 5 s; the safety log)
 PEAK_RAD_S = 23.0
 
 

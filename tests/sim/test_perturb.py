@@ -11,6 +11,7 @@ from sim import perturb as pt
 from sim.episode import Episode
 from sim.errors import ConfigError
 from sim.perturb import NOMINAL, Perturbation, parse_pair
+from tests import shipped
 from toolchain.pool import WorldSpec
 
 SEED = 5
@@ -179,7 +180,7 @@ def test_can_drop_at_its_nominal_size_loses_some_ticks_only():
 
 # --- toolchain eval --perturb ------------------------------------------------------------------
 
-EVAL = ["eval", "--quickstep", "results/quickstep/normal.json", "--trials", "1", "--seconds", "1"]
+EVAL = ["eval", "--quickstep", shipped.quickstep_json(), "--trials", "1", "--seconds", "1"]
 
 
 def test_eval_help_lists_the_perturbations(capsys):

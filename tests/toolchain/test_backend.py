@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests import shipped
 from toolchain.backend import BackendConfig, from_env
 
 TINY = (
@@ -41,7 +42,7 @@ def test_without_the_extra_training_and_evaluation_import_no_ray(tmp_path):
     code = (
         "import sys; sys.modules['ray'] = None\n"
         "from toolchain.cli import main\n"
-        f"assert main(['eval', '--quickstep', 'results/quickstep/normal.json', '--trials', '2',"
+        f"assert main(['eval', '--quickstep', {shipped.quickstep_json()!r}, '--trials', '2',"
         f" '--seconds', '1', '--workers', '2', '--no-progress', '--out', r'{tmp_path / 'e'}']) == 0\n"
         f"open(r'{tmp_path / 'c.toml'}', 'w').write({TINY!r})\n"
         f"assert main(['train', '--config', r'{tmp_path / 'c.toml'}', '--out',"
@@ -135,7 +136,7 @@ def test_a_two_node_local_cluster_trains_and_evaluates_as_the_local_pool(tmp_pat
     env = dict(os.environ, RAY_TMPDIR=short)
     cfg = tmp_path / "c.toml"
     cfg.write_text(TINY)
-    evaluate = ["eval", "--quickstep", "results/quickstep/normal.json", "--trials", "3",
+    evaluate = ["eval", "--quickstep", shipped.quickstep_json(), "--trials", "3",
                 "--seconds", "4", "--no-progress"]  # fmt: skip
     py = [sys.executable, "-m", "toolchain"]
     try:

@@ -3,6 +3,7 @@ import pytest
 
 from onboard.robot import select
 from onboard.robot.remap import reduce_cables
+from tests import shipped
 from toolchain.controllers import quickstep
 from toolchain.evaluate import run_trial, summarise
 from toolchain.pool import WorldSpec, run_parallel
@@ -53,10 +54,9 @@ def _spec_trial(ep, spec, seed, seconds):
 def test_the_shipped_steering_rule_beats_eq10_on_the_shipped_shape():
     # validation seeds (toolchain.steer), not the evaluation's; 8 x 40 s. Measured when written:
     # steered 11.8 cm/s toward the waypoint and 4.75 hits per trial, Eq. 10 7.9 cm/s and 2.4
-    import json
 
     bundle = "models/quickstep-flat-normal"
-    shape = np.asarray(json.loads(open("results/quickstep/normal.json").read())["u_bar_b"])
+    shape = shipped.quickstep_shape()
     steered_spec, eq10_spec = ("bundle", bundle), ("quickstep", shape)
     seeds = [4_000_000 + i for i in range(8)]
     args = [(spec, s, 40.0) for spec in (steered_spec, eq10_spec) for s in seeds]
@@ -69,11 +69,11 @@ def test_the_shipped_steering_rule_beats_eq10_on_the_shipped_shape():
 
 def test_the_trained_normal_policy_beats_the_steered_quickstep():
     """Issue 16's regression test: the committed GPS-SyNC Flat/Normal policy
-    (``results/train/gps-flat-normal-p2/policy.onnx``; 23.7 hits in 64 x 100 s) against the
+    (the ``gps-sync-flat-normal`` bundle's, run gps-flat-normal-p2; 23.7 hits in 64 x 100 s) against the
     shipped, steered QuickStep (10.7), on validation seeds, 6 x 40 s each. Measured when written
     (2026-12-15): 8.67 hits, 0.0 misses against QuickStep's 5.0 hits, 1.17 misses; the floors
     (1.5x QuickStep's hits, at least 7) fail for a policy no better than the shipped one."""
-    policy = open("results/train/gps-flat-normal-p2/policy.onnx", "rb").read()
+    policy = shipped.policy().read_bytes()
     seeds = [4_000_000 + i for i in range(6)]
     specs = (("onnx", policy), ("bundle", "models/quickstep-flat-normal"))
     args = [(spec, s, 40.0) for spec in specs for s in seeds]
@@ -100,9 +100,9 @@ def test_lambda_lambda_visits_tell_a_flicker_from_a_traverse():
 
 def test_the_steered_quickstep_lambda_lambda_transitions_are_traverses_not_flicker():
     """Issue 16: the paper's QuickStep has no Lambda->Lambda transitions by construction; ours has
-    6 % (results/README.md). Measured when written (4 validation trials x 40 s): 2 of 56
+    6 % (the decision log). Measured when written (4 validation trials x 40 s): 2 of 56
     transitions were Lambda->Lambda, entering a Lambda face for 16 and 22 control steps; none a
-    flicker (the 64-trial numbers are in results/ablation/README.md)."""
+    flicker (the 64-trial numbers are in the ablation log)."""
     args = [(("bundle", "models/quickstep-flat-normal"), 4_000_000 + i, 40.0) for i in range(4)]
     res = list(run_parallel(WorldSpec(), _spec_trial, args))
     s = summarise(res)

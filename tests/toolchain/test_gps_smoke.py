@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from tests import shipped
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.train import GpsConfig, iteration
 from toolchain.pool import WorldSpec
@@ -47,9 +48,9 @@ iterations = 2
 rollouts = 16
 steps = 150
 epochs = 40
-init_quickstep = "results/quickstep/normal.json"
+init_quickstep = "{QS}"
 max_points = 600
-"""
+""".replace("{QS}", shipped.quickstep_json())
 
 
 def test_two_small_iterations_improve_under_the_local_models_within_the_kl_step(tmp_path):
@@ -62,7 +63,7 @@ def test_two_small_iterations_improve_under_the_local_models_within_the_kl_step(
     reliably: 0.668 -> 0.654 with the libraries of 2026-12-12, 0.668 -> 0.676 with those of
     2026-12-16 (scikit-learn 1.9.1, numpy 2.4.6) on the same seeds. That the trained policies
     roll better than QuickStep is asserted on the shipped policies
-    (test_controllers_evaluate.py) and measured in results/train/."""
+    (test_controllers_evaluate.py) and measured in the training runs of the results store."""
     from toolchain.gps.run import train_run
 
     m = train_run(SMOKE, tmp_path / "run", progress=False)

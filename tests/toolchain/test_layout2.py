@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from onboard.bundle import policy_layout, run_onnx
+from tests import shipped
 from toolchain.controllers import from_spec
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.policy_net import PolicyNet, export_onnx
@@ -119,8 +120,8 @@ def test_layout_3_is_the_c_steps_bottom3_state():
         assert np.allclose(y3[45:], x, atol=1e-5)
 
 
-@pytest.mark.parametrize("run", ["rough44-tilt", "rough44-privileged"])
-def test_render_drives_a_layout_2_or_3_policy_as_the_toolchain_does(run):
+@pytest.mark.parametrize("layout", [2, 3])
+def test_render_drives_a_layout_2_or_3_policy_as_the_toolchain_does(layout):
     """``sim.render --policy`` builds the layout the policy reads, step for step what an
     evaluation rollout (``from_spec(("onnx", ...))``) does."""
     import argparse
@@ -131,9 +132,9 @@ def test_render_drives_a_layout_2_or_3_policy_as_the_toolchain_does(run):
     from sim.params import SimConfig
     from sim.render import _driver, record
 
-    path = Path(__file__).resolve().parents[2] / "results" / "train" / run / "policy-005.onnx"
+    path = Path(shipped.layout_policy(layout))
     blob = path.read_bytes()
-    assert policy_layout(blob) == (2 if run.endswith("tilt") else 3)
+    assert policy_layout(blob) == layout
     tracks = []
     for how in ("render", "toolchain"):
         ep = Episode(SimConfig(), T.make("flat", seed=3))

@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 
+from tests import shipped
+
 
 def _script():
     spec = importlib.util.spec_from_file_location("observability", "scripts/observability.py")
@@ -40,7 +42,7 @@ def test_the_script_runs_on_a_few_flat_rollouts(tmp_path, capsys):
     rc = obs.main(
         [
             "--config", "configs/ablation/fast-blend.toml",
-            "--policy", "results/train/fast-blend/policy-010.onnx",
+            "--policy", str(shipped.policy()),
             "--rollouts", "5", "--steps", "30", "--workers", "1", "--out", str(tmp_path),
         ]
     )  # fmt: skip
@@ -59,7 +61,7 @@ def test_a_config_on_onboard_sensing_is_one_clear_line(capsys):
         obs.main(
             [
                 "--config", "configs/gps-flat-normal-onboard.toml",
-                "--policy", "results/train/fast-blend/policy-010.onnx",
+                "--policy", str(shipped.policy()),
             ]
         )  # fmt: skip
     assert stop.value.code == 2 and "true-state" in capsys.readouterr().err

@@ -9,6 +9,7 @@ from onboard.bundle import load_bundle
 from onboard.control import PolicyStep
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
+from tests import shipped
 from toolchain.controllers import from_spec
 from toolchain.evaluate import run_trial
 from toolchain.onboard_eval import OnboardSensingController
@@ -68,7 +69,7 @@ def test_onboard_sensing_needs_a_bundle(tmp_path, capsys):
     from toolchain.cli import main
 
     code = main(
-        ["eval", "--quickstep", "results/quickstep/normal.json", "--onboard-sensing", "--trials", "1",
+        ["eval", "--quickstep", shipped.quickstep_json(), "--onboard-sensing", "--trials", "1",
          "--seconds", "1", "--out", str(tmp_path / "x")]
     )  # fmt: skip
     assert code == 2
@@ -164,7 +165,7 @@ def test_the_shipped_bundle_on_onboard_sensing_beats_quickstep_with_its_own_clas
     from toolchain.pool import run_parallel
 
     old = tmp_path / "p2-quickstep-knn"
-    argv = ["bundle", "--run", "results/train/gps-flat-normal-p2", "--classifier"]
+    argv = ["bundle", "--policy", str(shipped.policy()), "--classifier"]
     assert main([*argv, "models/quickstep-flat-normal/classifier.onnx", "--out", str(old)]) == 0
     seeds = [4_000_000 + i for i in range(4)]
     bundles = (BUNDLE, str(old), "models/quickstep-flat-normal")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sim.errors import ConfigError
+from tests import shipped
 from toolchain.pool import WorldSpec
 from toolchain.realise import CONTROLLERS, main
 
@@ -14,7 +15,7 @@ def test_a_restored_state_replays_the_recorded_actions_exactly_and_every_control
     rc = main(
         [
             "--config", "configs/ablation/fast-blend.toml",
-            "--policy", "results/train/fast-blend/policy-010.onnx",
+            "--policy", str(shipped.policy()),
             "--rollouts", "3", "--steps", "30", "--points", "4", "--workers", "1",
             "--step-kl", "3", "1", "--components", "4", "1", "--s-step", "--out", str(tmp_path),
         ]
@@ -45,7 +46,7 @@ def test_each_t_sub_is_a_c_step_over_its_own_sub_trajectories(tmp_path):
     rc = main(
         [
             "--config", "configs/ablation/fast-blend.toml",
-            "--policy", "results/train/fast-blend/policy-010.onnx",
+            "--policy", str(shipped.policy()),
             "--rollouts", "3", "--steps", "30", "--points", "4", "--workers", "1",
             "--t-sub", "10", "4", "--out", str(tmp_path),
         ]
@@ -73,11 +74,11 @@ def test_restore_refuses_a_snapshot_of_the_wrong_size():
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--config", "nope.toml", "--policy", "results/train/fast-blend/policy-010.onnx"], "no such file"),
-        (["--config", "configs/gps-flat-normal-onboard.toml", "--policy", "results/train/fast-blend/policy-010.onnx"], "true-state"),
-        (["--config", "configs/ablation/fast-blend.toml", "--policy", "results/train/fast-blend/policy-010.onnx", "--points", "0"], "--points: must be in [1, 1e+06]"),
-        (["--config", "configs/ablation/rough44-tilt.toml", "--policy", "results/train/rough44-tilt/policy-005.onnx"], "observation layout 1 runs only"),
-        (["--config", "configs/ablation/fast-blend.toml", "--policy", "results/train/fast-blend/policy-010.onnx", "--t-sub", "0"], "--t-sub"),
+        (["--config", "nope.toml", "--policy", str(shipped.policy())], "no such file"),
+        (["--config", "configs/gps-flat-normal-onboard.toml", "--policy", str(shipped.policy())], "true-state"),
+        (["--config", "configs/ablation/fast-blend.toml", "--policy", str(shipped.policy()), "--points", "0"], "--points: must be in [1, 1e+06]"),
+        (["--config", "configs/ablation/rough44-tilt.toml", "--policy", shipped.layout_policy(2)], "observation layout 1 runs only"),
+        (["--config", "configs/ablation/fast-blend.toml", "--policy", str(shipped.policy()), "--t-sub", "0"], "--t-sub"),
     ],
 )  # fmt: skip
 def test_bad_arguments_are_one_clear_line(args, message, capsys):
@@ -92,7 +93,7 @@ def test_a_ground_aware_c_step_runs_on_rough(tmp_path):
     rc = main(
         [
             "--config", "configs/ablation/rough44-fast.toml",
-            "--policy", "results/train/rough44-fast/policy-005.onnx",
+            "--policy", str(shipped.policy()),
             "--rollouts", "2", "--steps", "25", "--points", "3", "--workers", "1",
             "--subspace", "bottom3+ground", "--t-sub", "5", "--out", str(tmp_path),
         ]

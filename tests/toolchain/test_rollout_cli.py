@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from tests import shipped
 from toolchain.cli import main
 from toolchain.controllers import from_spec, quickstep
 from toolchain.pool import WorldSpec
@@ -379,11 +380,11 @@ def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
     # the rows differ from QuickStep's on the same seeds: they are the policy's own
     spec = ("bundle", "models/gps-sync-flat-normal")
     x_p, _ = knn.collect_samples(WorldSpec(), None, [2_000_000], 20, 1, controller=spec)
-    u = np.asarray(json.loads(open("results/quickstep/normal.json").read())["u_bar_b"])
+    u = shipped.quickstep_shape()
     x_q, _ = knn.collect_samples(WorldSpec(), u, [2_000_000], 20, 1)
     assert x_p.shape == x_q.shape and not np.allclose(x_p, x_q)
     with pytest.raises(SystemExit):
-        main([*argv, "--quickstep", "results/quickstep/normal.json", "--out", str(out)])
+        main([*argv, "--quickstep", shipped.quickstep_json(), "--out", str(out)])
     assert "not allowed with" in capsys.readouterr().err
 
 
@@ -401,7 +402,7 @@ def test_ctrl_c_on_eval_keeps_the_finished_trials_without_worker_tracebacks(tmp_
     out = tmp_path / "eval"
     proc = subprocess.Popen(
         [sys.executable, "-m", "toolchain", "eval", "--quickstep",
-         "results/quickstep/normal-steered.json", "--trials", "40", "--seconds", "20",
+         shipped.quickstep_json(steered=True), "--trials", "40", "--seconds", "20",
          "--workers", "2", "--out", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
         # Ctrl-C as in a terminal, also when this suite runs as a background job (a shell

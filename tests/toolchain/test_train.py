@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from tests import shipped
 from toolchain.gps.run import parse_experiment
 
 TINY = """
@@ -20,14 +21,14 @@ rollouts = 4
 steps = 60
 epochs = 5
 workers = 1
-init_quickstep = "results/quickstep/normal.json"
+init_quickstep = "{QS}"
 max_points = 60
 
 [cstep]
 t_sub = 5
 components = 2
 min_class_points = 30
-"""
+""".replace("{QS}", shipped.quickstep_json())
 
 
 def test_config_errors_name_the_key():

@@ -257,9 +257,25 @@ def plot_curve(metrics: list[dict[str, float]], out: Path, title: str) -> None:
 
 
 def _without_iterations(text: str) -> dict[str, Any]:
+    """A config as resuming compares it: parsed, without ``iterations``, and with its starting
+    points as the files they name (``run:ID@N`` and the path it stands for are the same start)."""
     doc = tomllib.loads(text)
     doc.pop("iterations", None)
-    return doc
+    return _starts_resolved(doc)
+
+
+def _starts_resolved(doc: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            v = _starts_resolved(v)
+        elif k in ("init_checkpoint", "init_quickstep") and isinstance(v, str) and v:
+            try:
+                v = str(resolve(v).resolve())
+            except ValueError:  # a start that is gone: compared as written
+                pass
+        out[k] = v
+    return out
 
 
 def train_run(

@@ -1,0 +1,138 @@
+"""The results store, index and check (``toolchain.store``, ``.index``, ``.check``) on a store of
+their own, built here from short evaluations; and the quick check of every registry bundle
+against its committed row (the full check over the index: ``python -m toolchain results check``)."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from tests import shipped
+from toolchain import check, index, store
+from toolchain.cli import main
+
+pytest.importorskip("dartpy")
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    """A store with one 2-trial, 6 s QuickStep evaluation made now."""
+    root = tmp_path_factory.mktemp("store")
+    out = root / "eval" / "qs"
+    argv = ["eval", "--quickstep", shipped.quickstep_json(), "--train-system", "normal",
+            "--trials", "2", "--seconds", "6", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    return root
+
+
+def test_an_evaluation_keeps_its_tracks_compactly_and_records_what_made_it(tiny_store):
+    folder = tiny_store / "eval" / "qs"
+    doc = json.loads((folder / "results.json").read_text())
+    assert all("track_xy" not in t for t in doc["per_trial"])
+    tracks = store.read_tracks(folder)
+    assert len(tracks) == 2 and all(t.shape[1] == 2 and len(t) > 5 for t in tracks)
+    assert set(doc["provenance"]["fingerprint"]) == {"sim", "terrain", "start", "task"}
+    # an evaluation written before tracks.npz: the track from results.json
+    old = tiny_store / "old"
+    old.mkdir()
+    doc2 = {**doc, "per_trial": [{**t, "track_xy": tr.tolist()} for t, tr in zip(doc["per_trial"], tracks, strict=True)]}  # fmt: skip
+    (old / "results.json").write_text(json.dumps(doc2))
+    for a, b in zip(store.read_tracks(old), tracks, strict=True):
+        assert np.allclose(a, b)
+
+
+def test_the_store_resolves_run_and_quickstep_names_and_says_what_is_missing(tmp_path):
+    run = tmp_path / "train" / "r1"
+    run.mkdir(parents=True)
+    (run / "checkpoint.pt").write_bytes(b"x")
+    (run / "policy-007.onnx").write_bytes(b"x")
+    (tmp_path / "quickstep").mkdir()
+    (tmp_path / "quickstep" / "n.json").write_text("{}")
+    assert store.resolve("run:r1", tmp_path) == run / "checkpoint.pt"
+    assert store.resolve("run:r1@7", tmp_path) == run / "policy-007.onnx"
+    assert store.resolve("quickstep:n", tmp_path) == tmp_path / "quickstep" / "n.json"
+    assert store.resolve("some/file.onnx", tmp_path).as_posix() == "some/file.onnx"
+    for ref, why in [("run:r1@8", "does not exist"), ("run:../x", "use letters"),
+                     ("run:r1@x", "run:ID@ITERATION"), ("quickstep:m", "does not exist")]:  # fmt: skip
+        with pytest.raises(store.StoreError, match=why):
+            store.resolve(ref, tmp_path)
+    assert store.cli_path("r1", "run", tmp_path) == run
+
+
+def test_the_index_has_a_row_per_evaluation_whose_status_comes_from_its_check(tiny_store, tmp_path):
+    root = tmp_path / "s"
+    shutil.copytree(tiny_store, root)
+    (row,) = [r for r in index.build(root) if r.id == "eval/qs"]
+    assert (row.status, row.train_test, row.terrain, row.trials) == (
+        "unchecked",
+        "normal→normal",
+        "flat",
+        2,
+    )
+    assert row.seeds == "standard 1000000+2" and row.commit and row.command.startswith("python -m")
+    o = check.check("eval/qs", results=root)
+    assert o.status == "reproduced", o.note
+    check.record(o, root)
+    index.write(index.build(root), root)
+    (row,) = [r for r in index.read(root) if r.id == "eval/qs"]
+    assert row.status == "reproduced" and "same fingerprint" in row.note
+    assert index.select(index.read(root), terrain="rough") == []
+    assert "eval/qs" in index.format_table(index.read(root))
+    # a regenerated results.json is unchecked until it is checked again
+    f = root / "eval" / "qs" / "results.json"
+    f.write_text(f.read_text() + " ")
+    assert [r.status for r in index.build(root) if r.id == "eval/qs"] == ["unchecked"]
+
+
+def test_the_check_finds_a_changed_trial_and_a_command_that_no_longer_runs(tiny_store, tmp_path):
+    root = tmp_path / "s"
+    shutil.copytree(tiny_store, root)
+    f = root / "eval" / "qs" / "results.json"
+    doc = json.loads(f.read_text())
+    doc["per_trial"][1]["hits"] += 3
+    f.write_text(json.dumps(doc))
+    o = check.check("eval/qs", results=root)
+    assert o.status == "stale" and f"seed {doc['seeds'][1]}: hits" in o.note, o.note
+    # the quick check compares tracks, so the changed hit count goes unseen; a moved track not
+    tr = store.read_tracks(root / "eval" / "qs")
+    assert check.check("eval/qs", seconds=3, results=root).status == "reproduced"
+    tr[0][3:] += 0.05
+    store.write_tracks(root / "eval" / "qs", doc["seeds"], tr)
+    o = check.check("eval/qs", seconds=3, results=root)
+    assert o.status == "stale" and "from point 3" in o.note, o.note
+    doc["command"] = doc["command"].replace("--quickstep", "--quickstep-file")
+    f.write_text(json.dumps(doc))
+    o = check.check("eval/qs", results=root)
+    assert o.status == "cannot-run" and "unrecognized arguments" in o.note, o.note
+
+
+def test_compare_pairs_two_evaluations_on_their_shared_seeds(tiny_store, tmp_path):
+    root = tmp_path / "s"
+    shutil.copytree(tiny_store, root / "eval" / "b", dirs_exist_ok=True)
+    shutil.copytree(tiny_store / "eval" / "qs", root / "eval" / "a")
+    shutil.copytree(tiny_store / "eval" / "qs", root / "eval" / "c")
+    f = root / "eval" / "c" / "results.json"
+    doc = json.loads(f.read_text())
+    doc["per_trial"][0]["hits"] += 2
+    doc["summary"]["hits"]["mean"] += 1.0
+    f.write_text(json.dumps(doc))
+    text = index.compare("eval/a", "eval/c", root)
+    assert (
+        "paired on 2 shared seeds: 1 with the same hits and misses, mean hit difference +1.00"
+        in text
+    )
+    assert "Δ +1.00" in text
+    with pytest.raises(FileNotFoundError, match="no evaluation"):
+        index.compare("eval/a", "eval/zz", root)
+
+
+@pytest.mark.parametrize("name", sorted(shipped.load_registry_names()))
+def test_every_registry_bundle_reproduces_the_start_of_its_row(name):
+    """``toolchain eval --bundle NAME`` on the first trial of its registry row, 10 s, against the
+    committed track (the full check, 8 trials × the row's length: ``results check --bundles``)."""
+    from onboard.registry import load_registry
+
+    e = load_registry(shipped.MODELS / "registry.toml")[name]
+    o = check.check(e.row, trials=1, seconds=10, bundle=str(shipped.bundle(name)))
+    assert o.status == "reproduced", o.note
