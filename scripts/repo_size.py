@@ -15,6 +15,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("results", "models")
+# the artifact budget (docs/results.md): what one new evaluation folder / training run may add
+BUDGETS = {"eval": 300 * 1024, "train": 3 * 2**20}
 
 
 def _git(*args: str) -> str:
@@ -35,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--list", action="store_true", help="list the files the tree would add")
     a = p.parse_args(argv)
+    over = 0
     for folder in FOLDERS:
         tracked = [x for x in _git("ls-files", "--", folder).splitlines() if x]
         status = _git("status", "--porcelain", "--untracked-files=all", "--", folder)
@@ -46,11 +49,33 @@ def main(argv: list[str] | None = None) -> int:
         if a.list:
             for f in sorted(adds, key=lambda f: -_size([f])):
                 print(f"  {_mib(_size([f])):>10}  {f}")
+        over += _over_budget(adds) if folder == "results" else 0
     git_dir = Path(_git("rev-parse", "--git-dir").strip())
     git_dir = git_dir if git_dir.is_absolute() else ROOT / git_dir
     total = sum(f.stat().st_size for f in git_dir.rglob("*") if f.is_file())
     print(f".git: {_mib(total)}")
-    return 0
+    return 1 if over else 0
+
+
+def _over_budget(adds: list[str]) -> int:
+    """Print the new evaluation folders and training runs over their budget; how many."""
+    groups: dict[tuple[str, str], list[str]] = {}
+    for f in adds:
+        parts = Path(f).parts
+        for kind in BUDGETS:
+            if kind in parts[:-1]:
+                i = parts.index(kind)
+                if len(parts) > i + 2:  # a file inside eval/NAME/ or train/NAME/
+                    groups.setdefault((kind, str(Path(*parts[: i + 2]))), []).append(f)
+    over = 0
+    for (kind, folder), files in sorted(groups.items()):
+        size = _size(files)
+        if size > BUDGETS[kind]:
+            over += 1
+            print(
+                f"  over budget: {folder} adds {_mib(size)} (a new {kind} folder: {_mib(BUDGETS[kind])})"
+            )
+    return over
 
 
 if __name__ == "__main__":
