@@ -88,8 +88,12 @@ def _pairs(argv: list[str]) -> list[tuple[str, str | None]]:
         elif a in FLAG_OPTS or i + 1 >= len(argv) or argv[i + 1].startswith("--"):
             out.append((a, None))
         else:
-            out.append((a, argv[i + 1]))
-            i += 1
+            # a value recorded without quotes (an old `--name` with spaces) runs to the next option
+            j = i + 1
+            while j + 1 < len(argv) and not argv[j + 1].startswith("--"):
+                j += 1
+            out.append((a, " ".join(argv[i + 1 : j + 1])))
+            i = j
         i += 1
     return out
 

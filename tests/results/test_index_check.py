@@ -136,3 +136,25 @@ def test_every_registry_bundle_reproduces_the_start_of_its_row(name):
     e = load_registry(shipped.MODELS / "registry.toml")[name]
     o = check.check(e.row, trials=1, seconds=10, bundle=str(shipped.bundle(name)))
     assert o.status == "reproduced", o.note
+
+
+def test_an_old_command_is_read_again_as_it_ran():
+    """Commands recorded before quoting (a ``--name`` with spaces) and with absolute paths of the
+    machine that ran them still give the trials they ran."""
+    notes: list[str] = []
+    cmd = (
+        "python -m toolchain eval --run /some/machine/toolchain/store.py --name Ascent it11 "
+        "--train-system fast --trials 64 --seconds 100 --no-progress --out /elsewhere/x"
+    )
+    argv = check.rerun_argv(cmd, [4_000_000], 2, 10.0, store.ROOT / "o", None, notes)
+    assert argv[:7] == ["eval", "--run", "toolchain/store.py", "--name", "Ascent it11",
+                        "--train-system", "fast"]  # fmt: skip
+    assert argv[7:] == ["--seed-base", "4000000", "--trials", "2", "--seconds", "10",
+                        "--no-progress", "--out", str(store.ROOT / "o")]  # fmt: skip
+    assert notes == ["/some/machine/toolchain/store.py read as toolchain/store.py"]
+    bundled = check.rerun_argv(cmd, [1], 1, 5.0, store.ROOT / "o", "gps-sync-flat-normal", [])
+    assert (
+        "--run" not in bundled and bundled[bundled.index("--bundle") + 1] == "gps-sync-flat-normal"
+    )
+    with pytest.raises(check.CannotRun, match="not a `toolchain eval`"):
+        check.eval_argv("python -m sim.hil --seconds 3")
