@@ -295,5 +295,5 @@ def plot_tracks(
     )  # fmt: skip
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.04, 1, 1))
-    fig.savefig(out, dpi=90)
+    fig.savefig(out, dpi=72)  # a new evaluation folder stays within its budget (docs/results.md)
     plt.close(fig)
