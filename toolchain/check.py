@@ -203,6 +203,8 @@ def check(
             if rc != 0:
                 raise CannotRun(f"exit {rc}: {buf.getvalue().strip().splitlines()[-1:]}")
             new = json.loads((Path(tmp) / RESULTS_JSON).read_text())
+            if new["trials"] < new["trials_asked"]:  # Ctrl-C reached the trials: not a finding
+                raise KeyboardInterrupt
         except CannotRun as err:
             out.note = str(err)
             return _done(out, notes, t0)

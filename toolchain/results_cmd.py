@@ -8,7 +8,6 @@ import argparse
 
 from onboard import cli
 from toolchain import check, index, page
-from toolchain.store import RESULTS
 
 
 def _rows(a: argparse.Namespace) -> list[index.Row]:
@@ -51,7 +50,11 @@ def _check(a: argparse.Namespace) -> int:
         raise cli.UsageError("results check: no row matches")
     counts: dict[str, int] = {}
     for k, (id_, bundle) in enumerate(jobs, 1):
-        o = check.check(id_, a.trials, a.seconds, bundle, workers=a.workers)
+        try:
+            o = check.check(id_, a.trials, a.seconds, bundle, workers=a.workers)
+        except KeyboardInterrupt:  # Ctrl-C: the rows checked so far are recorded, this one not
+            print(f"check: interrupted at row {k} of {len(jobs)}")
+            break
         counts[o.status] = counts.get(o.status, 0) + 1
         label = f"{bundle} on {id_}" if bundle else id_
         print(f"[{k}/{len(jobs)}] {label}: {o.status} ({o.note}; {o.wall_s:.0f} s)", flush=True)
@@ -62,5 +65,3 @@ def _check(a: argparse.Namespace) -> int:
     print("check: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())))
     return 0 if set(counts) <= {"reproduced"} else 1
 
-
-__all__ = ["run", "RESULTS"]
