@@ -158,3 +158,15 @@ def test_an_old_command_is_read_again_as_it_ran():
     )
     with pytest.raises(check.CannotRun, match="not a `toolchain eval`"):
         check.eval_argv("python -m sim.hil --seconds 3")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(shipped.load_registry_names()))
+def test_every_registry_bundle_reproduces_its_row_on_8_trials(name):
+    """The full version: 8 trials of the row's length, trial for trial (``results check
+    --bundles --trials 8``; measured 2026-12-22: all five reproduce)."""
+    from onboard.registry import load_registry
+
+    e = load_registry(shipped.MODELS / "registry.toml")[name]
+    o = check.check(e.row, trials=8, bundle=str(shipped.bundle(name)))
+    assert o.status == "reproduced", o.note

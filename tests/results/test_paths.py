@@ -55,3 +55,22 @@ def test_every_config_start_names_something_the_store_holds():
             if ref:
                 assert ref.startswith(("run:", "quickstep:")), f"{f}: {key} = {ref!r}"
                 assert resolve(ref).is_file(), f"{f}: {ref}"
+
+
+def test_every_committed_run_still_resumes_from_its_config():
+    """A run in the store resumes from the config of its name (``configs/**/ID.toml``): the two
+    are the same experiment as resuming compares them (comments aside, starts by the files
+    they name)."""
+    from toolchain.gps.run import _without_iterations
+    from toolchain.store import RESULTS, TRAIN
+
+    configs = {p.stem: p for p in (ROOT / "configs").rglob("*.toml")}
+    compared = 0
+    for run in sorted((RESULTS / TRAIN).glob("*/config.toml")):
+        cfg = configs.get(run.parent.name)
+        if cfg is not None:
+            compared += 1
+            assert _without_iterations(run.read_text()) == _without_iterations(cfg.read_text()), (
+                f"{run.parent.name}: its config.toml and {cfg.relative_to(ROOT)} differ"
+            )
+    assert compared >= 20
