@@ -91,9 +91,9 @@ def _add_quickstep(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], 
     q.add_argument("--workers", type=WORKERS, default=None, help="default: one per core")
     q.add_argument(
         "--init",
-        type=cli.existing_file,
+        type=quickstep_ref,
         default=None,
-        help="continue from an earlier QuickStep JSON",
+        help="continue from an earlier QuickStep JSON (or a search's name)",
     )
     q.add_argument(
         "--init-std",
@@ -117,7 +117,7 @@ def _add_steer(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]
         "docs/symmetry.md explains the rule.",
     )
     st.add_argument(
-        "--quickstep", type=cli.existing_file, required=True, help="QuickStep JSON to steer"
+        "--quickstep", type=quickstep_ref, required=True, help="QuickStep JSON (or name) to steer"
     )
     st.add_argument(
         "--offsets", type=_floats, default=[-34.0, -26.0, -20.0, 0.0],
@@ -171,7 +171,7 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     from sim.perturb import Perturbation  # light: dataclasses and sim.errors
 
     e = sub.add_parser("eval", help="evaluate a controller with the paper's metrics")
-    e.add_argument("--bundle", type=cli.bundle_dir, help="bundle directory")
+    e.add_argument("--bundle", type=cli.bundle_dir, help="bundle directory or registry name")
     e.add_argument(
         "--quickstep", type=quickstep_ref, help="QuickStep JSON from `quickstep`, or its name"
     )
@@ -287,14 +287,14 @@ def _add_knn(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]])
     src = k.add_mutually_exclusive_group(required=True)
     src.add_argument(
         "--quickstep",
-        type=cli.existing_file,
+        type=quickstep_ref,
         help="QuickStep JSON whose rollouts give the training data",
     )
     src.add_argument(
         "--bundle",
-        type=cli.existing_dir,
-        help="a bundle whose policy's rollouts (true state, exploration noise) give the training "
-        "data: the classifier for that policy's own way of rolling (results/onboard/README.md)",
+        type=cli.bundle_dir,
+        help="a bundle (folder or registry name) whose policy's rollouts (true state, exploration "
+        "noise) give the training data: the classifier for that policy's own way of rolling",
     )
     k.add_argument("--system", type=str.lower, choices=SYSTEM_NAMES, default="normal")
     k.add_argument("--terrain", choices=TERRAINS, default="flat")
