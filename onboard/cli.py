@@ -127,8 +127,9 @@ def output_dir(text: str) -> Path:
 
 def bundle_dir(text: str) -> Path:
     """A ``--bundle`` argument: a directory, or the name of a shipped bundle
-    (``onboard.bundle.resolve_bundle``)."""
-    from onboard.bundle import resolve_bundle, shipped_models_dirs
+    (``onboard.bundle.resolve_bundle``); a directory without a manifest is refused here, before
+    a long job starts."""
+    from onboard.bundle import MANIFEST, resolve_bundle, shipped_models_dirs
 
     p = resolve_bundle(text)
     if not p.is_dir():
@@ -136,6 +137,21 @@ def bundle_dir(text: str) -> Path:
         raise argparse.ArgumentTypeError(
             f"no such bundle directory: {text} (also looked in {where})"
         )
+    if not (p / MANIFEST).is_file():
+        raise argparse.ArgumentTypeError(f"{text} is no bundle: it has no {MANIFEST}")
+    return p
+
+
+def policy_file(text: str) -> Path:
+    """A ``--policy`` argument: an ONNX policy whose input is an observation layout
+    (``onboard.bundle.policy_layout``), checked here rather than in the workers."""
+    from onboard.bundle import policy_layout
+
+    p = existing_file(text)
+    try:
+        policy_layout(p.read_bytes())
+    except (OSError, ValueError) as err:
+        raise argparse.ArgumentTypeError(f"{text}: {err}") from None
     return p
 
 

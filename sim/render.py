@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     who.add_argument(
         "--bundle", type=cli.bundle_dir, help="drive the robot with a bundle's policy (true state)"
     )
-    who.add_argument("--policy", type=cli.existing_file, help="drive it with a policy .onnx")
+    who.add_argument("--policy", type=cli.policy_file, help="drive it with a policy .onnx")
     who.add_argument("--quickstep", type=cli.existing_file, help="drive it with a QuickStep JSON")
     cli.add_stall_kick(p, "with a controller:", "; a bundle's own rule is used without it")
     a = p.parse_args(argv)

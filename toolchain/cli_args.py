@@ -190,7 +190,7 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     )
     e.add_argument(
         "--policy",
-        type=cli.existing_file,
+        type=cli.policy_file,
         action="append",
         help="a policy ONNX file (input y [n, 45], output u [n, 24], with symmetry reduction); "
         "repeat it for one policy whose output is the mean of theirs (an output ensemble across "
@@ -351,7 +351,7 @@ def _add_bundle(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int
     )
     src.add_argument(
         "--policy",
-        type=cli.existing_file,
+        type=cli.policy_file,
         action="append",
         help="a policy ONNX file; repeat it for one policy whose output is the mean of theirs "
         "(an output ensemble across runs); give --train-system and --train-terrain with it",

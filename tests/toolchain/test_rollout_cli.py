@@ -456,3 +456,19 @@ def test_eval_with_a_stall_kick_records_it_and_refuses_it_where_it_cannot_run(tm
             code = exc.code  # type: ignore[assignment]
         err = capsys.readouterr().err.strip()
         assert code == 2 and msg in err and len(err.splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["eval", "--policy", "README.md"], "README.md: not a policy ONNX"),
+        (["bundle", "--policy", "README.md", "--classifier", "README.md", "--out", "x"],
+         "not a policy ONNX"),
+        (["eval", "--bundle", "configs"], "configs is no bundle: it has no manifest.json"),
+    ],
+)  # fmt: skip
+def test_a_file_that_is_no_policy_or_bundle_is_refused_before_any_work(argv, message, capsys):
+    """A wrong file is one line from the argument parser, not a worker's traceback later."""
+    with pytest.raises(SystemExit) as stop:
+        main([*argv, "--out", "/nonexistent/never-written"] if argv[0] == "eval" else argv)
+    assert stop.value.code == 2 and message in capsys.readouterr().err
