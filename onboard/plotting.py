@@ -16,3 +16,17 @@ def pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_compact(fig: Any, path: Any, dpi: int = 72, colors: int = 64) -> None:
+    """Save ``fig`` as a palette PNG of at most ``colors`` colours: a line plot loses nothing a
+    reader sees and takes a fraction of the space (the store's budget, docs/results.md)."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    buf.seek(0)
+    with Image.open(buf) as im:
+        im.convert("RGB").quantize(colors=colors).save(path, format="PNG", optimize=True)

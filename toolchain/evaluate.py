@@ -246,7 +246,7 @@ def plot_tracks(
     results: list[TrialResult], waypoints: list[np.ndarray], out: Any, title: str, n: int = 16
 ) -> None:
     """Ground tracks with waypoints (paper Fig. 18): hit green, missed red, not reached grey."""
-    from onboard.plotting import pyplot
+    from onboard.plotting import pyplot, save_compact
 
     plt = pyplot()
 
@@ -295,5 +295,5 @@ def plot_tracks(
     )  # fmt: skip
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.04, 1, 1))
-    fig.savefig(out, dpi=72)  # a new evaluation folder stays within its budget (docs/results.md)
+    save_compact(fig, out)  # a new evaluation folder stays within its budget (docs/results.md)
     plt.close(fig)

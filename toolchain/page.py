@@ -30,10 +30,17 @@ def _bundle_checks(results: Path) -> dict[str, dict[str, object]]:
     return out
 
 
-def _ours(r: Row | None) -> str:
+def _ours(r: Row | None, results: Path) -> str:
     if r is None:
         return "not measured"
-    return f"{r.table} hits, {r.misses:.1f} misses, {r.forward_cm_s:.1f} cm/s"
+    text = f"{r.table} hits, {r.misses:.1f} misses, {r.forward_cm_s:.1f} cm/s"
+    if r.terrain.startswith("ascent"):  # the Ascent: the share of trials that hit all six
+        import json
+
+        a = json.loads((results / r.id / "results.json").read_text()).get("ascent") or {}
+        if "top_share" in a:
+            text += f"; {100 * a['top_share']:.0f} % hit all six"
+    return text
 
 
 def render(rows: list[Row], results: Path = RESULTS, registry: Path | None = None) -> str:
@@ -71,7 +78,7 @@ def render(rows: list[Row], results: Path = RESULTS, registry: Path | None = Non
         size = f"{r.trials} × {r.seconds:g}" if r else "–"
         label = p["label"] + (f" ({p['note']})" if p.get("note") else "")
         out.append(
-            f"| {label} | {p['train_test']} | {p['paper']} | {_ours(r)} | "
+            f"| {label} | {p['train_test']} | {p['paper']} | {_ours(r, results)} | "
             f"`{p.get('ours') or '–'}` | {size} | {status} |"
         )
     reg = load_registry(registry)

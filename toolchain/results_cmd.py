@@ -64,4 +64,3 @@ def _check(a: argparse.Namespace) -> int:
         index.write(index.build())
     print("check: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())))
     return 0 if set(counts) <= {"reproduced"} else 1
-
