@@ -309,16 +309,22 @@ def test_eval_runs_several_policy_files_as_one_output_ensemble(tmp_path, capsys,
     assert main(named) == 0
     command = json.loads((tmp_path / "named" / "results.json").read_text())["command"]
     assert shlex.split(command)[3:] == named  # the recorded line runs again as typed
-    assert res["two"]["per_trial"][0]["track_xy"] == res["one"]["per_trial"][0]["track_xy"]
-    assert res["two"]["per_trial"][0]["track_xy"] != res["a"]["per_trial"][0]["track_xy"]
+    from toolchain.store import read_tracks
+
+    track = {k: read_tracks(tmp_path / k)[0] for k in ("two", "one", "a")}
+    assert np.array_equal(track["two"], track["one"]) and len(track["two"]) > 2
+    assert not np.array_equal(track["two"], track["a"])
+    assert res["two"]["per_trial"][0]["forward_cm_s"] == res["one"]["per_trial"][0]["forward_cm_s"]
     bad = onnx.load_from_string(b)
     bad.graph.input[0].name = "x"
     (tmp_path / "bad.onnx").write_bytes(bad.SerializeToString())
     capsys.readouterr()
     pair = ["--policy", str(tmp_path / "a.onnx"), "--policy", str(tmp_path / "bad.onnx")]
-    assert main(["eval", *pair, *common, "--out", str(tmp_path / "bad")]) == 2
+    with pytest.raises(SystemExit) as stop:  # refused when the arguments are parsed
+        main(["eval", *pair, *common, "--out", str(tmp_path / "bad")])
     err = capsys.readouterr().err.strip()
-    assert "--policy: policy 1 is not a policy graph" in err and len(err.splitlines()) == 1
+    assert stop.value.code == 2 and len(err.splitlines()) == 1, err
+    assert "--policy: " in err and "bad.onnx: not a policy ONNX" in err
     assert not (tmp_path / "bad").exists()
 
 
