@@ -191,13 +191,13 @@ def check(
     out.provenance = provenance()
     notes: list[str] = []
     t0 = time.perf_counter()
+    buf = io.StringIO()  # what the re-run printed: the reason when it cannot run
     with tempfile.TemporaryDirectory(prefix="check-") as tmp:
         try:
             argv = rerun_argv(doc["command"], doc["seeds"], n, secs, Path(tmp), bundle, notes)
             if workers is not None:
                 argv += ["--workers", str(workers)]
             out.argv = argv
-            buf = io.StringIO()
             with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
                 rc = toolchain_main(argv)
             if rc != 0:
