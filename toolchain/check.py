@@ -230,6 +230,21 @@ def check(
     return _done(out, notes, t0)
 
 
+def regenerate(id_: str, results: Path = RESULTS, workers: int | None = None) -> int:
+    """Run evaluation ``id_``'s own command again, all its trials, into its own folder (the old
+    files stay in git's history); the command's exit code."""
+    from toolchain.cli import main as toolchain_main
+
+    folder = results / id_
+    doc = json.loads((folder / RESULTS_JSON).read_text())
+    notes: list[str] = []
+    argv = rerun_argv(doc["command"], doc["seeds"], int(doc["trials_asked"]), float(doc["seconds"]),
+                      folder, None, notes)  # fmt: skip
+    if workers is not None:
+        argv += ["--workers", str(workers)]
+    return toolchain_main(argv)
+
+
 def _done(out: Outcome, notes: list[str], t0: float) -> Outcome:
     if notes:
         out.note += " (" + "; ".join(notes) + ")"

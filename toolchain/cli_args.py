@@ -382,10 +382,17 @@ def _add_results(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], in
         "side by side, paired on their shared seeds; `results check [filters]` re-runs the first "
         "--trials trials of each matching row with today's code and records reproduced / stale / "
         "cannot-run (results/checks.jsonl); `results check --bundles` runs each registry bundle "
-        "(models/registry.toml) on its row's trials; `results index` regenerates the index and "
+        "(models/registry.toml) on its row's trials; `results regenerate [filters]` runs each "
+        "matching stale row again in full with today's code, into its own folder, and checks it; "
+        "`results index` regenerates the index and "
         "`results page` the page of current numbers (results/README.md) from it.",
     )
-    r.add_argument("action", nargs="?", choices=["list", "check", "index", "page"], default="list")
+    r.add_argument(
+        "action",
+        nargs="?",
+        choices=["list", "check", "regenerate", "index", "page"],
+        default="list",
+    )
     r.add_argument("--id", dest="text", default=None, help="rows whose id or controller has TEXT")
     r.add_argument("--terrain", default=None, help="flat, rough, ascent, 'rough 25', ...")
     r.add_argument(

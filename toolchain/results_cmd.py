@@ -30,11 +30,30 @@ def run(a: argparse.Namespace) -> int:
         path = index.write(index.build())
         print(f"results: wrote {path}")
         return 0
+    if a.action == "regenerate":
+        return _regenerate(a)
     if a.action == "page":
         path = page.write(index.build())
         print(f"results: wrote {path}")
         return 0
     return _check(a)
+
+
+def _regenerate(a: argparse.Namespace) -> int:
+    """Each matching stale row run again in full with today's code, then checked."""
+    rows = [r for r in _rows(a) if r.status == "stale"]
+    if not rows:
+        raise cli.UsageError("results regenerate: no stale row matches")
+    for k, r in enumerate(rows, 1):
+        print(f"[{k}/{len(rows)}] {r.id}: {r.trials} × {r.seconds:g} s ...", flush=True)
+        if check.regenerate(r.id, workers=a.workers) != 0:
+            print(f"results regenerate: {r.id} did not run again; left as it was")
+            continue
+        o = check.check(r.id, a.trials, None, None, workers=a.workers)
+        check.record(o)
+        print(f"  {r.id}: {o.status} ({o.note})", flush=True)
+    index.write(index.build())
+    return 0
 
 
 def _check(a: argparse.Namespace) -> int:

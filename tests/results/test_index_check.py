@@ -170,3 +170,18 @@ def test_every_registry_bundle_reproduces_its_row_on_8_trials(name):
     e = load_registry(shipped.MODELS / "registry.toml")[name]
     o = check.check(e.row, trials=8, bundle=str(shipped.bundle(name)))
     assert o.status == "reproduced", o.note
+
+
+def test_a_stale_row_is_regenerated_in_its_own_folder_and_then_reproduces(tiny_store, tmp_path):
+    root = tmp_path / "s"
+    shutil.copytree(tiny_store, root)
+    f = root / "eval" / "qs" / "results.json"
+    doc = json.loads(f.read_text())
+    doc["per_trial"][0]["hits"] += 5
+    f.write_text(json.dumps(doc))
+    assert check.check("eval/qs", results=root).status == "stale"
+    assert check.regenerate("eval/qs", results=root) == 0
+    again = json.loads(f.read_text())
+    assert again["per_trial"][0]["hits"] == doc["per_trial"][0]["hits"] - 5
+    assert again["trials"] == 2 and again["seconds"] == 6.0
+    assert check.check("eval/qs", results=root).status == "reproduced"
