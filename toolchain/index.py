@@ -115,16 +115,18 @@ def evaluations(results: Path = RESULTS) -> Iterator[tuple[str, Path, dict[str, 
             yield f.parent.relative_to(results).as_posix(), f.parent, doc
 
 
-def latest_checks(results: Path = RESULTS) -> dict[str, dict[str, Any]]:
-    """The last check record of every id (``results/checks.jsonl``, one JSON object a line)."""
+def latest_checks(results: Path = RESULTS, bundles: bool = False) -> dict[str, dict[str, Any]]:
+    """The last check record (``results/checks.jsonl``, one JSON object a line) of every row id,
+    or with ``bundles`` of every registry bundle (``check --bundles``: a bundle's check is the
+    registry's, not the row's)."""
     out: dict[str, dict[str, Any]] = {}
     p = results / CHECKS
     if p.is_file():
         for line in p.read_text().splitlines():
             if line.strip():
                 rec = json.loads(line)
-                if rec.get("bundle") is None:  # a bundle's check is the registry's, not the row's
-                    out[rec["id"]] = rec
+                if (rec.get("bundle") is not None) == bundles:
+                    out[rec["bundle"] if bundles else rec["id"]] = rec
     return out
 
 

@@ -9,25 +9,12 @@ import tomllib
 from collections import Counter
 from pathlib import Path
 
-from toolchain.index import CHECKS, Row
+from toolchain.index import Row, latest_checks
 from toolchain.store import RESULTS
 
 PAGE = "README.md"
 PAPER = "paper.toml"
 LOG = "log.md"
-
-
-def _bundle_checks(results: Path) -> dict[str, dict[str, object]]:
-    import json
-
-    out: dict[str, dict[str, object]] = {}
-    p = results / CHECKS
-    if p.is_file():
-        for line in p.read_text().splitlines():
-            rec = json.loads(line) if line.strip() else {}
-            if rec.get("bundle"):
-                out[str(rec["bundle"])] = rec
-    return out
 
 
 def _ours(r: Row | None, results: Path) -> str:
@@ -82,7 +69,7 @@ def render(rows: list[Row], results: Path = RESULTS, registry: Path | None = Non
             f"`{p.get('ours') or '–'}` | {size} | {status} |"
         )
     reg = load_registry(registry)
-    checks = _bundle_checks(results)
+    checks = latest_checks(results, bundles=True)
     out += ["", "## Shipped bundles (`models/registry.toml`)", "",
             "| bundle | what | its row | hits | `eval --bundle` on the row's trials |",
             "|---|---|---|---|---|"]  # fmt: skip

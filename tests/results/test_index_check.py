@@ -26,6 +26,18 @@ def tiny_store(tmp_path_factory):
     return root
 
 
+def _with_more_hits(tiny_store, tmp_path, trial, hits):
+    """A copy of the tiny store in ``tmp_path`` whose committed row claims ``hits`` more on
+    ``trial``: the copy, the path of its results.json and what that now holds."""
+    root = tmp_path / "s"
+    shutil.copytree(tiny_store, root)
+    f = root / "eval" / "qs" / "results.json"
+    doc = json.loads(f.read_text())
+    doc["per_trial"][trial]["hits"] += hits
+    f.write_text(json.dumps(doc))
+    return root, f, doc
+
+
 def test_an_evaluation_keeps_its_tracks_compactly_and_records_what_made_it(tiny_store):
     folder = tiny_store / "eval" / "qs"
     doc = json.loads((folder / "results.json").read_text())
@@ -86,12 +98,7 @@ def test_the_index_has_a_row_per_evaluation_whose_status_comes_from_its_check(ti
 
 
 def test_the_check_finds_a_changed_trial_and_a_command_that_no_longer_runs(tiny_store, tmp_path):
-    root = tmp_path / "s"
-    shutil.copytree(tiny_store, root)
-    f = root / "eval" / "qs" / "results.json"
-    doc = json.loads(f.read_text())
-    doc["per_trial"][1]["hits"] += 3
-    f.write_text(json.dumps(doc))
+    root, f, doc = _with_more_hits(tiny_store, tmp_path, 1, 3)
     o = check.check("eval/qs", results=root)
     assert o.status == "stale" and f"seed {doc['seeds'][1]}: hits" in o.note, o.note
     # the quick check compares tracks, so the changed hit count goes unseen; a moved track not
@@ -173,12 +180,7 @@ def test_every_registry_bundle_reproduces_its_row_on_8_trials(name):
 
 
 def test_a_stale_row_is_regenerated_in_its_own_folder_and_then_reproduces(tiny_store, tmp_path):
-    root = tmp_path / "s"
-    shutil.copytree(tiny_store, root)
-    f = root / "eval" / "qs" / "results.json"
-    doc = json.loads(f.read_text())
-    doc["per_trial"][0]["hits"] += 5
-    f.write_text(json.dumps(doc))
+    root, f, doc = _with_more_hits(tiny_store, tmp_path, 0, 5)
     assert check.check("eval/qs", results=root).status == "stale"
     assert check.regenerate("eval/qs", results=root) == 0
     again = json.loads(f.read_text())
