@@ -238,8 +238,10 @@ def regenerate(id_: str, results: Path = RESULTS, workers: int | None = None) ->
     folder = results / id_
     doc = json.loads((folder / RESULTS_JSON).read_text())
     notes: list[str] = []
-    argv = rerun_argv(doc["command"], doc["seeds"], int(doc["trials_asked"]), float(doc["seconds"]),
-                      folder, None, notes)  # fmt: skip
+    # The command it records names its folder as a user would type it, from the checkout.
+    out = folder.relative_to(Path.cwd()) if folder.is_relative_to(Path.cwd()) else folder
+    argv = rerun_argv(doc["command"], doc["seeds"], int(doc.get("trials_asked", doc["trials"])), float(doc["seconds"]),
+                      out, None, notes)  # fmt: skip
     if workers is not None:
         argv += ["--workers", str(workers)]
     return toolchain_main(argv)
