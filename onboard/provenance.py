@@ -24,14 +24,18 @@ ROOT = Path(__file__).resolve().parents[1]
 @cache
 def git_state(root: Path = ROOT) -> tuple[str | None, bool | None]:
     """(commit, dirty) of the checkout the code runs from; (None, None) outside one (a wheel).
-    Dirty: a tracked file differs from the commit (untracked files are not counted)."""
+    Dirty: a tracked file outside ``results/`` differs from the commit (untracked files are not
+    counted). The store is left out: a result written into it (``results regenerate`` writes one
+    row after another) is not a change to the code that makes the next, and what a result reads
+    from the store (a policy, a bundle) is in its own fingerprint (``toolchain.fingerprint``)."""
     try:
         commit = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "HEAD"],
             capture_output=True, text=True, timeout=10, check=True,
         ).stdout.strip()  # fmt: skip
         status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+             ".", ":(exclude)results"],
             capture_output=True, text=True, timeout=10, check=True,
         ).stdout  # fmt: skip
     except (OSError, subprocess.SubprocessError):

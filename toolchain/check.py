@@ -33,7 +33,7 @@ import numpy as np
 
 from onboard.provenance import provenance
 from toolchain.index import CHECKS, file_sha
-from toolchain.store import RESULTS, RESULTS_JSON, ROOT, TRAIN, read_tracks
+from toolchain.store import RESULTS, RESULTS_JSON, ROOT, TRAIN, read_tracks, trained_as
 
 SPEED_TOLERANCE_CM_S = 0.01
 TRACK_TOLERANCE_M = 0.002  # tracks.npz rounds to the millimetre
@@ -110,10 +110,37 @@ def _located(path: str, notes: list[str]) -> str:
         if (ROOT / tail).exists() and k > 0:
             notes.append(f"{path} read as {tail}")
             return str(tail)
-    if len(parts) >= 2 and parts[-2] == "runs" and (RESULTS / TRAIN / parts[-1]).is_dir():
-        notes.append(f"{path} read as the store's run {parts[-1]}")
-        return str(RESULTS / TRAIN / parts[-1])
+    if len(parts) >= 2 and parts[-2] == "runs":
+        run = trained_as().get(parts[-1])
+        if run is not None and (RESULTS / TRAIN / run).is_dir():
+            notes.append(f"{path} read as the store's run {run}")
+            return str(RESULTS / TRAIN / run)
     return path
+
+
+def _committed_average(argv: list[str], notes: list[str]) -> list[str]:
+    """``--run D --average N`` where D's per-iteration policies were not committed but the average
+    that was evaluated was (``D/policy-average-N.onnx``): the command on that file."""
+    opts = dict(_pairs(argv))
+    run, n = opts.get("--run"), opts.get("--average")
+    if run is None or n is None:
+        return argv
+    avg = Path(run) / f"policy-average-{n}.onnx"
+    if not avg.is_file():
+        return argv
+    from toolchain.runs import RunError, run_policy
+
+    it = opts.get("--iteration")
+    try:
+        run_policy(Path(run), None if it is None else int(it), int(n))
+        return argv
+    except RunError as err:
+        notes.append(f"{err}; its committed {avg.name} used")
+    out = ["--policy", str(avg)]
+    for k, v in _pairs(argv):
+        if k not in {"--run", "--average", "--iteration"}:
+            out += [k] if v is None else [k, v]
+    return out
 
 
 def rerun_argv(
@@ -127,6 +154,7 @@ def rerun_argv(
         if k in PATH_OPTS and v is not None:
             v = _located(v, notes)
         argv += [k] if v is None else [k, v]
+    argv = ["eval", *_committed_average(argv[1:], notes)]
     if bundle:
         argv += ["--bundle", bundle]
     return argv + ["--seed-base", str(seeds[0]), "--trials", str(trials), "--seconds",

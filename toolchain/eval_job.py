@@ -17,7 +17,7 @@ import numpy as np
 from onboard.provenance import provenance
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
-from toolchain.fingerprint import trial_fingerprint
+from toolchain.fingerprint import controller_fingerprint, trial_fingerprint
 from toolchain.pool import WorldSpec, run_parallel
 from toolchain.store import write_tracks
 
@@ -155,9 +155,10 @@ def write_job(
         "command": command,
         "provenance": provenance(
             seed_base=seeds[0],  # the first seed is the base (None: the standard seeds)
-            fingerprint=trial_fingerprint(
-                w, seeds[0], job.constant_heading, float(job.args()[0][4])
-            ),
+            fingerprint={
+                **trial_fingerprint(w, seeds[0], job.constant_heading, float(job.args()[0][4])),
+                "controller": controller_fingerprint(job.spec),
+            },
         ),
     }
     if w.terrain != "flat":

@@ -1,12 +1,14 @@
 """A fingerprint of what an evaluation's trials depend on (``docs/results.md``): the simulator's
 parameters, the terrain every trial runs on, and the first trial's start (the randomised reset)
-and task (its waypoints), each as a short hash. A change to the simulator, the terrain field,
-the reset or the task generator changes it, so a committed result that such a change made stale
-shows without re-running it (``onboard.provenance``)."""
+and task (its waypoints), each as a short hash, and the controller (``controller_fingerprint``:
+the bytes of every policy, bundle or QuickStep file it was built from). A change to the simulator,
+the terrain field, the reset, the task generator or the policy changes it, so a committed result
+that such a change made stale shows without re-running it (``onboard.provenance``)."""
 
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,3 +48,32 @@ def trial_fingerprint(
         "start": _h(_array(step.truth.node_pos_m), _array(step.truth.rest_length_m)),
         "task": _h(_array(ep.tracker.points)),
     }
+
+
+def _spec_bytes(x: Any) -> bytes:
+    """A controller spec (``toolchain.controllers.from_spec``) as bytes, the files it names read:
+    a folder (a bundle) as its files' names and contents, a file as its contents."""
+    if isinstance(x, bytes):
+        return hashlib.sha256(x).digest()
+    if isinstance(x, (tuple, list)):
+        return b"(" + b",".join(_spec_bytes(v) for v in x) + b")"
+    if isinstance(x, dict):
+        return _spec_bytes(sorted(x.items()))
+    if isinstance(x, str) and x and Path(x).exists():
+        p = Path(x)
+        files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
+        return b"".join(
+            f.relative_to(p).as_posix().encode() + hashlib.sha256(f.read_bytes()).digest()
+            if p.is_dir()
+            else hashlib.sha256(f.read_bytes()).digest()
+            for f in files
+        )
+    if isinstance(x, np.ndarray):
+        return _array(x)
+    return repr(x).encode()
+
+
+def controller_fingerprint(spec: tuple[str, object]) -> str:
+    """A short hash of the controller a spec builds: a policy rewritten in place, a bundle whose
+    classifier changed or a QuickStep search run again gives another."""
+    return _h(_spec_bytes(spec))

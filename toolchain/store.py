@@ -51,6 +51,23 @@ def run_dir(run_id: str, results: Path = RESULTS) -> Path:
     return results / TRAIN / _checked_id("run", run_id)
 
 
+_TRAINED_AS = re.compile(r"toolchain train .*--out (?:\S*/)?runs/(?P<name>[A-Za-z0-9_.-]+)")
+
+
+def trained_as(results: Path = RESULTS) -> dict[str, str]:
+    """The store's runs by the ``runs/NAME`` folder they were trained into: the training command in
+    each committed ``config.toml``'s header. A run was sometimes committed under another name
+    (``runs/p3-fast`` is ``gps-flat-normal-v2``); old commands name the folder it was trained in."""
+    out: dict[str, str] = {}
+    for cfg in sorted((results / TRAIN).glob("*/config.toml")):
+        for line in cfg.read_text().splitlines()[:12]:
+            m = _TRAINED_AS.search(line) if line.startswith("#") else None
+            if m:
+                out.setdefault(m["name"], cfg.parent.name)
+                break
+    return out
+
+
 def quickstep_file(name: str, results: Path = RESULTS) -> Path:
     """The JSON of QuickStep search ``name``."""
     return results / QUICKSTEP / f"{_checked_id('quickstep', name)}.json"

@@ -44,7 +44,13 @@ def test_an_evaluation_keeps_its_tracks_compactly_and_records_what_made_it(tiny_
     assert all("track_xy" not in t for t in doc["per_trial"])
     tracks = store.read_tracks(folder)
     assert len(tracks) == 2 and all(t.shape[1] == 2 and len(t) > 5 for t in tracks)
-    assert set(doc["provenance"]["fingerprint"]) == {"sim", "terrain", "start", "task"}
+    assert set(doc["provenance"]["fingerprint"]) == {
+        "sim",
+        "terrain",
+        "start",
+        "task",
+        "controller",
+    }
     # an evaluation written before tracks.npz: the track from results.json
     old = tiny_store / "old"
     old.mkdir()
@@ -187,3 +193,41 @@ def test_a_stale_row_is_regenerated_in_its_own_folder_and_then_reproduces(tiny_s
     assert again["per_trial"][0]["hits"] == doc["per_trial"][0]["hits"] - 5
     assert again["trials"] == 2 and again["seconds"] == 6.0
     assert check.check("eval/qs", results=root).status == "reproduced"
+
+
+def test_the_controller_fingerprint_follows_the_bytes_of_the_files_a_spec_names(tmp_path):
+    from toolchain.fingerprint import controller_fingerprint
+
+    policy = tmp_path / "p.onnx"
+    policy.write_bytes(b"one")
+    bundle = tmp_path / "b"
+    shutil.copytree(shipped.bundle("gps-sync-flat-normal"), bundle)
+    specs = [("onnx", b"one"), ("quickstep-json", str(policy)), ("bundle", str(bundle)),
+             ("stall", ({"after_s": 3.0}, ("bundle", str(bundle))))]  # fmt: skip
+    before = [controller_fingerprint(s) for s in specs]
+    assert len(set(before)) == 4 and before == [controller_fingerprint(s) for s in specs]
+    policy.write_bytes(b"two")
+    (bundle / "manifest.json").write_text((bundle / "manifest.json").read_text() + " ")
+    after = [controller_fingerprint(s) for s in specs]
+    assert after[0] == before[0] and all(a != b for a, b in zip(after[1:], before[1:], strict=True))
+
+
+def test_an_old_command_finds_its_run_under_the_name_it_was_committed_as(tmp_path):
+    """``runs/NAME`` of an old command is the store's run whose config says it was trained there
+    (not the same-named run); ``--average N`` of a run whose iterations were not committed runs on
+    the committed ``policy-average-N.onnx``."""
+    for run, out in [("kept-as", "runs/trained"), ("trained", "runs/other")]:
+        d = tmp_path / "train" / run
+        d.mkdir(parents=True)
+        (d / "config.toml").write_text(
+            f"# about it\n# python -m toolchain train --config c.toml --out {out}\nsystem = 'normal'\n"
+        )
+    assert store.trained_as(tmp_path) == {"trained": "kept-as", "other": "trained"}
+    run = store.run_dir("kept-as", tmp_path)
+    (run / "policy-average-3.onnx").write_bytes(b"x")
+    notes: list[str] = []
+    argv = check._committed_average(["--run", str(run), "--average", "3", "--name", "n"], notes)
+    assert argv == ["--policy", str(run / "policy-average-3.onnx"), "--name", "n"]
+    assert "missing" in notes[0] or "nothing to combine" in notes[0]
+    assert check._committed_average(["--run", str(run), "--average", "2"], []) == [
+        "--run", str(run), "--average", "2"]  # fmt: skip

@@ -19,18 +19,24 @@ def test_provenance_names_the_commit_the_libraries_and_the_callers_keys():
         assert len(commit) == 40 and isinstance(dirty, bool)
 
 
-def test_a_tracked_change_makes_the_tree_dirty_and_an_untracked_file_does_not(tmp_path):
+def test_a_tracked_change_makes_the_tree_dirty_and_an_untracked_file_or_the_store_does_not(
+    tmp_path,
+):
     def git(*args):
         subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
 
     git("init", "-q")
     git("-c", "user.email=a@b", "-c", "user.name=a", "commit", "-q", "--allow-empty", "-m", "x")
     (tmp_path / "f").write_text("1")
-    git("add", "f")
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "r.json").write_text("{}")
+    git("add", "f", "results")
     git("-c", "user.email=a@b", "-c", "user.name=a", "commit", "-q", "-m", "f")
     (tmp_path / "new").write_text("untracked")
     commit, dirty = git_state.__wrapped__(tmp_path)
     assert commit and dirty is False
+    (tmp_path / "results" / "r.json").write_text('{"regenerated": 1}')  # a result written
+    assert git_state.__wrapped__(tmp_path)[1] is False
     (tmp_path / "f").write_text("2")
     assert git_state.__wrapped__(tmp_path)[1] is True
     assert git_state.__wrapped__(tmp_path / "nowhere") == (None, None)
