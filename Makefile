@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup test test-all lint demo clean size
+.PHONY: setup test test-all lint demo clean size dist
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -42,5 +42,10 @@ demo: $(STAMP)
 size:
 	python3 scripts/repo_size.py
 
+## make dist: the wheel the robot computer installs (docs/deploy.md), in dist/.
+dist: $(STAMP)
+	rm -rf dist build
+	$(PY) -m pip wheel --quiet --no-deps --no-build-isolation -w dist .
+
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) build dist *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -96,6 +96,7 @@ class Service:
         self.bundle: Bundle | None = None
         self.calib: Calibration | None = None
         self.file_faults: tuple[Fault, ...] = ()
+        self._status = ""  # the last STATUS= told to systemd (``_notify_status``)
         self._next_load = 0.0
         self.last: TickOutput | None = None
         self.latency = LatencyRequest(-1)  # held by run()
@@ -161,6 +162,21 @@ class Service:
                 self.rl.error("bundle", "bundle: %s; holding until it is fixed", why)
         self.file_faults = tuple(faults)
         self._next_load = time.monotonic() + self.cfg.files.retry_s
+        self._notify_status()
+
+    def _notify_status(self) -> None:
+        """``STATUS=`` for ``systemctl status`` when it changes: why the service holds while a
+        file is missing or corrupt (the process runs, so systemd alone shows it active), and
+        ``running`` once every file loaded."""
+        status = (
+            "holding: " + "; ".join(f"{f.kind.value}: {f.detail}" for f in self.file_faults)
+            if self.file_faults
+            else f"running {self.cfg.files.bundle}"
+        )
+        status = " ".join(status.split())  # one line
+        if status != self._status:
+            sd_notify(f"STATUS={status}")
+            self._status = status
 
     # --- operator ------------------------------------------------------------------------------
 

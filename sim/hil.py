@@ -5,6 +5,10 @@ simulated CAN bus. ``python -m sim.hil`` (and ``make demo``).
   simulated robot; the onboard service runs as its own process (``python -m onboard.daemon``)
   with a generated config (bus = the hub, clock = bus lock-step). SIGTERM ends it at the end.
 * ``--transport virtual``: one process, python-can's virtual bus, the service in a thread.
+* ``--service-cmd CMD`` runs another installed service (a robot computer's ``superball-onboard``
+  from its own wheel) instead of this interpreter's, and ``--service-config FILE`` starts it with
+  that file (the robot's ``/etc/superball/service.toml``), only its bus, clock and telemetry
+  folder replaced by the hub's, the simulated clock's and ``--out``'s.
 
 The task is the hardware one (Sec. 8.2): a constant commanded heading, measured in the first
 bottom triangle's frame (``heading_deg``, 0 = its heading h). The robot's ground truth gives the
@@ -19,6 +23,7 @@ import dataclasses
 import json
 import math
 import os
+import shlex
 import threading
 import time
 from collections.abc import Callable
@@ -32,7 +37,7 @@ from onboard import cli
 from onboard.bundle import load_bundle
 from onboard.bus.transport import BusConfig
 from onboard.calibration_file import load_calibration
-from onboard.config import ServiceConfig
+from onboard.config import ServiceConfig, load_config
 from onboard.errors import BundleError, CalibrationFileError
 from onboard.robot.orientation import face_heading_angle
 from onboard.robot.topology import topology
@@ -43,6 +48,7 @@ from sim.episode import Episode
 from sim.params import SYSTEMS, SimConfig, system
 from sim.robot_bus import MOTOR_TAU_S, PERIOD_S, RobotOnBus
 from sim.service_proc import (
+    SERVICE_CMD,
     service_config,
     start_service_process,
     stop_service_process,
@@ -62,11 +68,15 @@ class HilResult:
     heading_world_rad: float
     rest_rms_error_m: float  # service's commanded rest lengths vs the true ones (all ticks, cables)
     service: dict[str, Any]
+    hold_ticks: int = 0  # control ticks the service spent in safe hold (telemetry)
+    hold_faults: tuple[str, ...] = ()  # the faults it held for, each once, first first
 
     def line(self) -> str:
+        why = f" ({', '.join(self.hold_faults)})" if self.hold_faults else ""
+        held = f" held={self.hold_ticks}{why}" if self.hold_ticks else ""
         return (
             f"distance_m={self.distance_m:.2f} speed_cm_s={self.speed_cm_s:.1f} drift_deg={self.drift_deg:.1f} "
-            f"ticks={self.ticks} overruns={self.overruns}"
+            f"ticks={self.ticks} overruns={self.overruns}{held}"
         )
 
 
@@ -99,11 +109,15 @@ def run_hil(
     retry_s: float = 5.0,
     realtime: bool = False,
     cpu_dma_latency_us: int = -1,
+    service_cmd: tuple[str, ...] | list[str] = SERVICE_CMD,
+    service_config_file: str | Path | None = None,
 ) -> HilResult:
     """Run the service against the simulated robot; ``on_period(robot)`` is called before every
     20 ms period (fault injection in tests).
     ``spools``, ``motor_tau_s`` and ``mount_error`` describe a robot that differs from the
-    design (calibration tests)."""
+    design (calibration tests). ``service_cmd``: the service to start (tcp); ``service_config_file``:
+    its own configuration, of which the bus, clock and telemetry folder are replaced (its bundle,
+    calibration, limits and heading stand; ``bundle`` and ``calibration`` are then not used)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = SimConfig(system=system(system_name))
@@ -127,24 +141,40 @@ def run_hil(
         clock="monotonic" if realtime else "bus",
         cpu_dma_latency_us=cpu_dma_latency_us,
     )
+    if service_config_file is not None:  # the robot's own file: only the simulator's parts replaced
+        own = load_config(service_config_file)
+        cfg_service = dataclasses.replace(
+            own,
+            control=dataclasses.replace(own.control, clock=cfg_service.control.clock),
+            telemetry=cfg_service.telemetry,
+            duration_s=0.0,
+        )
+        bundle = own.files.bundle
 
     def drive(bus: Any) -> None:
         robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
         _drive(robot, seconds, track, truth_rest, on_period, realtime)
 
     if transport == "tcp":
-        summary = _service_process_on_tcp(out, cfg_service, log_level, drive)
+        summary = _service_process_on_tcp(out, cfg_service, log_level, drive, service_cmd)
     else:
         summary = _service_thread_on_virtual(out, cfg_service, drive)
     rest_error = _setpoint_error(out / "telemetry", truth_rest)
-    res = _result(track, start, heading_world, seconds, summary, rest_error)
+    res = dataclasses.replace(
+        _result(track, start, heading_world, seconds, summary, rest_error),
+        **_holds(out / "telemetry"),
+    )
     (out / "result.json").write_text(json.dumps(res.__dict__, indent=1) + "\n")
     plot_track(res, start, out / "ground_track.png", f"HIL {transport}, {system_name}, {bundle}")
     return res
 
 
 def _service_process_on_tcp(
-    out: Path, cfg: ServiceConfig, log_level: str, drive: Callable[[Any], None]
+    out: Path,
+    cfg: ServiceConfig,
+    log_level: str,
+    drive: Callable[[Any], None],
+    cmd: tuple[str, ...] | list[str] = SERVICE_CMD,
 ) -> dict[str, Any]:
     """The service as its own process on a fresh TCP hub while ``drive(bus)`` runs the robot;
     the service's summary."""
@@ -152,7 +182,7 @@ def _service_process_on_tcp(
 
     hub = Hub().start()
     cfg = dataclasses.replace(cfg, bus=BusConfig("tcp", str(hub.port)))
-    proc = start_service_process(write_service_toml(out, cfg), log_level)
+    proc = start_service_process(write_service_toml(out, cfg), log_level, cmd=cmd)
     bus = TcpHubBus(channel=hub.port)
     try:
         drive(bus)
@@ -216,6 +246,21 @@ def _result(
         rest_rms_error_m,
         summary,
     )
+
+
+def _holds(telemetry_dir: Path) -> dict[str, Any]:
+    """The control ticks of the newest run the service held, and the faults it held for."""
+    n, faults = 0, {}
+    try:
+        lines = (latest_run(telemetry_dir) / "ticks.jsonl").read_text().splitlines()
+    except OSError:
+        return {}
+    for line in lines:
+        rec = json.loads(line)
+        if rec.get("hold"):
+            n += 1
+            faults.update(dict.fromkeys(str(f).split(":")[0] for f in rec.get("faults") or ()))
+    return {"hold_ticks": n, "hold_faults": tuple(faults)}
 
 
 def _setpoint_error(telemetry_dir: Path, truth_rest: dict[int, np.ndarray]) -> float:
@@ -320,16 +365,45 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--prefix", default="hil", help="name on the result line (make demo: demo)")
     p.add_argument(
+        "--service-cmd",
+        type=shlex.split,
+        default=list(SERVICE_CMD),
+        metavar="CMD",
+        help="the service to drive, e.g. an installed /opt/superball/.venv/bin/superball-onboard "
+        "(default: this interpreter's python -m onboard.daemon; tcp only); it is started as "
+        "CMD --config FILE --log-level LEVEL",
+    )
+    p.add_argument(
+        "--service-config",
+        type=cli.existing_file,
+        default=None,
+        metavar="FILE",
+        help="start the service with this configuration (e.g. the robot's "
+        "/etc/superball/service.toml): its bundle, calibration and limits stand, its bus, clock "
+        "and telemetry folder become the simulator's (--bundle and --calibration are not used)",
+    )
+    p.add_argument(
         "--realtime",
         action="store_true",
         help="pace simulated time to the wall clock; the service runs on its own monotonic clock",
     )
     a = p.parse_args(argv)
+    other = a.service_cmd != list(SERVICE_CMD)
+    if other and a.transport != "tcp":
+        p.error("--service-cmd runs the service as its own process: --transport tcp")
+    if not a.service_cmd:
+        p.error("--service-cmd: empty")
     try:  # what the service would refuse, refused here with the reason (not a silent hold)
-        load_bundle(a.bundle)
-        if a.calibration is not None:
-            load_calibration(a.calibration)
-    except (BundleError, CalibrationFileError) as err:
+        if a.service_config is not None:
+            own = load_config(a.service_config)
+            bundle, calibration = own.files.bundle, own.files.calibration
+        else:
+            bundle, calibration = str(a.bundle), str(a.calibration or "")
+        if not other:  # another service finds its bundle in its own installation
+            load_bundle(bundle)
+            if calibration:
+                load_calibration(calibration)
+    except (BundleError, CalibrationFileError, OSError, ValueError) as err:
         p.error(cli.one_line(err))
     t0 = time.perf_counter()
     res = run_hil(
@@ -342,6 +416,8 @@ def main(argv: list[str] | None = None) -> int:
         calibration=str(a.calibration or ""),
         out_dir=a.out,
         realtime=a.realtime,
+        service_cmd=a.service_cmd,
+        service_config_file=a.service_config,
     )
     print(
         f"ground track: {Path(a.out) / 'ground_track.png'}; telemetry: "

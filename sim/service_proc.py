@@ -80,25 +80,22 @@ def write_hub_service_toml(
     return write_service_toml(out, cfg)
 
 
+SERVICE_CMD = (sys.executable, "-m", "onboard.daemon")  # this interpreter's service
+
+
 def start_service_process(
     config: Path,
     log_level: str = "WARNING",
     env: dict[str, str] | None = None,
     stderr: Any = None,
+    cmd: tuple[str, ...] | list[str] = SERVICE_CMD,
 ) -> subprocess.Popen[str]:
-    """The unchanged onboard service as its own process (``python -m onboard.daemon``);
+    """The unchanged onboard service as its own process (``python -m onboard.daemon``, or
+    ``cmd``: any installed ``superball-onboard``, e.g. a robot computer's from its own wheel);
     ``env``: variables to set for it (``NOTIFY_SOCKET``, ...); ``stderr``: a file for its
     stderr (default: ours)."""
     return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "onboard.daemon",
-            "--config",
-            str(config),
-            "--log-level",
-            log_level,
-        ],
+        [*cmd, "--config", str(config), "--log-level", log_level],
         stdout=subprocess.PIPE,
         stderr=sys.stderr if stderr is None else stderr,
         text=True,
