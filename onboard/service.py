@@ -109,7 +109,8 @@ class Service:
             )
         self.ticks = 0
         self.control_ticks = 0
-        self.overruns = 0
+        self.held_ticks = 0  # control ticks in safe hold (``holds`` counts entries after a run)
+        self.overruns = 0  # PID ticks (50 Hz) whose computation took longer than their period
         self.late_ticks = 0  # started more than half a period after their deadline
         self.send_failures = 0
         self._sent_ok = True
@@ -256,6 +257,7 @@ class Service:
                 self.io.send([self.commander.estop(False, release_all=True)], t)
                 self._release_announce = False
             self._telemetry(t, out, late)
+            self.held_ticks += bool(out.hold)
             if self.control_ticks % SAVE_STATE_EVERY == 0:
                 spools = self.controller.state_to_save(self.table, out.measured_m)
                 if spools is not None:
@@ -388,6 +390,7 @@ class Service:
             "late_ticks": self.late_ticks,
             "skipped_ticks": self.skipped_ticks,
             "holds": self.watchdog.hold_events,
+            "held_ticks": self.held_ticks,
             "bad_frames": self.io.bad_frames,
             "foreign_frames": self.table.foreign_frames,
             "frames_in": self.io.frames_in,

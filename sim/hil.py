@@ -72,11 +72,11 @@ class HilResult:
     hold_faults: tuple[str, ...] = ()  # the faults it held for, each once, first first
 
     def line(self) -> str:
-        why = f" ({', '.join(self.hold_faults)})" if self.hold_faults else ""
-        held = f" held={self.hold_ticks}{why}" if self.hold_ticks else ""
+        why = f" held_for={','.join(self.hold_faults)}" if self.hold_faults else ""
         return (
             f"distance_m={self.distance_m:.2f} speed_cm_s={self.speed_cm_s:.1f} drift_deg={self.drift_deg:.1f} "
-            f"ticks={self.ticks} overruns={self.overruns}{held}"
+            f"ticks={self.ticks} held={self.hold_ticks}{why} "
+            f"pid_ticks={int(self.service.get('ticks', 0))} pid_overruns={self.overruns}"
         )
 
 

@@ -34,12 +34,14 @@ SHORT = (
 
 
 def _commands() -> list[str]:
+    """The commands of the README's ``sh`` blocks: a line, or lines continued with ``\\``; a
+    comment after two spaces or on a line of its own is not part of one."""
     cmds = []
     for block in re.findall(r"```sh\n(.*?)```", README, re.S):
-        for line in block.splitlines():
+        for line in block.replace("\\\n", " ").splitlines():
             line = line.split("  #")[0].strip()
             if line.startswith((".venv/bin/", "make ")):
-                cmds.append(line)
+                cmds.append(" ".join(line.split()))
     return cmds
 
 
@@ -70,6 +72,12 @@ def test_the_readme_has_its_two_commands_and_the_rest() -> None:
     assert len(COMMANDS) >= 15
 
 
+def test_the_readme_commands_fit_in_100_characters_a_line() -> None:
+    long = [line for block in re.findall(r"```sh\n(.*?)```", README, re.S)
+            for line in block.splitlines() if len(line) > 100]  # fmt: skip
+    assert not long, long
+
+
 @pytest.mark.parametrize("cmd", [c for c in COMMANDS if not c.startswith("make ")])
 def test_every_readme_command_parses_as_written(scratch: Path, cmd: str) -> None:
     r = _run(cmd, scratch, parse_only=True, timeout=120)
@@ -95,11 +103,11 @@ def test_make_demo_prints_the_readme_line(scratch: Path) -> None:
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     line = r.stdout.strip().splitlines()[-1]
-    # the simulated run is lock-step, so every field is the README's but ``overruns``: the ticks
-    # whose computation outran their period, on the wall clock (0 idle, 1-2 on a slow or busy
-    # machine); up to 1 % of the ticks may overrun
-    same = lambda s: re.sub(r" overruns=\d+", "", s)  # noqa: E731
+    # the simulated run is lock-step, so every field is the README's but ``pid_overruns``: the
+    # 50 Hz PID ticks whose computation outran their period, on the wall clock (0 idle, 1-2 on a
+    # slow or busy machine); up to 6 of the 3,000 may overrun
+    same = lambda s: re.sub(r" pid_overruns=\d+", "", s)  # noqa: E731
     assert same(line) == same(shown.group(1)), line
-    overruns = re.search(r" overruns=(\d+)$", line)
+    overruns = re.search(r" pid_overruns=(\d+)$", line)
     assert overruns and int(overruns.group(1)) <= 6, line
     assert "WARNING" not in r.stderr, r.stderr[-2000:]

@@ -24,11 +24,12 @@ SYSTEM_STEPS = ("systemd-sysusers", "systemctl")  # need a running systemd: left
 
 
 def install_steps() -> list[str]:
-    """The ``sh`` block of ``docs/deploy.md``'s "Install" section, a command a line."""
+    """The ``sh`` block of ``docs/deploy.md``'s "Install" section: its commands (a line, or lines
+    continued with ``\\``)."""
     text = (ROOT / "docs" / "deploy.md").read_text()
     m = re.search(r"^## Install\n.*?```sh\n(.*?)```", text, re.S | re.M)
     assert m, "docs/deploy.md has no Install section with an sh block"
-    return [line for line in m.group(1).splitlines() if line.strip()]
+    return [" ".join(c.split()) for c in m.group(1).replace("\\\n", " ").splitlines() if c.strip()]
 
 
 def in_root(line: str, root: Path) -> str:
