@@ -64,6 +64,13 @@ from onboard.spool import N_SPOOLS, SpoolParams
 log = logging.getLogger("calibration")
 
 
+def _bundle_out(text: str) -> Path:
+    """``--bundle-out``: a folder step 6 writes (again, on a rerun); its parent made writable now."""
+    p = Path(text)
+    cli.output_dir(str(p.parent))
+    return p
+
+
 def _parser() -> argparse.ArgumentParser:
     p = cli.ArgumentParser(
         prog="python -m calibration",
@@ -75,9 +82,21 @@ def _parser() -> argparse.ArgumentParser:
         type=cli.existing_file,
         help="service TOML (its [bus] and [control].clock are used)",
     )
-    p.add_argument("--out", default="calibration.toml", help="calibration file to write")
-    p.add_argument("--report", default="calibration-report", help="directory for the report")
-    p.add_argument("--state", help="progress file (default: <out>.state.json)")
+    p.add_argument(
+        "--out",
+        type=cli.output_file,
+        default="calibration.toml",
+        help="calibration file to write (its folder is created if missing)",
+    )
+    p.add_argument(
+        "--report",
+        type=cli.output_dir,
+        default="calibration-report",
+        help="directory for the report (created if missing)",
+    )
+    p.add_argument(
+        "--state", type=cli.output_file, help="progress file (default: <out>.state.json)"
+    )
     p.add_argument(
         "--answers",
         type=cli.existing_file,
@@ -113,7 +132,9 @@ def _parser() -> argparse.ArgumentParser:
         help="bundle whose classifier step 6 retrains (default: the config's)",
     )
     p.add_argument(
-        "--bundle-out", help="where step 6 writes the new bundle (default: <out>-bundle)"
+        "--bundle-out",
+        type=_bundle_out,
+        help="where step 6 writes the new bundle folder (default: <out>-bundle)",
     )
     p.add_argument("--log-level", type=cli.log_level, default="WARNING")
     return p

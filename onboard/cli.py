@@ -125,6 +125,17 @@ def output_dir(text: str) -> Path:
     return p
 
 
+def output_file(text: str) -> Path:
+    """A file to write at the end of a job (``--out calibration.toml``): its folder created if
+    missing and writable, checked when the arguments are parsed (not after the technician has
+    answered every question); an existing folder of that name is refused."""
+    p = Path(text)
+    if p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a folder; name a file in it")
+    output_dir(str(p.parent) if str(p.parent) else ".")
+    return p
+
+
 def bundle_dir(text: str) -> Path:
     """A ``--bundle`` argument: a directory, or the name of a shipped bundle
     (``onboard.bundle.resolve_bundle``); a directory without a manifest is refused here, before

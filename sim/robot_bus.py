@@ -90,6 +90,8 @@ class RobotOnBus:
         self._pending: list[tuple[float, Callable[[RobotOnBus], None], threading.Event]] = []
         self._pending_lock = threading.Lock()
         self._stop: Any = None  # run()'s stop event: a lock-step wait ends when it is set
+        self.command_gaps = 0  # times the commands stopped for command_timeout_s (logged once)
+        self._no_commands = False  # in such a gap now
 
     @property
     def time_s(self) -> float:
@@ -203,15 +205,22 @@ class RobotOnBus:
                     if self._stop is not None and self._stop.is_set():
                         return  # stopped while waiting: no commands will come
                     continue
-                if got < need:
+                if got < need and not self._no_commands:  # once a gap, not every period of it
+                    self._no_commands = True
+                    self.command_gaps += 1
                     log.warning(
-                        "robot: no motor commands for %.1f s (t=%.2f s)",
+                        "robot: no motor commands for %.1f s (t=%.2f s); going on without them "
+                        "(said again after they come back and stop again)",
                         self.command_timeout_s,
                         self.time_s,
                     )
                 return
             self.take(msg)
-            got += int(msg.arbitration_id) in codec.MOTOR_CMD_IDS
+            if int(msg.arbitration_id) in codec.MOTOR_CMD_IDS:
+                got += 1
+                if self._no_commands:
+                    self._no_commands = False
+                    log.info("robot: motor commands again (t=%.2f s)", self.time_s)
 
     def advance(self) -> None:
         """Motors and physics over one 20 ms period."""

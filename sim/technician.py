@@ -7,10 +7,15 @@ way a person would: lengths from the simulator's ground truth (the true rest len
 spool's current angle) with measurement noise (steel rule: sigma 0.3 mm, read to 0.1 mm), yes to
 "ready", and optional scripted mistakes (non-numeric and absurd answers) that the wizard must
 re-ask.
+
+``python -m sim.technician --by-hand`` is the same bench robot without the simulated technician:
+it prints the wizard command to run in another terminal, and here you are the technician: type a
+module number to read that cable's length with the rule, ``face N`` to roll the robot onto face N.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
 import pty
 import re
@@ -275,8 +280,73 @@ def perturbed_imus(seed: int = 7, clocking_deg: float = 180.0, tilt_deg: float =
     return mount_errors(np.random.default_rng(seed), clocking_deg, tilt_deg)
 
 
+def by_hand(work: Path, seed: int, lines: Any = None) -> int:
+    """The perturbed bench robot on a TCP hub for a person at the wizard (``--by-hand``): prints
+    the wizard's command, then reads ``lines`` (default stdin): a module number prints its true
+    rest length (the rule, read to 0.1 mm), ``face N`` rolls the robot onto face N, ``q`` ends."""
+    from onboard.bus.tcphub import Hub, TcpHubBus
+
+    work.mkdir(parents=True, exist_ok=True)
+    spools, tau = perturbed_robot(seed)
+    hub = Hub().start()
+    config = work / "bus.toml"
+    config.write_text(
+        to_toml(
+            ServiceConfig(bus=BusConfig("tcp", str(hub.port)), control=ControlConfig(clock="bus"))
+        )
+    )
+    bus = TcpHubBus(channel=hub.port)
+    robot = robot_on_bench(spools, tau, seed=seed, mount_error=perturbed_imus(seed))(bus)
+    stop = threading.Event()
+    sim = threading.Thread(
+        target=robot.run, args=(1e6,), kwargs={"stop": stop}, name="bench-robot", daemon=True
+    )
+    sim.start()
+    print(
+        f"The simulated bench robot (seed {seed}: every spool and IMU perturbed) is on the TCP hub "
+        f"at port {hub.port}. Run the wizard in another terminal:\n\n"
+        f"  {sys.executable} -m calibration --config {config} --out {work / 'calibration.toml'} "
+        f"--report {work / 'report'} --bundle {DEFAULT_BUNDLE} --bundle-out {work / 'bundle'}\n\n"
+        "and answer it from here: type a module number (0-23) to read its cable with the rule, "
+        "'face N' when it asks you to roll the robot onto face N, 'q' to stop.",
+        flush=True,
+    )
+    try:
+        for line in lines if lines is not None else sys.stdin:
+            words = line.split()
+            if not words:
+                continue
+            if words[0] in ("q", "quit", "exit"):
+                break
+            if words[0] == "face" and len(words) == 2 and words[1].isdigit():
+                face = int(words[1])
+                if not 0 <= face < 20:
+                    print("faces are 0..19", flush=True)
+                    continue
+                done = robot.call_soon(lambda r, f=face: r.place_on_face(f, 1000 + 10 * f + 1))
+                # the robot moves on when the wizard commands it; placed within its next period
+                print(f"robot rolled onto face {face}" if done.wait(30.0) else
+                      "the robot has not taken it yet (is the wizard running?)", flush=True)  # fmt: skip
+            elif words[0].isdigit() and 0 <= int(words[0]) < 24:
+                k = int(words[0])
+                true_m = float(robot.spools.rest_length(robot.theta)[k])
+                print(f"m{k}: {1000 * true_m:.1f} mm", flush=True)
+            else:
+                print("a module number 0-23, 'face N' or 'q'", flush=True)
+    finally:
+        stop.set()
+        sim.join(timeout=10)
+        bus.shutdown()
+        hub.close()
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = cli.ArgumentParser(prog="python -m sim.technician", description=__doc__)
+    p = cli.ArgumentParser(
+        prog="python -m sim.technician",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", default="out/calibration-sim")
     p.add_argument("--repeats", type=cli.integer(1, 100), default=4)
     p.add_argument("--layer-tolerance", type=cli.number(0.0, 1.0), default=0.02)
@@ -285,9 +355,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--faces", type=cli.integer(0, 20), default=20, help="faces for step 6 (0 skips it)"
     )
+    p.add_argument(
+        "--by-hand",
+        action="store_true",
+        help="no simulated technician: run the wizard yourself against the bench robot",
+    )
     a = p.parse_args(argv)
     if a.faces and a.faces < 3:
         p.error("--faces must be 0 (skip) or 3..20")
+    if a.by_hand:
+        return by_hand(Path(a.out), a.seed)
     spools, tau = perturbed_robot(a.seed)
     rc, _ = run_wizard(
         Path(a.out),
