@@ -228,3 +228,56 @@ def run_main(
 
 def one_line(err: BaseException) -> str:
     return " ".join(str(err).split()) or type(err).__name__
+
+
+class Progress:
+    """Progress of a command that runs over ~10 s, on stderr (stdout keeps the result lines): on
+    a terminal one line redrawn at most 5 times a second, elsewhere (a log, CI) a line at every
+    tenth of the way; ``stage`` says what starts next. Off with ``enabled=False``. No tqdm: the
+    simulator's commands have none (it comes with the toolchain)."""
+
+    def __init__(
+        self, what: str, total: float, unit: str = "", enabled: bool = True, stream: Any = None
+    ) -> None:
+        import sys
+        import time
+
+        self.what, self.total, self.unit, self.enabled = what, float(total), unit, enabled
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._clock = time.monotonic
+        self._t0 = self._clock()
+        self._last = float("-inf")  # the first update is drawn at once
+        self._tenth = -1
+
+    def _write(self, text: str, end: str) -> None:
+        self.stream.write(("\r" + text + "\x1b[K" if self.tty else text) + end)
+        self.stream.flush()
+
+    def update(self, done: float) -> None:
+        if not self.enabled or self.total <= 0:
+            return
+        frac = min(1.0, max(0.0, done / self.total))
+        now = self._clock()
+        d = 0 if self.total >= 20 else 1  # decimals: 0.4/1.0 s, 12/100 s
+        line = (
+            f"{self.what}: {done:.{d}f}/{self.total:.{d}f}{self.unit} ({100 * frac:.0f} %, "
+            f"{now - self._t0:.0f} s)"
+        )
+        if self.tty:
+            if now - self._last >= 0.2 or frac >= 1.0:
+                self._last = now
+                self._write(line, "")
+        elif int(10 * frac) > self._tenth:
+            self._tenth = int(10 * frac)
+            self._write(line, "\n")
+
+    def stage(self, text: str) -> None:
+        """A new phase of the job: its own line."""
+        if self.enabled:
+            self._write(f"{self.what}: {text}", "\n")
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()

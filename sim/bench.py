@@ -163,13 +163,17 @@ def main(argv: list[str] | None = None) -> int:
         help="also run Flat (and --compare-terrain) with the end caps alone in contact (no tube "
         "capsules) and print the rate with the tubes over the rate without",
     )
+    p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     a = p.parse_args(argv)
+    say = cli.Progress("sim.bench", 0, enabled=not a.no_progress).stage
+    say(f"Flat, {a.steps} control steps, the fastest of 3 runs ...")
     one = run(a.steps, a.physics_dt)
     print(
         f"detail: world_step_us={one['world_step_us']:.1f} full_physics_step_us={one['full_physics_step_us']:.1f} "
         f"bare_loop_us={one['bare_loop_us']:.1f} same_trajectory_both_runs={bool(one['deterministic'])}"
     )
     if not a.no_parallel:
+        say("the same in two processes at once ...")
         t0 = time.perf_counter()
         with mp.get_context("spawn").Pool(2) as pool:
             both = pool.map(_worker, [(a.steps, a.physics_dt)] * 2)
@@ -181,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     rates = {"flat": one["control_steps_per_s"]}
     if a.compare_terrain:
+        say(f"{a.compare_terrain} ...")
         other = run(a.steps, a.physics_dt, terrain=a.compare_terrain)
         rates[a.compare_terrain] = other["control_steps_per_s"]
         print(
@@ -190,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if a.compare_tubes:
         for name, rate in rates.items():
+            say(f"{name} without the tube capsules ...")
             bare = run(a.steps, a.physics_dt, terrain=name, tube_radius_m=0.0)
             print(
                 f"sim-{name}-no-tubes: control_steps_per_s={bare['control_steps_per_s']:.0f} "

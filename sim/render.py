@@ -40,9 +40,16 @@ class Recording:
     title: str = ""
 
 
-def record(episode: object, controller: object, seconds: float, every: int = 2) -> Recording:
+def record(
+    episode: object,
+    controller: object,
+    seconds: float,
+    every: int = 2,
+    on_step: Callable[[float], None] | None = None,
+) -> Recording:
     """Run ``controller(step) -> target_rest_m`` on a reset ``episode`` and keep every n-th frame,
-    for ``seconds`` or until every waypoint is resolved (as ``toolchain.evaluate.run_trial``)."""
+    for ``seconds`` or until every waypoint is resolved (as ``toolchain.evaluate.run_trial``);
+    ``on_step(simulated seconds)`` after each control step (progress)."""
     from sim.episode import Episode
 
     assert isinstance(episode, Episode) and episode.last is not None
@@ -57,6 +64,8 @@ def record(episode: object, controller: object, seconds: float, every: int = 2) 
         if done:
             break
         step = episode.step(controller(step))  # type: ignore[operator]
+        if on_step is not None:
+            on_step(step.truth.time_s)
     return Recording(frames, episode.tracker.points, list(episode.tracker.events), episode.terrain)
 
 
@@ -135,7 +144,9 @@ def _legend(fig: Any) -> None:
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=7, frameon=False)
 
 
-def render(rec: Recording, out: Path, fps: int = 5) -> Path:
+def render(
+    rec: Recording, out: Path, fps: int = 5, on_frame: Callable[[int], None] | None = None
+) -> Path:
     """Write ``rec`` to ``out`` (.gif animation, or .png strip of up to 6 frames)."""
     from onboard.plotting import pyplot
 
@@ -161,6 +172,8 @@ def render(rec: Recording, out: Path, fps: int = 5) -> Path:
     _legend(fig)
 
     def update(i: int) -> list[Any]:
+        if on_frame is not None:
+            on_frame(i + 1)
         _draw(ax, rec, rec.frames[i], coms[: i + 1])
         return []
 
@@ -290,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     who.add_argument("--policy", type=cli.policy_file, help="drive it with a policy .onnx")
     who.add_argument("--quickstep", type=cli.existing_file, help="drive it with a QuickStep JSON")
     cli.add_stall_kick(p, "with a controller:", "; a bundle's own rule is used without it")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     a = p.parse_args(argv)
     if a.terrain != "rough" and (
         a.rough_field is not None or a.rough_slope != terrains.ROUGH_MEAN_SLOPE_DEG
@@ -299,12 +313,19 @@ def main(argv: list[str] | None = None) -> int:
     ep = Episode(SimConfig(system=system(a.system)), ground)
     ep.reset(a.seed)  # the terrain's own task: on Ascent, the Ascent task as eval runs it
     drive, name = _driver(a, ep)
-    rec = record(ep, drive, a.seconds, a.every)
+    sim_p = cli.Progress("sim.render: simulating", a.seconds, " s", enabled=not a.no_progress)
+    rec = record(ep, drive, a.seconds, a.every, on_step=sim_p.update)
+    sim_p.close()
     rec = Recording(
         rec.frames, rec.waypoints, rec.events, rec.terrain, f"{name}, {a.terrain}/{a.system}"
     )
     hits = sum(1 for _, _, e in rec.events if e == "hit")
-    print(f"wrote {render(rec, a.out)} ({hits} hits, {len(rec.events) - hits} misses)")
+    draw_p = cli.Progress(
+        f"sim.render: drawing {a.out}", len(rec.frames), " frames", enabled=not a.no_progress
+    )
+    written = render(rec, a.out, on_frame=draw_p.update)
+    draw_p.close()
+    print(f"wrote {written} ({hits} hits, {len(rec.events) - hits} misses)")
     return 0
 
 

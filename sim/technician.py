@@ -366,6 +366,12 @@ def main(argv: list[str] | None = None) -> int:
     if a.by_hand:
         return by_hand(Path(a.out), a.seed)
     spools, tau = perturbed_robot(a.seed)
+    print(
+        f"sim.technician: the perturbed bench robot (seed {a.seed}) and the wizard start; the "
+        "wizard's terminal follows, answered by the simulated technician",
+        file=sys.stderr,
+        flush=True,
+    )
     rc, _ = run_wizard(
         Path(a.out),
         spools,

@@ -23,8 +23,10 @@ def test_bench_prints_the_contract_line(capsys):
     from sim.bench import main
 
     assert main(["--steps", "20", "--no-parallel"]) == 0
-    last = capsys.readouterr().out.strip().splitlines()[-1]
+    got = capsys.readouterr()
+    last = got.out.strip().splitlines()[-1]
     assert last.startswith("sim: control_steps_per_s=") and "overhead_ratio=" in last
+    assert got.err.startswith("sim.bench: Flat, 20 control steps")  # progress, not on stdout
 
 
 def test_render_drives_a_bundle_as_the_toolchain_rolls_it_out(tmp_path, capsys):
@@ -39,6 +41,8 @@ def test_render_drives_a_bundle_as_the_toolchain_rolls_it_out(tmp_path, capsys):
     bundle = str(Path(__file__).resolve().parents[2] / "models" / "gps-sync-flat-normal")
     assert main(["--bundle", bundle, "--seconds", "1", "--out", str(tmp_path / "b.png")]) == 0
     assert (tmp_path / "b.png").stat().st_size > 10_000
+    err = capsys.readouterr().err
+    assert "sim.render: simulating: 1.0/1.0 s (100 %" in err, err  # (drawing: GIFs only)
     runs = []
     for how in ("render", "toolchain"):
         ep = Episode(SimConfig(), T.make("flat", seed=3))
@@ -66,7 +70,7 @@ def test_render_replays_an_evaluation_trial_on_its_terrain(tmp_path, monkeypatch
     import sim.render as render_mod
 
     seen = []
-    monkeypatch.setattr(render_mod, "render", lambda rec, out: seen.append(rec) or out)
+    monkeypatch.setattr(render_mod, "render", lambda rec, out, **_: seen.append(rec) or out)
     args = ["--terrain", "ascent", "--slope", "20", "--seconds", "0.2", "--out", "x.gif"]
     assert render_mod.main([*args, "--seed", "1000003"]) == 0
     assert render_mod.main([*args, "--seed", "1000004", "--terrain-seed", "7"]) == 0
@@ -82,7 +86,7 @@ def test_render_draws_the_rough_field_eval_was_asked_for(tmp_path, monkeypatch, 
     import sim.render as render_mod
 
     seen = []
-    monkeypatch.setattr(render_mod, "render", lambda rec, out: seen.append(rec) or out)
+    monkeypatch.setattr(render_mod, "render", lambda rec, out, **_: seen.append(rec) or out)
     args = ["--terrain", "rough", "--seconds", "0.1", "--out", "x.gif"]
     assert render_mod.main([*args, "--rough-slope", "25", "--rough-field", "0.5,0.8,0"]) == 0
     want = T.make("rough", 0, rough_slope_deg=25.0, rough_field=(0.5, 0.8, 0.0)).heights_m
