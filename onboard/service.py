@@ -69,6 +69,7 @@ class Service:
             channel=bus.channel if bus.interface == "socketcan" and bus.channel else bus.interface,
             run_info={"config": asdict(cfg)},
             retry_s=cfg.files.retry_s,
+            epoch_s=time.time() - self.clock.now(),  # the bus log on the wall clock's epoch
         )
         self.io = BusIO(cfg.bus, self.table, self.telemetry.frame, self.clock.stamp, self.clock.now)
         self.commander = Commander()  # this run's nonce and counters (docs/bus.md)

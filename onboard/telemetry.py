@@ -151,8 +151,12 @@ class Telemetry:
         channel: str = "can0",
         run_info: dict[str, Any] | None = None,
         retry_s: float = 5.0,
+        epoch_s: float | None = None,
     ) -> None:
         self.root = Path(directory)
+        # the wall-clock time (Unix epoch) of the service clock's 0: the bus log is stamped
+        # epoch_s + clock time, on the wall clock's scale and still monotonic within a run
+        self.epoch_s = time.time() if epoch_s is None else float(epoch_s)
         self.bus_log = bus_log
         self.channel = channel
         self.run_info = run_info or {}
@@ -238,6 +242,7 @@ class Telemetry:
                 info = {
                     **self.run_info,
                     "started_unix_s": round(time.time(), 3),
+                    "clock_epoch_unix_s": round(self.epoch_s, 6),  # bus.log = this + tick t
                     "pid": os.getpid(),
                 }
                 (self.run_dir / "run.json").write_text(json.dumps(info, indent=1) + "\n")
@@ -290,10 +295,10 @@ class Telemetry:
                     self._ticks.write(json.dumps(jsonable(record), separators=(",", ":")) + "\n")
                     self._dropped_since_write = False
                 elif self._bus is not None:
-                    ch = self.channel
+                    ch, e = self.channel, self.epoch_s
                     self._bus.write(
                         "".join(
-                            candump_line(ts, ch, fid, data, flags, rx)
+                            candump_line(e + ts, ch, fid, data, flags, rx)
                             for ts, fid, data, flags, rx in item[1]
                         )
                     )

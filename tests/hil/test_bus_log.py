@@ -33,12 +33,45 @@ def test_the_log_is_on_one_clock_with_tx_marked_and_complete(demo_log):
     stamps = [f.timestamp for f in frames]
     assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False)), "one monotonic clock"
     assert 1.9 <= stamps[-1] - stamps[0] <= 2.1, (stamps[0], stamps[-1])
+    # on the wall clock's epoch (issue 45, finding 4), not from 0: the run's clock epoch + t
+    import json
+
+    epoch = json.loads((path.parent / "run.json").read_text())["clock_epoch_unix_s"]
+    assert abs(epoch - time.time()) < 3600 and epoch - 0.1 <= stamps[0] <= epoch + 1.0
     tx = [f for f in frames if not f.is_rx]
     assert tx and all(f.arbitration_id in COMMAND_IDS for f in tx), "the service's frames are TX"
     assert all(f.arbitration_id not in COMMAND_IDS for f in frames if f.is_rx)
     assert summary["bus_log_dropped"] == 0
     assert len(tx) == summary["frames_out"] and len(frames) - len(tx) == summary["frames_in"]
     assert {f.channel for f in frames} == {"tcp"}  # the interface: the hub's port is not a name
+
+
+def test_the_log_converts_to_asc_dated_today(demo_log, tmp_path):
+    """Issue 45, finding 4: python-can's ASC is dated the day of the run (was 1970)."""
+    import datetime as dt
+
+    path, _ = demo_log
+    asc = tmp_path / "bus.asc"
+    with can.ASCWriter(str(asc)) as w:
+        for msg in can.LogReader(str(path)):
+            w.on_message_received(msg)
+    (block,) = [x for x in asc.read_text().splitlines() if x.startswith("Begin Triggerblock ")]
+    assert str(dt.date.today().year) in block and "1970" not in block, block  # the first frame's
+
+
+def test_log2asc_writes_one_header(demo_log):
+    """can-utils' ``log2asc`` wrote its header once per frame of the first second while the
+    stamps started at 0 (its start time is 'unset' while the seconds are 0)."""
+    import shutil
+    import subprocess
+
+    path, _ = demo_log
+    if shutil.which("log2asc") is None:
+        pytest.skip("can-utils' log2asc is not installed here")
+    out = subprocess.run(
+        ["log2asc", "-I", str(path), "tcp"], capture_output=True, text=True, timeout=60
+    ).stdout
+    assert sum(line.startswith("date ") for line in out.splitlines()) == 1
 
 
 def test_the_log_replays_at_recorded_speed_and_decodes_by_name(demo_log):

@@ -13,7 +13,7 @@ from onboard.telemetry import Telemetry, latest_run, run_dirs
 
 
 def _write(root, n=3, bus_log=True):
-    t = Telemetry(root, bus_log, channel="can0", run_info={"who": "test"})
+    t = Telemetry(root, bus_log, channel="can0", run_info={"who": "test"}, epoch_s=1_766_000_000.0)
     for k in range(n):
         t.frame(0.02 * k, 0x100 + k, bytes([k] * 8), 0, True)
         t.line({"t": 0.1 * k, "tick": k, "x": np.array([1.23456789, np.nan])})
@@ -35,7 +35,8 @@ def test_every_run_gets_its_own_directory_and_latest_points_at_it(tmp_path):
         assert lines[0]["x"] == [1.2346, None]  # rounded; NaN is not JSON
         assert json.loads((r / "run.json").read_text())["who"] == "test"
         log = (r / "bus.log").read_text().splitlines()
-        assert log[1] == "(0.020000) can0 101#0101010101010101 R"
+        assert log[1] == "(1766000000.020000) can0 101#0101010101010101 R"  # epoch + clock
+        assert json.loads((r / "run.json").read_text())["clock_epoch_unix_s"] == 1_766_000_000.0
 
 
 def test_the_bus_log_replays_with_python_can(tmp_path):
