@@ -14,7 +14,7 @@ $(PY):
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e '.[sim,toolchain,cluster,dev]'
+	$(PY) -m pip install --quiet -e '.[sim,toolchain,telemetry,cluster,dev]'
 	touch $(STAMP)
 
 setup: $(STAMP)

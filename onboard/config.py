@@ -43,11 +43,11 @@ class RobotConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    rate_hz: float = 10.0
-    pid_rate_hz: float = 50.0
+    rate_hz: float = 10.0  # the policy's rate (paper: 10 Hz)
+    pid_rate_hz: float = 50.0  # the spool PID and motor command rate
     clock: str = "monotonic"  # "monotonic" (robot) or "bus" (lock-step with a simulated robot)
     heading_deg: float = 0.0  # commanded direction in the first bottom triangle's frame
-    debounce: int = 3
+    debounce: int = 3  # identical classifier answers before a new bottom triangle is accepted
     # PM QoS wake-up latency held while running (onboard.latency): -1 off, 0 keeps CPUs polling
     cpu_dma_latency_us: int = -1
 
@@ -68,8 +68,8 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class LimitsConfig:
-    rest_min_b: float = REST_MIN_B
-    rest_max_b: float = REST_MAX_B
+    rest_min_b: float = REST_MIN_B  # the shortest commanded rest length, in bar lengths b
+    rest_max_b: float = REST_MAX_B  # the longest (paper Table 1: 0.25..0.75 b)
     rate_m_s: float = 0.08  # commanded rest lengths move at most this fast
     stale_s: float = 0.1  # a module silent for longer puts the robot in safe hold
     resume_ticks: int = 5  # healthy PID ticks before leaving safe hold
@@ -94,7 +94,7 @@ class LimitsConfig:
 
 @dataclass(frozen=True)
 class FilesConfig:
-    bundle: str = "models/quickstep-flat-normal"
+    bundle: str = "models/quickstep-flat-normal"  # a registry name or a bundle folder
     calibration: str = ""  # empty: the shipped nominal calibration
     retry_s: float = 5.0  # how often a missing/corrupt bundle or calibration is retried
 
@@ -108,10 +108,13 @@ class FilesConfig:
 class TelemetryConfig:
     dir: str = "out/telemetry"  # one run-NNNN directory per run under it
     bus_log: bool = True  # raw bus log (candump .log, replayable with python-can)
+    # a live Foxglove WebSocket server on 127.0.0.1 at this port (0: off; the telemetry extra)
+    foxglove_port: int = 0
 
     def __post_init__(self) -> None:
         if not self.dir:
             raise ValueError("[telemetry] dir must name a directory")
+        check_range("[telemetry] foxglove_port", self.foxglove_port, 0, 65535)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from typing import Any
 EXTRAS: dict[str, tuple[str, ...]] = {
     "sim": ("dartpy", "numba"),
     "toolchain": ("torch", "sklearn", "skl2onnx", "onnx", "matplotlib", "tqdm"),
+    "telemetry": ("foxglove",),  # MCAP and the live Foxglove server (onboard.mcap_export)
 }
 
 

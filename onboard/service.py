@@ -63,6 +63,7 @@ class Service:
             BusClock(period_s=self.period) if cfg.control.clock == "bus" else MonotonicClock()
         )
         bus = cfg.bus
+        self.live = _live_server(cfg.telemetry.foxglove_port)
         self.telemetry = Telemetry(
             Path(cfg.telemetry.dir),
             cfg.telemetry.bus_log,
@@ -70,6 +71,7 @@ class Service:
             run_info={"config": asdict(cfg)},
             retry_s=cfg.files.retry_s,
             epoch_s=time.time() - self.clock.now(),  # the bus log on the wall clock's epoch
+            live=self.live,
         )
         self.io = BusIO(cfg.bus, self.table, self.telemetry.frame, self.clock.stamp, self.clock.now)
         self.commander = Commander()  # this run's nonce and counters (docs/bus.md)
@@ -374,6 +376,8 @@ class Service:
             )
             self.io.close()
             self.telemetry_closed = self.telemetry.close(timeout_s=1.0)
+            if self.live is not None:
+                self.live.close()
             self.latency.release()
         return 0
 
@@ -421,6 +425,22 @@ class Service:
         if p is None or p.stage_n == 0:
             return {}
         return {f"stage_{k}_ms": 1000 * v / p.stage_n for k, v in p.stage_s.items()}
+
+
+def _live_server(port: int) -> Any:
+    """The live Foxglove server of ``[telemetry] foxglove_port`` (None when off); one that cannot
+    start (no telemetry extra, the port taken) is one error line, and the service runs without."""
+    if not port:
+        return None
+    try:
+        from onboard.foxglove_live import LiveServer
+
+        server = LiveServer(port, name="superball-onboard")
+    except Exception as err:  # MissingExtraError, the port in use, ...
+        log.error("telemetry: no live Foxglove server on port %d: %s", port, err)
+        return None
+    log.info("telemetry: live Foxglove server on ws://127.0.0.1:%d", server.port)
+    return server
 
 
 def _describe(err: BaseException) -> str:

@@ -152,11 +152,13 @@ class Telemetry:
         run_info: dict[str, Any] | None = None,
         retry_s: float = 5.0,
         epoch_s: float | None = None,
+        live: Any = None,
     ) -> None:
         self.root = Path(directory)
         # the wall-clock time (Unix epoch) of the service clock's 0: the bus log is stamped
         # epoch_s + clock time, on the wall clock's scale and still monotonic within a run
         self.epoch_s = time.time() if epoch_s is None else float(epoch_s)
+        self.live = live  # onboard.foxglove_live.LiveServer: each tick line, from the writer thread
         self.bus_log = bus_log
         self.channel = channel
         self.run_info = run_info or {}
@@ -233,6 +235,14 @@ class Telemetry:
 
     # --- writer thread ------------------------------------------------------------------------
 
+    def _live(self, text: str, t: float) -> None:
+        """A tick line to the live server; a failure there turns it off, once, with a line."""
+        try:
+            self.live.tick(text, self.epoch_s + t)
+        except Exception as err:  # the live view must never cost the record
+            log.error("telemetry: live Foxglove server stopped: %s", err)
+            self.live = None
+
     def _open(self) -> bool:
         if self._ticks is not None:
             return True
@@ -292,8 +302,11 @@ class Telemetry:
                     record = item[1]
                     if isinstance(record.get("obs"), np.ndarray):
                         record["obs"] = obs_summary(record["obs"])
-                    self._ticks.write(json.dumps(jsonable(record), separators=(",", ":")) + "\n")
+                    text = json.dumps(jsonable(record), separators=(",", ":"))
+                    self._ticks.write(text + "\n")
                     self._dropped_since_write = False
+                    if self.live is not None:
+                        self._live(text, float(record.get("t", 0.0)))
                 elif self._bus is not None:
                     ch, e = self.channel, self.epoch_s
                     self._bus.write(

@@ -39,6 +39,7 @@ from onboard.bus.transport import BusConfig
 from onboard.calibration_file import load_calibration
 from onboard.config import ServiceConfig, load_config
 from onboard.errors import BundleError, CalibrationFileError
+from onboard.mcap_export import Truth
 from onboard.robot.orientation import face_heading_angle
 from onboard.robot.topology import topology
 from onboard.spool import SpoolParams
@@ -111,13 +112,18 @@ def run_hil(
     cpu_dma_latency_us: int = -1,
     service_cmd: tuple[str, ...] | list[str] = SERVICE_CMD,
     service_config_file: str | Path | None = None,
+    mcap: bool = False,
+    foxglove_port: int | None = None,
 ) -> HilResult:
     """Run the service against the simulated robot; ``on_period(robot)`` is called before every
     20 ms period (fault injection in tests).
     ``spools``, ``motor_tau_s`` and ``mount_error`` describe a robot that differs from the
     design (calibration tests). ``service_cmd``: the service to start (tcp); ``service_config_file``:
     its own configuration, of which the bus, clock and telemetry folder are replaced (its bundle,
-    calibration, limits and heading stand; ``bundle`` and ``calibration`` are then not used)."""
+    calibration, limits and heading stand; ``bundle`` and ``calibration`` are then not used).
+    ``mcap``: write ``out/run.mcap`` (the service's run with the true scene a tick,
+    ``onboard.mcap_export``); ``foxglove_port``: stream the scene and the simulator's ticks live
+    on a Foxglove WebSocket server at 127.0.0.1:port (0: any free port, in ``out/foxglove.json``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = SimConfig(system=system(system_name))
@@ -129,6 +135,15 @@ def run_hil(
     start = ep.last.truth.com_m[:2].copy()  # type: ignore[union-attr]
     track: list[list[float]] = []
     truth_rest: dict[int, np.ndarray] = {}
+    poses: dict[int, tuple[np.ndarray, int]] = {}  # period -> true node positions, bottom face
+    scene = Truth(np.zeros(0), np.zeros((0, 12, 3)), np.zeros((0, 24)), heading_rad=heading_world,
+                  rest_range_m=cfg.robot.rest_bounds_m)  # fmt: skip
+    live = None
+    if foxglove_port is not None:
+        from onboard.foxglove_live import LiveServer
+
+        live = LiveServer(foxglove_port, name="superball sim.hil")
+        (out / "foxglove.json").write_text(json.dumps({"host": "127.0.0.1", "port": live.port}))
     cfg_service = service_config(
         interface="tcp" if transport == "tcp" else "virtual",
         channel="",
@@ -151,14 +166,32 @@ def run_hil(
         )
         bundle = own.files.bundle
 
+    wall0 = time.time()
+
+    def record(robot: RobotOnBus) -> None:
+        t = ep.last.truth  # type: ignore[union-attr]
+        poses[robot.period] = (t.node_pos_m.copy(), int(t.bottom_face))
+        if live is not None and robot.period % 5 == 0:  # the service's control rate
+            now = wall0 + robot.time_s
+            live.scene(now, t.node_pos_m, ep.physics.rest_m, int(t.bottom_face), scene)
+            live.tick({"t": round(robot.time_s, 3), "period": robot.period,
+                       "com_m": [round(float(x), 4) for x in t.com_m],
+                       "bottom_face": int(t.bottom_face)}, now)  # fmt: skip
+
     def drive(bus: Any) -> None:
         robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
-        _drive(robot, seconds, track, truth_rest, on_period, realtime)
+        _drive(robot, seconds, track, truth_rest, on_period, realtime, record)
 
-    if transport == "tcp":
-        summary = _service_process_on_tcp(out, cfg_service, log_level, drive, service_cmd)
-    else:
-        summary = _service_thread_on_virtual(out, cfg_service, drive)
+    try:
+        if transport == "tcp":
+            summary = _service_process_on_tcp(out, cfg_service, log_level, drive, service_cmd)
+        else:
+            summary = _service_thread_on_virtual(out, cfg_service, drive)
+    finally:
+        if live is not None:
+            live.close()
+    if mcap:
+        _write_mcap(out, truth_rest, poses, scene)
     rest_error = _setpoint_error(out / "telemetry", truth_rest)
     res = dataclasses.replace(
         _result(track, start, heading_world, seconds, summary, rest_error),
@@ -281,6 +314,26 @@ def _setpoint_error(telemetry_dir: Path, truth_rest: dict[int, np.ndarray]) -> f
     return float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan")
 
 
+def _write_mcap(
+    out: Path,
+    truth_rest: dict[int, np.ndarray],
+    poses: dict[int, tuple[np.ndarray, int]],
+    scene: Truth,
+) -> None:
+    """``out/run.mcap``: the service's newest run with the true state a tick."""
+    from onboard.mcap_export import export_run
+
+    periods = sorted(set(truth_rest) & set(poses))
+    truth = dataclasses.replace(
+        scene,
+        t_s=np.array([k * PERIOD_S for k in periods]),
+        node_pos_m=np.array([poses[k][0] for k in periods]),
+        rest_m=np.array([truth_rest[k] for k in periods]),
+        bottom_face=np.array([poses[k][1] for k in periods]),
+    )
+    export_run(latest_run(out / "telemetry"), out / "run.mcap", truth)
+
+
 def _drive(
     robot: RobotOnBus,
     seconds: float,
@@ -288,6 +341,7 @@ def _drive(
     truth_rest: dict[int, np.ndarray],
     on_period: Callable[[RobotOnBus], None] | None = None,
     realtime: bool = False,
+    also: Callable[[RobotOnBus], None] | None = None,
 ) -> None:
     """Lock-step (default), or paced to the wall clock with the service on its own clock;
     records the CoM track and the true rest lengths after every period."""
@@ -297,6 +351,8 @@ def _drive(
         t = ep.last.truth  # type: ignore[union-attr]
         track.append(t.com_m[:2].tolist())
         truth_rest[robot.period] = ep.physics.rest_m.copy()
+        if also is not None:
+            also(robot)
 
     robot.run(
         seconds,
@@ -387,7 +443,26 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="pace simulated time to the wall clock; the service runs on its own monotonic clock",
     )
+    p.add_argument(
+        "--mcap",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="write OUT/run.mcap: the service's run (ticks, faults, raw and decoded CAN) with the "
+        "true scene a tick, for Foxglove (default: on where the telemetry extra is installed)",
+    )
+    p.add_argument(
+        "--foxglove-port",
+        type=cli.integer(0, 65535),
+        default=None,
+        metavar="PORT",
+        help="stream the scene and ticks live to Foxglove (WebSocket on 127.0.0.1:PORT; 0 picks "
+        "a free port, written to OUT/foxglove.json); off by default",
+    )
     a = p.parse_args(argv)
+    if a.mcap is None:
+        from onboard.extras import EXTRAS, missing
+
+        a.mcap = not missing(EXTRAS["telemetry"])
     other = a.service_cmd != list(SERVICE_CMD)
     if other and a.transport != "tcp":
         p.error("--service-cmd runs the service as its own process: --transport tcp")
@@ -418,10 +493,13 @@ def main(argv: list[str] | None = None) -> int:
         realtime=a.realtime,
         service_cmd=a.service_cmd,
         service_config_file=a.service_config,
+        mcap=a.mcap,
+        foxglove_port=a.foxglove_port,
     )
+    mcap_note = f"; MCAP: {Path(a.out) / 'run.mcap'}" if a.mcap else ""
     print(
         f"ground track: {Path(a.out) / 'ground_track.png'}; telemetry: "
-        f"{latest_run(Path(a.out) / 'telemetry')}; wall {time.perf_counter() - t0:.0f} s"
+        f"{latest_run(Path(a.out) / 'telemetry')}{mcap_note}; wall {time.perf_counter() - t0:.0f} s"
     )
     print(f"{a.prefix}: {res.line()}")
     return 0

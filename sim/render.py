@@ -29,6 +29,7 @@ class Frame:
     node_pos_m: np.ndarray  # [12, 3]
     bottom_face: int
     active_waypoint: int
+    rest_m: np.ndarray | None = None  # [24] the cables' rest lengths (an MCAP's colours)
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,7 +61,15 @@ def record(
         done = i == n or episode.tracker.finished
         if i % every == 0 or done:
             t = step.truth
-            frames.append(Frame(t.time_s, t.node_pos_m, t.bottom_face, episode.tracker.active))
+            frames.append(
+                Frame(
+                    t.time_s,
+                    t.node_pos_m,
+                    t.bottom_face,
+                    episode.tracker.active,
+                    t.rest_length_m.copy(),
+                )  # fmt: skip
+            )
         if done:
             break
         step = episode.step(controller(step))  # type: ignore[operator]
@@ -248,6 +257,37 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
     return random_shapes, "random shapes"
 
 
+def write_mcap(rec: Recording, out: Path, rest_range_m: tuple[float, float]) -> int:
+    """The recording as an MCAP scene (``onboard.mcap_export.export_scene``): the terrain under
+    the track (3 m around it) once, the waypoints, then the robot at every kept frame."""
+    import time
+
+    from onboard.mcap_export import Truth, export_scene
+    from sim.terrain import triangles
+
+    q = np.array([f.node_pos_m for f in rec.frames])
+    com = q.mean(axis=1)
+    pad = 3.0
+    box = (com[:, 0].min() - pad, com[:, 0].max() + pad, com[:, 1].min() - pad,
+           com[:, 1].max() + pad)  # fmt: skip
+    terr: Any = rec.terrain
+    wp = np.asarray(rec.waypoints, dtype=float)
+    if wp.size:
+        wp = np.column_stack([wp[:, :2], terr.height(wp[:, 0], wp[:, 1]) + 0.1])
+    truth = Truth(
+        t_s=np.array([f.time_s for f in rec.frames]),
+        node_pos_m=q,
+        rest_m=np.array(
+            [f.rest_m if f.rest_m is not None else np.full(24, np.nan) for f in rec.frames]
+        ),  # fmt: skip
+        waypoints=wp if wp.size else None,
+        ground=triangles(terr, box),
+        rest_range_m=rest_range_m,
+        bottom_face=np.array([f.bottom_face for f in rec.frames]),
+    )
+    return export_scene(out, truth, time.time())
+
+
 def main(argv: list[str] | None = None) -> int:
     from onboard import cli
     from sim import terrain as terrains
@@ -304,6 +344,14 @@ def main(argv: list[str] | None = None) -> int:
     who.add_argument("--quickstep", type=cli.existing_file, help="drive it with a QuickStep JSON")
     cli.add_stall_kick(p, "with a controller:", "; a bundle's own rule is used without it")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
+    p.add_argument(
+        "--mcap",
+        type=cli.output_file,
+        default=None,
+        metavar="FILE",
+        help="also write the trial as MCAP: the terrain, the waypoints and a 3D scene a kept "
+        "step (the telemetry extra)",
+    )
     a = p.parse_args(argv)
     if a.terrain != "rough" and (
         a.rough_field is not None or a.rough_slope != terrains.ROUGH_MEAN_SLOPE_DEG
@@ -326,6 +374,9 @@ def main(argv: list[str] | None = None) -> int:
     written = render(rec, a.out, on_frame=draw_p.update)
     draw_p.close()
     print(f"wrote {written} ({hits} hits, {len(rec.events) - hits} misses)")
+    if a.mcap is not None:
+        n = write_mcap(rec, a.mcap, ep.cfg.robot.rest_bounds_m)
+        print(f"wrote {a.mcap} ({n} scenes on the terrain; Foxglove's 3D panel)")
     return 0
 
 

@@ -219,6 +219,30 @@ def make(
     raise ConfigError(f"unknown terrain {kind!r}; choose flat, rough or ascent")
 
 
+def triangles(t: Terrain, box: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The terrain under ``box`` (xmin, xmax, ymin, ymax) as triangles: points ``[m, 3]`` and
+    vertex indices ``[3k]`` (a scene's ground, ``onboard.mcap_export``); flat: two triangles."""
+    x0, x1, y0, y1 = box
+    if t.heights_m is None:
+        pts = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
+        return pts, np.array([0, 1, 2, 0, 2, 3])
+    s, (ox, oy) = t.spacing_m, t.origin_m
+    nx, ny = t.heights_m.shape
+    i0, i1 = (int(np.clip(np.floor((v - ox) / s), 0, nx - 1)) for v in (x0, x1 + s))
+    j0, j1 = (int(np.clip(np.floor((v - oy) / s), 0, ny - 1)) for v in (y0, y1 + s))
+    h = t.heights_m[i0 : i1 + 1, j0 : j1 + 1]
+    X, Y = np.meshgrid(
+        ox + s * np.arange(i0, i1 + 1), oy + s * np.arange(j0, j1 + 1), indexing="ij"
+    )
+    pts = np.stack([X.ravel(), Y.ravel(), h.ravel()], axis=1)
+    idx = np.arange(h.size).reshape(h.shape)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    tris = np.concatenate(
+        [np.stack([a, b, c], -1).reshape(-1), np.stack([a, c, d], -1).reshape(-1)]
+    )
+    return pts, tris
+
+
 def write_obj(t: Terrain, path: Path) -> None:
     """Write the terrain's triangulation as a Wavefront OBJ (outward normals up)."""
     assert t.heights_m is not None

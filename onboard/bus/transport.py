@@ -14,9 +14,10 @@ BITRATES = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_000_00
 
 @dataclass(frozen=True)
 class BusConfig:
+    # socketcan (the robot), slcan (a USB adapter), virtual (one process), tcp (the hub)
     interface: str = "virtual"
-    channel: str = "superball"
-    bitrate: int = 1_000_000
+    channel: str = "superball"  # socketcan: the interface (can0); slcan: the serial device
+    bitrate: int = 1_000_000  # bits/s (the robot's bus: 1 Mbit/s)
 
     def __post_init__(self) -> None:
         if self.interface not in INTERFACES:

@@ -43,8 +43,6 @@ def test_the_onboard_service_needs_no_extra_and_a_present_extra_passes():
     r = _run_without("onboard.daemon", "dartpy", "--help")
     assert r.returncode == 0 and "superball-onboard" in r.stdout, r.stderr
     require("sim", "toolchain", what="this test")  # installed here: nothing raised
-    assert missing(("no_such_module_x",)) == ["no_such_module_x"] and set(EXTRAS) == {
-        "sim",
-        "toolchain",
-    }
+    assert missing(("no_such_module_x",)) == ["no_such_module_x"]
+    assert set(EXTRAS) == {"sim", "toolchain", "telemetry"}
     assert issubclass(MissingExtraError, ModuleNotFoundError)  # code catching that still does
