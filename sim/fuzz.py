@@ -187,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temp dir)")
     p.add_argument("--json", type=Path, default=None, help="also write the result as JSON")
     a = p.parse_args(argv)
+    cli.Progress("sim.fuzz", 0).stage(
+        f"{a.frames:,} fuzzed frames into a {a.seconds:g} s HIL run (about as many wall "
+        "seconds; the result line at the end)"
+    )
 
     def go(out: Path) -> FuzzResult:
         return fuzz_hil(a.frames, a.seconds, out, a.seed, str(a.bundle))
