@@ -33,7 +33,15 @@ import numpy as np
 
 from onboard.provenance import provenance
 from toolchain.index import CHECKS, file_sha
-from toolchain.store import RESULTS, RESULTS_JSON, ROOT, TRAIN, read_tracks, trained_as
+from toolchain.store import (
+    RESULTS,
+    RESULTS_JSON,
+    ROOT,
+    TRAIN,
+    read_tracks,
+    replaced_inputs,
+    trained_as,
+)
 
 SPEED_TOLERANCE_CM_S = 0.01
 TRACK_TOLERANCE_M = 0.002  # tracks.npz rounds to the millimetre
@@ -219,6 +227,10 @@ def check(
     out.provenance = provenance()
     notes: list[str] = []
     t0 = time.perf_counter()
+    replaced = replaced_inputs(results).get(id_)
+    if replaced is not None:  # it would run, on another policy than the one it measured
+        out.note = f"its inputs were replaced after it was written: {replaced}"
+        return _done(out, notes, t0)
     buf = io.StringIO()  # what the re-run printed: the reason when it cannot run
     with tempfile.TemporaryDirectory(prefix="check-") as tmp:
         try:

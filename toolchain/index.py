@@ -201,8 +201,12 @@ def select(
     status: str | None = None,
     seeds: str | None = None,
 ) -> list[Row]:
-    """The rows whose id or controller holds ``text``, whose terrain starts with ``terrain``,
-    whose test system is ``system``, with that ``status`` and seed range (``standard``, ...)."""
+    """The rows whose id or controller holds ``text`` (a row whose id is ``text`` exactly: that
+    row alone), whose terrain starts with ``terrain``, whose test system is ``system``, with that
+    ``status`` and seed range (``standard``, ...)."""
+    rows = list(rows)
+    if text and any(r.id == text for r in rows):
+        rows = [r for r in rows if r.id == text]
     out = []
     for r in rows:
         if text and text.lower() not in (r.id + " " + r.controller).lower():

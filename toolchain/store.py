@@ -30,6 +30,7 @@ TRAIN = "train"
 QUICKSTEP = "quickstep"
 RESULTS_JSON = "results.json"
 TRACKS = "tracks.npz"
+REPLACED = "replaced-inputs.toml"  # rows whose inputs were overwritten after they were written
 TRACK_UNIT_M = 1e-3  # tracks.npz holds millimetres
 
 _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
@@ -66,6 +67,19 @@ def trained_as(results: Path = RESULTS) -> dict[str, str]:
                 out.setdefault(m["name"], cfg.parent.name)
                 break
     return out
+
+
+def replaced_inputs(results: Path = RESULTS) -> dict[str, str]:
+    """The rows (id -> why) whose command still runs but not on the inputs that made them: a run
+    trained further into the same folder after the row was written, its earlier policy never
+    committed (``results/replaced-inputs.toml``). Re-running one would evaluate the later
+    policy under the earlier row's name, so the check reports it as cannot-run with the why."""
+    import tomllib
+
+    path = results / REPLACED
+    if not path.is_file():
+        return {}
+    return {str(k): str(v["why"]) for k, v in tomllib.loads(path.read_text()).items()}
 
 
 def quickstep_file(name: str, results: Path = RESULTS) -> Path:

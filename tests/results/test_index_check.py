@@ -2,6 +2,7 @@
 their own, built here from short evaluations; and the quick check of every registry bundle
 against its committed row (the full check over the index: ``python -m toolchain results check``)."""
 
+import dataclasses
 import json
 import shutil
 
@@ -96,6 +97,9 @@ def test_the_index_has_a_row_per_evaluation_whose_status_comes_from_its_check(ti
     (row,) = [r for r in index.read(root) if r.id == "eval/qs"]
     assert row.status == "reproduced" and "same fingerprint" in row.note
     assert index.select(index.read(root), terrain="rough") == []
+    two = [row, dataclasses.replace(row, id="eval/qs-long")]
+    assert index.select(two, "eval/qs") == [row]  # an exact id: that row alone
+    assert len(index.select(two, "eval/q")) == 2  # else every row that has the text
     assert "eval/qs" in index.format_table(index.read(root))
     # a regenerated results.json is unchecked until it is checked again
     f = root / "eval" / "qs" / "results.json"
@@ -231,3 +235,15 @@ def test_an_old_command_finds_its_run_under_the_name_it_was_committed_as(tmp_pat
     assert "missing" in notes[0] or "nothing to combine" in notes[0]
     assert check._committed_average(["--run", str(run), "--average", "2"], []) == [
         "--run", str(run), "--average", "2"]  # fmt: skip
+
+
+def test_a_row_whose_inputs_were_replaced_is_cannot_run_with_its_why_and_not_rerun(
+    tiny_store, tmp_path
+):
+    root = tmp_path / "s"
+    shutil.copytree(tiny_store, root)
+    (root / "replaced-inputs.toml").write_text(
+        '["eval/qs"]\nwhy = "its policy was trained further in the same folder"\n'
+    )
+    o = check.check("eval/qs", results=root)
+    assert o.status == "cannot-run" and "trained further" in o.note and o.argv == []
