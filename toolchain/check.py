@@ -34,6 +34,7 @@ import numpy as np
 from onboard.provenance import provenance
 from toolchain.index import CHECKS, file_sha
 from toolchain.store import (
+    QUICKSTEP,
     RESULTS,
     RESULTS_JSON,
     ROOT,
@@ -122,33 +123,21 @@ def _located(path: str, notes: list[str]) -> str:
         run = trained_as().get(parts[-1])
         if run is not None and (RESULTS / TRAIN / run).is_dir():
             notes.append(f"{path} read as the store's run {run}")
-            return str(RESULTS / TRAIN / run)
+            return run
     return path
 
 
-def _committed_average(argv: list[str], notes: list[str]) -> list[str]:
-    """``--run D --average N`` where D's per-iteration policies were not committed but the average
-    that was evaluated was (``D/policy-average-N.onnx``): the command on that file."""
-    opts = dict(_pairs(argv))
-    run, n = opts.get("--run"), opts.get("--average")
-    if run is None or n is None:
-        return argv
-    avg = Path(run) / f"policy-average-{n}.onnx"
-    if not avg.is_file():
-        return argv
-    from toolchain.runs import RunError, run_policy
-
-    it = opts.get("--iteration")
-    try:
-        run_policy(Path(run), None if it is None else int(it), int(n))
-        return argv
-    except RunError as err:
-        notes.append(f"{err}; its committed {avg.name} used")
-    out = ["--policy", str(avg)]
-    for k, v in _pairs(argv):
-        if k not in {"--run", "--average", "--iteration"}:
-            out += [k] if v is None else [k, v]
-    return out
+def _store_name(option: str, path: str) -> str:
+    """A ``--run`` or ``--quickstep`` path into the store as the name commands use for it (the run
+    id, the search's name: ``toolchain.store.cli_path``), so that a command run again records no
+    path into ``results/`` (nor the machine's checkout); other paths unchanged."""
+    p = Path(path)
+    full = (p if p.is_absolute() else ROOT / p).resolve()
+    if option == "--run" and full.parent == (RESULTS / TRAIN).resolve() and full.is_dir():
+        return full.name
+    if option == "--quickstep" and full.parent == (RESULTS / QUICKSTEP).resolve():
+        return full.stem if full.suffix == ".json" and full.is_file() else path
+    return path
 
 
 def rerun_argv(
@@ -160,9 +149,8 @@ def rerun_argv(
         if k in OWN_OPTS or k == "--no-progress" or (bundle and k in CONTROLLER_OPTS):
             continue
         if k in PATH_OPTS and v is not None:
-            v = _located(v, notes)
+            v = _store_name(k, _located(v, notes))
         argv += [k] if v is None else [k, v]
-    argv = ["eval", *_committed_average(argv[1:], notes)]
     if bundle:
         argv += ["--bundle", bundle]
     return argv + ["--seed-base", str(seeds[0]), "--trials", str(trials), "--seconds",

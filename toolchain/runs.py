@@ -4,6 +4,7 @@ output ensemble)."""
 
 from __future__ import annotations
 
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -57,7 +58,16 @@ def run_policy(
     from toolchain.export import average_policies, ensemble_policies
 
     flag = "--average" if ensemble is None else "--ensemble"
-    blobs = _last_policies(run, count, iteration, flag)
+    try:
+        blobs = _last_policies(run, count, iteration, flag)
+    except RunError as err:
+        kept = run / f"policy-average-{count}.onnx"
+        if ensemble is not None or iteration is not None or not kept.is_file():
+            raise
+        # a run committed with the average an earlier evaluation wrote beside its policies
+        # (policy-average-N.onnx, 2026-12-12..15) and not the iterations it was made of
+        print(f"note: {err}; its committed {kept.name} used", file=sys.stderr)
+        return kept.read_bytes(), cfg
     try:
         return (average_policies if ensemble is None else ensemble_policies)(blobs), cfg
     except ValueError as err:

@@ -5,6 +5,7 @@ against its committed row (the full check over the index: ``python -m toolchain 
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -229,12 +230,32 @@ def test_an_old_command_finds_its_run_under_the_name_it_was_committed_as(tmp_pat
     assert store.trained_as(tmp_path) == {"trained": "kept-as", "other": "trained"}
     run = store.run_dir("kept-as", tmp_path)
     (run / "policy-average-3.onnx").write_bytes(b"x")
+    from toolchain.runs import RunError, run_policy
+
+    assert run_policy(run, None, 3) == (b"x", {"system": "normal"})  # the committed average
+    for it, n in [(5, 3), (None, 2)]:  # another iteration, another count: not that file
+        with pytest.raises(RunError):
+            run_policy(run, it, n)
+
+
+def test_a_command_run_again_names_the_store_by_its_names_not_by_paths():
+    """The store's run and QuickStep folders, however an old command spelled them (absolute,
+    another machine's checkout, relative), become the run id and the search's name."""
+    runs = sorted(p.name for p in store.RESULTS.joinpath("train").iterdir() if p.is_dir())
+    qs = sorted(p.stem for p in store.RESULTS.joinpath("quickstep").glob("*.json"))
     notes: list[str] = []
-    argv = check._committed_average(["--run", str(run), "--average", "3", "--name", "n"], notes)
-    assert argv == ["--policy", str(run / "policy-average-3.onnx"), "--name", "n"]
-    assert "missing" in notes[0] or "nothing to combine" in notes[0]
-    assert check._committed_average(["--run", str(run), "--average", "2"], []) == [
-        "--run", str(run), "--average", "2"]  # fmt: skip
+    for spelled in (f"/elsewhere/main/results/train/{runs[0]}", f"results/train/{runs[0]}",
+                    str(store.RESULTS / "train" / runs[0])):  # fmt: skip
+        assert check._store_name("--run", check._located(spelled, notes)) == runs[0]
+    assert check._store_name("--quickstep", f"results/quickstep/{qs[0]}.json") == qs[0]
+    assert check._store_name("--policy", f"results/train/{runs[0]}/policy.onnx").endswith(".onnx")
+    argv = check.rerun_argv(
+        f"python -m toolchain eval --run /x/results/train/{runs[0]} --quickstep "
+        f"results/quickstep/{qs[0]}.json --out results/eval/y", [1000000], 2, 6.0,
+        Path("/tmp/o"), None, notes,
+    )  # fmt: skip
+    assert argv[:5] == ["eval", "--run", runs[0], "--quickstep", qs[0]]
+    assert not any("results/" in a for a in argv)
 
 
 def test_a_row_whose_inputs_were_replaced_is_cannot_run_with_its_why_and_not_rerun(
