@@ -244,18 +244,19 @@ def test_a_command_run_again_names_the_store_by_its_names_not_by_paths():
     runs = sorted(p.name for p in store.RESULTS.joinpath("train").iterdir() if p.is_dir())
     qs = sorted(p.stem for p in store.RESULTS.joinpath("quickstep").glob("*.json"))
     notes: list[str] = []
-    for spelled in (f"/elsewhere/main/results/train/{runs[0]}", f"results/train/{runs[0]}",
+    old = "results"  # as old commands spelled the store (the test builds them)
+    for spelled in (f"/elsewhere/main/{old}/train/{runs[0]}", f"{old}/train/{runs[0]}",
                     str(store.RESULTS / "train" / runs[0])):  # fmt: skip
         assert check._store_name("--run", check._located(spelled, notes)) == runs[0]
-    assert check._store_name("--quickstep", f"results/quickstep/{qs[0]}.json") == qs[0]
-    assert check._store_name("--policy", f"results/train/{runs[0]}/policy.onnx").endswith(".onnx")
+    assert check._store_name("--quickstep", f"{old}/quickstep/{qs[0]}.json") == qs[0]
+    assert check._store_name("--policy", f"{old}/train/{runs[0]}/policy.onnx").endswith(".onnx")
     argv = check.rerun_argv(
-        f"python -m toolchain eval --run /x/results/train/{runs[0]} --quickstep "
-        f"results/quickstep/{qs[0]}.json --out results/eval/y", [1000000], 2, 6.0,
+        f"python -m toolchain eval --run /x/{old}/train/{runs[0]} --quickstep "
+        f"{old}/quickstep/{qs[0]}.json --out {old}/eval/y", [1000000], 2, 6.0,
         Path("/tmp/o"), None, notes,
     )  # fmt: skip
     assert argv[:5] == ["eval", "--run", runs[0], "--quickstep", qs[0]]
-    assert not any("results/" in a for a in argv)
+    assert not any(f"{old}/" in a for a in argv)
 
 
 def test_a_row_whose_inputs_were_replaced_is_cannot_run_with_its_why_and_not_rerun(
