@@ -21,7 +21,7 @@ setup: $(STAMP)
 
 ## make test: set up everything and run the default suite (slow runs excluded), then lint.
 test: $(STAMP)
-	$(PY) -m pytest -m "not slow" -q
+	$(PY) -m pytest -m "not slow" -q --durations=20
 	$(MAKE) --no-print-directory lint
 
 ## make test-all: also the slow runs (long training / long simulations).
