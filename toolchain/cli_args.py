@@ -393,7 +393,12 @@ def _add_results(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], in
         choices=["list", "check", "regenerate", "index", "page"],
         default="list",
     )
-    r.add_argument("--id", dest="text", default=None, help="rows whose id or controller has TEXT (an exact id: that row alone)")
+    r.add_argument(
+        "--id",
+        dest="text",
+        default=None,
+        help="rows whose id or controller has TEXT (an exact id: that row alone)",
+    )
     r.add_argument("--terrain", default=None, help="flat, rough, ascent, 'rough 25', ...")
     r.add_argument(
         "--system", type=str.lower, choices=SYSTEM_NAMES, default=None, help="test system"

@@ -62,6 +62,7 @@ from toolchain.gps.cstep import (
     sub_trajectory_starts,
 )
 from toolchain.gps.reduce import ground_of, reduce_rollouts, reduced_state
+from toolchain.gps.sim_cstep import Snapshotting, improve_in_sim
 from toolchain.gps.train import GpsConfig
 from toolchain.pool import default_workers, run_parallel
 from toolchain.rollout import Rollout, collect
@@ -69,27 +70,11 @@ from toolchain.rollout import Rollout, collect
 CONTROLLERS = ("replay", "improved", "improved-mean", "policy", "fitted")
 
 
-class _Snapshotting:
-    """A controller that keeps the simulator's state before each of its decisions."""
-
-    def __init__(self, inner: ReducedController, physics: Any) -> None:
-        self.inner, self.physics = inner, physics
-        self.states: list[np.ndarray] = []
-
-    def reset(self) -> None:
-        self.inner.reset()
-        self.states.clear()
-
-    def decide(self, step: Any, goal_dir: np.ndarray) -> Any:
-        self.states.append(self.physics.snapshot())
-        return self.inner.decide(step, goal_dir)
-
-
 def collect_with_states(ep: Any, blob: bytes, seed: int, steps: int) -> tuple[Rollout, np.ndarray]:
     """A training rollout of the policy ONNX ``blob`` and the state before each step."""
     from onboard.bundle import onnx_policy
 
-    ctrl = _Snapshotting(ReducedController(onnx_policy(blob), ep.cfg.robot.b), ep.physics)
+    ctrl = Snapshotting(ReducedController(onnx_policy(blob), ep.cfg.robot.b), ep.physics)
     r = collect(ep, ctrl, seed, steps)  # type: ignore[arg-type]  # duck-typed controller
     return r, np.array(ctrl.states[: r.steps])
 
@@ -171,6 +156,16 @@ def realise(ep: Any, job: Job) -> dict[str, float]:
     return out
 
 
+def policy_file(text: str) -> Path:
+    """``--policy``: an ONNX file, or ``run:ID@N`` (``toolchain.store.resolve``)."""
+    from toolchain.store import StoreError, resolve
+
+    try:
+        return cli.existing_file(str(resolve(text)))
+    except StoreError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def check_experiment(ap: argparse.ArgumentParser, path: Path) -> Any:
     """A run's experiment TOML for a check of its C-step on fresh rollouts (this module,
     ``scripts/observability.py``): a usage error unless it parses and its rollouts run on the
@@ -246,9 +241,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--policy",
-        type=cli.existing_file,
+        type=policy_file,
         required=True,
-        help="the policy ONNX whose rollouts are improved",
+        help="the policy ONNX whose rollouts are improved: a path or run:ID@N (iteration N of a "
+        "committed run, toolchain.store)",
     )
     ap.add_argument("--rollouts", type=POSITIVE, default=None, help="default: the config's")
     ap.add_argument("--steps", type=int, default=None, help="default: the config's")
@@ -279,6 +275,23 @@ def main(argv: list[str] | None = None) -> int:
         "points (those that start a whole sub-trajectory) and its costs are over its own length",
     )
     ap.add_argument(
+        "--cstep-method",
+        nargs="+",
+        choices=("lqg", "sim"),
+        default=None,
+        help="the C-step's model (config's): lqg, the fitted local models; sim, the simulator "
+        "from each restored start (toolchain.gps.sim_cstep); its improved controller is the "
+        "optimised open-loop action sequence",
+    )
+    ap.add_argument(
+        "--s-step-points",
+        type=POSITIVE,
+        default=None,
+        help="with --s-step: the S-step's C-step on this many start points (default: the "
+        "config's max_points; the simulator C-step costs about 1 + iterations (samples + 1) "
+        "window runs per point)",
+    )
+    ap.add_argument(
         "--s-step",
         action="store_true",
         help="also run the network after the S-step this C-step gives (all start points)",
@@ -293,15 +306,20 @@ def main(argv: list[str] | None = None) -> int:
     rollouts, states = [r for r, _ in got], [s for _, s in got]
     variants = []
     fit = a.policy if a.s_step else None
-    for sub, kl, vs, nc, ts in itertools.product(
+    for sub, kl, vs, nc, ts, method in itertools.product(
         a.subspace or [cfg.subspace],
         a.step_kl or [cfg.cstep.step_kl],
         a.v_star or [cfg.cstep.v_star_m_s],
         a.components or [cfg.cstep.components],
         a.t_sub or [cfg.cstep.t_sub],
+        a.cstep_method or [cfg.cstep.method],
     ):
-        ccfg = dataclasses.replace(cfg.cstep, step_kl=kl, v_star_m_s=vs, components=nc, t_sub=ts)
+        ccfg = dataclasses.replace(
+            cfg.cstep, step_kl=kl, v_star_m_s=vs, components=nc, t_sub=ts, method=method
+        )
         gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg)
+        if a.s_step_points is not None:
+            gcfg = dataclasses.replace(gcfg, max_points=a.s_step_points)
         v = _variant(world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit)
         print(table(v), flush=True)
         variants.append(v)
@@ -340,17 +358,22 @@ def _variant(
     subspace, ccfg = cfg.subspace, cfg.cstep
     t0 = time.perf_counter()
     samples = reduce_rollouts(rollouts, subspace, ground=ground_of(world, subspace))
-    gmms = fit_class_gmms(samples, ccfg)
+    sim_c = ccfg.method == "sim"
+    gmms = None if sim_c else fit_class_gmms(samples, ccfg)
     fitted, s_step_s = None, 0.0
     if s_step_from is not None:
         t_fit = time.perf_counter()
-        fitted = _s_step(rollouts, samples, gmms, cfg, s_step_from, workers)
+        fitted = _s_step(rollouts, states, samples, gmms, cfg, s_step_from, world, workers)
         s_step_s = time.perf_counter() - t_fit
     T = ccfg.t_sub
     every = sub_trajectory_starts(samples, T)
     rng = np.random.default_rng(seed)
     chosen = np.sort(rng.choice(every, min(points, every.size), replace=False))
-    imp = improve(samples, gmms, ccfg, workers=workers, starts=chosen, keep_policy=True)
+    if gmms is None:
+        imp, _ = improve_in_sim(world, rollouts, states, samples, ccfg, workers=workers,
+                                starts=chosen)  # fmt: skip
+    else:
+        imp = improve(samples, gmms, ccfg, workers=workers, starts=chosen, keep_policy=True)
     assert imp.policy is not None and imp.cost_sampling is not None and imp.cost_new is not None
     K, k, cov = imp.policy
     t1 = time.perf_counter()
@@ -385,6 +408,7 @@ def _variant(
     out.update(
         {
             "subspace": subspace,
+            "method": ccfg.method,
             "points": len(chosen),
             "t_sub": T,
             "step_kl": ccfg.step_kl,
@@ -392,7 +416,8 @@ def _variant(
             "components": ccfg.components,
             "sample_cost": float(step_cost(samples.x_next, samples.goal, ccfg).mean()),
             "mean_change_b": imp.stats["mean_change_b"],
-            "c_step_s": t1 - t0 - s_step_s,  # reduction, GMMs, the chosen points' LQG
+            "c_step_s": t1 - t0 - s_step_s,  # reduction, GMMs, the chosen points' LQG or sim
+            "c_step_stats": {k: v for k, v in imp.stats.items() if k.startswith("sim")},
             "s_step_s": s_step_s,  # with --s-step: its C-step on all points and the fit
             "realise_s": time.perf_counter() - t1,
         }
@@ -402,19 +427,26 @@ def _variant(
 
 def _s_step(
     rollouts: list[Rollout],
+    states: list[np.ndarray],
     samples: Any,
     gmms: Any,
     cfg: GpsConfig,
     policy: Path,
+    world: Any,
     workers: int,
 ) -> bytes:
     """The network a training iteration would make from these rollouts (its C-step on all
-    start points, or ``max_points``, then its S-step from ``policy``'s weights), as ONNX."""
+    start points, or ``max_points``, then its S-step from ``policy``'s weights), as ONNX;
+    ``gmms`` None: the simulator C-step."""
     from toolchain.gps.policy_net import export_onnx
     from toolchain.gps.run import load_init
     from toolchain.gps.train import s_step, s_step_pairs
 
-    imp = improve(samples, gmms, cfg.cstep, max_points=cfg.max_points or None, workers=workers)
+    mp = cfg.max_points or None
+    if gmms is None:
+        imp, _ = improve_in_sim(world, rollouts, states, samples, cfg.cstep, mp, workers)
+    else:
+        imp = improve(samples, gmms, cfg.cstep, max_points=mp, workers=workers)
     y, u, lam, _ = s_step_pairs(rollouts, samples, imp, cfg)
     net, _ = s_step(load_init(policy), y, u, lam, cfg, 0)
     return export_onnx(net)
@@ -457,7 +489,19 @@ def summarise(
         "realised": {kind: stat(v) for kind, v in realised.items()},
         "replay_abs_diff": stat(np.abs(realised["replay"] - rec)),
         "improved_beats_replay": float(np.nanmean(realised["improved"] < realised["replay"])),
+        # the share of the predicted gain the improved controller realises in the simulator:
+        # (replay - improved) / (predicted sampling - predicted improved), from the means
+        "realised_share": _share(
+            realised["replay"] - realised["improved"],
+            np.asarray(predicted_sampling) - np.asarray(predicted_new),
+        ),
     }
+
+
+def _share(realised_gain: np.ndarray, predicted_gain: np.ndarray) -> float:
+    ok = np.isfinite(realised_gain) & np.isfinite(predicted_gain)
+    p = float(predicted_gain[ok].mean()) if ok.any() else float("nan")
+    return float(realised_gain[ok].mean()) / p if ok.any() and p != 0.0 else float("nan")
 
 
 def table(out: dict[str, Any]) -> str:
@@ -488,6 +532,7 @@ def table(out: dict[str, Any]) -> str:
              fw["fitted"], fd["fitted"])
         )  # fmt: skip
     lines = [
+        f"C-step {out.get('method', 'lqg')}, "
         f"{out['subspace']}, KL step {out['step_kl']}, v* {out['v_star_m_s']} m/s, t_sub"
         f" {out['t_sub']}, {out['components']} GMM components per class,"
         f" {out['points']} start points (mean change of the action {out['mean_change_b']:.3f} b):"
@@ -501,7 +546,8 @@ def table(out: dict[str, Any]) -> str:
     ]
     lines.append(
         f"replay vs recorded: mean |difference| {out['replay_abs_diff']['mean']:.4f}; "
-        f"improved below replay on {100 * out['improved_beats_replay']:.0f} % of the points"
+        f"improved below replay on {100 * out['improved_beats_replay']:.0f} % of the points; "
+        f"realised share of the predicted gain {100 * out['realised_share']:.0f} %"
     )
     return "\n".join(lines)
 

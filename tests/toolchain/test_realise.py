@@ -79,6 +79,8 @@ def test_restore_refuses_a_snapshot_of_the_wrong_size():
         (["--config", "configs/ablation/fast-blend.toml", "--policy", str(shipped.policy()), "--points", "0"], "--points: must be in [1, 1e+06]"),
         (["--config", "configs/ablation/rough44-tilt.toml", "--policy", shipped.layout_policy(2)], "observation layout 1 runs only"),
         (["--config", "configs/ablation/fast-blend.toml", "--policy", str(shipped.policy()), "--t-sub", "0"], "--t-sub"),
+        (["--config", "configs/ablation/fast-blend.toml", "--policy", "run:no-such-run@2"], "does not exist"),
+        (["--config", "configs/ablation/fast-blend.toml", "--policy", "run:x@"], "run:ID@ITERATION"),
     ],
 )  # fmt: skip
 def test_bad_arguments_are_one_clear_line(args, message, capsys):

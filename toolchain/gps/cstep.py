@@ -33,10 +33,21 @@ class CStepConfig:
     # "gmm" = the paper's surrogate (Eq. 13), u | x conditioned from each point's class mixture
     sampling: str = "fixed"
     gmm_max_iter: Count = 100  # EM iterations of the class GMMs at most
+    # the model the improvement is computed under: "lqg", the paper's fitted local models (this
+    # module), or "sim", the simulator itself from each start's restored state
+    # (toolchain.gps.sim_cstep, beyond the paper; the sim_* settings are its)
+    method: str = "lqg"
+    sim_samples: Count = 16  # sequences per round
+    sim_iterations: Count = 2  # rounds
+    sim_std_b: Positive = 0.04  # their noise around the mean, units of b
+    sim_smooth_steps: Positive = 3.0  # its smoothing over time, control steps (as the rollouts')
+    sim_kl: Positive = 1.0  # the weights' KL from uniform, nats: the step's trust region
 
     def __post_init__(self) -> None:
         if self.sampling not in ("fixed", "gmm"):
             raise ValueError(f"cstep.sampling must be 'fixed' or 'gmm', got {self.sampling!r}")
+        if self.method not in ("lqg", "sim"):
+            raise ValueError(f"cstep.method must be 'lqg' or 'sim', got {self.method!r}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -89,6 +89,10 @@ class GpsConfig:
             raise ValueError(
                 "observation_layout 2 or 3 runs on the true state with the symmetry reduction only"
             )
+        if self.cstep.method == "sim" and (self.rollout_sensing != "true" or not self.symmetry):
+            raise ValueError(
+                "cstep.method = 'sim' runs on the true state with the symmetry reduction only"
+            )
 
 
 def _collect(
@@ -289,7 +293,14 @@ def iteration(
     jobs = [
         (spec, s, cfg.steps, 0.0 if i >= clean else NOISE_AMPLITUDE_B) for i, s in enumerate(seeds)
     ]
-    rollouts = list(run_parallel(world, _collect, jobs, workers))
+    sim_c = cfg.cstep.method == "sim"
+    if sim_c:  # the simulator C-step restores the state before each step
+        from toolchain.gps.sim_cstep import collect_with_states
+
+        got = list(run_parallel(world, collect_with_states, jobs, workers))
+        rollouts, states = [r for r, _ in got], [st for _, st in got]
+    else:
+        rollouts = list(run_parallel(world, _collect, jobs, workers))
     t1 = time.perf_counter()
     # the first rollouts come from QuickStep, which always uses the selection
     samples = reduce_rollouts(
@@ -301,16 +312,25 @@ def iteration(
     )
     cost = float(step_cost(samples.x_next, samples.goal, cfg.cstep).mean())
     ccfg = dataclasses.replace(cfg.cstep, step_kl=adapted_step(prev, cost, cfg))
-    gmms = fit_class_gmms(samples, ccfg)
-    t_gmm = time.perf_counter()
-    imp = improve(
-        samples,
-        gmms,
-        ccfg,
-        max_points=cfg.max_points or None,
-        workers=workers or default_workers(),
-        eta0=float(prev.get("eta_median", 0.03)) if prev else 0.03,
-    )
+    if sim_c:
+        from toolchain.gps.sim_cstep import improve_in_sim
+
+        t_gmm = time.perf_counter()  # no models to fit
+        imp, _ = improve_in_sim(
+            world, rollouts, states, samples, ccfg, cfg.max_points or None,
+            workers or default_workers(),
+        )  # fmt: skip
+    else:
+        gmms = fit_class_gmms(samples, ccfg)
+        t_gmm = time.perf_counter()
+        imp = improve(
+            samples,
+            gmms,
+            ccfg,
+            max_points=cfg.max_points or None,
+            workers=workers or default_workers(),
+            eta0=float(prev.get("eta_median", 0.03)) if prev else 0.03,
+        )
     stats = imp.stats
     t2 = time.perf_counter()
     y, u, lam_fit, onboard_pairs = s_step_pairs(rollouts, samples, imp, cfg)
