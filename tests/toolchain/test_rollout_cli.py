@@ -127,7 +127,8 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
     assert res["seeds"] == [1_000_000, 1_000_001] and len(res["per_trial"]) == 2
     prov = res["provenance"]  # what made it: the commit, the libraries, the seeds, the trials
     assert prov["seed_base"] == 1_000_000 and prov["libraries"]["dartpy"]
-    assert set(prov["fingerprint"]) == {"sim", "terrain", "start", "task"}
+    assert set(prov["fingerprint"]) == {"sim", "terrain", "start", "task", "controller"}
+    int(prov["fingerprint"]["controller"], 16)  # a short hash of the QuickStep file's bytes
     assert (ev / "tracks.png").stat().st_size > 5000
     bundle = tmp_path / "bundle"
     assert (
