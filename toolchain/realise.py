@@ -62,7 +62,7 @@ from toolchain.gps.cstep import (
     sub_trajectory_starts,
 )
 from toolchain.gps.reduce import ground_of, reduce_rollouts, reduced_state
-from toolchain.gps.sim_cstep import Snapshotting, improve_in_sim
+from toolchain.gps.sim_cstep import Snapshotting, choose_starts, improve_in_sim, subset
 from toolchain.gps.train import GpsConfig
 from toolchain.pool import default_workers, run_parallel
 from toolchain.rollout import Rollout, collect
@@ -358,21 +358,31 @@ def _variant(
     subspace, ccfg = cfg.subspace, cfg.cstep
     t0 = time.perf_counter()
     samples = reduce_rollouts(rollouts, subspace, ground=ground_of(world, subspace))
-    sim_c = ccfg.method == "sim"
-    gmms = None if sim_c else fit_class_gmms(samples, ccfg)
-    fitted, s_step_s = None, 0.0
-    if s_step_from is not None:
-        t_fit = time.perf_counter()
-        fitted = _s_step(rollouts, states, samples, gmms, cfg, s_step_from, world, workers)
-        s_step_s = time.perf_counter() - t_fit
-    T = ccfg.t_sub
+    T, mp = ccfg.t_sub, cfg.max_points or None
     every = sub_trajectory_starts(samples, T)
     rng = np.random.default_rng(seed)
     chosen = np.sort(rng.choice(every, min(points, every.size), replace=False))
-    if gmms is None:
-        imp, _ = improve_in_sim(world, rollouts, states, samples, ccfg, workers=workers,
-                                starts=chosen)  # fmt: skip
+    fitted, s_step_s, s_imp = None, 0.0, None
+    if ccfg.method == "sim":
+        # one simulator C-step on the S-step's starts and the chosen ones together (each start
+        # costs the same whichever set it is in); its time is the C-step's
+        s_starts = choose_starts(samples, ccfg, mp) if s_step_from is not None else chosen[:0]
+        both = np.union1d(s_starts, chosen)
+        whole, _ = improve_in_sim(world, rollouts, states, samples, ccfg, workers=workers,
+                                  starts=both)  # fmt: skip
+        imp = subset(whole, np.searchsorted(both, chosen))
+        if s_step_from is not None:
+            t_fit = time.perf_counter()
+            s_imp = subset(whole, np.searchsorted(both, s_starts))
+            fitted = _s_step(rollouts, samples, s_imp, cfg, s_step_from)
+            s_step_s = time.perf_counter() - t_fit
     else:
+        gmms = fit_class_gmms(samples, ccfg)
+        if s_step_from is not None:
+            t_fit = time.perf_counter()
+            s_imp = improve(samples, gmms, ccfg, max_points=mp, workers=workers)
+            fitted = _s_step(rollouts, samples, s_imp, cfg, s_step_from)
+            s_step_s = time.perf_counter() - t_fit
         imp = improve(samples, gmms, ccfg, workers=workers, starts=chosen, keep_policy=True)
     assert imp.policy is not None and imp.cost_sampling is not None and imp.cost_new is not None
     K, k, cov = imp.policy
@@ -415,8 +425,11 @@ def _variant(
             "v_star_m_s": ccfg.v_star_m_s,
             "components": ccfg.components,
             "sample_cost": float(step_cost(samples.x_next, samples.goal, ccfg).mean()),
-            "mean_change_b": imp.stats["mean_change_b"],
-            "c_step_s": t1 - t0 - s_step_s,  # reduction, GMMs, the chosen points' LQG or sim
+            "mean_change_b": float(np.abs(imp.u_star - samples.u[imp.starts]).mean()),
+            # reduction, GMMs and the chosen points' LQG; or the simulator C-step of the chosen
+            # and the S-step's points
+            "c_step_s": t1 - t0 - s_step_s,
+            "s_step_points": 0 if s_imp is None else len(s_imp.starts),
             "c_step_stats": {k: v for k, v in imp.stats.items() if k.startswith("sim")},
             "s_step_s": s_step_s,  # with --s-step: its C-step on all points and the fit
             "realise_s": time.perf_counter() - t1,
@@ -425,28 +438,13 @@ def _variant(
     return out
 
 
-def _s_step(
-    rollouts: list[Rollout],
-    states: list[np.ndarray],
-    samples: Any,
-    gmms: Any,
-    cfg: GpsConfig,
-    policy: Path,
-    world: Any,
-    workers: int,
-) -> bytes:
-    """The network a training iteration would make from these rollouts (its C-step on all
-    start points, or ``max_points``, then its S-step from ``policy``'s weights), as ONNX;
-    ``gmms`` None: the simulator C-step."""
+def _s_step(rollouts: list[Rollout], samples: Any, imp: Any, cfg: GpsConfig, policy: Path) -> bytes:
+    """The network a training iteration would make from these rollouts and its C-step's
+    improvement ``imp`` (its S-step from ``policy``'s weights), as ONNX."""
     from toolchain.gps.policy_net import export_onnx
     from toolchain.gps.run import load_init
     from toolchain.gps.train import s_step, s_step_pairs
 
-    mp = cfg.max_points or None
-    if gmms is None:
-        imp, _ = improve_in_sim(world, rollouts, states, samples, cfg.cstep, mp, workers)
-    else:
-        imp = improve(samples, gmms, cfg.cstep, max_points=mp, workers=workers)
     y, u, lam, _ = s_step_pairs(rollouts, samples, imp, cfg)
     net, _ = s_step(load_init(policy), y, u, lam, cfg, 0)
     return export_onnx(net)

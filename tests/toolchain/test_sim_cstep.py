@@ -48,7 +48,8 @@ def test_the_simulator_c_step_realises_what_it_reports(tmp_path):
             "--config", "configs/ablation/fast-blend.toml",
             "--policy", str(shipped.policy()),
             "--rollouts", "2", "--steps", "25", "--points", "3", "--workers", "1",
-            "--t-sub", "5", "--cstep-method", "sim", "lqg", "--out", str(tmp_path),
+            "--t-sub", "5", "--cstep-method", "sim", "lqg", "--s-step", "--s-step-points", "4",
+            "--out", str(tmp_path),
         ]
     )  # fmt: skip
     assert rc == 0
@@ -66,8 +67,12 @@ def test_the_simulator_c_step_realises_what_it_reports(tmp_path):
     stats = sim["c_step_stats"]
     cfg = CStepConfig()
     per_point = 1 + cfg.sim_iterations * (cfg.sim_samples + 1)
-    assert stats["sim_runs"] == 3 * per_point and stats["sim_steps"] == 3 * per_point * 5
+    # one simulator C-step on the S-step's 4 starts and the 3 chosen ones (shared ones once)
+    assert sim["s_step_points"] == lqg["s_step_points"] == 4
+    m = stats["sim_runs"] / per_point
+    assert m == int(m) and 4 <= m <= 7 and stats["sim_steps"] == stats["sim_runs"] * 5
     assert stats["simulated_s"] == pytest.approx(0.1 * stats["sim_steps"])
+    assert np.isfinite(sim["realised"]["fitted"]["mean"])  # the S-step's network ran
 
 
 def test_a_training_iteration_runs_with_the_simulator_c_step():

@@ -213,6 +213,27 @@ def jobs_for(
     return out
 
 
+def choose_starts(samples: Samples, cfg: CStepConfig, max_points: int | None) -> np.ndarray:
+    """The start points a C-step on ``samples`` takes: every point that starts a whole window,
+    or a random ``max_points`` of them seeded by ``cfg.seed`` (as ``cstep.improve`` picks)."""
+    starts = sub_trajectory_starts(samples, cfg.t_sub)
+    if max_points is not None and starts.size > max_points:
+        rng = np.random.default_rng(cfg.seed)
+        starts = np.sort(rng.choice(starts, max_points, replace=False))
+    return starts
+
+
+def subset(imp: Improvement, rows: np.ndarray) -> Improvement:
+    """The improvement of the start points ``imp.starts[rows]`` (statistics: the whole one's)."""
+    pol = None if imp.policy is None else tuple(a[rows] for a in imp.policy)
+    return Improvement(
+        imp.starts[rows], imp.u_star[rows], imp.precision[rows], dict(imp.stats),
+        None if imp.cost_sampling is None else imp.cost_sampling[rows],
+        None if imp.cost_new is None else imp.cost_new[rows],
+        pol,
+    )  # fmt: skip
+
+
 def improve_in_sim(
     world: Any,
     rollouts: list[Rollout],
@@ -230,13 +251,9 @@ def improve_in_sim(
     from toolchain.pool import run_parallel
 
     T, du = cfg.t_sub, samples.u.shape[1]
-    every = sub_trajectory_starts(samples, T)
     if starts is None:
-        starts = every
-        if max_points is not None and starts.size > max_points:
-            rng = np.random.default_rng(cfg.seed)
-            starts = np.sort(rng.choice(starts, max_points, replace=False))
-    elif np.setdiff1d(starts, every).size:
+        starts = choose_starts(samples, cfg, max_points)
+    elif np.setdiff1d(starts, sub_trajectory_starts(samples, T)).size:
         raise ValueError(f"every start must begin {T} consecutive steps of one rollout")
     starts = np.asarray(starts, dtype=np.int64)
     if starts.size == 0:
