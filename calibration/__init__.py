@@ -1,1 +1,1 @@
-"""Calibration wizard for the spool modules (issue 7)."""
+"""Calibration wizard for the spool modules."""

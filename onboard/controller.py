@@ -24,7 +24,7 @@ import numpy as np
 
 from onboard.bundle import Bundle
 from onboard.calibration_file import Calibration
-from onboard.constants import HeartbeatState, Status
+from onboard.constants import N_MODULES, HeartbeatState, Status
 from onboard.control import ControlResult, PolicyStep
 from onboard.last_state import LastState, changed_spools, describe
 from onboard.pid import SpoolPid
@@ -35,7 +35,7 @@ from onboard.watchdog import Watchdog, sensors_ok
 log = logging.getLogger(__name__)
 
 STATE_INIT, STATE_RUN, STATE_HOLD, STATE_ESTOP = (int(s) for s in HeartbeatState)  # docs/bus.md
-N = 24
+N = N_MODULES  # cables, one module each
 FOREIGN_QUIET_S = 1.0  # a foreign commander must have been quiet this long for a release
 DISABLED_TICKS = 3  # run ticks before a module's "motor off" status means it is not following
 ESTOP_LATCHED, MOTOR_ENABLED = int(Status.ESTOP_LATCHED), int(Status.MOTOR_ENABLED)

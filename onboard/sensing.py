@@ -18,10 +18,11 @@ import numpy as np
 
 from onboard.bus.codec import Decoded
 from onboard.bus.estop import EstopEvent, EstopLatches
+from onboard.constants import N_MODULES
 from onboard.features import GravityFilter
 from onboard.spool import SpoolParams
 
-N = 24
+N = N_MODULES  # cables, one module each
 ENCODER_RANGE_RAD = (-50.0, 400.0)
 ACCEL_MAX = 65.0  # the accelerometer's range: a bar end striking the ground saturates it
 GYRO_MAX = 32.0  # the gyro's range

@@ -1,4 +1,4 @@
-"""How much of the C-step's improvement the policy's observation can see (issue 18).
+"""How much of the C-step's improvement the policy's observation can see.
 
 On Rough, ``toolchain.realise`` finds that the network after the S-step keeps a small part of
 what the improved local controllers gain (results/ablation/README.md). The S-step regresses the

@@ -1,4 +1,4 @@
-"""The robustness table (issue 17, docs/robustness.md): the waypoint evaluation of each bundle
+"""The robustness table (docs/robustness.md): the waypoint evaluation of each bundle
 with each reality-gap perturbation (sim/perturb.py) alone at each scale, plus an unperturbed row.
 
     python scripts/robustness.py --bundle models/quickstep-flat-normal \\
@@ -31,7 +31,8 @@ DEFAULT_OUT = RESULTS / "robustness"
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     from sim.perturb import Perturbation
-    from toolchain.cli_args import SYSTEM_NAMES, TERRAINS
+    from sim.terrain import TERRAINS
+    from toolchain.cli_args import SYSTEM_NAMES
 
     names = Perturbation.names()
     p = cli.ArgumentParser(

@@ -1,5 +1,5 @@
 """How big the Rough field's hills are at the robot's scale, next to coarser fields with the same
-per-facet slope statistic (issue 18; results/README.md, "Rough and Ascent").
+per-facet slope statistic (results/log.md, "Rough and Ascent").
 
 The paper (Sec. 6.2) pins its Rough down by two statements: the per-facet maximal slope is
 44 ± 16 degrees, and "hills and troughs exist on length scales similar to the size of SBv2, with

@@ -1,4 +1,4 @@
-"""DART simulator of SUPERball v2 (issue 3). Imports dartpy lazily, only where a world is built;
+"""DART simulator of SUPERball v2. Imports dartpy lazily, only where a world is built;
 needs the package's ``sim`` extra (``onboard.extras``: without it, a clear line instead)."""
 
 from onboard.extras import require

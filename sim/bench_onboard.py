@@ -25,7 +25,7 @@ is harsher than a real bus). It prints one line: the share of control ticks that
 (within half a PID period of their deadline; a tick the scheduler skipped counts as late) during
 the flood, the largest gap between the service's systemd watchdog pings (read from its
 ``$NOTIFY_SOCKET``), and how long after the flood the service was back to on-time ticks and out of
-any hold the flood caused. Targets (issue 15): >= 95 % on time, no ping gap above 0.5 s,
+any hold the flood caused. Targets: >= 95 % on time, no ping gap above 0.5 s,
 recovered within 1 s.
 """
 

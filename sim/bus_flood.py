@@ -1,7 +1,7 @@
 """The bus-flood benchmark's machinery (``python -m sim.bench_onboard --flood RATE``): a
 recorded run replayed in real time to a service on its own monotonic clock while another process
 floods the TCP hub with garbage frames; what the service's control ticks and watchdog pings did
-during and after the flood (issue 15; targets in ``sim.bench_onboard``'s help)."""
+during and after the flood (targets in ``sim.bench_onboard``'s help)."""
 
 from __future__ import annotations
 

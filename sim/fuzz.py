@@ -6,7 +6,7 @@ identifiers and lengths, the robot's own identifiers with random payloads, the c
 identifiers (MOTOR_CMD, HEARTBEAT, ESTOP) with random payloads, extended, remote and error
 frames. The modules see them too (their firmware must reject them). It prints one line: the
 tracebacks in the service's stderr, whether the telemetry ticks are contiguous, and the service's
-resident memory growth from the end of the first tenth of the run to the end (issue 15's targets:
+resident memory growth from the end of the first tenth of the run to the end (the targets:
 0 tracebacks, contiguous ticks, growth < 5 MiB).
 """
 

@@ -1,4 +1,4 @@
-"""Named reality-gap perturbations of the simulated robot (issue 17; ``docs/robustness.md``).
+"""Named reality-gap perturbations of the simulated robot (``docs/robustness.md``).
 
 A ``Perturbation`` holds one *scale* per named perturbation: 0 off, 1 its nominal size, 2 twice
 that. The nominal sizes are the constants below; ``NOMINAL`` writes each one down with its source

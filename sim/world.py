@@ -209,7 +209,7 @@ class Physics:
         self.world.setTime(0.0)
         # a fresh collision detector: Bullet keeps contact manifolds from step to step, and
         # against a mesh (Rough, Ascent) the old ones changed what the same reset did after
-        # another trial (6 cm at the end of a reset, issue 18); about 50 ms on the Rough mesh
+        # another trial (6 cm at the end of a reset); about 50 ms on the Rough mesh
         self.world.getConstraintSolver().setCollisionDetector(self._detector())
 
     def snapshot(self) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Where the toolchain's embarrassingly parallel work runs (issue 20, ``docs/cluster.md``).
+"""Where the toolchain's embarrassingly parallel work runs (``docs/cluster.md``).
 
 Two kinds, chosen by configuration only (the same command otherwise, the same results):
 

@@ -1,5 +1,5 @@
 """Rollout batch on the local pool against the same batch on Ray, same cores, one run:
-``python -m toolchain.bench_backend`` (issue 20, docs/cluster.md).
+``python -m toolchain.bench_backend`` (docs/cluster.md).
 
 The batch is a Flat training iteration's rollouts (default 100 x 250 control steps, the QuickStep
 shape of iteration 0, the seeds of iteration 0). The two backends alternate (``--rounds`` each),

@@ -22,11 +22,10 @@ from typing import Any
 
 from onboard import cli
 from sim.perturb import parse_pair
-from sim.terrain import ROUGH_MEAN_SLOPE_DEG, parse_rough_field
+from sim.terrain import ROUGH_MEAN_SLOPE_DEG, TERRAINS, parse_rough_field
 from toolchain import seeds
 from toolchain.backend import KINDS, BackendConfig, from_env
 
-TERRAINS = ("flat", "rough", "ascent")
 SYSTEM_NAMES = ("hardware", "normal", "fast", "lowgrav", "lgfast")  # sim.params.SYSTEMS
 POSITIVE = cli.integer(1, 1_000_000)
 WORKERS = cli.integer(1, 1024)

@@ -1,4 +1,4 @@
-"""Evaluation on the robot's own sensing (issue 17): a bundle run through the onboard estimation
+"""Evaluation on the robot's own sensing: a bundle run through the onboard estimation
 path in lock-step with the simulator, so the waypoint task of ``toolchain.evaluate`` scores what
 the service would do with the same sensors.
 

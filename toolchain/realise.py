@@ -1,4 +1,4 @@
-"""Does the simulator realise what the C-step predicts? (issue 16's "where does the gap come from")
+"""Does the simulator realise what the C-step predicts?
 
 Every C-step's local models predict that its improved controllers halve the cost per step, and the
 next iteration's rollouts never show it. Either the local models are wrong (the improved

@@ -47,7 +47,7 @@ class GpsConfig:
     adapt_step: bool = False
     step_kl_min: Positive = 0.25
     step_kl_max: Positive = 16.0
-    # what the rollouts' policy sees (issue 17): "true" (the simulator's state and frame) or
+    # what the rollouts' policy sees: "true" (the simulator's state and frame) or
     # "onboard" (the service's estimation path, toolchain.onboard_eval, with the classifier of
     # ``onboard_bundle``); the C-step always uses the true state
     rollout_sensing: str = "true"
@@ -56,7 +56,7 @@ class GpsConfig:
     # run:ID@N (iteration N's policy-NNN.onnx) or a path (toolchain.store)
     init_checkpoint: str = ""
     # a trust region on the S-step in weight space: the new weights are
-    # old + s_step_blend (trained - old); 1 keeps the trained network (issue 16: the Fast policies
+    # old + s_step_blend (trained - old); 1 keeps the trained network (the Fast policies
     # swing between iterations, and the weight average of a run's iterations rolled best)
     s_step_blend: float = 1.0
     # how many of an iteration's rollouts (the last ones) run without exploration noise, as an
