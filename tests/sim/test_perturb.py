@@ -271,3 +271,14 @@ def test_the_robustness_script_writes_its_table(tmp_path):
     )
     with pytest.raises(SystemExit, match="other rows"):
         mod.main(["merge", str(out), str(short), "--out", str(tmp_path / "m2")])
+
+
+def test_a_simulator_config_error_is_the_schema_config_error():
+    """One ConfigError family: a caller that catches onboard.schema.ConfigError catches the
+    simulator's too (a bad --perturb name here)."""
+    from onboard.schema import ConfigError as SchemaConfigError
+    from sim.errors import SimError
+
+    with pytest.raises(SchemaConfigError) as err:
+        parse_pair("no_such_perturbation=1")
+    assert isinstance(err.value, ConfigError) and isinstance(err.value, SimError)
