@@ -130,7 +130,7 @@ def test_vectorised_equals_one_by_one_and_guards_indefinite_costs():
 
 
 def test_eta_bracketing_meets_the_kl_step_and_kl_falls_with_eta():
-    from toolchain.gps.lqg import forward, kl_to_sampling, solve_eta
+    from toolchain.gps.lqg import Problem, forward, kl_to_sampling, solve_eta, solve_eta_bisection
 
     A, B, f0 = _system()
     T, n = 10, 3
@@ -149,6 +149,10 @@ def test_eta_bracketing_meets_the_kl_step_and_kl_falls_with_eta():
         mus, covs = forward(F, f, dyn, pol, mu0, cov0)
         kls.append(kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar))
     assert np.all(kls[0] > kls[1]) and np.all(kls[1] > kls[2]) and np.all(kls[2] >= -1e-9)
-    pol, eta, kl, _ = solve_eta(F, f, dyn, C, c, K_bar, k_bar, S_bar, mu0, cov0, step_kl=0.5)
+    problem = Problem(F, f, dyn, C, c, K_bar, k_bar, S_bar, mu0, cov0)
+    pol, eta, kl, _ = solve_eta(problem, step_kl=0.5)
     assert np.allclose(kl, 0.5, rtol=0.05), kl
     assert eta.shape == (n,)
+    # the reference search (geometric bisection) finds the same weights
+    _, eta_ref, kl_ref = solve_eta_bisection(problem, step_kl=0.5)
+    assert np.allclose(kl_ref, 0.5, rtol=0.05) and np.allclose(eta, eta_ref, rtol=0.2)

@@ -15,7 +15,7 @@ import numpy as np
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.schema import Count, NonNegative, NonNegInt, Positive
 from toolchain.gps.lingauss import condition
-from toolchain.gps.lqg import Policy, solve_eta
+from toolchain.gps.lqg import Policy, Problem, solve_eta
 from toolchain.gps.reduce import Samples
 
 
@@ -224,9 +224,8 @@ def solve_chunk(ch: Chunk) -> ChunkResult:
         k_bar = ch.u[ch.rows]
         S_bar = np.broadcast_to(cfg.sampling_std_b**2 * np.eye(du), (m, T, du, du))
     cov0 = np.broadcast_to(1e-6 * np.eye(dx), (m, dx, dx)).copy()
-    pol, eta, kl, (mus, covs) = solve_eta(
-        F, f, dyn, C, c, K_bar, k_bar, S_bar, ch.mu0, cov0, cfg.step_kl, eta0=ch.eta0
-    )
+    problem = Problem(F, f, dyn, C, c, K_bar, k_bar, S_bar, ch.mu0, cov0)
+    pol, eta, kl, (mus, covs) = solve_eta(problem, cfg.step_kl, eta0=ch.eta0)
     u_star = np.einsum("mij,mj->mi", pol.K[:, 0], ch.mu0) + pol.k[:, 0]
     precision = np.linalg.inv(pol.cov[:, 0])
     bar = Policy(np.asarray(K_bar), np.asarray(k_bar), np.asarray(S_bar), 0)

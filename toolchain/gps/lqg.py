@@ -17,6 +17,7 @@ memory.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -232,17 +233,42 @@ def kl_to_sampling(
     return 0.5 * (tr + spread + mean - du + logdet).mean(axis=1)
 
 
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """N sub-trajectories' KL-penalised LQG problems (shapes in ``backward``): the dynamics
+    x_{t+1} ~ N(F [x; u] + f, dyn_cov), the cost (C, c), the sampling policy (K_bar, k_bar,
+    S_bar) and the start distribution N(mu0, cov0) (``[N, dx]``, ``[N, dx, dx]``)."""
+
+    F: np.ndarray
+    f: np.ndarray
+    dyn_cov: np.ndarray
+    C: np.ndarray
+    c: np.ndarray
+    K_bar: np.ndarray
+    k_bar: np.ndarray
+    S_bar: np.ndarray
+    mu0: np.ndarray
+    cov0: np.ndarray
+
+    @functools.cached_property
+    def sampling(self) -> SamplingPolicy:
+        return SamplingPolicy.of(self.K_bar, self.k_bar, self.S_bar)
+
+    def run(
+        self, eta: float | np.ndarray
+    ) -> tuple[Policy, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """The policy for KL weight ``eta``, its KL to the sampling policy ``[N]`` and its
+        forward pass (state means and covariances)."""
+        sp = self.sampling
+        pol = backward(self.F, self.f, self.C, self.c, self.K_bar, self.k_bar, self.S_bar, eta,
+                       sampling=sp)  # fmt: skip
+        mus, covs = forward(self.F, self.f, self.dyn_cov, pol, self.mu0, self.cov0)
+        kl = kl_to_sampling(pol, mus, covs, self.K_bar, self.k_bar, self.S_bar, sampling=sp)
+        return pol, kl, (mus, covs)
+
+
 def solve_eta(
-    F: np.ndarray,
-    f: np.ndarray,
-    dyn_cov: np.ndarray,
-    C: np.ndarray,
-    c: np.ndarray,
-    K_bar: np.ndarray,
-    k_bar: np.ndarray,
-    S_bar: np.ndarray,
-    mu0: np.ndarray,
-    cov0: np.ndarray,
+    problem: Problem,
     step_kl: float,
     iterations: int = 14,
     eta_range: tuple[float, float] = (1e-4, 1e8),
@@ -257,16 +283,13 @@ def solve_eta(
     within tolerance keeps its eta. A point not converged after ``iterations`` takes the middle
     of its bracket. Returns (policy, eta, kl, (state means, covariances) of the policy's forward
     pass, ``[n, T, dx]`` and ``[n, T, dx, dx]``)."""
-    n = F.shape[0]
+    n = problem.F.shape[0]
     lo_x, hi_x = np.log(eta_range[0]), np.log(eta_range[1])
-    sp = SamplingPolicy.of(K_bar, k_bar, S_bar)
     target = np.log(step_kl)
     tol = np.log1p(rtol)
 
     def run(x: np.ndarray) -> tuple[Policy, np.ndarray, tuple[np.ndarray, np.ndarray]]:
-        pol = backward(F, f, C, c, K_bar, k_bar, S_bar, np.exp(x), sampling=sp)
-        mus, covs = forward(F, f, dyn_cov, pol, mu0, cov0)
-        return pol, kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar, sampling=sp), (mus, covs)
+        return problem.run(np.exp(x))
 
     x = np.clip(np.log(np.broadcast_to(np.asarray(eta0, dtype=np.float64), (n,))), lo_x, hi_x)
     a, b = np.full(n, np.nan), np.full(n, np.nan)  # log eta with the KL above / below the step
@@ -299,30 +322,18 @@ def solve_eta(
 
 
 def solve_eta_bisection(
-    F: np.ndarray,
-    f: np.ndarray,
-    dyn_cov: np.ndarray,
-    C: np.ndarray,
-    c: np.ndarray,
-    K_bar: np.ndarray,
-    k_bar: np.ndarray,
-    S_bar: np.ndarray,
-    mu0: np.ndarray,
-    cov0: np.ndarray,
+    problem: Problem,
     step_kl: float,
     iterations: int = 16,
     eta_range: tuple[float, float] = (1e-4, 1e8),
 ) -> tuple[Policy, np.ndarray, np.ndarray]:
     """The reference search: geometric bisection (16 halvings of 12 decades)."""
-    n = F.shape[0]
+    n = problem.F.shape[0]
     lo = np.full(n, eta_range[0])
     hi = np.full(n, eta_range[1])
-    sp = SamplingPolicy.of(K_bar, k_bar, S_bar)
     for _ in range(iterations + 1):
         eta = np.sqrt(lo * hi)
-        pol = backward(F, f, C, c, K_bar, k_bar, S_bar, eta, sampling=sp)
-        mus, covs = forward(F, f, dyn_cov, pol, mu0, cov0)
-        kl = kl_to_sampling(pol, mus, covs, K_bar, k_bar, S_bar, sampling=sp)
+        pol, kl, _ = problem.run(eta)
         too_far = kl > step_kl
         lo = np.where(too_far, eta, lo)
         hi = np.where(too_far, hi, eta)
