@@ -97,17 +97,39 @@ def fit_class_gmms(samples: Samples, cfg: CStepConfig = CStepConfig()) -> dict[i
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class LocalModels:
+    """Each point's local linear-Gaussian model x' ~ N(F [x; u] + f, dyn) and, from the same
+    moments, the sampling policy's surrogate u ~ N(K_bar x + k_bar, S_bar) (paper Eq. 13; None
+    unless asked for)."""
+
+    F: np.ndarray  # [m, dx, dx + du]
+    f: np.ndarray  # [m, dx]
+    dyn: np.ndarray  # [m, dx, dx]
+    K_bar: np.ndarray | None = None  # [m, du, dx]
+    k_bar: np.ndarray | None = None  # [m, du]
+    S_bar: np.ndarray | None = None  # [m, du, du]
+
+    def rows(self, r: np.ndarray) -> LocalModels:
+        """The models of points ``r``."""
+
+        def take(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[r]
+
+        return LocalModels(
+            self.F[r], self.f[r], self.dyn[r], take(self.K_bar), take(self.k_bar), take(self.S_bar)
+        )
+
+
 def local_models(
     samples: Samples,
     gmms: dict[int, ClassGmm],
     idx: np.ndarray,
     reg: float = 1e-6,
     policy: bool = False,
-) -> tuple[np.ndarray, ...]:
+) -> LocalModels:
     """Each point's model from its class GMM: the responsibility-weighted mixture moments,
-    conditioned. Returns F ``[m, dx, dx + du]``, f ``[m, dx]``, Sigma ``[m, dx, dx]``, and with
-    ``policy`` the sampling policy's surrogate u = K_bar x + k_bar + N(0, S_bar) from the same
-    moments (``[m, du, dx]``, ``[m, du]``, ``[m, du, du]``; paper Eq. 13)."""
+    conditioned; with ``policy`` also the sampling policy's surrogate from the same moments."""
     dx, du = samples.x.shape[1], samples.u.shape[1]
     s = np.concatenate([samples.x, samples.u, samples.x_next], axis=1)[idx]
     xi = samples.xi[idx]
@@ -125,7 +147,7 @@ def local_models(
     cov = second - np.einsum("ni,nj->nij", mu, mu)
     F, f, dyn = condition(mu, cov, dx, du, reg)
     if not policy:
-        return F, f, dyn + reg * np.eye(dx)
+        return LocalModels(F, f, dyn + reg * np.eye(dx))
     # u | x from the joint [x, u] block: K_bar = S_ux S_xx^-1, k_bar = mu_u - K_bar mu_x,
     # S_bar = S_uu - K_bar S_xx K_bar^T
     iu = slice(dx, dx + du)
@@ -134,7 +156,7 @@ def local_models(
     k_bar = mu[:, iu] - np.einsum("nij,nj->ni", K_bar, mu[:, :dx])
     S_bar = cov[:, iu, iu] - K_bar @ s_xx @ np.swapaxes(K_bar, -1, -2)
     S_bar = 0.5 * (S_bar + np.swapaxes(S_bar, -1, -2)) + 1e-6 * np.eye(du)
-    return F, f, dyn + reg * np.eye(dx), K_bar, k_bar, S_bar
+    return LocalModels(F, f, dyn + reg * np.eye(dx), K_bar, k_bar, S_bar)
 
 
 def step_cost(x: np.ndarray, goal: np.ndarray, cfg: CStepConfig) -> np.ndarray:
@@ -301,22 +323,21 @@ def improve(
     for lo in range(0, len(starts), chunk_points):
         st = steps[lo : lo + chunk_points]
         mine = np.unique(st)
-        rows = np.searchsorted(used, mine)
-        bar = [a[rows] for a in models[3:]] if len(models) > 3 else [None, None, None]
+        m = models.rows(np.searchsorted(used, mine))
         chunks.append(
             Chunk(
-                models[0][rows],
-                models[1][rows],
-                models[2][rows],
+                m.F,
+                m.f,
+                m.dyn,
                 samples.goal[mine],
                 samples.u[mine],
                 np.searchsorted(mine, st),
                 samples.x[st[:, 0]],
                 cfg,
                 eta0,
-                K_bar=bar[0],
-                k_bar=bar[1],
-                S_bar=bar[2],
+                K_bar=m.K_bar,
+                k_bar=m.k_bar,
+                S_bar=m.S_bar,
                 keep_policy=keep_policy,
             )  # fmt: skip
         )
