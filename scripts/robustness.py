@@ -247,9 +247,10 @@ def main(argv: list[str] | None = None) -> int:
         return _merge_main(args[1:])
 
     from sim.perturb import Perturbation
+    from sim.worldspec import WorldSpec
     from toolchain.eval_job import trial as _eval_trial
     from toolchain.evaluate import eval_seeds
-    from toolchain.pool import WorldSpec, run_parallel
+    from toolchain.pool import run_parallel
 
     a = parse_args(argv)
     command = "python scripts/robustness.py " + " ".join(args)

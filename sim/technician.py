@@ -273,7 +273,7 @@ def perturbed_robot(seed: int = 7) -> tuple[SpoolParams, np.ndarray]:
 
 def perturbed_imus(seed: int = 7, clocking_deg: float = 180.0, tilt_deg: float = 3.0) -> np.ndarray:
     """Every module's IMU as mounted: clocked about its bar by any angle (default), tilted up to
-    3 degrees (``sim.sensors.mount_errors``; ``toolchain.pool.WorldSpec(imu_mount_seed=seed)``
+    3 degrees (``sim.sensors.mount_errors``; ``sim.worldspec.WorldSpec(imu_mount_seed=seed)``
     builds the same robot)."""
     from sim.sensors import mount_errors
 

@@ -6,7 +6,9 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location("check_structure", ROOT / "scripts/check_structure.py")
+spec = importlib.util.spec_from_file_location(
+    "check_structure", ROOT / "scripts/check_structure.py"
+)
 assert spec is not None and spec.loader is not None
 cs = importlib.util.module_from_spec(spec)
 sys.modules["check_structure"] = cs  # its dataclasses look their module up

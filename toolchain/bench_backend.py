@@ -24,9 +24,10 @@ import time
 import numpy as np
 
 from onboard import cli
+from sim.worldspec import WorldSpec
 from toolchain import backend
 from toolchain.backend import BackendConfig
-from toolchain.pool import WorldSpec, run_parallel
+from toolchain.pool import run_parallel
 from toolchain.seeds import TRAINING
 from toolchain.store import quickstep_file
 

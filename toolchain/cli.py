@@ -37,7 +37,7 @@ def _command_line() -> str:
 
 
 def _cmd_quickstep(a: argparse.Namespace) -> int:
-    from toolchain.pool import WorldSpec
+    from sim.worldspec import WorldSpec
     from toolchain.quickstep import CemConfig, search
 
     cfg = CemConfig(
@@ -85,7 +85,7 @@ def _cmd_quickstep(a: argparse.Namespace) -> int:
 def _cmd_steer(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from toolchain.pool import WorldSpec
+    from sim.worldspec import WorldSpec
     from toolchain.steer import grid_search
 
     if not a.quickstep.is_file():
@@ -184,8 +184,8 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from sim.perturb import Perturbation
+    from sim.worldspec import WorldSpec
     from toolchain.eval_job import EvalJob, run_job, task_label, write_job
-    from toolchain.pool import WorldSpec
 
     if a.rough_field is not None and a.terrain != "rough":
         raise cli.UsageError("--rough-field needs --terrain rough")
@@ -245,8 +245,8 @@ def _print_eval(a: argparse.Namespace, row: str, doc: dict[str, Any]) -> None:
 def _cmd_knn(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from sim.worldspec import WorldSpec
     from toolchain import knn
-    from toolchain.pool import WorldSpec
 
     if a.bundle:  # the classifier for this bundle, trained on its own policy's rollouts
         source = knn.Source(controller=("bundle", str(a.bundle)))

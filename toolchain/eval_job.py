@@ -16,9 +16,10 @@ import numpy as np
 
 from onboard.provenance import provenance
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG
+from sim.worldspec import WorldSpec
 from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
 from toolchain.fingerprint import controller_fingerprint, trial_fingerprint
-from toolchain.pool import WorldSpec, run_parallel
+from toolchain.pool import run_parallel
 from toolchain.store import write_tracks
 
 HEADING_SEED = 0  # the constant-heading trials' headings: one fixed draw for every controller

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from toolchain.pool import WorldSpec
+from sim.worldspec import WorldSpec
 
 
 def _h(*parts: bytes) -> str:

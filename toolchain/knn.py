@@ -15,8 +15,9 @@ import numpy as np
 
 from onboard.robot.selection import SelectionRule
 from onboard.robot.topology import topology
+from sim.worldspec import WorldSpec
 from toolchain.controllers import quickstep
-from toolchain.pool import WorldSpec, run_parallel
+from toolchain.pool import run_parallel
 from toolchain.rollout import SENSE_SUBSTEPS, collect
 from toolchain.seeds import KNN_TEST, KNN_TRAIN
 

@@ -25,8 +25,8 @@ from typing import Any
 import ray
 from ray.util import ActorPool
 
+from sim.worldspec import WorldSpec
 from toolchain.backend import BackendConfig
-from toolchain.pool import WorldSpec
 
 TASK_RETRIES = 3
 

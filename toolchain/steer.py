@@ -15,9 +15,10 @@ from typing import Any
 import numpy as np
 
 from onboard.robot.selection import SelectionRule
+from sim.worldspec import WorldSpec
 from toolchain.controllers import quickstep
 from toolchain.evaluate import run_trial
-from toolchain.pool import WorldSpec, run_parallel
+from toolchain.pool import run_parallel
 from toolchain.seeds import VALIDATION
 
 VALIDATION_SEED_BASE = VALIDATION

@@ -39,8 +39,8 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
 
     from onboard.bundle import load_bundle
     from sim.technician import perturbed_imus
+    from sim.worldspec import WorldSpec
     from toolchain import knn
-    from toolchain.pool import WorldSpec
 
     spools, tau = perturbed_robot(7)
     mounts = perturbed_imus(7)

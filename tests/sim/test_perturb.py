@@ -11,8 +11,8 @@ from sim import perturb as pt
 from sim.episode import Episode
 from sim.errors import ConfigError
 from sim.perturb import NOMINAL, Perturbation, parse_pair
+from sim.worldspec import WorldSpec
 from tests import shipped
-from toolchain.pool import WorldSpec
 
 SEED = 5
 

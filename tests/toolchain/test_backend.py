@@ -83,8 +83,9 @@ def test_ray_runs_the_pools_work_with_the_same_results(tmp_path):
     world are reused by the next call; a worker that dies mid-task is restarted and its task
     run again, with the same result."""
     ray = pytest.importorskip("ray")
+    from sim.worldspec import WorldSpec
     from toolchain import backend, ray_backend
-    from toolchain.pool import WorldSpec, map_plain, run_parallel
+    from toolchain.pool import map_plain, run_parallel
 
     spec, seeds = WorldSpec(), [[5], [6], [7]]
     local = list(run_parallel(spec, _collect, seeds, 2))

@@ -3,10 +3,11 @@ import pytest
 
 from onboard.robot import select
 from onboard.robot.remap import reduce_cables
+from sim.worldspec import WorldSpec
 from tests import shipped
 from toolchain.controllers import quickstep
 from toolchain.evaluate import run_trial, summarise
-from toolchain.pool import WorldSpec, run_parallel
+from toolchain.pool import run_parallel
 
 B = 1.94
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
+from sim.worldspec import WorldSpec
 from toolchain.controllers import quickstep
 from toolchain.gps.reduce import SUBSPACES, reduce_rollouts
-from toolchain.pool import WorldSpec
 from toolchain.rollout import collect
 
 

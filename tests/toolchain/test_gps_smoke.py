@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from sim.worldspec import WorldSpec
 from tests import shipped
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.train import GpsConfig, iteration
-from toolchain.pool import WorldSpec
 
 
 def test_two_tiny_iterations_run_and_report():

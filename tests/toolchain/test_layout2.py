@@ -9,13 +9,13 @@ import pytest
 import torch
 
 from onboard.bundle import policy_layout, run_onnx
+from sim.worldspec import WorldSpec
 from tests import shipped
 from toolchain.controllers import from_spec
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.policy_net import PolicyNet, export_onnx
 from toolchain.gps.run import for_layout
 from toolchain.gps.train import GpsConfig, iteration, s_step
-from toolchain.pool import WorldSpec
 
 
 def _trained_v1() -> PolicyNet:

@@ -9,11 +9,11 @@ from onboard.bundle import load_bundle
 from onboard.control import PolicyStep
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
+from sim.worldspec import WorldSpec
 from tests import shipped
 from toolchain.controllers import from_spec
 from toolchain.evaluate import run_trial
 from toolchain.onboard_eval import OnboardSensingController
-from toolchain.pool import WorldSpec
 
 BUNDLE = "models/gps-sync-flat-normal"
 

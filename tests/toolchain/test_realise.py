@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from sim.errors import ConfigError
+from sim.worldspec import WorldSpec
 from tests import shipped
-from toolchain.pool import WorldSpec
 from toolchain.realise import CONTROLLERS, main
 
 

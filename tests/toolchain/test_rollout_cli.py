@@ -3,10 +3,10 @@ import json
 import numpy as np
 import pytest
 
+from sim.worldspec import WorldSpec
 from tests import shipped
 from toolchain.cli import main
 from toolchain.controllers import from_spec, quickstep
-from toolchain.pool import WorldSpec
 from toolchain.rollout import collect, smooth_noise
 from toolchain.runs import RunError
 
@@ -374,9 +374,9 @@ def test_eval_on_another_rough_field_records_it_and_refuses_a_bad_one(tmp_path, 
 def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
     """``toolchain knn --bundle``: the classifier's rows come from that bundle policy's rollouts
     (issue 17); ``--quickstep`` and ``--bundle`` exclude each other."""
+    from sim.worldspec import WorldSpec
     from toolchain import knn
     from toolchain.cli import main
-    from toolchain.pool import WorldSpec
 
     out = tmp_path / "knn"
     argv = ["knn", "--bundle", "models/gps-sync-flat-normal", "--train-rollouts", "2"]

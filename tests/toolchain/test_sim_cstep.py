@@ -76,8 +76,8 @@ def test_the_simulator_c_step_realises_what_it_reports(tmp_path):
 
 
 def test_a_training_iteration_runs_with_the_simulator_c_step():
+    from sim.worldspec import WorldSpec
     from toolchain.gps.train import iteration
-    from toolchain.pool import WorldSpec
 
     cfg = GpsConfig(
         rollouts=2, steps=12, epochs=1, max_points=4,

@@ -57,7 +57,7 @@ def needs_ground(subspace: str) -> bool:
 
 def ground_of(world: Any, subspace: str) -> Ground | None:
     """The height function a ``+ground`` subspace's reduction needs, from the run's world
-    (``toolchain.pool.WorldSpec``); None for any other subspace."""
+    (``sim.worldspec.WorldSpec``); None for any other subspace."""
     return world.ground().height if needs_ground(subspace) else None
 
 

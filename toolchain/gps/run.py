@@ -28,9 +28,9 @@ from typing import Any
 from onboard.provenance import provenance
 from onboard.schema import ConfigError, Count, NonNegInt, convert
 from sim.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
+from sim.worldspec import WorldSpec
 from toolchain import runs
 from toolchain.gps.train import GpsConfig
-from toolchain.pool import WorldSpec
 from toolchain.store import resolve
 
 RUN_FORMAT_VERSION = 1

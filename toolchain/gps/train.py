@@ -16,10 +16,11 @@ from onboard.constants import BAR_LENGTH_M
 from onboard.robot.layout import OBS_DIMS, build_observation, extra_inputs
 from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
 from onboard.schema import Count, NonNegInt, Positive
+from sim.worldspec import WorldSpec
 from toolchain.gps.cstep import CStepConfig, Improvement, fit_class_gmms, improve, step_cost
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
 from toolchain.gps.reduce import SUBSPACES, Samples, ground_of, reduce_rollouts
-from toolchain.pool import WorldSpec, run_parallel
+from toolchain.pool import run_parallel
 from toolchain.rollout import NOISE_AMPLITUDE_B, Rollout, collect
 from toolchain.seeds import training_rollout
 from toolchain.store import resolve
