@@ -1,7 +1,8 @@
 """The structure check: import loops between product modules, modules over 450 lines, functions
 over 80 lines. Prints every violation and exits 1 if there is any.
 
-An import counts wherever it is written (a function-level import is a dependency too). A function's
+An import counts wherever it is written (a function-level import is a dependency too), except
+under ``if __name__ == "__main__":``, which runs only when the module is the program. A function's
 length is its source lines, decorators and docstring included; functions listed in
 ``EXEMPT_FUNCTIONS`` (declarative tables and the numba kernel) are reported apart, not counted.
 
@@ -60,7 +61,7 @@ def imports_of(name: str, tree: ast.AST, known: set[str], is_package: bool) -> s
         if target and target != name:
             found.add(target)
 
-    for node in ast.walk(tree):
+    for node in _walk_outside_main(tree):
         if isinstance(node, ast.Import):
             for a in node.names:
                 add(a.name)
@@ -76,6 +77,28 @@ def imports_of(name: str, tree: ast.AST, known: set[str], is_package: bool) -> s
                 full = f"{mod}.{a.name}"
                 add(full if full in known else mod)
     return found
+
+
+def _main_guard(node: ast.AST) -> bool:
+    """``if __name__ == "__main__":``: run as a program, never when imported."""
+    t = node.test if isinstance(node, ast.If) else None
+    return (
+        isinstance(t, ast.Compare)
+        and isinstance(t.left, ast.Name)
+        and t.left.id == "__name__"
+        and any(isinstance(c, ast.Constant) and c.value == "__main__" for c in t.comparators)
+    )
+
+
+def _walk_outside_main(tree: ast.AST) -> list[ast.AST]:
+    """Every node except those under a main guard (a module run as a program may delegate to
+    another that imports it: no loop when either is imported)."""
+    out, todo = [], [tree]
+    while todo:
+        node = todo.pop()
+        out.append(node)
+        todo.extend(c for c in ast.iter_child_nodes(node) if not _main_guard(c))
+    return out
 
 
 def loops(graph: dict[str, set[str]]) -> list[list[str]]:

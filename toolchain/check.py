@@ -25,6 +25,7 @@ import json
 import shlex
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,9 @@ from toolchain.store import (
     trained_as,
 )
 
+# the toolchain's command line (toolchain.cli.main), passed in: the CLI runs this module, so this
+# module does not import it
+Runner = Callable[[list[str]], int]
 SPEED_TOLERANCE_CM_S = 0.01
 TRACK_TOLERANCE_M = 0.002  # tracks.npz rounds to the millimetre
 DEFAULT_TRIALS = 2
@@ -199,11 +203,12 @@ def _fingerprint_note(old: dict[str, Any], new: dict[str, Any]) -> str:
 
 def check(
     id_: str, trials: int = DEFAULT_TRIALS, seconds: float | None = None,
-    bundle: str | None = None, results: Path = RESULTS, workers: int | None = None,
+    bundle: str | None = None, results: Path = RESULTS, workers: int | None = None, *,
+    run: Runner,
 ) -> Outcome:  # fmt: skip
-    """Re-run the first ``trials`` trials of evaluation ``id_`` and compare (module docstring)."""
-    from toolchain.cli import main as toolchain_main
-
+    """Re-run the first ``trials`` trials of evaluation ``id_`` and compare (module docstring);
+    ``run``: the toolchain's command line (``toolchain.cli.main``), which runs the row's
+    command."""
     folder = results / id_
     doc = json.loads((folder / RESULTS_JSON).read_text())
     full = seconds is None or seconds >= float(doc["seconds"])
@@ -227,7 +232,7 @@ def check(
                 argv += ["--workers", str(workers)]
             out.argv = argv
             with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
-                rc = toolchain_main(argv)
+                rc = run(argv)
             if rc != 0:
                 raise CannotRun(f"exit {rc}: {buf.getvalue().strip().splitlines()[-1:]}")
             new = json.loads((Path(tmp) / RESULTS_JSON).read_text())
@@ -258,11 +263,12 @@ def check(
     return _done(out, notes, t0)
 
 
-def regenerate(id_: str, results: Path = RESULTS, workers: int | None = None) -> int:
+def regenerate(
+    id_: str, results: Path = RESULTS, workers: int | None = None, *, run: Runner
+) -> int:
     """Run evaluation ``id_``'s own command again, all its trials, into its own folder (the old
-    files stay in git's history); the command's exit code."""
-    from toolchain.cli import main as toolchain_main
-
+    files stay in git's history) with ``run`` (``toolchain.cli.main``); the command's exit
+    code."""
     folder = results / id_
     doc = json.loads((folder / RESULTS_JSON).read_text())
     notes: list[str] = []
@@ -272,7 +278,7 @@ def regenerate(id_: str, results: Path = RESULTS, workers: int | None = None) ->
                       out, None, notes)  # fmt: skip
     if workers is not None:
         argv += ["--workers", str(workers)]
-    return toolchain_main(argv)
+    return run(argv)
 
 
 def _done(out: Outcome, notes: list[str], t0: float) -> Outcome:

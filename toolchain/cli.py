@@ -366,7 +366,7 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
 def _cmd_results(a: argparse.Namespace) -> int:
     from toolchain import results_cmd
 
-    return results_cmd.run(a)
+    return results_cmd.run(a, main)  # a row's command runs through this CLI
 
 
 HANDLERS: dict[str, Callable[[argparse.Namespace], int]] = {

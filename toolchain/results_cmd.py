@@ -8,13 +8,15 @@ import argparse
 
 from onboard import cli
 from toolchain import check, index, page
+from toolchain.check import Runner
 
 
 def _rows(a: argparse.Namespace) -> list[index.Row]:
     return index.select(index.build(), a.text, a.terrain, a.system, a.status, a.seeds)
 
 
-def run(a: argparse.Namespace) -> int:
+def run(a: argparse.Namespace, command: Runner) -> int:
+    """``toolchain results``; ``command`` runs a row's command (``toolchain.cli.main``)."""
     if a.compare:
         try:
             print(index.compare(*a.compare))
@@ -31,32 +33,32 @@ def run(a: argparse.Namespace) -> int:
         print(f"results: wrote {path}")
         return 0
     if a.action == "regenerate":
-        return _regenerate(a)
+        return _regenerate(a, command)
     if a.action == "page":
         path = page.write(index.build())
         print(f"results: wrote {path}")
         return 0
-    return _check(a)
+    return _check(a, command)
 
 
-def _regenerate(a: argparse.Namespace) -> int:
+def _regenerate(a: argparse.Namespace, command: Runner) -> int:
     """Each matching stale row run again in full with today's code, then checked."""
     rows = [r for r in _rows(a) if r.status == "stale"]
     if not rows:
         raise cli.UsageError("results regenerate: no stale row matches")
     for k, r in enumerate(rows, 1):
         print(f"[{k}/{len(rows)}] {r.id}: {r.trials} × {r.seconds:g} s ...", flush=True)
-        if check.regenerate(r.id, workers=a.workers) != 0:
+        if check.regenerate(r.id, workers=a.workers, run=command) != 0:
             print(f"results regenerate: {r.id} did not run again; left as it was")
             continue
-        o = check.check(r.id, a.trials, None, None, workers=a.workers)
+        o = check.check(r.id, a.trials, None, None, workers=a.workers, run=command)
         check.record(o)
         print(f"  {r.id}: {o.status} ({o.note})", flush=True)
     index.write(index.build())
     return 0
 
 
-def _check(a: argparse.Namespace) -> int:
+def _check(a: argparse.Namespace, command: Runner) -> int:
     from onboard.registry import load_registry
 
     jobs: list[tuple[str, str | None]]
@@ -70,7 +72,7 @@ def _check(a: argparse.Namespace) -> int:
     counts: dict[str, int] = {}
     for k, (id_, bundle) in enumerate(jobs, 1):
         try:
-            o = check.check(id_, a.trials, a.seconds, bundle, workers=a.workers)
+            o = check.check(id_, a.trials, a.seconds, bundle, workers=a.workers, run=command)
         except KeyboardInterrupt:  # Ctrl-C: the rows checked so far are recorded, this one not
             print(f"check: interrupted at row {k} of {len(jobs)}")
             break

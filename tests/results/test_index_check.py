@@ -91,7 +91,7 @@ def test_the_index_has_a_row_per_evaluation_whose_status_comes_from_its_check(ti
         2,
     )
     assert row.seeds == "standard 1000000+2" and row.commit and row.command.startswith("python -m")
-    o = check.check("eval/qs", results=root)
+    o = check.check("eval/qs", results=root, run=main)
     assert o.status == "reproduced", o.note
     check.record(o, root)
     index.write(index.build(root), root)
@@ -110,18 +110,18 @@ def test_the_index_has_a_row_per_evaluation_whose_status_comes_from_its_check(ti
 
 def test_the_check_finds_a_changed_trial_and_a_command_that_no_longer_runs(tiny_store, tmp_path):
     root, f, doc = _with_more_hits(tiny_store, tmp_path, 1, 3)
-    o = check.check("eval/qs", results=root)
+    o = check.check("eval/qs", results=root, run=main)
     assert o.status == "stale" and f"seed {doc['seeds'][1]}: hits" in o.note, o.note
     # the quick check compares tracks, so the changed hit count goes unseen; a moved track not
     tr = store.read_tracks(root / "eval" / "qs")
-    assert check.check("eval/qs", seconds=3, results=root).status == "reproduced"
+    assert check.check("eval/qs", seconds=3, results=root, run=main).status == "reproduced"
     tr[0][3:] += 0.05
     store.write_tracks(root / "eval" / "qs", doc["seeds"], tr)
-    o = check.check("eval/qs", seconds=3, results=root)
+    o = check.check("eval/qs", seconds=3, results=root, run=main)
     assert o.status == "stale" and "from point 3" in o.note, o.note
     doc["command"] = doc["command"].replace("--quickstep", "--quickstep-file")
     f.write_text(json.dumps(doc))
-    o = check.check("eval/qs", results=root)
+    o = check.check("eval/qs", results=root, run=main)
     assert o.status == "cannot-run" and "unrecognized arguments" in o.note, o.note
 
 
@@ -152,7 +152,7 @@ def test_every_registry_bundle_reproduces_the_start_of_its_row(name):
     from onboard.registry import load_registry
 
     e = load_registry(shipped.MODELS / "registry.toml")[name]
-    o = check.check(e.row, trials=1, seconds=10, bundle=str(shipped.bundle(name)))
+    o = check.check(e.row, trials=1, seconds=10, bundle=str(shipped.bundle(name)), run=main)
     assert o.status == "reproduced", o.note
 
 
@@ -186,18 +186,18 @@ def test_every_registry_bundle_reproduces_its_row_on_8_trials(name):
     from onboard.registry import load_registry
 
     e = load_registry(shipped.MODELS / "registry.toml")[name]
-    o = check.check(e.row, trials=8, bundle=str(shipped.bundle(name)))
+    o = check.check(e.row, trials=8, bundle=str(shipped.bundle(name)), run=main)
     assert o.status == "reproduced", o.note
 
 
 def test_a_stale_row_is_regenerated_in_its_own_folder_and_then_reproduces(tiny_store, tmp_path):
     root, f, doc = _with_more_hits(tiny_store, tmp_path, 0, 5)
-    assert check.check("eval/qs", results=root).status == "stale"
-    assert check.regenerate("eval/qs", results=root) == 0
+    assert check.check("eval/qs", results=root, run=main).status == "stale"
+    assert check.regenerate("eval/qs", results=root, run=main) == 0
     again = json.loads(f.read_text())
     assert again["per_trial"][0]["hits"] == doc["per_trial"][0]["hits"] - 5
     assert again["trials"] == 2 and again["seconds"] == 6.0
-    assert check.check("eval/qs", results=root).status == "reproduced"
+    assert check.check("eval/qs", results=root, run=main).status == "reproduced"
 
 
 def test_the_controller_fingerprint_follows_the_bytes_of_the_files_a_spec_names(tmp_path):
@@ -267,5 +267,5 @@ def test_a_row_whose_inputs_were_replaced_is_cannot_run_with_its_why_and_not_rer
     (root / "replaced-inputs.toml").write_text(
         '["eval/qs"]\nwhy = "its policy was trained further in the same folder"\n'
     )
-    o = check.check("eval/qs", results=root)
+    o = check.check("eval/qs", results=root, run=main)
     assert o.status == "cannot-run" and "trained further" in o.note and o.argv == []
