@@ -395,7 +395,7 @@ def plot_track(res: HilResult, start: np.ndarray, path: Path, title: str) -> Non
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = cli.ArgumentParser(
         prog="python -m sim.hil",
         description=__doc__,
@@ -458,6 +458,11 @@ def main(argv: list[str] | None = None) -> int:
         help="stream the scene and ticks live to Foxglove (WebSocket on 127.0.0.1:PORT; 0 picks "
         "a free port, written to OUT/foxglove.json); off by default",
     )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
     a = p.parse_args(argv)
     if a.mcap is None:
         from onboard.extras import EXTRAS, missing

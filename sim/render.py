@@ -288,11 +288,10 @@ def write_mcap(rec: Recording, out: Path, rest_range_m: tuple[float, float]) -> 
     return export_scene(out, truth, time.time())
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     from onboard import cli
     from sim import terrain as terrains
-    from sim.episode import Episode
-    from sim.params import SYSTEMS, SimConfig, system
+    from sim.params import SYSTEMS
 
     p = cli.ArgumentParser(
         prog="python -m sim.render",
@@ -352,6 +351,16 @@ def main(argv: list[str] | None = None) -> int:
         help="also write the trial as MCAP: the terrain, the waypoints and a 3D scene a kept "
         "step (the telemetry extra)",
     )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from onboard import cli
+    from sim import terrain as terrains
+    from sim.episode import Episode
+    from sim.params import SimConfig, system
+
+    p = _parser()
     a = p.parse_args(argv)
     if a.terrain != "rough" and (
         a.rough_field is not None or a.rough_slope != terrains.ROUGH_MEAN_SLOPE_DEG

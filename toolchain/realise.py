@@ -223,7 +223,7 @@ def check_rollouts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> CheckR
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="python -m toolchain.realise",
         description=(
@@ -298,6 +298,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--out", type=Path, default=None, help="write results.json here")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
     a = ap.parse_args(argv)
 
     check = check_rollouts(ap, a)
