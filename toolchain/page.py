@@ -79,11 +79,14 @@ def render(rows: list[Row], results: Path = RESULTS, registry: Path | None = Non
         verdict = f"{c['status']} {c['date']} ({c['trials']} trials)" if c else "not checked"
         hits = r.table if r else "–"
         out.append(f"| `{name}` | {e.description} | `{e.row}` | {hits} | {verdict} |")
-    stale = [r for r in rows if r.status in ("stale", "cannot-run")]
+    n_stale = sum(r.status == "stale" for r in rows)
+    n_cannot = sum(r.status == "cannot-run" for r in rows)
     out += ["", "## Rows that no longer hold", "",
-            f"{len(stale)} rows are stale or cannot run today; `python -m toolchain results --status "
-            "stale` lists them, with what the check found in `index.tsv`'s `note`. A stale row is",
-            "history: its numbers were measured, but today's code gives other trials.", ""]  # fmt: skip
+            f"{n_stale} rows are stale and {n_cannot} cannot run today; `python -m toolchain "
+            "results --status stale` (or `--status cannot-run`) lists them, with what the check",
+            "found in `index.tsv`'s `note`. A stale row is history: its numbers were measured, but",
+            "today's code gives other trials; a row that cannot run names inputs no longer in the",
+            "repository.", ""]  # fmt: skip
     return "\n".join(out) + "\n"
 
 
