@@ -47,9 +47,13 @@ def run_parallel(
     fn: Callable[..., Any],
     arg_list: Iterable[tuple[Any, ...]],
     workers: int | None = None,
+    tasks_per_worker: int | None = None,
 ) -> Iterator[Any]:
     """Yield ``fn(episode, *args)`` for each args, in order, computed in worker processes
-    (``workers`` of them; 1: in this process), or on the configured Ray cluster."""
+    (``workers`` of them; 1: in this process), or on the configured Ray cluster.
+    ``tasks_per_worker``: a worker process is replaced by a fresh one (its world built again)
+    after that many tasks, for tasks whose memory the simulator does not give back
+    (``sim.world.Physics.restore``)."""
     from toolchain import backend
 
     jobs = [(fn, tuple(a)) for a in arg_list]
@@ -65,7 +69,9 @@ def run_parallel(
         for j in jobs:
             yield _call(j)
         return
-    pool = mp.get_context("spawn").Pool(n, initializer=_init_worker, initargs=(spec,))
+    pool = mp.get_context("spawn").Pool(
+        n, initializer=_init_worker, initargs=(spec,), maxtasksperchild=tasks_per_worker
+    )
     try:
         yield from pool.imap(_call, jobs)
         pool.close()

@@ -417,7 +417,8 @@ def _variant(
         recorded.append(float(step_cost(samples.x_next[sub], samples.goal[sub], ccfg).mean()))
         v = ro.node_vel[t + 1 : t + T + 1].mean(axis=1)[:, :2]
         recorded_fwd.append(float(np.mean(np.sum(v * ro.goal[t : t + T], axis=1))))
-    runs = list(run_parallel(world, realise, [(j,) for j in jobs], workers))
+    # every job restores five times (18 MB each on Rough, sim_cstep.STARTS_PER_WORKER)
+    runs = list(run_parallel(world, realise, [(j,) for j in jobs], workers, 40))
     out = summarise(np.array(recorded), imp.cost_sampling, imp.cost_new, runs)
     out["recorded_forward"] = _stat(np.array(recorded_fwd))
     out.update(

@@ -172,3 +172,19 @@ def test_a_two_node_local_cluster_trains_and_evaluates_as_the_local_pool(tmp_pat
         json.loads((tmp_path / d / "results.json").read_text()) for d in ("ray-eval", "local-eval")
     )
     assert a["per_trial"] == b["per_trial"]
+
+
+def _pid(ep, _):
+    return os.getpid()
+
+
+def test_workers_are_replaced_after_their_tasks_when_asked():
+    """tasks_per_worker: a fresh process (its world built again) after that many tasks, for
+    tasks whose memory the simulator keeps (docs/platform-facts.md, section 2)."""
+    from sim.worldspec import WorldSpec
+    from toolchain.pool import run_parallel
+
+    pids = list(run_parallel(WorldSpec(), _pid, [(i,) for i in range(6)], 2, tasks_per_worker=1))
+    assert len(set(pids)) == 6  # every task in a process of its own
+    pids = list(run_parallel(WorldSpec(), _pid, [(i,) for i in range(6)], 2))
+    assert len(set(pids)) <= 2

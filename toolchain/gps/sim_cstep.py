@@ -47,6 +47,11 @@ from toolchain.gps.reduce import Samples
 from toolchain.rollout import Rollout, collect, smooth_noise
 
 CONTROL_DT_S = 0.1  # one control step (10 Hz)
+# A restore gives the world a fresh Bullet collision detector, and dartpy 6.20 does not give the
+# old one's memory back: 18 MB a restore on the Rough mesh (measured 2026-12-22, 100 restores
+# 1,812 MB), 630 MB a start point with the defaults. The workers are replaced after this many
+# start points (their world built again, a few seconds): two stay within about 10 GB.
+STARTS_PER_WORKER = 8
 
 
 class Snapshotting:
@@ -260,7 +265,9 @@ def improve_in_sim(
         return Improvement(starts, np.zeros((0, du)), np.zeros((0, du, du)), {"points": 0.0}), []
     t0 = time.perf_counter()
     jobs = jobs_for(rollouts, states, samples, starts, cfg)
-    res: list[SimResult] = list(run_parallel(world, optimise, [(j,) for j in jobs], workers))
+    res: list[SimResult] = list(
+        run_parallel(world, optimise, [(j,) for j in jobs], workers, STARTS_PER_WORKER)
+    )
     wall = time.perf_counter() - t0
     seq = np.stack([r.sequence for r in res])  # [m, T, du]
     u_star = seq[:, 0]
