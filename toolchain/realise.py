@@ -58,11 +58,12 @@ from toolchain.gps.cstep import (
     CStepConfig,
     fit_class_gmms,
     improve,
+    pick_starts,
     step_cost,
     sub_trajectory_starts,
 )
 from toolchain.gps.reduce import ground_of, reduce_rollouts, reduced_state
-from toolchain.gps.sim_cstep import Snapshotting, choose_starts, improve_in_sim, subset
+from toolchain.gps.sim_cstep import Snapshotting, improve_in_sim, subset, window
 from toolchain.gps.train import GpsConfig
 from toolchain.pool import default_workers, run_parallel
 from toolchain.rollout import Rollout, collect
@@ -371,7 +372,7 @@ def _variant(
     if ccfg.method == "sim":
         # one simulator C-step on the S-step's starts and the chosen ones together (each start
         # costs the same whichever set it is in); its time is the C-step's
-        s_starts = choose_starts(samples, ccfg, mp) if s_step_from is not None else chosen[:0]
+        s_starts = pick_starts(samples, ccfg, mp) if s_step_from is not None else chosen[:0]
         both = np.union1d(s_starts, chosen)
         whole, _ = improve_in_sim(world, rollouts, states, samples, ccfg, workers=workers,
                                   starts=both)  # fmt: skip
@@ -394,15 +395,10 @@ def _variant(
     t1 = time.perf_counter()
     jobs, recorded, recorded_fwd = [], [], []
     for i, s in enumerate(chosen):
-        r, t = int(samples.rollout[s]), int(samples.step[s])
-        ro = rollouts[r]
-        gi = [min(t + j, ro.steps - 1) for j in range(T + 1)]
+        ro, t = rollouts[int(samples.rollout[s])], int(samples.step[s])
         jobs.append(
             Job(
-                states[r][t],
-                ro.node_pos[t : t + T + 1],
-                ro.goal[gi],
-                ro.action[t : t + T],
+                *window(rollouts, states, samples, int(s), T),
                 K[i],
                 k[i],
                 cov[i],

@@ -179,6 +179,24 @@ def sub_trajectory_starts(samples: Samples, t_sub: int) -> np.ndarray:
     return i[ok]
 
 
+def pick_starts(
+    samples: Samples, cfg: CStepConfig, max_points: int | None, starts: np.ndarray | None = None
+) -> np.ndarray:
+    """A C-step's start points: ``starts`` (each must start a whole ``t_sub`` window) or every
+    point that does, then a random ``max_points`` of them seeded by ``cfg.seed``."""
+    T = cfg.t_sub
+    if starts is not None:
+        starts = np.asarray(starts, dtype=np.int64)
+        if np.setdiff1d(starts, sub_trajectory_starts(samples, T)).size:
+            raise ValueError(f"every start must begin {T} consecutive steps of one rollout")
+    else:
+        starts = sub_trajectory_starts(samples, T)
+    if max_points is not None and starts.size > max_points:
+        rng = np.random.default_rng(cfg.seed)
+        starts = np.sort(rng.choice(starts, max_points, replace=False))
+    return starts
+
+
 @dataclass(frozen=True, eq=False)
 class Chunk:
     """One chunk of the C-step's LQG problems, compact (picklable: worker processes solve
@@ -305,15 +323,7 @@ def improve(
     """
     du = samples.u.shape[1]
     T = cfg.t_sub
-    if starts is not None:
-        starts = np.asarray(starts, dtype=np.int64)
-        if np.setdiff1d(starts, sub_trajectory_starts(samples, T)).size:
-            raise ValueError(f"every start must begin {T} consecutive steps of one rollout")
-    else:
-        starts = sub_trajectory_starts(samples, T)
-    if max_points is not None and starts.size > max_points:
-        rng = np.random.default_rng(cfg.seed)
-        starts = np.sort(rng.choice(starts, max_points, replace=False))
+    starts = pick_starts(samples, cfg, max_points, starts)
     if starts.size == 0:
         return Improvement(starts, np.zeros((0, du)), np.zeros((0, du, du)), {"points": 0.0})
     steps = starts[:, None] + np.arange(T)[None]  # [m, T]

@@ -42,7 +42,7 @@ from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import action_to_rest_lengths
 from sim.errors import SimulationDiverged
 from toolchain.controllers import frame
-from toolchain.gps.cstep import CStepConfig, Improvement, step_cost, sub_trajectory_starts
+from toolchain.gps.cstep import CStepConfig, Improvement, pick_starts, step_cost
 from toolchain.gps.reduce import Samples
 from toolchain.rollout import Rollout, collect, smooth_noise
 
@@ -99,7 +99,6 @@ class SimResult:
     sequence: np.ndarray  # [T, 24] the improved (cheapest run) sequence
     cost_recorded: float  # Eq. 15 cost per step of the recorded actions, run from the state
     cost_improved: float  # ... of ``sequence``
-    predicted: float  # the last round's weighted sample cost (what the weights promise)
     runs: int
     steps: int
     diverged: int
@@ -165,7 +164,7 @@ def optimise(ep: Any, job: SimJob) -> SimResult:
     mean = np.clip(job.action, REST_MIN_B, REST_MAX_B)
     recorded = sequence_cost(ep, job, frames, mean)
     best, best_cost = mean, recorded
-    runs, diverged, predicted = 1, int(not np.isfinite(recorded)), recorded
+    runs, diverged = 1, int(not np.isfinite(recorded))
     for _ in range(cfg.sim_iterations):
         eps = np.stack(
             [smooth_noise(rng, T, 24, cfg.sim_std_b, cfg.sim_smooth_steps) for _ in
@@ -181,14 +180,25 @@ def optimise(ep: Any, job: SimJob) -> SimResult:
             best, best_cost = seqs[k], float(cost[k])
         if not w.any():
             continue
-        predicted = float(np.sum(w[np.isfinite(cost)] * cost[np.isfinite(cost)]))
         mean = np.einsum("k,kti->ti", w, seqs)
         c_mean = sequence_cost(ep, job, frames, mean)
         runs += 1
         diverged += int(not np.isfinite(c_mean))
         if c_mean < best_cost:
             best, best_cost = mean, c_mean
-    return SimResult(best, recorded, best_cost, predicted, runs, runs * T, diverged)
+    return SimResult(best, recorded, best_cost, runs, runs * T, diverged)
+
+
+def window(
+    rollouts: list[Rollout], states: list[np.ndarray], samples: Samples, s: int, T: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The ``T``-step window that sample ``s`` starts, as recorded: the simulator's state at its
+    start, the node positions ``[T + 1, 12, 3]`` (its frames), the world commanded direction
+    ``[T + 1, 2]`` (the last step's repeated at a rollout's end) and the actions ``[T, 24]``."""
+    r, t = int(samples.rollout[s]), int(samples.step[s])
+    ro = rollouts[r]
+    gi = [min(t + j, ro.steps - 1) for j in range(T + 1)]
+    return states[r][t], ro.node_pos[t : t + T + 1], ro.goal[gi], ro.action[t : t + T]
 
 
 def jobs_for(
@@ -199,33 +209,14 @@ def jobs_for(
     cfg: CStepConfig,
 ) -> list[SimJob]:
     """One ``SimJob`` per start point (a sample index that starts a whole ``t_sub`` window)."""
-    T = cfg.t_sub
-    out = []
-    for i, s in enumerate(starts):
-        r, t = int(samples.rollout[s]), int(samples.step[s])
-        ro = rollouts[r]
-        gi = [min(t + j, ro.steps - 1) for j in range(T + 1)]
-        out.append(
-            SimJob(
-                states[r][t],
-                ro.node_pos[t : t + T + 1],
-                ro.goal[gi],
-                ro.action[t : t + T],
-                cfg,
-                cfg.seed * 1_000_003 + int(s) + 7 * i,
-            )  # fmt: skip
-        )
-    return out
-
-
-def choose_starts(samples: Samples, cfg: CStepConfig, max_points: int | None) -> np.ndarray:
-    """The start points a C-step on ``samples`` takes: every point that starts a whole window,
-    or a random ``max_points`` of them seeded by ``cfg.seed`` (as ``cstep.improve`` picks)."""
-    starts = sub_trajectory_starts(samples, cfg.t_sub)
-    if max_points is not None and starts.size > max_points:
-        rng = np.random.default_rng(cfg.seed)
-        starts = np.sort(rng.choice(starts, max_points, replace=False))
-    return starts
+    return [
+        SimJob(
+            *window(rollouts, states, samples, int(s), cfg.t_sub),
+            cfg,
+            cfg.seed * 1_000_003 + int(s) + 7 * i,
+        )  # fmt: skip
+        for i, s in enumerate(starts)
+    ]
 
 
 def subset(imp: Improvement, rows: np.ndarray) -> Improvement:
@@ -256,11 +247,7 @@ def improve_in_sim(
     from toolchain.pool import run_parallel
 
     T, du = cfg.t_sub, samples.u.shape[1]
-    if starts is None:
-        starts = choose_starts(samples, cfg, max_points)
-    elif np.setdiff1d(starts, sub_trajectory_starts(samples, T)).size:
-        raise ValueError(f"every start must begin {T} consecutive steps of one rollout")
-    starts = np.asarray(starts, dtype=np.int64)
+    starts = pick_starts(samples, cfg, max_points, starts)
     if starts.size == 0:
         return Improvement(starts, np.zeros((0, du)), np.zeros((0, du, du)), {"points": 0.0}), []
     t0 = time.perf_counter()
