@@ -293,6 +293,25 @@ def _parser() -> argparse.ArgumentParser:
         "window runs per point)",
     )
     ap.add_argument(
+        "--sim-labels",
+        nargs="+",
+        choices=("start", "trajectory"),
+        default=None,
+        help="with --s-step and the simulator C-step: its S-step targets (config's): start, each "
+        "start's first improved action; trajectory, every step of the improved sequence at the "
+        "state it reaches. One simulator C-step serves both",
+    )
+    ap.add_argument(
+        "--epochs", type=POSITIVE, nargs="+", default=None, help="with --s-step (config's)"
+    )
+    ap.add_argument(
+        "--blend",
+        type=float,
+        nargs="+",
+        default=None,
+        help="with --s-step: s_step_blend, the share of the fitted weight change kept (config's)",
+    )
+    ap.add_argument(
         "--s-step",
         action="store_true",
         help="also run the network after the S-step this C-step gives (all start points)",
@@ -312,21 +331,37 @@ def main(argv: list[str] | None = None) -> int:
     rollouts, states = [r for r, _ in got], [s for _, s in got]
     variants = []
     fit = a.policy if a.s_step else None
-    for sub, kl, vs, nc, ts, method in itertools.product(
+    memo: dict[Any, Any] = {}  # one simulator C-step for every S-step variant of it
+    labels = a.sim_labels or [cfg.cstep.sim_labels]
+    for sub, kl, vs, nc, ts, method, lab, ep, bl in itertools.product(
         a.subspace or [cfg.subspace],
         a.step_kl or [cfg.cstep.step_kl],
         a.v_star or [cfg.cstep.v_star_m_s],
         a.components or [cfg.cstep.components],
         a.t_sub or [cfg.cstep.t_sub],
         a.cstep_method or [cfg.cstep.method],
+        labels,
+        a.epochs or [cfg.epochs],
+        a.blend or [cfg.s_step_blend],
     ):
+        if method == "lqg" and lab != labels[0]:
+            continue  # the labels are the simulator C-step's
         ccfg = dataclasses.replace(
-            cfg.cstep, step_kl=kl, v_star_m_s=vs, components=nc, t_sub=ts, method=method
+            cfg.cstep,
+            step_kl=kl,
+            v_star_m_s=vs,
+            components=nc,
+            t_sub=ts,
+            method=method,
+            sim_labels=lab,
         )
-        gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg)
+        gcfg = dataclasses.replace(cfg, subspace=sub, cstep=ccfg, epochs=ep, s_step_blend=bl)
         if a.s_step_points is not None:
             gcfg = dataclasses.replace(gcfg, max_points=a.s_step_points)
-        v = _variant(world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit)
+        label_all = "trajectory" in labels
+        v = _variant(
+            world, rollouts, states, blob, gcfg, a.points, a.seed, workers, fit, memo, label_all
+        )
         print(table(v), flush=True)
         variants.append(v)
     cmd = shlex.join(sys.argv[1:] if argv is None else argv)
@@ -357,10 +392,14 @@ def _variant(
     seed: int,
     workers: int,
     s_step_from: Path | None = None,
+    memo: dict[Any, Any] | None = None,
+    label_all: bool = False,
 ) -> dict[str, Any]:
     """One C-step on the rollouts, and its improved controllers run from ``points`` starts (the
     same ones for every variant: they depend on ``seed`` and the rollouts only). With
-    ``s_step_from`` (the policy ONNX the rollouts ran), also the S-step's network."""
+    ``s_step_from`` (the policy ONNX the rollouts ran), also the S-step's network. ``memo``
+    keeps each simulator C-step for the variants that differ in their S-step only (with
+    ``label_all``, it records the trajectory labels whatever the variant's)."""
     subspace, ccfg = cfg.subspace, cfg.cstep
     t0 = time.perf_counter()
     samples = reduce_rollouts(rollouts, subspace, ground=ground_of(world, subspace))
@@ -368,26 +407,38 @@ def _variant(
     every = sub_trajectory_starts(samples, T)
     rng = np.random.default_rng(seed)
     chosen = np.sort(rng.choice(every, min(points, every.size), replace=False))
-    fitted, s_step_s, s_imp = None, 0.0, None
+    fitted, s_step_s, s_imp, s_pairs, reused_s = None, 0.0, None, 0, 0.0
     if ccfg.method == "sim":
         # one simulator C-step on the S-step's starts and the chosen ones together (each start
         # costs the same whichever set it is in); its time is the C-step's
         s_starts = pick_starts(samples, ccfg, mp) if s_step_from is not None else chosen[:0]
         both = np.union1d(s_starts, chosen)
-        whole, _ = improve_in_sim(world, rollouts, states, samples, ccfg, workers=workers,
-                                  starts=both)  # fmt: skip
+        run_cfg = dataclasses.replace(ccfg, sim_labels="trajectory") if label_all else ccfg
+        key = (run_cfg, subspace, both.tobytes())
+        memo = {} if memo is None else memo
+        if key in memo:  # run for another variant: its time counts as this one's too
+            reused_s = memo[key][1]
+        else:
+            t_c = time.perf_counter()
+            got = improve_in_sim(
+                world, rollouts, states, samples, run_cfg, workers=workers, starts=both
+            )[0]
+            memo[key] = got, time.perf_counter() - t_c
+        whole = memo[key][0]
+        if ccfg.sim_labels == "start":
+            whole = dataclasses.replace(whole, labels=None)
         imp = subset(whole, np.searchsorted(both, chosen))
         if s_step_from is not None:
             t_fit = time.perf_counter()
             s_imp = subset(whole, np.searchsorted(both, s_starts))
-            fitted = _s_step(rollouts, samples, s_imp, cfg, s_step_from)
+            fitted, s_pairs = _s_step(rollouts, samples, s_imp, cfg, s_step_from)
             s_step_s = time.perf_counter() - t_fit
     else:
         gmms = fit_class_gmms(samples, ccfg)
         if s_step_from is not None:
             t_fit = time.perf_counter()
             s_imp = improve(samples, gmms, ccfg, max_points=mp, workers=workers)
-            fitted = _s_step(rollouts, samples, s_imp, cfg, s_step_from)
+            fitted, s_pairs = _s_step(rollouts, samples, s_imp, cfg, s_step_from)
             s_step_s = time.perf_counter() - t_fit
         imp = improve(samples, gmms, ccfg, workers=workers, starts=chosen, keep_policy=True)
     assert imp.policy is not None and imp.cost_sampling is not None and imp.cost_new is not None
@@ -426,11 +477,15 @@ def _variant(
             "step_kl": ccfg.step_kl,
             "v_star_m_s": ccfg.v_star_m_s,
             "components": ccfg.components,
+            "sim_labels": ccfg.sim_labels if ccfg.method == "sim" else None,
+            "epochs": cfg.epochs,
+            "s_step_blend": cfg.s_step_blend,
+            "s_step_pairs": s_pairs,
             "sample_cost": float(step_cost(samples.x_next, samples.goal, ccfg).mean()),
             "mean_change_b": float(np.abs(imp.u_star - samples.u[imp.starts]).mean()),
             # reduction, GMMs and the chosen points' LQG; or the simulator C-step of the chosen
             # and the S-step's points
-            "c_step_s": t1 - t0 - s_step_s,
+            "c_step_s": t1 - t0 - s_step_s + reused_s,
             "s_step_points": 0 if s_imp is None else len(s_imp.starts),
             "c_step_stats": {k: v for k, v in imp.stats.items() if k.startswith("sim")},
             "s_step_s": s_step_s,  # with --s-step: its C-step on all points and the fit
@@ -440,16 +495,18 @@ def _variant(
     return out
 
 
-def _s_step(rollouts: list[Rollout], samples: Any, imp: Any, cfg: GpsConfig, policy: Path) -> bytes:
+def _s_step(
+    rollouts: list[Rollout], samples: Any, imp: Any, cfg: GpsConfig, policy: Path
+) -> tuple[bytes, int]:
     """The network a training iteration would make from these rollouts and its C-step's
-    improvement ``imp`` (its S-step from ``policy``'s weights), as ONNX."""
+    improvement ``imp`` (its S-step from ``policy``'s weights), as ONNX, and its pairs."""
     from toolchain.gps.policy_net import export_onnx
     from toolchain.gps.run import load_init
     from toolchain.gps.train import s_step, s_step_pairs
 
     y, u, lam, _ = s_step_pairs(rollouts, samples, imp, cfg)
     net, _ = s_step(load_init(policy), y, u, lam, cfg, 0)
-    return export_onnx(net)
+    return export_onnx(net), len(y)
 
 
 def _stat(x: np.ndarray) -> dict[str, float]:
@@ -535,8 +592,14 @@ def table(out: dict[str, Any]) -> str:
         f"C-step {out.get('method', 'lqg')}, "
         f"{out['subspace']}, KL step {out['step_kl']}, v* {out['v_star_m_s']} m/s, t_sub"
         f" {out['t_sub']}, {out['components']} GMM components per class,"
-        f" {out['points']} start points (mean change of the action {out['mean_change_b']:.3f} b):"
-        " cost per step, Eq. 15",
+        f" {out['points']} start points (mean change of the action {out['mean_change_b']:.3f} b)"
+        + (
+            f"; S-step: {out.get('sim_labels') or 'start'} labels, {out.get('s_step_pairs')} pairs,"
+            f" {out.get('epochs')} epochs, blend {out.get('s_step_blend')}"
+            if out.get("s_step_pairs")
+            else ""
+        )
+        + ": cost per step, Eq. 15",
         f"{'controller':54s} {'local models predict':>21s} {'simulator':>21s} {'minus network':>21s}"
         f" {'forward (m/s)':>21s} {'minus network':>21s}",
     ]

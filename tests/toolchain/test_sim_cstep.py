@@ -7,7 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from onboard.constants import REST_MAX_B, REST_MIN_B
+from onboard.robot.layout import action_to_rest_lengths
 from tests import shipped
+from toolchain.controllers import frame
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.sim_cstep import kl_weights
 from toolchain.gps.train import GpsConfig
@@ -88,3 +91,63 @@ def test_a_training_iteration_runs_with_the_simulator_c_step():
     assert m["points"] == 4 and m["sim_runs"] == 4 * (1 + 1 * (3 + 1))
     assert m["predicted_cost_new"] <= m["predicted_cost_sampling"]
     assert np.isfinite(m["s_step_loss"]) and net is not None
+
+
+def test_trajectory_labels_of_a_recorded_run_are_its_own_pairs():
+    """Labels taken along a run (the states it reaches and the targets it commands) give the
+    S-step the pairs the policy itself made there: its observation and its action, in the
+    frame it chose, and SameTri duplicates of each."""
+    from sim.worldspec import WorldSpec
+    from toolchain.gps.cstep import Labels
+    from toolchain.gps.sim_cstep import collect_with_states
+    from toolchain.gps.train import label_pairs
+
+    ep = WorldSpec().build()
+    ro, states = collect_with_states(ep, ("onnx", shipped.policy().read_bytes()), 5, 6, 0.05)
+    frames = [frame(ro.node_pos[t], ro.goal[t]) for t in range(ro.steps)]
+    target = np.array(
+        [action_to_rest_lengths(ro.action[t], frames[t], ep.cfg.robot.b) for t in range(ro.steps)]
+    )
+    lab = Labels(
+        np.arange(ro.steps) % 2, ro.node_pos[: ro.steps], ro.node_vel[: ro.steps],
+        ro.rest[: ro.steps], ro.bar_omega[: ro.steps], ro.goal[: ro.steps], target,
+    )  # fmt: skip
+    prec = np.stack([np.eye(24), 2 * np.eye(24)])
+    y, u, lam = label_pairs(lab, prec, GpsConfig(same_tri=True))
+    n = ro.steps
+    assert len(y) == len(u) == len(lam) == 3 * n  # each, and two SameTri copies of it
+    np.testing.assert_allclose(y[:n], ro.obs[:n], atol=1e-6)
+    np.testing.assert_allclose(u[:n], np.clip(ro.action[:n], REST_MIN_B, REST_MAX_B), atol=1e-9)
+    assert lam[1][0, 0] == 2.0 and lam[2][0, 0] == 1.0  # each label keeps its start's
+    # the labels of start 1 alone, renumbered
+    one = lab.rows(np.array([1]))
+    assert np.all(one.point == 0) and len(one.point) == n // 2
+    np.testing.assert_array_equal(one.node_pos, lab.node_pos[1::2])
+    assert len(states) == n
+
+
+def test_trajectory_labels_serve_the_s_step_from_the_same_c_step(tmp_path):
+    """One simulator C-step for both label kinds (toolchain.realise keeps it): the improved
+    sequences are the same, the trajectory labels give the S-step a pair for every step."""
+    rc = main(
+        [
+            "--config", "configs/ablation/fast-blend.toml",
+            "--policy", str(shipped.policy()),
+            "--rollouts", "2", "--steps", "25", "--points", "2", "--workers", "1",
+            "--t-sub", "4", "--cstep-method", "sim", "--s-step", "--s-step-points", "3",
+            "--sim-labels", "start", "trajectory", "--epochs", "2", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    start, traj = json.loads((tmp_path / "results.json").read_text())["variants"]
+    assert (start["sim_labels"], traj["sim_labels"]) == ("start", "trajectory")
+    assert start["realised"]["improved"] == traj["realised"]["improved"]
+    assert start["c_step_stats"]["sim_runs"] == traj["c_step_stats"]["sim_runs"]
+    assert traj["c_step_stats"]["sim_label_runs"] >= 3  # one replay per start
+    # fast-blend duplicates SameTri (up to two copies of each); 4 labels per start but at a
+    # divergence
+    assert 3 <= start["s_step_pairs"] <= 3 * 3
+    labels = traj["c_step_stats"]["sim_labels"]
+    assert labels > 3 and labels <= traj["s_step_pairs"] <= 3 * labels
+    assert traj["s_step_pairs"] > start["s_step_pairs"]
+    assert start["epochs"] == traj["epochs"] == 2

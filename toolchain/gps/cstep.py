@@ -42,12 +42,20 @@ class CStepConfig:
     sim_std_b: Positive = 0.04  # their noise around the mean, units of b
     sim_smooth_steps: Positive = 3.0  # its smoothing over time, control steps (as the rollouts')
     sim_kl: Positive = 1.0  # the weights' KL from uniform, nats: the step's trust region
+    # the S-step's targets from it: "start", each start's first improved action at its recorded
+    # state; "trajectory", every step of the improved sequence at the state it reaches when run
+    # (the states the improved behaviour visits, in the frame the policy would choose there)
+    sim_labels: str = "start"
 
     def __post_init__(self) -> None:
         if self.sampling not in ("fixed", "gmm"):
             raise ValueError(f"cstep.sampling must be 'fixed' or 'gmm', got {self.sampling!r}")
         if self.method not in ("lqg", "sim"):
             raise ValueError(f"cstep.method must be 'lqg' or 'sim', got {self.method!r}")
+        if self.sim_labels not in ("start", "trajectory"):
+            raise ValueError(
+                f"cstep.sim_labels must be 'start' or 'trajectory', got {self.sim_labels!r}"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -283,6 +291,31 @@ def solve_chunk(ch: Chunk) -> ChunkResult:
 
 
 @dataclass(frozen=True, eq=False)
+class Labels:
+    """The states an improved sequence reaches, step by step, with the physical cable targets it
+    commands there (the simulator C-step's ``sim_labels = "trajectory"``): the S-step pairs each
+    with the policy's observation and writes the targets in the frame the policy chooses."""
+
+    point: np.ndarray  # [n] row of the start point (into ``Improvement.starts``)
+    node_pos: np.ndarray  # [n, 12, 3] m
+    node_vel: np.ndarray  # [n, 12, 3] m/s
+    rest: np.ndarray  # [n, 24] physical rest lengths before the step, m
+    bar_omega: np.ndarray  # [n, 6, 3] rad/s
+    goal: np.ndarray  # [n, 2] world commanded direction
+    target_m: np.ndarray  # [n, 24] the physical rest-length targets commanded, m
+
+    def rows(self, rows: np.ndarray) -> Labels:
+        """The labels of the start points ``rows``, their ``point`` renumbered to match."""
+        new = np.full(int(max(self.point.max(initial=-1), np.max(rows, initial=-1))) + 1, -1)
+        new[rows] = np.arange(len(rows))
+        keep = np.isin(self.point, rows)
+        return Labels(
+            new[self.point[keep]], self.node_pos[keep], self.node_vel[keep], self.rest[keep],
+            self.bar_omega[keep], self.goal[keep], self.target_m[keep],
+        )  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
 class Improvement:
     """The C-step's output for the S-step (``improve``)."""
 
@@ -295,6 +328,9 @@ class Improvement:
     # with ``keep_policy``: the improved local policies u_t = K_t x_t + k_t + N(0, cov_t) of
     # each start's sub-trajectory, K [m, T, 24, dx], k [m, T, 24], cov [m, T, 24, 24]
     policy: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    # the simulator C-step with ``sim_labels = "trajectory"``: the S-step's targets along each
+    # start's improved run (``toolchain.gps.sim_cstep.Labels``) instead of ``u_star``
+    labels: Labels | None = None
 
 
 def improve(

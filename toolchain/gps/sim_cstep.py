@@ -42,7 +42,7 @@ from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import action_to_rest_lengths
 from sim.errors import SimulationDiverged
 from toolchain.controllers import frame
-from toolchain.gps.cstep import CStepConfig, Improvement, pick_starts, step_cost
+from toolchain.gps.cstep import CStepConfig, Improvement, Labels, pick_starts, step_cost
 from toolchain.gps.reduce import Samples
 from toolchain.rollout import Rollout, collect, smooth_noise
 
@@ -102,6 +102,7 @@ class SimResult:
     runs: int
     steps: int
     diverged: int
+    labels: dict[str, np.ndarray] | None = None  # ``sim_labels = "trajectory"``: label_run's
 
 
 def sequence_cost(ep: Any, job: SimJob, frames: list[Any], actions: np.ndarray) -> float:
@@ -120,6 +121,35 @@ def sequence_cost(ep: Any, job: SimJob, frames: list[Any], actions: np.ndarray) 
         g = frames[t].reduce_direction(job.goal[t])[None]
         total += float(step_cost(com, g, job.cfg)[0])
     return total / len(actions)
+
+
+def label_run(
+    ep: Any, job: SimJob, frames: list[Any], actions: np.ndarray
+) -> dict[str, np.ndarray]:
+    """``actions`` run again from the job's restored state, keeping before each step what the
+    policy's observation needs (``cstep.Labels``' fields but ``point``) and the physical targets
+    commanded; the steps up to a divergence."""
+    ph, b = ep.physics, ep.cfg.robot.b
+    ph.restore(job.state)
+    keep: dict[str, list[np.ndarray]] = {k: [] for k in LABEL_FIELDS}
+    for t, u in enumerate(actions):
+        q, v = ph.nodes()
+        target = action_to_rest_lengths(u, frames[t], b)
+        got = (q, v, ph.rest_m.copy(), ph.generalized()[1].reshape(6, 6)[:, :3], job.goal[t],
+               target)  # fmt: skip
+        try:
+            ph.step(target)
+        except SimulationDiverged:
+            break
+        for k, x in zip(LABEL_FIELDS, got, strict=True):
+            keep[k].append(np.array(x, dtype=np.float64))
+    n = len(keep["node_pos"])
+    shapes = {"node_pos": (12, 3), "node_vel": (12, 3), "rest": (24,), "bar_omega": (6, 3),
+              "goal": (2,), "target_m": (24,)}  # fmt: skip
+    return {k: np.array(keep[k]).reshape(n, *shapes[k]) for k in LABEL_FIELDS}
+
+
+LABEL_FIELDS = ("node_pos", "node_vel", "rest", "bar_omega", "goal", "target_m")
 
 
 def kl_weights(cost: np.ndarray, kl: float) -> np.ndarray:
@@ -186,7 +216,8 @@ def optimise(ep: Any, job: SimJob) -> SimResult:
         diverged += int(not np.isfinite(c_mean))
         if c_mean < best_cost:
             best, best_cost = mean, c_mean
-    return SimResult(best, recorded, best_cost, runs, runs * T, diverged)
+    labels = label_run(ep, job, frames, best) if cfg.sim_labels == "trajectory" else None
+    return SimResult(best, recorded, best_cost, runs, runs * T, diverged, labels)
 
 
 def window(
@@ -226,7 +257,7 @@ def subset(imp: Improvement, rows: np.ndarray) -> Improvement:
         imp.starts[rows], imp.u_star[rows], imp.precision[rows], dict(imp.stats),
         None if imp.cost_sampling is None else imp.cost_sampling[rows],
         None if imp.cost_new is None else imp.cost_new[rows],
-        pol,
+        pol, None if imp.labels is None else imp.labels.rows(np.asarray(rows)),
     )  # fmt: skip
 
 
@@ -279,4 +310,14 @@ def improve_in_sim(
     }
     m, dx = len(starts), samples.x.shape[1]
     policy = (np.zeros((m, T, du, dx)), seq, np.zeros((m, T, du, du)))
-    return Improvement(starts, u_star, precision, stats, rec, new, policy), res
+    labels = None
+    if cfg.sim_labels == "trajectory":
+        lab = [r.labels for r in res if r.labels is not None]
+        stats["sim_label_runs"] = float(len(lab))  # one replay of the improved sequence each
+        labels = Labels(
+            np.concatenate([np.full(len(r.labels["goal"]), i) for i, r in enumerate(res)
+                            if r.labels is not None]).astype(int),
+            *(np.concatenate([x[k] for x in lab]) for k in LABEL_FIELDS),
+        )  # fmt: skip
+        stats["sim_labels"] = float(len(labels.point))
+    return Improvement(starts, u_star, precision, stats, rec, new, policy, labels), res

@@ -13,11 +13,23 @@ from typing import Any
 import numpy as np
 
 from onboard.constants import BAR_LENGTH_M
-from onboard.robot.layout import OBS_DIMS, build_observation, extra_inputs
+from onboard.robot.layout import (
+    OBS_DIMS,
+    build_observation,
+    extra_inputs,
+    rest_lengths_to_action,
+)
 from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
 from onboard.schema import Count, NonNegInt, Positive
 from sim.worldspec import WorldSpec
-from toolchain.gps.cstep import CStepConfig, Improvement, fit_class_gmms, improve, step_cost
+from toolchain.gps.cstep import (
+    CStepConfig,
+    Improvement,
+    Labels,
+    fit_class_gmms,
+    improve,
+    step_cost,
+)
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
 from toolchain.gps.reduce import SUBSPACES, Samples, ground_of, reduce_rollouts
 from toolchain.pool import run_parallel
@@ -127,27 +139,79 @@ def duplicates(
     neighbor: bool = False,
     layout: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Each (y, u*) again in other frames (Eq. 14): SameTri (the other frames of the same
+    """Each (y, u*) of rollout ``r_idx``'s step ``t_idx`` again in other frames (Eq. 14):
+    ``duplicates_at`` on the recorded states."""
+    at = [(rollouts[int(r)], int(t)) for r, t in zip(r_idx, t_idx, strict=True)]
+    return duplicates_at(
+        np.array([ro.node_pos[t] for ro, t in at]).reshape(-1, 12, 3),
+        np.array([ro.node_vel[t] for ro, t in at]).reshape(-1, 12, 3),
+        np.array([ro.rest[t] for ro, t in at]).reshape(-1, 24),
+        np.array([ro.bar_omega[t] for ro, t in at]).reshape(-1, 6, 3),
+        np.array([ro.goal[t] for ro, t in at]).reshape(-1, 2),
+        u_star, precision, same, neighbor, layout,
+    )  # fmt: skip
+
+
+def duplicates_at(
+    node_pos: np.ndarray,
+    node_vel: np.ndarray,
+    rest: np.ndarray,
+    bar_omega: np.ndarray,
+    goal: np.ndarray,
+    u_star: np.ndarray,
+    precision: np.ndarray | None = None,
+    same: bool = True,
+    neighbor: bool = False,
+    layout: int = 1,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Each (y, u*) of the states ``node_pos``... (``[m, ...]``; ``u_star`` in each state's
+    Eq. 10 frame) again in other frames (Eq. 14): SameTri (the other frames of the same
     triangle) and/or NeighborTri (the frames of the neighbouring triangle nearest the CoM).
     ``precision`` ``[m, 24, 24]`` is relabelled with its action; ``layout``: the observation's
     (2 and 3: with each frame's extra inputs). Returns (y, u, precision)."""
     ys, us, ps = [], [], []
     order = np.arange(24)
-    for i, (r, t, u) in enumerate(zip(r_idx, t_idx, u_star, strict=True)):
-        ro = rollouts[int(r)]
-        q, g = ro.node_pos[t], ro.goal[t]
+    for i, (q, g, u) in enumerate(zip(node_pos, goal, u_star, strict=True)):
         h = select(q, g)
         phys = restore_cables(order, h)  # physical cable of each reduced slot
         frames = (same_tri(q, h) if same else ()) + (neighbor_tri(q, h) if neighbor else ())
         for h2 in frames:
             perm = reduce_cables(phys, h2)  # slot of u behind each slot of the duplicate
-            extra = extra_inputs(layout, h2, q, ro.node_vel[t])
-            ys.append(build_observation(h2, ro.rest[t], ro.bar_omega[t], g, B, extra))
+            extra = extra_inputs(layout, h2, q, node_vel[i])
+            ys.append(build_observation(h2, rest[i], bar_omega[i], g, B, extra))
             us.append(u[perm])
             if precision is not None:
                 ps.append(precision[i][np.ix_(perm, perm)])
     y = np.array(ys, dtype=np.float32).reshape(-1, OBS_DIMS[layout])
     return y, np.array(us).reshape(-1, 24), (np.array(ps).reshape(-1, 24, 24) if ps else None)
+
+
+def label_pairs(
+    lab: Labels, precision: np.ndarray | None, cfg: GpsConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The S-step pairs of the simulator C-step's trajectory labels (``cstep.Labels``): each
+    reached state's observation in the frame the policy chooses there (Eq. 10) and the
+    commanded targets written in that frame, with their start's ``precision`` ``[m, 24, 24]``
+    (or None), plus the SameTri/NeighborTri duplicates."""
+    ys, us = [], []
+    for i in range(len(lab.point)):
+        h = select(lab.node_pos[i], lab.goal[i])
+        extra = extra_inputs(cfg.observation_layout, h, lab.node_pos[i], lab.node_vel[i])
+        ys.append(build_observation(h, lab.rest[i], lab.bar_omega[i], lab.goal[i], B, extra))
+        us.append(rest_lengths_to_action(lab.target_m[i], h, B))
+    y = np.array(ys, dtype=np.float32).reshape(-1, OBS_DIMS[cfg.observation_layout])
+    u = np.array(us).reshape(-1, 24)
+    # an isotropic precision is the same in every frame
+    lam = None if precision is None else precision[lab.point]
+    if (cfg.same_tri or cfg.neighbor_tri) and cfg.symmetry and len(u):
+        y2, u2, lam2 = duplicates_at(
+            lab.node_pos, lab.node_vel, lab.rest, lab.bar_omega, lab.goal, u, lam,
+            same=cfg.same_tri, neighbor=cfg.neighbor_tri, layout=cfg.observation_layout,
+        )  # fmt: skip
+        y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
+        if lam is not None and lam2 is not None:
+            lam = np.concatenate([lam, lam2])
+    return y, u, lam
 
 
 def to_observed_frames(
@@ -210,6 +274,9 @@ def s_step_pairs(
     lam = None
     if cfg.s_step_weighting == "precision":  # normalised: a mean eigenvalue of 1
         lam = imp.precision / np.mean(np.trace(imp.precision, axis1=1, axis2=2) / 24.0)
+    if imp.labels is not None:  # the simulator C-step's trajectory labels (true state)
+        y, u, lam = label_pairs(imp.labels, lam, cfg)
+        return y, u, lam, 0.0
     onboard_pairs = 0.0
     if samples.obs_perm is not None and samples.observed is not None and len(idx):
         # the S-step maps what the service saw to the improved action, written in the frame
