@@ -218,17 +218,20 @@ class Physics:
         gpos, gvel = self.generalized()
         return np.concatenate([gpos, gvel, self._buf])
 
-    def restore(self, state: np.ndarray) -> None:
+    def restore(self, state: np.ndarray, fresh_contacts: bool = True) -> None:
         """Put back a ``snapshot``. The clock keeps running, and the collision detector is a
         fresh one (as ``set_state`` makes), so Bullet's contact manifolds are not restored:
-        stepping on from a restored state reproduces the original only to within that."""
+        stepping on from a restored state reproduces the original only to within that.
+        ``fresh_contacts=False`` keeps the detector and its manifolds from before the restore
+        (a close model, without a fresh detector's time and memory: ``docs/platform-facts.md``)."""
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (72 + len(self._buf),) or not np.all(np.isfinite(state)):
             raise ConfigError(f"a snapshot is {72 + len(self._buf)} finite numbers")
         self.skeleton.setPositions(state[:36])
         self.skeleton.setVelocities(state[36:72])
         self._buf[:] = state[72:]
-        self.world.getConstraintSolver().setCollisionDetector(self._detector())
+        if fresh_contacts:
+            self.world.getConstraintSolver().setCollisionDetector(self._detector())
 
     def generalized(self) -> tuple[np.ndarray, np.ndarray]:
         return self.skeleton.getPositions(), self.skeleton.getVelocities()

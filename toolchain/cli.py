@@ -139,6 +139,15 @@ def _cmd_steer(a: argparse.Namespace) -> int:
 
 
 def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
+    from toolchain import planner
+
+    try:
+        return planner.wrap(a, _stalled_spec(a))
+    except ValueError as err:
+        raise cli.UsageError(str(err)) from err
+
+
+def _stalled_spec(a: argparse.Namespace) -> tuple[str, object]:
     spec = _base_spec(a)
     rule = getattr(a, "stall_kick", None)
     if rule is None:
@@ -207,8 +216,12 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         return 130
     source = a.bundle or a.run or (a.policy[0] if a.policy else None) or a.quickstep
     name = a.name or (Path(source).name if a.bundle or a.run else Path(source).stem)
+    name_of_base = name
     if a.policy and len(a.policy) > 1 and not a.name:
         name = f"ensemble of {len(a.policy)}"
+    if a.planner and not a.name:
+        name = f"planner {a.planner_iterations}x{a.planner} h{a.planner_horizon}"
+        name += f"/{a.planner_replan} around {name_of_base}"
     task = task_label(job, run, a.onboard_sensing, a.oracle, perturb)
     command = _command_line()
     row, doc = write_job(

@@ -256,7 +256,10 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
 
 def _add_eval_sensing_options(e: argparse.ArgumentParser) -> None:
     """``eval``'s options for running a bundle through the service's estimation path."""
+    from toolchain import planner
+
     cli.add_stall_kick(e, "run the controller with")
+    planner.add_options(e)
     e.add_argument(
         "--onboard-sensing",
         action="store_true",

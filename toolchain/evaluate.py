@@ -14,7 +14,7 @@ Both in cm/s, averaged over the trial's control steps.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -56,6 +56,9 @@ class TrialResult:
     face_wrong: int = 0
     # stall kicks the controller started (onboard.robot.stall); 0 without a stall rule
     kicks: int = 0
+    # what the controller reports of itself (its ``stats()``: the planner's budget and
+    # prediction, toolchain.planner); empty for the others, and then left out of ``as_dict``
+    controller_stats: dict[str, float] = field(default_factory=dict)
 
     @property
     def lambda_lambda_share(self) -> float:
@@ -63,6 +66,8 @@ class TrialResult:
 
     def as_dict(self) -> dict[str, object]:
         d = asdict(self)
+        if not d["controller_stats"]:
+            del d["controller_stats"]
         d["lambda_lambda_share"] = self.lambda_lambda_share
         return d
 
@@ -171,6 +176,7 @@ def run_trial(
         face_ticks=int(getattr(ctrl, "faces", 0)),
         face_wrong=int(getattr(ctrl, "wrong", 0)),
         kicks=int(getattr(ctrl, "kicks", 0)),
+        controller_stats=ctrl.stats() if hasattr(ctrl, "stats") else {},
     )
 
 

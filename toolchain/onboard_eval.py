@@ -165,7 +165,8 @@ def controller_for(spec: tuple[str, object], ep: Any) -> Any:
     bytes))`` (training: the policy behind the bundle's classifier), anything else
     ``toolchain.controllers.from_spec``; ``("stall", (rule dict, spec))``: that controller with a
     stall rule (``onboard.robot.stall``; simulator sensing only: a bundle on onboard sensing
-    carries its own in the manifest)."""
+    carries its own in the manifest); ``("planner", (config dict, spec))``: the traversability
+    oracle around that controller (``toolchain.planner``; simulator sensing only)."""
     from onboard.robot.stall import StallRule
     from toolchain.controllers import ReducedController, from_spec
 
@@ -178,6 +179,15 @@ def controller_for(spec: tuple[str, object], ep: Any) -> Any:
             raise ValueError("a stall rule from the command line needs simulator sensing")
         ctrl.set_stall(StallRule.from_dict(rule))
         return ctrl
+    if kind == "planner":
+        from toolchain.planner import Planner, PlannerConfig
+
+        assert isinstance(payload, tuple | list)
+        conf, inner = payload
+        base, model_base = (controller_for(tuple(inner), ep) for _ in range(2))
+        if not isinstance(base, ReducedController):
+            raise ValueError("the planner runs on the simulator's state: no --onboard-sensing")
+        return Planner(base, model_base, ep, PlannerConfig(**conf))
     bounds = ep.cfg.robot.rest_bounds_m
     if kind == "onboard-bundle":
         assert isinstance(payload, tuple | list)
