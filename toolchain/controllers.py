@@ -8,8 +8,9 @@ function, a reduced action, and H_j^-1 back to the 24 physical cables.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
+from typing import Protocol
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from onboard.robot.selection import SelectionRule, Selector
 from onboard.robot.stall import StallKick, StallRule
 from onboard.robot.symmetry import symmetry_group
 from onboard.robot.topology import topology
-from sim.episode import Step
+from sim.episode import GroundTruth, Step
 
 # y [45] (layouts 2 and 3: [47], [57]) -> u [24] (units of b)
 ReducedPolicy = Callable[[np.ndarray], np.ndarray]
@@ -37,6 +38,40 @@ class Decision:
     # whether the policy ran on an observation this tick (onboard sensing: not while the
     # bottom face is still being acquired, when the shape is held)
     observed: bool = True
+
+
+@dataclass(frozen=True)
+class ControllerStats:
+    """What a controller counted over one trial (since its ``reset``)."""
+
+    kicks: int = 0  # stall kicks started (onboard.robot.stall; 0 without a rule)
+    face_ticks: int = 0  # onboard sensing: control ticks with a debounced face
+    face_wrong: int = 0  # ... of which the face was not the true bottom face
+    extra: dict[str, float] = field(default_factory=dict)  # its own (the planner's budget)
+
+
+class Controller(Protocol):
+    """What evaluation (``toolchain.evaluate.run_trial``) and rollouts (``toolchain.rollout.
+    collect``) drive: ``ReducedController`` on the simulator's state,
+    ``toolchain.onboard_eval.OnboardSensingController`` on the service's estimation path, and
+    ``toolchain.planner.Planner`` (docs/architecture.md, "Add a controller")."""
+
+    # 1: it decides on the state at the tick; n > 1: the control period runs in n slices and
+    # ``sense`` gets the step after each (the service's sensor rate)
+    sensor_periods: int
+    layout: int  # the observation layout its decisions record (docs/layout.md)
+
+    def reset(self) -> None:
+        """A new episode: forget what the last one left (hysteresis, counts, filters)."""
+
+    def sense(self, step: Step) -> None:
+        """One sensor slice of the control period (``sensor_periods`` > 1 only)."""
+
+    def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
+        """The targets for the next control period toward ``goal_dir`` (world, ``[2]``)."""
+
+    def stats(self) -> ControllerStats:
+        """What it counted since ``reset``."""
 
 
 def unreduced_frame(q: np.ndarray) -> Remap:
@@ -67,7 +102,9 @@ class ReducedController:
     (``onboard.robot.stall``; default none, the paper's controller), on the true bottom face.
     ``layout``: the observation layout the policy reads (``docs/layout.md``; 2 adds the support
     tilt, 3 the C-step's state, from the true state). Call ``reset`` at the start of each
-    episode (the rule's hysteresis and the stall count remember)."""
+    episode (the rule's hysteresis and the stall count remember). A ``Controller``."""
+
+    sensor_periods = 1
 
     def __init__(
         self,
@@ -104,13 +141,22 @@ class ReducedController:
         if self.stall is not None:
             self.stall.reset()
 
+    def sense(self, step: Step) -> None:
+        """Nothing: it decides on the simulator's state at the tick."""
+
+    def stats(self) -> ControllerStats:
+        return ControllerStats(kicks=self.kicks)
+
     def _frame(self, q: np.ndarray, goal_dir: np.ndarray) -> Remap:
         if not self.symmetry:
             return unreduced_frame(q)
         return self._selector.choose(candidates(q), goal_dir)  # Eq. 10 by default
 
     def decide(self, step: Step, goal_dir: np.ndarray) -> Decision:
-        t = step.truth
+        return self.decide_on(step.truth, goal_dir)
+
+    def decide_on(self, t: GroundTruth, goal_dir: np.ndarray) -> Decision:
+        """``decide`` on the simulator's state ``t`` alone (all it reads of a step)."""
         if self.stall is not None:
             goal_dir = self.stall.direction(t.bottom_face, goal_dir)
         h = self._frame(t.node_pos_m, goal_dir)

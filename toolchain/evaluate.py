@@ -23,7 +23,7 @@ from onboard.robot.topology import LAMBDA, topology
 from sim.episode import Episode
 from sim.errors import SimulationDiverged
 from toolchain import seeds
-from toolchain.controllers import ReducedController
+from toolchain.controllers import Controller
 
 FLICKER_STEPS = 3  # control steps (0.3 s): a shorter visit that returns is a flicker, not a roll
 
@@ -92,7 +92,7 @@ def lambda_lambda_visits(
 
 def run_trial(
     ep: Episode,
-    ctrl: ReducedController,
+    ctrl: Controller,
     seed: int,
     duration_s: float,
     constant_heading: bool = False,
@@ -116,7 +116,7 @@ def run_trial(
     entered = [0]  # control step each face visit began
     track = [start.tolist()]
     n = round(duration_s / ep.cfg.control_dt_s)
-    periods = int(getattr(ctrl, "sensor_periods", 1))
+    periods = ctrl.sensor_periods
     if ep.cfg.substeps % periods:
         raise ValueError(f"{ep.cfg.substeps} physics steps do not split into {periods} periods")
     diverged = False
@@ -131,7 +131,7 @@ def run_trial(
             else:  # a controller with its own sensor rate (toolchain.onboard_eval)
                 for _ in range(periods):
                     step = ep.step(target, physics_steps=ep.cfg.substeps // periods)
-                    ctrl.sense(step)  # type: ignore[attr-defined]
+                    ctrl.sense(step)
         except SimulationDiverged:
             diverged = True
             break
@@ -155,6 +155,7 @@ def run_trial(
         else 0.0
     )
     ev = ep.tracker.events
+    stats = ctrl.stats()
     return TrialResult(
         seed=seed,
         hits=ep.tracker.hits,
@@ -173,10 +174,10 @@ def run_trial(
         waypoints_missed=[i for _, i, e in ev if e == "miss"],
         lambda_lambda_dwell_steps=dwell,
         lambda_lambda_flicker=flicker,
-        face_ticks=int(getattr(ctrl, "faces", 0)),
-        face_wrong=int(getattr(ctrl, "wrong", 0)),
-        kicks=int(getattr(ctrl, "kicks", 0)),
-        controller_stats=ctrl.stats() if hasattr(ctrl, "stats") else {},
+        face_ticks=stats.face_ticks,
+        face_wrong=stats.face_wrong,
+        kicks=stats.kicks,
+        controller_stats=dict(stats.extra),
     )
 
 

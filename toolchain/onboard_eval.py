@@ -41,7 +41,7 @@ from onboard.robot.topology import topology
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
 from sim.episode import Step
-from toolchain.controllers import Decision
+from toolchain.controllers import Controller, ControllerStats, Decision
 
 SENSOR_PERIODS = 5  # sensor (PID) periods per control tick: 50 Hz / 10 Hz
 DEBOUNCE = 3  # the service's default ([control] debounce, onboard.config)
@@ -68,6 +68,7 @@ class OnboardSensingController:
     each of the ``sensor_periods`` physics slices of a control step."""
 
     sensor_periods = SENSOR_PERIODS
+    layout = 1  # the service runs layout 1 policies
 
     def __init__(
         self,
@@ -112,6 +113,9 @@ class OnboardSensingController:
     def kicks(self) -> int:
         """Stall kicks the service's policy step started (its bundle's stall rule)."""
         return self.policy.stall.kicks if self.policy.stall is not None else 0
+
+    def stats(self) -> ControllerStats:
+        return ControllerStats(kicks=self.kicks, face_ticks=self.faces, face_wrong=self.wrong)
 
     def sense(self, step: Step) -> None:
         s = step.sensors
@@ -159,7 +163,7 @@ class OnboardSensingController:
         return Decision(h, y, u, self.targets, observed=observed)  # type: ignore[arg-type]
 
 
-def controller_for(spec: tuple[str, object], ep: Any) -> Any:
+def controller_for(spec: tuple[str, object], ep: Any) -> Controller:
     """A controller from a picklable spec in a worker: ``("onboard-bundle", (path, debounce[,
     oracle]))`` (a bundle on onboard sensing), ``("onboard-onnx", (bundle path, policy ONNX
     bytes))`` (training: the policy behind the bundle's classifier), anything else
@@ -185,7 +189,7 @@ def controller_for(spec: tuple[str, object], ep: Any) -> Any:
         assert isinstance(payload, tuple | list)
         conf, inner = payload
         base, model_base = (controller_for(tuple(inner), ep) for _ in range(2))
-        if not isinstance(base, ReducedController):
+        if not isinstance(base, ReducedController) or not isinstance(model_base, ReducedController):
             raise ValueError("the planner runs on the simulator's state: no --onboard-sensing")
         return Planner(base, model_base, ep, PlannerConfig(**conf))
     bounds = ep.cfg.robot.rest_bounds_m

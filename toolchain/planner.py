@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
-from toolchain.controllers import Decision, ReducedController
+from onboard.robot.layout import rest_lengths_to_action
+from toolchain.controllers import ControllerStats, Decision, ReducedController
 from toolchain.gps.sim_cstep import kl_weights
 from toolchain.rollout import smooth_noise
 
@@ -79,7 +80,10 @@ def cost(v: np.ndarray, goal: np.ndarray, cfg: PlannerConfig) -> float:
 class Planner:
     """The oracle around ``base`` (a ``ReducedController`` on the true state) in the episode
     ``ep``'s world; ``model_base``, a second instance of the same controller, is the one the
-    planning world runs (its frame rule's memory is the trial's business)."""
+    planning world runs (its frame rule's memory is the trial's business). A
+    ``toolchain.controllers.Controller``."""
+
+    sensor_periods = 1
 
     def __init__(
         self, base: ReducedController, model_base: ReducedController, ep: Any, cfg: PlannerConfig
@@ -91,6 +95,7 @@ class Planner:
         self.base, self.model_base, self.ep, self.cfg = base, model_base, ep, cfg
         self.model = Episode(ep.cfg, ep.terrain)  # the planning world (its physics only)
         self.b = ep.cfg.robot.b
+        self.layout = base.layout
         self.count = {"replans": 0, "runs": 0, "steps": 0, "diverged": 0}
         self.predicted: list[float] = []  # each replan's planned cost per step of its first
         self.realised: list[float] = []  # ``replan`` steps, and what the trial got there
@@ -107,7 +112,6 @@ class Planner:
     def _run(self, state: np.ndarray, goal: np.ndarray, residual: np.ndarray) -> np.ndarray:
         """Per-step costs of ``residual`` over the horizon from ``state`` in the planning world
         (inf from a divergence on)."""
-        from sim.episode import Step
         from sim.errors import SimulationDiverged
 
         ph, out = self.model.physics, np.full(len(residual), np.inf)
@@ -116,7 +120,7 @@ class Planner:
         self.count["runs"] += 1
         for t, r in enumerate(residual):
             truth = self.model.truth()
-            base = self.model_base.decide(Step(None, truth, None), goal)  # type: ignore[arg-type]
+            base = self.model_base.decide_on(truth, goal)
             target = np.clip(base.target_rest_m / self.b + r, REST_MIN_B, REST_MAX_B) * self.b
             try:
                 ph.step(target)
@@ -172,18 +176,25 @@ class Planner:
             r = self.cfg.replan
             self.plan = np.concatenate([self.plan[r:], np.zeros((r, 24))])
             self.k = 0
-        return Decision(d.remap, d.observation, d.reduced_action, target * self.b)
+        # the action as the base's frame writes it (a rollout adds its noise to it)
+        u = rest_lengths_to_action(target * self.b, d.remap, self.b)
+        return Decision(d.remap, d.observation, u, target * self.b)
 
-    def stats(self) -> dict[str, float]:
-        """The planning budget spent and how well the planning world predicted the trial (the
-        mean cost per step of each plan's steps, planned and as the trial ran them)."""
+    def sense(self, step: Any) -> None:
+        """Nothing: it decides on the simulator's state at the tick."""
+
+    def stats(self) -> ControllerStats:
+        """The base's kicks, and the planning budget spent and how well the planning world
+        predicted the trial (the mean cost per step of each plan's steps, planned and as the
+        trial ran them)."""
         p, r = np.array(self.predicted[: len(self.realised)]), np.array(self.realised)
         ok = np.isfinite(p) & np.isfinite(r)
-        return {
+        extra = {
             **{k: float(v) for k, v in self.count.items()},
             "predicted_cost": float(p[ok].mean()) if ok.any() else float("nan"),
             "realised_cost": float(r[ok].mean()) if ok.any() else float("nan"),
         }
+        return ControllerStats(kicks=self.base.kicks, extra=extra)
 
 
 def add_options(p: Any) -> None:

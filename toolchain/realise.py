@@ -76,7 +76,7 @@ def collect_with_states(ep: Any, blob: bytes, seed: int, steps: int) -> tuple[Ro
     from onboard.bundle import onnx_policy
 
     ctrl = Snapshotting(ReducedController(onnx_policy(blob), ep.cfg.robot.b), ep.physics)
-    r = collect(ep, ctrl, seed, steps)  # type: ignore[arg-type]  # duck-typed controller
+    r = collect(ep, ctrl, seed, steps)
     return r, np.array(ctrl.states[: r.steps])
 
 

@@ -19,7 +19,7 @@ from onboard.features import FILTER_RATE_HZ, GravityFilter
 from onboard.robot.layout import OBS_DIMS, action_to_rest_lengths
 from sim.episode import Episode
 from sim.errors import SimulationDiverged
-from toolchain.controllers import ReducedController
+from toolchain.controllers import Controller
 
 NOISE_AMPLITUDE_B = 0.08
 SENSE_SUBSTEPS = round(FILTER_RATE_HZ / 10.0)  # sensor readings per 10 Hz control period
@@ -72,7 +72,7 @@ class Rollout:
 
 def collect(
     ep: Episode,
-    ctrl: ReducedController,
+    ctrl: Controller,
     seed: int,
     steps: int,
     noise_b: float = NOISE_AMPLITUDE_B,
@@ -91,7 +91,7 @@ def collect(
     step = ep.reset(seed)  # the terrain's own task: on Ascent, the Ascent task as eval runs it
     ctrl.reset()
     b = ep.cfg.robot.b
-    periods = int(getattr(ctrl, "sensor_periods", 1))
+    periods = ctrl.sensor_periods
     if periods > 1:
         sense_substeps = periods
     if ep.cfg.substeps % sense_substeps:
@@ -113,7 +113,7 @@ def collect(
                 step = ep.step(target, physics_steps=chunk)
                 up = grav.update(step.sensors.accel_m_s2, step.sensors.gyro_rad_s, sense_dt)
                 if periods > 1:
-                    ctrl.sense(step)  # type: ignore[attr-defined]
+                    ctrl.sense(step)
         except SimulationDiverged:
             diverged = True
             break
@@ -128,7 +128,7 @@ def collect(
     return Rollout(
         seed=seed,
         noise_scale=scale,
-        obs=np.array(obs, dtype=np.float32).reshape(-1, OBS_DIMS[getattr(ctrl, "layout", 1)]),
+        obs=np.array(obs, dtype=np.float32).reshape(-1, OBS_DIMS[ctrl.layout]),
         action=np.array(act).reshape(-1, 24),
         j=np.array(js, dtype=np.int64),
         face=np.array([t.bottom_face for t in truths]),

@@ -41,7 +41,7 @@ import numpy as np
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import action_to_rest_lengths
 from sim.errors import SimulationDiverged
-from toolchain.controllers import frame
+from toolchain.controllers import Controller, ControllerStats, Decision, frame
 from toolchain.gps.cstep import CStepConfig, Improvement, Labels, pick_starts, step_cost
 from toolchain.gps.reduce import Samples
 from toolchain.rollout import Rollout, collect, smooth_noise
@@ -55,19 +55,27 @@ STARTS_PER_WORKER = 8
 
 
 class Snapshotting:
-    """A controller that keeps the simulator's state before each of its decisions."""
+    """A controller (``toolchain.controllers.Controller``) that keeps the simulator's state
+    before each of ``inner``'s decisions."""
 
-    def __init__(self, inner: Any, physics: Any) -> None:
+    def __init__(self, inner: Controller, physics: Any) -> None:
         self.inner, self.physics = inner, physics
+        self.sensor_periods, self.layout = inner.sensor_periods, inner.layout
         self.states: list[np.ndarray] = []
 
     def reset(self) -> None:
         self.inner.reset()
         self.states.clear()
 
-    def decide(self, step: Any, goal_dir: np.ndarray) -> Any:
+    def sense(self, step: Any) -> None:
+        self.inner.sense(step)
+
+    def decide(self, step: Any, goal_dir: np.ndarray) -> Decision:
         self.states.append(self.physics.snapshot())
         return self.inner.decide(step, goal_dir)
+
+    def stats(self) -> ControllerStats:
+        return self.inner.stats()
 
 
 def collect_with_states(
@@ -78,7 +86,7 @@ def collect_with_states(
     from toolchain.onboard_eval import controller_for
 
     ctrl = Snapshotting(controller_for(spec, ep), ep.physics)
-    r = collect(ep, ctrl, seed, steps, noise_b=noise_b)  # type: ignore[arg-type]  # duck-typed
+    r = collect(ep, ctrl, seed, steps, noise_b=noise_b)
     return r, np.array(ctrl.states[: r.steps])
 
 
