@@ -30,7 +30,7 @@ test-all: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m mypy onboard sim toolchain calibration
+	$(PY) -m mypy onboard sim toolchain calibration scripts
 	$(VENV)/bin/lint-imports
 
 ## make demo: the onboard service (its own process) drives the simulated robot over the

@@ -143,7 +143,9 @@ def check(root: Path = ROOT, max_module: int = 450, max_function: int = 80) -> R
     mods = modules(root)
     known = set(mods)
     graph: dict[str, set[str]] = {}
-    long_modules, long_functions, exempt = [], [], []
+    long_modules: list[tuple[str, int]] = []
+    long_functions: list[tuple[str, int]] = []
+    exempt: list[tuple[str, int]] = []
     for name, path in mods.items():
         text = path.read_text()
         tree = ast.parse(text, str(path))

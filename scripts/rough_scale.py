@@ -20,7 +20,7 @@ import sys
 
 import numpy as np
 
-from sim.params import BAR_LENGTH_M
+from onboard.constants import BAR_LENGTH_M
 from sim.terrain import (
     ROUGH_CORRELATION_M,
     ROUGH_FINE_SHARE,
