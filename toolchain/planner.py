@@ -10,7 +10,7 @@ controller's targets, ``target_t = base(x_t) + r_t``, the base run closed-loop i
 world: ``iterations`` rounds of ``samples`` sequences ``r + eps`` (``eps`` smooth Gaussian noise
 of ``std_b``, as the rollouts' exploration noise), each scored by the Eq. 15 cost per step toward
 the waypoint's direction of the moment, the mean moved to their weighted average under the KL
-trust region of the simulator C-step (``toolchain.gps.sim_cstep.kl_weights``), the cheapest run
+trust region of the simulator C-step (``toolchain.gps.sampling.kl_weights``), the cheapest run
 kept. The trial then runs the plan's first ``replan`` residuals; the plan is shifted and its
 tail filled with zeros (the base alone).
 
@@ -32,7 +32,7 @@ import numpy as np
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import rest_lengths_to_action
 from toolchain.controllers import ControllerStats, Decision, ReducedController
-from toolchain.gps.sim_cstep import kl_weights
+from toolchain.gps.sampling import kl_weights
 from toolchain.rollout import smooth_noise
 
 

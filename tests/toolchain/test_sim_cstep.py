@@ -12,7 +12,7 @@ from onboard.robot.layout import action_to_rest_lengths
 from tests import shipped
 from toolchain.controllers import frame
 from toolchain.gps.cstep import CStepConfig
-from toolchain.gps.sim_cstep import kl_weights
+from toolchain.gps.sampling import kl_weights
 from toolchain.gps.train import GpsConfig
 from toolchain.realise import main
 
