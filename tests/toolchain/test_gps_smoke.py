@@ -8,7 +8,7 @@ import pytest
 from sim.worldspec import WorldSpec
 from tests import shipped
 from toolchain.gps.cstep import CStepConfig
-from toolchain.gps.train import GpsConfig, iteration
+from toolchain.gps.train import GpsConfig, GpsState, iteration
 
 
 def test_two_tiny_iterations_run_and_report():
@@ -95,5 +95,5 @@ def test_the_paper_options_run_a_tiny_iteration_each():
     assert m0["pairs"] > m_plain["pairs"], "NeighborTri adds the neighbouring frames"
     assert np.isfinite(m0["s_step_loss"]) and m0["points"] == m_plain["points"]
     assert m0["predicted_cost_new"] < m0["predicted_cost_sampling"]
-    net2, m1 = iteration(WorldSpec(), net2, 1, paper, workers=1, prev=m0)
+    net2, m1 = iteration(WorldSpec(), net2, 1, paper, workers=1, prev=GpsState.after(m0))
     assert m1["step_kl"] != m0["step_kl"] and 0.25 <= m1["step_kl"] <= 16.0

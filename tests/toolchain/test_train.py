@@ -90,6 +90,13 @@ def test_killed_training_resumes_and_continues_the_same_curve(tmp_path):
     for a, b in zip(ref, got, strict=True):  # the same seeds and weights: the same curve
         assert a["sample_cost"] == pytest.approx(b["sample_cost"], rel=1e-9)
         assert a["s_step_loss"] == pytest.approx(b["s_step_loss"], rel=1e-6)
+    # the checkpoint keeps what the next iteration needs, typed, beside the network
+    from toolchain.gps.run import _load_checkpoint
+    from toolchain.gps.train import GpsState
+
+    _, done, _, state = _load_checkpoint(tmp_path / "killed" / "checkpoint.pt")
+    assert done == 2 and state == GpsState.after(got[-1])
+    assert state.sample_cost == got[-1]["sample_cost"] and state.step_kl == got[-1]["step_kl"]
 
 
 def test_a_run_directory_refuses_another_config(tmp_path):

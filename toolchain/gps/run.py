@@ -30,7 +30,7 @@ from onboard.schema import ConfigError, Count, NonNegInt, convert
 from sim.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
 from sim.worldspec import WorldSpec
 from toolchain import runs
-from toolchain.gps.train import GpsConfig
+from toolchain.gps.train import GpsConfig, GpsState
 from toolchain.store import resolve
 
 RUN_FORMAT_VERSION = 1
@@ -156,23 +156,27 @@ def for_layout(net: Any, layout: int) -> Any:
     return net.widened(want)
 
 
-def _save_checkpoint(path: Path, net: Any, finished: int, elapsed_s: float) -> None:
+def _save_checkpoint(
+    path: Path, net: Any, finished: int, elapsed_s: float, state: GpsState | None = None
+) -> None:
     import torch
 
     tmp = path.with_suffix(".tmp")
-    torch.save(
-        {
-            "format": RUN_FORMAT_VERSION,
-            "finished_iterations": finished,
-            "elapsed_s": elapsed_s,
-            "state_dict": net.state_dict(),
-        },
-        tmp,
-    )
+    ck = {
+        "format": RUN_FORMAT_VERSION,
+        "finished_iterations": finished,
+        "elapsed_s": elapsed_s,
+        "state_dict": net.state_dict(),
+    }
+    if state is not None:
+        ck["gps_state"] = state.as_dict()
+    torch.save(ck, tmp)
     os.replace(tmp, path)
 
 
-def _load_checkpoint(path: Path) -> tuple[Any, int, float]:
+def _load_checkpoint(path: Path) -> tuple[Any, int, float, GpsState | None]:
+    """The network, the finished iterations, the seconds they took, and the state the last one
+    handed on (None in a checkpoint written before it was kept)."""
     import torch
 
     from toolchain.gps.policy_net import PolicyNet
@@ -184,7 +188,8 @@ def _load_checkpoint(path: Path) -> tuple[Any, int, float]:
         )
     net = PolicyNet(PolicyNet.dim_of(ck["state_dict"]))
     net.load_state_dict(ck["state_dict"])
-    return net, int(ck["finished_iterations"]), float(ck["elapsed_s"])
+    state = GpsState(**ck["gps_state"]) if "gps_state" in ck else None
+    return net, int(ck["finished_iterations"]), float(ck["elapsed_s"]), state
 
 
 def _record_backend(out: Path, from_iteration: int, workers: int | None) -> None:
@@ -300,7 +305,7 @@ def train_run(
         out / runs.CHECKPOINT,
         out / runs.METRICS,
     )
-    net, done, elapsed = None, 0, 0.0
+    net, done, elapsed, state = None, 0, 0.0, None
     if ck_path.exists():
         if _without_iterations(cfg_path.read_text()) != _without_iterations(config_text):
             raise ValueError(
@@ -308,7 +313,7 @@ def train_run(
                 "to extend a run): use a new --out"
             )
         cfg_path.write_text(config_text)
-        net, done, elapsed = _load_checkpoint(ck_path)
+        net, done, elapsed, state = _load_checkpoint(ck_path)
     else:
         cfg_path.write_text(config_text)
         metrics_path.unlink(missing_ok=True)
@@ -322,6 +327,8 @@ def train_run(
         else []
     )
     metrics = metrics[:done]  # an iteration killed after its line but before its checkpoint
+    if state is None and metrics:  # a checkpoint from before the state was kept
+        state = GpsState.after(metrics[-1])
     metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))
     _record_backend(out, done, exp.workers)
     world = world_spec(exp)
@@ -337,7 +344,8 @@ def train_run(
         total=exp.iterations,
     ):
         t0 = time.perf_counter()
-        net, m = iteration(world, net, it, exp.gps, exp.workers, metrics[-1] if metrics else None)
+        net, m = iteration(world, net, it, exp.gps, exp.workers, state)
+        state = GpsState.after(m)
         elapsed += time.perf_counter() - t0
         m["cumulative_samples"] = (metrics[-1]["cumulative_samples"] if metrics else 0.0) + m[
             "samples"
@@ -352,7 +360,7 @@ def train_run(
         blob = export_onnx(net)
         (out / runs.policy_name(it)).write_bytes(blob)  # each iteration's, for evaluations
         (out / runs.LATEST_POLICY).write_bytes(blob)
-        _save_checkpoint(ck_path, net, it + 1, elapsed)
+        _save_checkpoint(ck_path, net, it + 1, elapsed, state)
         plot_curve(metrics, out / runs.CURVE, curve_title(exp))
     return metrics
 

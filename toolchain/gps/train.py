@@ -245,20 +245,54 @@ def blend_weights(net: PolicyNet, before: dict[str, Any], alpha: float) -> None:
             p.copy_(before[name] + alpha * (p - before[name]))
 
 
-def adapted_step(prev: dict[str, float] | None, cost: float, cfg: GpsConfig) -> float:
+@dataclass(frozen=True)
+class GpsState:
+    """What one iteration hands the next, apart from the network (``run.py`` saves it in the
+    checkpoint): its rollouts' cost, its C-step's predictions and the KL step it used (for
+    ``adapt_step``), and the median LQG dual variable (where the next search starts)."""
+
+    sample_cost: float
+    predicted_cost_sampling: float | None = None
+    predicted_cost_new: float | None = None
+    step_kl: float | None = None
+    eta_median: float = 0.03
+
+    @classmethod
+    def after(cls, metrics: dict[str, Any]) -> GpsState:
+        """The state an iteration's metrics line records (checkpoints before the state was
+        kept: ``run.py`` resumes them from their last line)."""
+
+        def opt(k: str) -> float | None:
+            return float(metrics[k]) if k in metrics else None
+
+        return cls(
+            sample_cost=float(metrics["sample_cost"]),
+            predicted_cost_sampling=opt("predicted_cost_sampling"),
+            predicted_cost_new=opt("predicted_cost_new"),
+            step_kl=opt("step_kl"),
+            eta_median=float(metrics.get("eta_median", 0.03)),
+        )
+
+    def as_dict(self) -> dict[str, float | None]:
+        return dataclasses.asdict(self)
+
+
+def adapted_step(prev: GpsState | None, cost: float, cfg: GpsConfig) -> float:
     """The KL step for this iteration. Fixed, or adapted as guided policy search does (Levine
     and Abbeel 2014): the last C-step predicted a relative improvement (its local models'
     expected cost under the sampling and the improved policies); the rollouts of the improved
     policy show the actual one; the step is multiplied by pred / (2 (pred - actual)), clipped to
     [0.5, 2] per iteration and to [step_kl_min, step_kl_max]."""
     base = cfg.cstep.step_kl
-    if not cfg.adapt_step or prev is None or "predicted_cost_sampling" not in prev:
+    if not cfg.adapt_step or prev is None or prev.predicted_cost_sampling is None:
         return base
-    pcs, pcn = prev["predicted_cost_sampling"], prev["predicted_cost_new"]
+    pcs, pcn = prev.predicted_cost_sampling, prev.predicted_cost_new
+    assert pcn is not None
     pred = (pcs - pcn) / max(pcs, 1e-9)
-    actual = (prev["sample_cost"] - cost) / max(prev["sample_cost"], 1e-9)
+    actual = (prev.sample_cost - cost) / max(prev.sample_cost, 1e-9)
     mult = float(np.clip(pred / (2.0 * max(1e-4, pred - actual)), 0.5, 2.0))
-    return float(np.clip(prev.get("step_kl", base) * mult, cfg.step_kl_min, cfg.step_kl_max))
+    last = prev.step_kl if prev.step_kl is not None else base
+    return float(np.clip(last * mult, cfg.step_kl_min, cfg.step_kl_max))
 
 
 def s_step_pairs(
@@ -334,11 +368,11 @@ def iteration(
     it: int,
     cfg: GpsConfig,
     workers: int | None = None,
-    prev: dict[str, float] | None = None,
+    prev: GpsState | None = None,
 ) -> tuple[PolicyNet, dict[str, float]]:
     """One iteration; ``workers`` processes for the rollouts and the C-step's LQG problems;
-    ``prev``: the last iteration's metrics (where the KL-weight search starts, and the adapted
-    KL step)."""
+    ``prev``: what the last iteration handed on (where the KL-weight search starts, and the
+    adapted KL step). Its own is ``GpsState.after`` its metrics."""
     from toolchain.pool import default_workers
 
     t0 = time.perf_counter()
@@ -397,7 +431,7 @@ def iteration(
             ccfg,
             max_points=cfg.max_points or None,
             workers=workers or default_workers(),
-            eta0=float(prev.get("eta_median", 0.03)) if prev else 0.03,
+            eta0=prev.eta_median if prev else 0.03,
         )
     stats = imp.stats
     t2 = time.perf_counter()
