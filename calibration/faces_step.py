@@ -100,7 +100,7 @@ def retrain_bundle(
     try:
         base = load_bundle(base_dir)
         files = base.manifest["files"]
-        blob = (base.path / files["classifier"]["name"]).read_bytes()
+        blob = (base.path / base.info.classifier_file).read_bytes()
         bx, by, k = knn_rows(blob)
         fit = fc.fit_mounts(bx, by, recorded)
     except (BundleError, ValueError) as err:
@@ -145,16 +145,18 @@ def retrain_bundle(
     report["onnx_equals_reference_on_recorded"] = equal
     write_bundle(
         out_dir,
-        (base.path / files["policy"]["name"]).read_bytes(),
+        (base.path / base.info.policy_file).read_bytes(),
         new_blob,
         bar_length_m=base.bar_length_m,
-        controller=str(base.manifest.get("controller", "")),
-        system=str(base.manifest.get("training", {}).get("system", "")),
-        terrain=str(base.manifest.get("training", {}).get("terrain", "")),
+        controller=base.info.controller,
+        system=base.info.system,
+        terrain=base.info.terrain,
         evaluation=base.manifest.get("evaluation", {}),
         classifier_report=report,
         command=f"python -m calibration --bundle {base_dir} --bundle-out {out_dir}",
-        selection=base.manifest.get("selection"),  # the policy's frame rule goes with it
+        # the policy's frame rule and stall rule go with it, as written in the base
+        selection=base.manifest.get("selection"),
+        stall=base.manifest.get("stall"),
     )
     load_bundle(out_dir)  # the service must accept what we wrote
     return [], report

@@ -158,7 +158,7 @@ class Service:
                 log.info(
                     "bundle: loaded %s (%s)",
                     self.cfg.files.bundle,
-                    bundle.manifest.get("controller"),
+                    bundle.info.controller,
                 )
             except Exception as err:  # BundleError, or anything a bad file provokes
                 why = str(err) if isinstance(err, BundleError) else _describe(err)

@@ -228,7 +228,7 @@ def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedControlle
         return ReducedController(
             bundle.policy,
             bar_length_m,
-            name=str(bundle.manifest.get("controller", "bundle")),
+            name=bundle.info.controller or "bundle",
             selection=bundle.selection,
             stall=bundle.stall,
         )

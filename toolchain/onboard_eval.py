@@ -88,7 +88,7 @@ class OnboardSensingController:
         self.oracle = tuple(oracle)
         self._true_face = _TrueFace(bundle) if "face" in oracle else None
         self.debounce = debounce
-        self.name = str(self.bundle.manifest.get("controller", "bundle"))
+        self.name = self.bundle.info.controller or "bundle"
         self.bounds = rest_bounds_m
         self.spools = SpoolParams.nominal()
         self.topo = topology()

@@ -37,3 +37,27 @@ def test_step_6_imports_no_training_toolchain(tmp_path):
     assert out["heavy"] == [], out
     assert out["problems"] == [], out["problems"]
     assert (tmp_path / "bundle" / "manifest.json").exists()
+
+
+def test_the_retrained_bundle_keeps_the_base_bundles_rules(tmp_path):
+    """A bundle retrained for a robot flies the base policy as the base did: its controller,
+    training system and terrain, frame rule and stall rule (the Ascent bundle has one)."""
+    import numpy as np
+
+    from calibration.faces_step import retrain_bundle
+    from onboard.bundle import load_bundle
+    from onboard.bundle_writer import knn_rows
+
+    base_dir = ROOT / "models" / "gps-sync-ascent-fast"
+    base = load_bundle(base_dir)
+    rows, labels, _ = knn_rows((base_dir / base.info.classifier_file).read_bytes())
+    recorded = {int(f): rows[labels == f][:40] for f in np.unique(labels)[:6]}
+    problems, _ = retrain_bundle(base_dir, tmp_path / "b", recorded, "test robot")
+    assert problems == []
+    new = load_bundle(tmp_path / "b")
+    assert new.info.stall is not None and new.info.stall == base.info.stall
+    for k in ("controller", "system", "terrain", "selection", "bar_length_m", "policy_file"):
+        assert getattr(new.info, k) == getattr(base.info, k), k
+    assert (tmp_path / "b" / new.info.policy_file).read_bytes() == (
+        base_dir / base.info.policy_file
+    ).read_bytes()
