@@ -227,6 +227,11 @@ def wrap(a: Any, spec: tuple[str, object]) -> tuple[str, object]:
     """``spec`` inside the planner when ``--planner`` is given (``ValueError``: a bad budget)."""
     if getattr(a, "planner", None) is None:
         return spec
+    if a.planner_replan > a.planner_horizon:
+        raise ValueError(
+            f"--planner-replan {a.planner_replan} must not exceed --planner-horizon "
+            f"{a.planner_horizon}"
+        )
     cfg = PlannerConfig(
         samples=a.planner, horizon=a.planner_horizon, replan=a.planner_replan,
         iterations=a.planner_iterations,
