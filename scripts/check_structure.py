@@ -1,5 +1,6 @@
 """The structure check: import loops between product modules, modules over 450 lines, functions
-over 80 lines. Prints every violation and exits 1 if there is any.
+over 80 lines, and product modules that import the research diagnostics (``toolchain.research``;
+``RESEARCH_SHIMS`` may). Prints every violation and exits 1 if there is any.
 
 An import counts wherever it is written (a function-level import is a dependency too), except
 under ``if __name__ == "__main__":``, which runs only when the module is the program. A function's
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +23,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("onboard", "sim", "toolchain", "calibration")
 # functions that are a table or the simulator's numba kernel: long by nature
 EXEMPT_FUNCTIONS = frozenset({"sim.kernel.cable_step", "onboard.bus.dbc_gen.database"})
+RESEARCH = "toolchain.research"
+# modules outside it that may import it: the old command name of the C-step check, which the
+# committed results record
+RESEARCH_SHIMS = frozenset({"toolchain.realise"})
 
 
 @dataclass(frozen=True)
@@ -29,10 +35,11 @@ class Report:
     long_modules: list[tuple[str, int]]
     long_functions: list[tuple[str, int]]
     exempt: list[tuple[str, int]]
+    research_imports: list[tuple[str, str]] = dataclasses.field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        return not (self.loops or self.long_modules or self.long_functions)
+        return not (self.loops or self.long_modules or self.long_functions or self.research_imports)
 
 
 def module_name(path: Path, root: Path = ROOT) -> str:
@@ -161,8 +168,19 @@ def check(root: Path = ROOT, max_module: int = 450, max_function: int = 80) -> R
                     qual = f"{name}.{node.name}"
                     (exempt if qual in EXEMPT_FUNCTIONS else long_functions).append((qual, length))
     key = lambda item: (-item[1], item[0])  # noqa: E731
+    research = sorted(
+        (m, d)
+        for m, deps in graph.items()
+        if not _in(m, RESEARCH) and m not in RESEARCH_SHIMS
+        for d in deps
+        if _in(d, RESEARCH)
+    )
     return Report(loops(graph), sorted(long_modules, key=key), sorted(long_functions, key=key),
-                  sorted(exempt, key=key))  # fmt: skip
+                  sorted(exempt, key=key), research)  # fmt: skip
+
+
+def _in(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -179,9 +197,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"function over {a.max_function} lines: {name} ({n})")
     for name, n in r.exempt:
         print(f"(exempt) {name} ({n} lines)")
+    for name, dep in r.research_imports:
+        print(f"product module imports a research diagnostic: {name} -> {dep}")
     print(
         f"{len(r.loops)} import loops, {len(r.long_modules)} modules over {a.max_module} lines, "
-        f"{len(r.long_functions)} functions over {a.max_function} lines"
+        f"{len(r.long_functions)} functions over {a.max_function} lines, "
+        f"{len(r.research_imports)} imports of {RESEARCH} from the product"
     )
     return 0 if r.ok else 1
 

@@ -8,7 +8,7 @@ a height field directly; docs/platform-facts.md section 2). Flat is a large box.
   at 30 %) on a 0.25 m grid, its amplitude solved by bisection so the mean per-facet maximal slope
   is 44 degrees; the standard deviation then comes out near 15 degrees (paper: 44 +- 16). Points
   one bar length apart differ in height by 0.24 b at the median and 0.89 b at the 99th
-  percentile (terrain seed 0, ``scripts/rough_scale.py``): smaller hills than the paper's
+  percentile (terrain seed 0, ``toolchain/research/rough_scale.py``): smaller hills than the paper's
   "height changes on the order of b/2 and as high as b", because on this fine grid much of the
   facet statistic comes from the small-scale roughness.
 * Ascent: flat for x < 0, then an incline of 20, 25 or 30 degrees rising along +x, with roughness
@@ -147,7 +147,7 @@ def rough(
     maximal slope its amplitude is solved for (the paper's 44 degrees by default; a gentler
     Rough of the same shape, scaled down in height, for a curriculum or a difficulty sweep).
     ``spacing_m``, ``correlation_m`` and ``fine_share`` (of the 0.25 m component) build another
-    field (``scripts/rough_scale.py`` compares coarser ones); the defaults are the shipped one."""
+    field (``toolchain/research/rough_scale.py`` compares coarser ones); the defaults are the shipped one."""
     if size_m < 5:
         raise ConfigError("rough terrain must be at least 5 m across")
     if not 0 < mean_slope_deg < 80:

@@ -50,3 +50,17 @@ def test_a_clean_tree_passes(tmp_path):
                             "onboard/b.py": "from onboard.a import numpy\n"})  # fmt: skip
     r = cs.check(root)
     assert r.ok and r.loops == [] and r.long_functions == []
+
+
+def test_the_product_does_not_import_the_research_diagnostics(tmp_path):
+    root = _tree(tmp_path, {
+        "toolchain/__init__.py": "",
+        "toolchain/research/__init__.py": "",
+        "toolchain/research/probe.py": "from toolchain import cli\n",
+        "toolchain/cli.py": "def f():\n    from toolchain.research import probe\n",
+        "toolchain/realise.py": "from toolchain.research.probe import main\n",
+    })  # fmt: skip
+    r = cs.check(root)
+    # the shim of the old command may; the research package may import the product
+    assert r.research_imports == [("toolchain.cli", "toolchain.research.probe")]
+    assert not r.ok

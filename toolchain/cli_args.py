@@ -230,7 +230,7 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
         help="rough: another field, built as the shipped one on a GRID m grid with a CORR m "
         "correlation length and FINE times the 0.25 m component, scaled to --rough-slope "
         "(default: the shipped 0.25,0.4,0.3; coarser fields have bigger hills at the same "
-        "facet slopes: scripts/rough_scale.py, docs/sim.md)",
+        "facet slopes: toolchain/research/rough_scale.py, docs/sim.md)",
     )
     e.add_argument("--trials", type=POSITIVE, default=64)
     e.add_argument("--seconds", type=cli.seconds, default=100.0)

@@ -7,8 +7,8 @@ seeds a result used says whether it may be reported, or only chosen on.
 | ``KNN_TRAIN`` 2,000,000 / ``KNN_TEST`` 3,000,000 | the bottom-triangle classifier's rollouts |
 | ``VALIDATION`` 4,000,000 | every choice (settings, iterations, recipes) is made on these |
 | ``TRAINING`` 10,000,000 | GPS-SyNC rollouts: TRAINING + 100,000 seed + 1,000 iteration + i |
-| ``REALISE`` 20,000,000 | ``toolchain.realise``'s rollouts (the C-step check) |
-| ``OBSERVABILITY`` 30,000,000 | ``scripts/observability.py``'s rollouts |
+| ``REALISE`` 20,000,000 | ``toolchain.research.realise``'s rollouts (the C-step check) |
+| ``OBSERVABILITY`` 30,000,000 | ``toolchain.research.observability``'s rollouts |
 
 Each range holds 1,000,000 seeds; a training run stays in its own while its config's ``seed`` is
 below 100 and it has fewer than 100 iterations of fewer than 1,000 rollouts.

@@ -1,16 +1,13 @@
-"""scripts/rough_scale.py: the shipped Rough's hills against coarser fields with the same facet
+"""toolchain.research.rough_scale: the shipped Rough's hills against coarser fields with the same facet
 statistic (issue 18)."""
-
-import importlib.util
 
 import pytest
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("rough_scale", "scripts/rough_scale.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from toolchain.research import rough_scale
+
+    return rough_scale
 
 
 def test_coarser_fields_with_the_same_facets_have_bigger_hills(capsys):

@@ -7,8 +7,9 @@ import pytest
 
 from sim.worldspec import WorldSpec
 from tests import shipped
+from toolchain.gps.config import GpsConfig
 from toolchain.gps.cstep import CStepConfig
-from toolchain.gps.train import GpsConfig, GpsState, iteration
+from toolchain.gps.train import GpsState, iteration
 
 
 def test_two_tiny_iterations_run_and_report():

@@ -12,10 +12,11 @@ from onboard.bundle import policy_layout, run_onnx
 from sim.worldspec import WorldSpec
 from tests import shipped
 from toolchain.controllers import from_spec
+from toolchain.gps.config import GpsConfig
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.policy_net import PolicyNet, export_onnx
 from toolchain.gps.run import for_layout
-from toolchain.gps.train import GpsConfig, iteration, s_step
+from toolchain.gps.train import iteration, s_step
 
 
 def _trained_v1() -> PolicyNet:

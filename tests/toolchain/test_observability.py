@@ -1,7 +1,6 @@
-"""scripts/observability.py: how much of the C-step's change the policy's observation explains
+"""toolchain.research.observability: how much of the C-step's change the policy's observation explains
 (issue 18)."""
 
-import importlib.util
 import json
 
 import numpy as np
@@ -11,10 +10,9 @@ from tests import shipped
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("observability", "scripts/observability.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from toolchain.research import observability
+
+    return observability
 
 
 def test_a_hidden_input_shows_as_the_gap_between_the_fits():

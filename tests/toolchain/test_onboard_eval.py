@@ -94,8 +94,8 @@ def test_a_training_rollout_on_onboard_sensing_records_the_service_frames():
     same physical cables) and gives the permutation back into the service's frame."""
     from onboard.robot.remap import restore_cables
     from toolchain.controllers import frame
+    from toolchain.gps.pairs import to_observed_frames
     from toolchain.gps.reduce import reduce_rollouts
-    from toolchain.gps.train import to_observed_frames
     from toolchain.onboard_eval import controller_for
     from toolchain.rollout import collect
 
@@ -127,8 +127,9 @@ def test_a_training_rollout_on_onboard_sensing_records_the_service_frames():
 
 
 def test_a_tiny_gps_iteration_trains_on_onboard_sensing():
+    from toolchain.gps.config import GpsConfig
     from toolchain.gps.cstep import CStepConfig
-    from toolchain.gps.train import GpsConfig, iteration
+    from toolchain.gps.train import iteration
 
     cfg = GpsConfig(
         rollouts=3, steps=40, epochs=2, rollout_sensing="onboard", onboard_bundle=BUNDLE,

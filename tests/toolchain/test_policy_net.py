@@ -37,7 +37,8 @@ def test_warm_start_continues_and_precision_weighting_is_used():
 
 
 def test_s_step_blend_moves_the_weights_part_way_and_keeps_the_normalisation():
-    from toolchain.gps.train import GpsConfig, blend_weights
+    from toolchain.gps.config import GpsConfig
+    from toolchain.gps.train import blend_weights
 
     torch.manual_seed(0)
     net = PolicyNet()

@@ -1,4 +1,4 @@
-"""toolchain.realise: the C-step's improved controllers run in the simulator from restored states."""
+"""toolchain.research.realise: the C-step's improved controllers run in the simulator from restored states."""
 
 import json
 
@@ -8,7 +8,8 @@ import pytest
 from sim.errors import ConfigError
 from sim.worldspec import WorldSpec
 from tests import shipped
-from toolchain.realise import CONTROLLERS, main
+from toolchain.research.realise import main
+from toolchain.research.realise_runs import CONTROLLERS
 
 
 def test_a_restored_state_replays_the_recorded_actions_exactly_and_every_controller_runs(tmp_path):
@@ -39,7 +40,7 @@ def test_a_restored_state_replays_the_recorded_actions_exactly_and_every_control
     assert a["replay_abs_diff"] == b["replay_abs_diff"]
     # the components reach the local models' prior: one Gaussian per class predicts otherwise
     assert a["predicted_sampling"]["mean"] != b["predicted_sampling"]["mean"]
-    assert out["command"].startswith("python -m toolchain.realise --config")
+    assert out["command"].startswith("python -m toolchain.research.realise --config")
 
 
 def test_each_t_sub_is_a_c_step_over_its_own_sub_trajectories(tmp_path):

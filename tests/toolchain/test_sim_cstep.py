@@ -11,10 +11,10 @@ from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import action_to_rest_lengths
 from tests import shipped
 from toolchain.controllers import frame
+from toolchain.gps.config import GpsConfig
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.sampling import kl_weights
-from toolchain.gps.train import GpsConfig
-from toolchain.realise import main
+from toolchain.research.realise import main
 
 
 def test_the_weights_keep_the_kl_step_and_ignore_diverged_runs():
@@ -44,7 +44,7 @@ def test_the_method_is_checked():
 
 def test_the_simulator_c_step_realises_what_it_reports(tmp_path):
     """Against the fitted models' C-step on the same start points: the simulator C-step's
-    improved sequences, run again from the restored states by toolchain.realise, cost what the
+    improved sequences, run again from the restored states by toolchain.research.realise, cost what the
     C-step measured (Flat: a restore is exact), and no start point gets worse than its replay."""
     rc = main(
         [
@@ -99,8 +99,8 @@ def test_trajectory_labels_of_a_recorded_run_are_its_own_pairs():
     frame it chose, and SameTri duplicates of each."""
     from sim.worldspec import WorldSpec
     from toolchain.gps.cstep import Labels
+    from toolchain.gps.pairs import label_pairs
     from toolchain.gps.sim_cstep import collect_with_states
-    from toolchain.gps.train import label_pairs
 
     ep = WorldSpec().build()
     ro, states = collect_with_states(ep, ("onnx", shipped.policy().read_bytes()), 5, 6, 0.05)
@@ -127,7 +127,7 @@ def test_trajectory_labels_of_a_recorded_run_are_its_own_pairs():
 
 
 def test_trajectory_labels_serve_the_s_step_from_the_same_c_step(tmp_path):
-    """One simulator C-step for both label kinds (toolchain.realise keeps it): the improved
+    """One simulator C-step for both label kinds (toolchain.research.realise keeps it): the improved
     sequences are the same, the trajectory labels give the S-step a pair for every step."""
     rc = main(
         [

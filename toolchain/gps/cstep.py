@@ -355,7 +355,7 @@ def improve(
     improvement an adaptive step size compares with the next iteration's actual one).
     ``starts``: these start points (each must start a full sub-trajectory) instead;
     ``keep_policy``: also return each start's whole improved local policy
-    (``Improvement.policy``; ``toolchain.realise`` runs them in the simulator).
+    (``Improvement.policy``; ``toolchain.research.realise`` runs them in the simulator).
     """
     du = samples.u.shape[1]
     T = cfg.t_sub

@@ -30,7 +30,8 @@ from onboard.schema import ConfigError, Count, NonNegInt, convert
 from sim.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
 from sim.worldspec import WorldSpec
 from toolchain import runs
-from toolchain.gps.train import GpsConfig, GpsState
+from toolchain.gps.config import GpsConfig
+from toolchain.gps.train import GpsState
 from toolchain.store import resolve
 
 RUN_FORMAT_VERSION = 1

@@ -14,7 +14,7 @@ state, so every improvement it reports is one the simulator gave:
    policy plus its exploration noise, what the LQG C-step's KL is measured to), ``eps`` smooth
    Gaussian noise of ``sim_std_b`` (the rollouts' noise shape, ``toolchain.rollout``), each
    run in the simulator for its Eq. 15 cost per step in the recorded trajectory's frames (the
-   C-step's own measure, as ``toolchain.realise`` measures the LQG C-step);
+   C-step's own measure, as ``toolchain.research.realise`` measures the LQG C-step);
 3. the new mean is the cost-weighted average ``sum w_k u_k``, ``w_k ~ exp(-J_k / lambda)``,
    with the temperature ``lambda`` set so that the weights' KL divergence from the uniform
    weights is ``sim_kl`` nats (a trust region on the step, as relative entropy policy search

@@ -7,105 +7,22 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from onboard.constants import BAR_LENGTH_M
-from onboard.robot.layout import (
-    OBS_DIMS,
-    build_observation,
-    extra_inputs,
-    rest_lengths_to_action,
-)
-from onboard.robot.remap import neighbor_tri, reduce_cables, restore_cables, same_tri, select
-from onboard.schema import Count, NonNegInt, Positive
+from onboard.robot.layout import OBS_DIMS
 from sim.worldspec import WorldSpec
-from toolchain.gps.cstep import (
-    CStepConfig,
-    Improvement,
-    Labels,
-    fit_class_gmms,
-    improve,
-    step_cost,
-)
+from toolchain.gps.config import GpsConfig
+from toolchain.gps.cstep import fit_class_gmms, improve, step_cost
+from toolchain.gps.pairs import s_step_pairs
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
-from toolchain.gps.reduce import SUBSPACES, Samples, ground_of, reduce_rollouts
+from toolchain.gps.reduce import ground_of, reduce_rollouts
 from toolchain.pool import run_parallel
 from toolchain.rollout import NOISE_AMPLITUDE_B, Rollout, collect
 from toolchain.seeds import training_rollout
 from toolchain.store import resolve
-
-B = BAR_LENGTH_M
-
-
-@dataclass(frozen=True)
-class GpsConfig:
-    rollouts: Count = 100
-    steps: Count = 250
-    subspace: str = "bottom3"
-    same_tri: bool = True
-    symmetry: bool = True  # False: the ablation of Sec. 6.5 (unreduced frame, no duplicates)
-    epochs: Count = 40
-    seed: NonNegInt = 0
-    initial_shape_b: Positive = 0.55
-    # the first rollouts' QuickStep shape (quickstep:NAME or a JSON path), else the constant
-    init_quickstep: str = ""
-    max_points: NonNegInt | None = 1500  # C-step start points per iteration (0 or None: all)
-    lr: Positive = 1e-3
-    neighbor_tri: bool = False  # NeighborTri duplication too (Sec. 5.3, Eq. 14)
-    s_step_weighting: str = "none"  # "precision": the S-step loss weighted by Sigma_pi^-1
-    # adapt the C-step's KL step from iteration to iteration (predicted vs actual improvement)
-    adapt_step: bool = False
-    step_kl_min: Positive = 0.25
-    step_kl_max: Positive = 16.0
-    # what the rollouts' policy sees: "true" (the simulator's state and frame) or
-    # "onboard" (the service's estimation path, toolchain.onboard_eval, with the classifier of
-    # ``onboard_bundle``); the C-step always uses the true state
-    rollout_sensing: str = "true"
-    onboard_bundle: str = "models/gps-sync-flat-normal"
-    # start from another run's network instead of QuickStep's rollouts: run:ID (its checkpoint.pt),
-    # run:ID@N (iteration N's policy-NNN.onnx) or a path (toolchain.store)
-    init_checkpoint: str = ""
-    # a trust region on the S-step in weight space: the new weights are
-    # old + s_step_blend (trained - old); 1 keeps the trained network (the Fast policies
-    # swing between iterations, and the weight average of a run's iterations rolled best)
-    s_step_blend: float = 1.0
-    # how many of an iteration's rollouts (the last ones) run without exploration noise, as an
-    # evaluation trial does, so that the states a noise-free trial reaches (a stall on a face,
-    # results/ablation/README.md) reach the C-step too
-    clean_rollouts: NonNegInt = 0
-    # the policy's observation layout (docs/layout.md): 1, the paper's; 2 adds the support tilt,
-    # 3 the C-step's own state (a diagnostic; simulator only: the onboard service runs layout 1).
-    # A run that starts from a layout 1 network gets the new inputs with zero weights, so it
-    # starts as the same policy
-    observation_layout: int = 1
-    cstep: CStepConfig = field(default_factory=CStepConfig)
-
-    def __post_init__(self) -> None:
-        if self.subspace not in SUBSPACES:
-            raise ValueError(f"subspace must be one of {SUBSPACES}, got {self.subspace!r}")
-        if self.s_step_weighting not in ("none", "precision"):
-            raise ValueError("s_step_weighting must be 'none' or 'precision'")
-        if self.rollout_sensing not in ("true", "onboard"):
-            raise ValueError("rollout_sensing must be 'true' or 'onboard'")
-        if not 0.0 < self.s_step_blend <= 1.0:
-            raise ValueError("s_step_blend must be in (0, 1]")
-        if self.clean_rollouts > self.rollouts:
-            raise ValueError("clean_rollouts must not exceed rollouts")
-        if self.rollout_sensing == "onboard" and not self.symmetry:
-            raise ValueError("rollout_sensing = 'onboard' needs the symmetry reduction")
-        if self.observation_layout not in OBS_DIMS:
-            raise ValueError(f"observation_layout must be one of {sorted(OBS_DIMS)}")
-        if self.observation_layout != 1 and (self.rollout_sensing != "true" or not self.symmetry):
-            raise ValueError(
-                "observation_layout 2 or 3 runs on the true state with the symmetry reduction only"
-            )
-        if self.cstep.method == "sim" and (self.rollout_sensing != "true" or not self.symmetry):
-            raise ValueError(
-                "cstep.method = 'sim' runs on the true state with the symmetry reduction only"
-            )
 
 
 def _collect(
@@ -127,112 +44,6 @@ def speed_to_goal(rollouts: list[Rollout], dt_s: float = 0.1) -> float:
         g = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-9)
         v.append(np.sum(d * g, axis=1))
     return float(np.mean(np.concatenate(v))) if v else float("nan")
-
-
-def duplicates(
-    rollouts: list[Rollout],
-    r_idx: np.ndarray,
-    t_idx: np.ndarray,
-    u_star: np.ndarray,
-    precision: np.ndarray | None = None,
-    same: bool = True,
-    neighbor: bool = False,
-    layout: int = 1,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Each (y, u*) of rollout ``r_idx``'s step ``t_idx`` again in other frames (Eq. 14):
-    ``duplicates_at`` on the recorded states."""
-    at = [(rollouts[int(r)], int(t)) for r, t in zip(r_idx, t_idx, strict=True)]
-    return duplicates_at(
-        np.array([ro.node_pos[t] for ro, t in at]).reshape(-1, 12, 3),
-        np.array([ro.node_vel[t] for ro, t in at]).reshape(-1, 12, 3),
-        np.array([ro.rest[t] for ro, t in at]).reshape(-1, 24),
-        np.array([ro.bar_omega[t] for ro, t in at]).reshape(-1, 6, 3),
-        np.array([ro.goal[t] for ro, t in at]).reshape(-1, 2),
-        u_star, precision, same, neighbor, layout,
-    )  # fmt: skip
-
-
-def duplicates_at(
-    node_pos: np.ndarray,
-    node_vel: np.ndarray,
-    rest: np.ndarray,
-    bar_omega: np.ndarray,
-    goal: np.ndarray,
-    u_star: np.ndarray,
-    precision: np.ndarray | None = None,
-    same: bool = True,
-    neighbor: bool = False,
-    layout: int = 1,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Each (y, u*) of the states ``node_pos``... (``[m, ...]``; ``u_star`` in each state's
-    Eq. 10 frame) again in other frames (Eq. 14): SameTri (the other frames of the same
-    triangle) and/or NeighborTri (the frames of the neighbouring triangle nearest the CoM).
-    ``precision`` ``[m, 24, 24]`` is relabelled with its action; ``layout``: the observation's
-    (2 and 3: with each frame's extra inputs). Returns (y, u, precision)."""
-    ys, us, ps = [], [], []
-    order = np.arange(24)
-    for i, (q, g, u) in enumerate(zip(node_pos, goal, u_star, strict=True)):
-        h = select(q, g)
-        phys = restore_cables(order, h)  # physical cable of each reduced slot
-        frames = (same_tri(q, h) if same else ()) + (neighbor_tri(q, h) if neighbor else ())
-        for h2 in frames:
-            perm = reduce_cables(phys, h2)  # slot of u behind each slot of the duplicate
-            extra = extra_inputs(layout, h2, q, node_vel[i])
-            ys.append(build_observation(h2, rest[i], bar_omega[i], g, B, extra))
-            us.append(u[perm])
-            if precision is not None:
-                ps.append(precision[i][np.ix_(perm, perm)])
-    y = np.array(ys, dtype=np.float32).reshape(-1, OBS_DIMS[layout])
-    return y, np.array(us).reshape(-1, 24), (np.array(ps).reshape(-1, 24, 24) if ps else None)
-
-
-def label_pairs(
-    lab: Labels, precision: np.ndarray | None, cfg: GpsConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """The S-step pairs of the simulator C-step's trajectory labels (``cstep.Labels``): each
-    reached state's observation in the frame the policy chooses there (Eq. 10) and the
-    commanded targets written in that frame, with their start's ``precision`` ``[m, 24, 24]``
-    (or None), plus the SameTri/NeighborTri duplicates."""
-    ys, us = [], []
-    for i in range(len(lab.point)):
-        h = select(lab.node_pos[i], lab.goal[i])
-        extra = extra_inputs(cfg.observation_layout, h, lab.node_pos[i], lab.node_vel[i])
-        ys.append(build_observation(h, lab.rest[i], lab.bar_omega[i], lab.goal[i], B, extra))
-        us.append(rest_lengths_to_action(lab.target_m[i], h, B))
-    y = np.array(ys, dtype=np.float32).reshape(-1, OBS_DIMS[cfg.observation_layout])
-    u = np.array(us).reshape(-1, 24)
-    # an isotropic precision is the same in every frame
-    lam = None if precision is None else precision[lab.point]
-    if (cfg.same_tri or cfg.neighbor_tri) and cfg.symmetry and len(u):
-        y2, u2, lam2 = duplicates_at(
-            lab.node_pos, lab.node_vel, lab.rest, lab.bar_omega, lab.goal, u, lam,
-            same=cfg.same_tri, neighbor=cfg.neighbor_tri, layout=cfg.observation_layout,
-        )  # fmt: skip
-        y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
-        if lam is not None and lam2 is not None:
-            lam = np.concatenate([lam, lam2])
-    return y, u, lam
-
-
-def to_observed_frames(
-    y: np.ndarray,
-    u: np.ndarray,
-    lam: np.ndarray | None,
-    perm: np.ndarray,
-    observed: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, float]:
-    """The S-step pairs of onboard-sensing rollouts: keep the points where the policy saw an
-    observation, and write each improved action ``u`` ``[m, 24]`` (and its precision
-    ``[m, 24, 24]``) in the observation's frame with ``perm`` ``[m, 24]``
-    (``Samples.obs_perm``). Returns (y, u, precision, how many pairs changed frame)."""
-    keep = np.asarray(observed, dtype=bool)
-    y, u, perm = y[keep], u[keep], perm[keep]
-    moved = float(np.sum(np.any(perm != np.arange(perm.shape[1]), axis=1)))
-    u = np.take_along_axis(u, perm, axis=1)
-    if lam is not None:
-        lam = lam[keep]
-        lam = lam[np.arange(len(lam))[:, None, None], perm[:, :, None], perm[:, None, :]]
-    return y, u, lam, moved
 
 
 def blend_weights(net: PolicyNet, before: dict[str, Any], alpha: float) -> None:
@@ -293,43 +104,6 @@ def adapted_step(prev: GpsState | None, cost: float, cfg: GpsConfig) -> float:
     mult = float(np.clip(pred / (2.0 * max(1e-4, pred - actual)), 0.5, 2.0))
     last = prev.step_kl if prev.step_kl is not None else base
     return float(np.clip(last * mult, cfg.step_kl_min, cfg.step_kl_max))
-
-
-def s_step_pairs(
-    rollouts: list[Rollout], samples: Samples, imp: Improvement, cfg: GpsConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, float]:
-    """The S-step's training pairs from a C-step's improvement ``imp`` (``cstep.Improvement``)
-    of ``samples`` (``reduce.Samples`` of ``rollouts``): each start's observation and improved
-    action, with its normalised precision (``s_step_weighting = "precision"``), written in the
-    frame the policy saw, plus the SameTri/NeighborTri duplicates. Returns (y, u, precision or
-    None, how many pairs onboard sensing saw in another frame)."""
-    idx, u_star = imp.starts, imp.u_star
-    y, u = samples.obs[idx], u_star
-    lam = None
-    if cfg.s_step_weighting == "precision":  # normalised: a mean eigenvalue of 1
-        lam = imp.precision / np.mean(np.trace(imp.precision, axis1=1, axis2=2) / 24.0)
-    if imp.labels is not None:  # the simulator C-step's trajectory labels (true state)
-        y, u, lam = label_pairs(imp.labels, lam, cfg)
-        return y, u, lam, 0.0
-    onboard_pairs = 0.0
-    if samples.obs_perm is not None and samples.observed is not None and len(idx):
-        # the S-step maps what the service saw to the improved action, written in the frame
-        # the service chose (the same physical cables as the C-step's action in the true frame)
-        y, u, lam_fit, onboard_pairs = to_observed_frames(
-            y, u, lam, samples.obs_perm[idx], samples.observed[idx]
-        )
-    else:
-        lam_fit = lam
-    if (cfg.same_tri or cfg.neighbor_tri) and cfg.symmetry and len(idx):
-        y2, u2, lam2 = duplicates(
-            rollouts, samples.rollout[idx], samples.step[idx], u_star, lam,
-            same=cfg.same_tri, neighbor=cfg.neighbor_tri, layout=cfg.observation_layout,
-        )  # fmt: skip
-        # (in the true state's frames: the other frames of the true bottom triangle)
-        y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
-        if lam_fit is not None and lam2 is not None:
-            lam_fit = np.concatenate([lam_fit, lam2])
-    return y, u, lam_fit, onboard_pairs
 
 
 def s_step(

@@ -10,7 +10,7 @@ This prints, for the shipped field (``sim.terrain.rough``: 0.25 m grid, 0.4 m co
 same 44 degrees mean: the facet slopes, and the height difference between points one bar
 length b apart (median, 90th and 99th percentile, in units of b) along a grid axis.
 
-    python scripts/rough_scale.py            # under a second; numpy only, no physics
+    python -m toolchain.research.rough_scale            # under a second; numpy only, no physics
 """
 
 from __future__ import annotations

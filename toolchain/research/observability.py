@@ -1,6 +1,6 @@
 """How much of the C-step's improvement the policy's observation can see.
 
-On Rough, ``toolchain.realise`` finds that the network after the S-step keeps a small part of
+On Rough, ``toolchain.research.realise`` finds that the network after the S-step keeps a small part of
 what the improved local controllers gain (results/ablation/README.md). The S-step regresses the
 improved action u* on the observation y (paper Sec. 3.2, 6.3: bottom triangle type, reduced
 rest lengths, bar angular velocities, waypoint direction), which holds no position and no
@@ -21,7 +21,7 @@ all 24 outputs). A gap between the first row and the others that is larger on Ro
 Flat is what the observation cannot see there. u* is built from x-breve, so the x-breve rows
 have an advantage on both terrains; the comparison is the gap's size on one against the other.
 
-    python scripts/observability.py --config configs/ablation/rough44-long.toml \\
+    python -m toolchain.research.observability --config configs/ablation/rough44-long.toml \\
         --policy results/train/rough44-long/policy-002.onnx --rollouts 100 --steps 250
     # 8-13 minutes on the 2-core dev machine (rollouts, C-step, four MLP fits)
 """
@@ -88,7 +88,7 @@ def explained(x: np.ndarray, d: np.ndarray, train: np.ndarray, seed: int) -> tup
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python scripts/observability.py",
+        prog="python -m toolchain.research.observability",
         description=__doc__.split("\n\n")[0] if __doc__ else None,
     )
     ap.add_argument("--config", type=cli.existing_file, required=True, help="the run's TOML")
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     from onboard.bundle import run_onnx
     from toolchain.gps.cstep import fit_class_gmms, improve
     from toolchain.gps.reduce import ground_of, reduce_rollouts
-    from toolchain.realise import check_rollouts
+    from toolchain.research.realise_runs import check_rollouts
 
     check = check_rollouts(ap, a)
     t0 = time.perf_counter()
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         rows[name] = {"held_out_r2": test_r2, "train_r2": train_r2}
         print(f"{name:18s} held-out R^2 {test_r2:6.3f}   training R^2 {train_r2:6.3f}", flush=True)
     out = {
-        "command": "python scripts/observability.py "
+        "command": "python -m toolchain.research.observability "
         + " ".join(sys.argv[1:] if argv is None else argv),
         "config": str(a.config),
         "policy": str(a.policy),

@@ -1,0 +1,5 @@
+"""Research diagnostics, not product commands (``docs/architecture.md``): whether the C-step's
+predictions hold in the simulator (``realise``), how much of its change the policy can see
+(``observability``), the Rough field's scale (``rough_scale``). Nothing outside this package
+imports it (``scripts/check_structure.py``), except ``toolchain.realise``, which keeps the
+command the committed results record."""
