@@ -91,6 +91,9 @@ def integer(lo: int, hi: int) -> Callable[[str], int]:
     return lambda text: int(f(text))
 
 
+POSITIVE = integer(1, 1_000_000)  # a count: trials, workers, rollouts
+
+
 SECONDS_MAX = 1e6  # about 11 days: longer runs are a typo
 seconds = number(0.0, SECONDS_MAX, lo_open=True)  # a positive duration
 

@@ -30,9 +30,9 @@ DEFAULT_OUT = RESULTS / "robustness"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    from sim.params import SYSTEM_NAMES
     from sim.perturb import Perturbation
     from sim.terrain import TERRAINS
-    from toolchain.cli_args import SYSTEM_NAMES
 
     names = Perturbation.names()
     p = cli.ArgumentParser(

@@ -101,6 +101,7 @@ FAST = SystemParams("Fast", 9.8, 0.30)
 LOWGRAV = SystemParams("LowGrav", 2.0, 0.08)
 LGFAST = SystemParams("LGFast", 2.0, 0.30)
 SYSTEMS = {s.name.lower(): s for s in (HARDWARE, NORMAL, FAST, LOWGRAV, LGFAST)}
+SYSTEM_NAMES = tuple(SYSTEMS)  # what a --system option takes
 
 
 def system(name: str) -> SystemParams:

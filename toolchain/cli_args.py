@@ -21,13 +21,13 @@ from pathlib import Path
 from typing import Any
 
 from onboard import cli
+from sim.params import SYSTEM_NAMES
 from sim.perturb import parse_pair
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG, TERRAINS, parse_rough_field
 from toolchain import seeds
 from toolchain.backend import KINDS, BackendConfig, from_env
 
-SYSTEM_NAMES = ("hardware", "normal", "fast", "lowgrav", "lgfast")  # sim.params.SYSTEMS
-POSITIVE = cli.integer(1, 1_000_000)
+POSITIVE = cli.POSITIVE
 WORKERS = cli.integer(1, 1024)
 SEED = cli.integer(0, 2**32 - 1)
 
@@ -375,55 +375,6 @@ def _add_bundle(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int
     b.set_defaults(fn=handlers["bundle"])
 
 
-def _add_results(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]) -> None:
-    r = sub.add_parser(
-        "results",
-        help="query the results index; compare two evaluations; check they still reproduce",
-        description="The index of every committed evaluation (results/index.tsv, docs/results.md). "
-        "`results [filters]` prints the matching rows; `results --compare A B` two evaluations "
-        "side by side, paired on their shared seeds; `results check [filters]` re-runs the first "
-        "--trials trials of each matching row with today's code and records reproduced / stale / "
-        "cannot-run (results/checks.jsonl); `results check --bundles` runs each registry bundle "
-        "(models/registry.toml) on its row's trials; `results regenerate [filters]` runs each "
-        "matching stale row again in full with today's code, into its own folder, and checks it; "
-        "`results index` regenerates the index and "
-        "`results page` the page of current numbers (results/README.md) from it.",
-    )
-    r.add_argument(
-        "action",
-        nargs="?",
-        choices=["list", "check", "regenerate", "index", "page"],
-        default="list",
-    )
-    r.add_argument(
-        "--id",
-        dest="text",
-        default=None,
-        help="rows whose id or controller has TEXT (an exact id: that row alone)",
-    )
-    r.add_argument("--terrain", default=None, help="flat, rough, ascent, 'rough 25', ...")
-    r.add_argument(
-        "--system", type=str.lower, choices=SYSTEM_NAMES, default=None, help="test system"
-    )
-    r.add_argument("--status", choices=["reproduced", "stale", "cannot-run", "unchecked"])
-    r.add_argument("--seeds", choices=sorted(seeds.BASES), default=None, help="seed range")
-    r.add_argument("--compare", nargs=2, metavar=("A", "B"), help="two index ids side by side")
-    r.add_argument(
-        "--trials", type=POSITIVE, default=2, help="check: trials re-run per row (default 2)"
-    )
-    r.add_argument(
-        "--seconds", type=cli.number(0.5, 1e4), default=None,
-        help="check: run the trials this long and compare their tracks (default: the row's own "
-        "length, compared trial for trial)",
-    )  # fmt: skip
-    r.add_argument(
-        "--bundles", action="store_true", help="check: each registry bundle against its row"
-    )
-    r.add_argument("--no-record", action="store_true", help="check: do not write checks.jsonl")
-    r.add_argument("--workers", type=POSITIVE, default=None, help="check: worker processes")
-    r.set_defaults(fn=handlers["results"])
-
-
 def backend_from_args(a: argparse.Namespace) -> BackendConfig:
     """The backend the options name, the environment's where they are left out."""
     env = from_env()
@@ -476,5 +427,7 @@ def build_parser(
     _add_knn(sub, handlers)
     _add_train(sub, handlers)
     _add_bundle(sub, handlers)
-    _add_results(sub, handlers)
+    from toolchain import results_cmd
+
+    results_cmd.add_parser(sub, handlers)
     return p

@@ -5,9 +5,12 @@ that committed results still hold (``toolchain.index``, ``toolchain.check``, ``t
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+from typing import Any
 
 from onboard import cli
-from toolchain import check, index, page
+from sim.params import SYSTEM_NAMES
+from toolchain import check, index, page, seeds
 from toolchain.check import Runner
 
 
@@ -85,3 +88,53 @@ def _check(a: argparse.Namespace, command: Runner) -> int:
         index.write(index.build())
     print("check: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())))
     return 0 if set(counts) <= {"reproduced"} else 1
+
+
+def add_parser(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]) -> None:
+    """The ``results`` subcommand's arguments (``toolchain.cli_args.build_parser``)."""
+    r = sub.add_parser(
+        "results",
+        help="query the results index; compare two evaluations; check they still reproduce",
+        description="The index of every committed evaluation (results/index.tsv, docs/results.md). "
+        "`results [filters]` prints the matching rows; `results --compare A B` two evaluations "
+        "side by side, paired on their shared seeds; `results check [filters]` re-runs the first "
+        "--trials trials of each matching row with today's code and records reproduced / stale / "
+        "cannot-run (results/checks.jsonl); `results check --bundles` runs each registry bundle "
+        "(models/registry.toml) on its row's trials; `results regenerate [filters]` runs each "
+        "matching stale row again in full with today's code, into its own folder, and checks it; "
+        "`results index` regenerates the index and "
+        "`results page` the page of current numbers (results/README.md) from it.",
+    )
+    r.add_argument(
+        "action",
+        nargs="?",
+        choices=["list", "check", "regenerate", "index", "page"],
+        default="list",
+    )
+    r.add_argument(
+        "--id",
+        dest="text",
+        default=None,
+        help="rows whose id or controller has TEXT (an exact id: that row alone)",
+    )
+    r.add_argument("--terrain", default=None, help="flat, rough, ascent, 'rough 25', ...")
+    r.add_argument(
+        "--system", type=str.lower, choices=SYSTEM_NAMES, default=None, help="test system"
+    )
+    r.add_argument("--status", choices=["reproduced", "stale", "cannot-run", "unchecked"])
+    r.add_argument("--seeds", choices=sorted(seeds.BASES), default=None, help="seed range")
+    r.add_argument("--compare", nargs=2, metavar=("A", "B"), help="two index ids side by side")
+    r.add_argument(
+        "--trials", type=cli.POSITIVE, default=2, help="check: trials re-run per row (default 2)"
+    )
+    r.add_argument(
+        "--seconds", type=cli.number(0.5, 1e4), default=None,
+        help="check: run the trials this long and compare their tracks (default: the row's own "
+        "length, compared trial for trial)",
+    )  # fmt: skip
+    r.add_argument(
+        "--bundles", action="store_true", help="check: each registry bundle against its row"
+    )
+    r.add_argument("--no-record", action="store_true", help="check: do not write checks.jsonl")
+    r.add_argument("--workers", type=cli.POSITIVE, default=None, help="check: worker processes")
+    r.set_defaults(fn=handlers["results"])
