@@ -154,8 +154,7 @@ def retrain_bundle(
         evaluation=base.manifest.get("evaluation", {}),
         classifier_report=report,
         command=f"python -m calibration --bundle {base_dir} --bundle-out {out_dir}",
-        # the policy's frame rule and stall rule go with it, as written in the base
-        selection=base.manifest.get("selection"),
+        selection=base.manifest.get("selection"),  # the policy's rules go with it
         stall=base.manifest.get("stall"),
     )
     load_bundle(out_dir)  # the service must accept what we wrote

@@ -90,8 +90,87 @@ class Manifest:
     classifier_file: str
 
     @classmethod
+    def parse(cls, manifest: Any, root: Path, bar_length_m: float | None = None) -> Manifest:
+        """Check a manifest document (``docs/bundle.md``) read from bundle ``root``, and return
+        its typed view; ``bar_length_m``: the robot's b, which the bundle's must equal (within
+        1 mm). The files it names are checked by ``load_bundle``.
+
+        Raises:
+            BundleError: with a message naming what is wrong.
+        """
+        _require(isinstance(manifest, dict), f"bundle {root}: {MANIFEST} must hold a JSON object")
+        _require(
+            manifest.get("format") == BUNDLE_FORMAT,
+            f"bundle {root}: format is {manifest.get('format')!r}, expected {BUNDLE_FORMAT!r}",
+        )
+        _require(
+            manifest.get("format_version") == BUNDLE_FORMAT_VERSION,
+            f"bundle {root}: format_version {manifest.get('format_version')!r}, this software reads {BUNDLE_FORMAT_VERSION}",
+        )
+        _require(
+            manifest.get("layout_version") == LAYOUT_VERSION,
+            f"bundle {root}: observation/action layout version {manifest.get('layout_version')!r}, "
+            f"this software uses {LAYOUT_VERSION} (docs/layout.md); retrain or re-export the policy",
+        )
+        _require(
+            manifest.get("features_version") == FEATURES_VERSION,
+            f"bundle {root}: classifier features version {manifest.get('features_version')!r}, this software uses {FEATURES_VERSION}",
+        )
+        b = manifest.get("bar_length_m")
+        _require(
+            isinstance(b, int | float)
+            and not isinstance(b, bool)
+            and math.isfinite(b)
+            and 0.3 <= float(b) <= 5.0,
+            f"bundle {root}: implausible bar_length_m {b!r}",
+        )
+        if bar_length_m is not None:
+            _require(
+                abs(float(b) - bar_length_m) <= BAR_LENGTH_TOLERANCE_M,
+                f"bundle {root} was made for bar_length_m {b} m; this robot's is {bar_length_m:g} m "
+                "([robot] bar_length_m)",
+            )
+        bounds = manifest.get("rest_bounds_b", [REST_MIN_B, REST_MAX_B])
+        _require(
+            isinstance(bounds, list)
+            and len(bounds) == 2
+            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in bounds)
+            and 0.0 < bounds[0] < bounds[1] < 1.5,
+            f"bundle {root}: rest_bounds_b must be [min, max] in units of b, got {bounds!r}",
+        )
+        # the policy's actions were trained inside these bounds; the robot's range must hold them
+        _require(
+            REST_MIN_B <= bounds[0] < bounds[1] <= REST_MAX_B,
+            f"bundle {root}: rest_bounds_b {bounds} is outside the robot's range "
+            f"[{REST_MIN_B}, {REST_MAX_B}] b (onboard.robot.layout)",
+        )
+        try:
+            SelectionRule.from_dict(manifest.get("selection"))
+        except (ValueError, TypeError) as err:
+            raise BundleError(f"bundle {root}: bad selection rule: {err}") from err
+        try:
+            StallRule.from_dict(manifest.get("stall"))
+        except (ValueError, TypeError) as err:
+            raise BundleError(f"bundle {root}: bad stall rule: {err}") from err
+        files = manifest.get("files")
+        _require(
+            isinstance(files, dict) and {"policy", "classifier"} <= set(files),
+            f"bundle {root}: manifest must list files.policy and files.classifier",
+        )
+        for role in ("policy", "classifier"):
+            entry = files[role]
+            _require(
+                isinstance(entry, dict)
+                and "name" in entry
+                and isinstance(entry.get("sha256"), str)
+                and _SHA256.fullmatch(entry["sha256"]) is not None,
+                f"bundle {root}: files.{role} needs name and a sha256 of 64 hex digits",
+            )
+        return cls.from_dict(manifest)
+
+    @classmethod
     def from_dict(cls, m: dict[str, Any]) -> Manifest:
-        """Of a manifest ``load_bundle`` has checked."""
+        """Of a manifest ``parse`` has checked."""
         lo, hi = m.get("rest_bounds_b", [REST_MIN_B, REST_MAX_B])
         raw = m.get("training")
         training: dict[str, Any] = raw if isinstance(raw, dict) else {}
@@ -268,75 +347,11 @@ def load_bundle(path: str | Path, bar_length_m: float | None = None) -> Bundle:
         manifest = json.loads(raw.decode("utf-8"))
     except (OSError, UnicodeDecodeError, ValueError, RecursionError, MemoryError) as err:
         raise BundleError(f"bundle {root}: {MANIFEST} is not valid JSON ({err})") from err
-    _require(isinstance(manifest, dict), f"bundle {root}: {MANIFEST} must hold a JSON object")
-    _require(
-        manifest.get("format") == BUNDLE_FORMAT,
-        f"bundle {root}: format is {manifest.get('format')!r}, expected {BUNDLE_FORMAT!r}",
-    )
-    _require(
-        manifest.get("format_version") == BUNDLE_FORMAT_VERSION,
-        f"bundle {root}: format_version {manifest.get('format_version')!r}, this software reads {BUNDLE_FORMAT_VERSION}",
-    )
-    _require(
-        manifest.get("layout_version") == LAYOUT_VERSION,
-        f"bundle {root}: observation/action layout version {manifest.get('layout_version')!r}, "
-        f"this software uses {LAYOUT_VERSION} (docs/layout.md); retrain or re-export the policy",
-    )
-    _require(
-        manifest.get("features_version") == FEATURES_VERSION,
-        f"bundle {root}: classifier features version {manifest.get('features_version')!r}, this software uses {FEATURES_VERSION}",
-    )
-    b = manifest.get("bar_length_m")
-    _require(
-        isinstance(b, int | float)
-        and not isinstance(b, bool)
-        and math.isfinite(b)
-        and 0.3 <= float(b) <= 5.0,
-        f"bundle {root}: implausible bar_length_m {b!r}",
-    )
-    if bar_length_m is not None:
-        _require(
-            abs(float(b) - bar_length_m) <= BAR_LENGTH_TOLERANCE_M,
-            f"bundle {root} was made for bar_length_m {b} m; this robot's is {bar_length_m:g} m "
-            "([robot] bar_length_m)",
-        )
-    bounds = manifest.get("rest_bounds_b", [REST_MIN_B, REST_MAX_B])
-    _require(
-        isinstance(bounds, list)
-        and len(bounds) == 2
-        and all(isinstance(x, int | float) and not isinstance(x, bool) for x in bounds)
-        and 0.0 < bounds[0] < bounds[1] < 1.5,
-        f"bundle {root}: rest_bounds_b must be [min, max] in units of b, got {bounds!r}",
-    )
-    # the policy's actions were trained inside these bounds; the robot's range must hold them
-    _require(
-        REST_MIN_B <= bounds[0] < bounds[1] <= REST_MAX_B,
-        f"bundle {root}: rest_bounds_b {bounds} is outside the robot's range "
-        f"[{REST_MIN_B}, {REST_MAX_B}] b (onboard.robot.layout)",
-    )
-    try:
-        SelectionRule.from_dict(manifest.get("selection"))
-    except (ValueError, TypeError) as err:
-        raise BundleError(f"bundle {root}: bad selection rule: {err}") from err
-    try:
-        StallRule.from_dict(manifest.get("stall"))
-    except (ValueError, TypeError) as err:
-        raise BundleError(f"bundle {root}: bad stall rule: {err}") from err
-    files = manifest.get("files")
-    _require(
-        isinstance(files, dict) and {"policy", "classifier"} <= set(files),
-        f"bundle {root}: manifest must list files.policy and files.classifier",
-    )
+    Manifest.parse(manifest, root, bar_length_m)
+    files = manifest["files"]
     sessions = {}
     for role in ("policy", "classifier"):
         entry = files[role]
-        _require(
-            isinstance(entry, dict)
-            and "name" in entry
-            and isinstance(entry.get("sha256"), str)
-            and _SHA256.fullmatch(entry["sha256"]) is not None,
-            f"bundle {root}: files.{role} needs name and a sha256 of 64 hex digits",
-        )
         fpath = _inside(root, entry["name"], role)
         _require(fpath.is_file(), f"bundle {root}: {role} file {entry['name']} is missing")
         try:
