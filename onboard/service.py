@@ -41,7 +41,7 @@ from onboard.process import peak_rss_mib, sd_notify
 from onboard.robot.topology import DELTA
 from onboard.safety import Bounds, Fault, FaultKind
 from onboard.sensing import SensorTable
-from onboard.telemetry import TELEMETRY_VERSION, Telemetry
+from onboard.telemetry import TELEMETRY_VERSION, Telemetry, live_server
 from onboard.watchdog import Watchdog
 
 log = logging.getLogger("onboard.service")
@@ -63,7 +63,7 @@ class Service:
             BusClock(period_s=self.period) if cfg.control.clock == "bus" else MonotonicClock()
         )
         bus = cfg.bus
-        self.live = _live_server(cfg.telemetry.foxglove_port)
+        self.live = live_server(cfg.telemetry.foxglove_port)
         self.telemetry = Telemetry(
             Path(cfg.telemetry.dir),
             cfg.telemetry.bus_log,
@@ -425,22 +425,6 @@ class Service:
         if p is None or p.stage_n == 0:
             return {}
         return {f"stage_{k}_ms": 1000 * v / p.stage_n for k, v in p.stage_s.items()}
-
-
-def _live_server(port: int) -> Any:
-    """The live Foxglove server of ``[telemetry] foxglove_port`` (None when off); one that cannot
-    start (no telemetry extra, the port taken) is one error line, and the service runs without."""
-    if not port:
-        return None
-    try:
-        from onboard.foxglove_live import LiveServer
-
-        server = LiveServer(port, name="superball-onboard")
-    except Exception as err:  # MissingExtraError, the port in use, ...
-        log.error("telemetry: no live Foxglove server on port %d: %s", port, err)
-        return None
-    log.info("telemetry: live Foxglove server on ws://127.0.0.1:%d", server.port)
-    return server
 
 
 def _describe(err: BaseException) -> str:

@@ -373,3 +373,19 @@ class Telemetry:
             log.error("telemetry: the writer did not finish within %.1f s; giving up", timeout_s)
             return False
         return True
+
+
+def live_server(port: int) -> Any:
+    """The live Foxglove server of ``[telemetry] foxglove_port`` (None when off); one that cannot
+    start (no telemetry extra, the port taken) is one error line, and the service runs without."""
+    if not port:
+        return None
+    try:
+        from onboard.foxglove_live import LiveServer
+
+        server = LiveServer(port, name="superball-onboard")
+    except Exception as err:  # MissingExtraError, the port in use, ...
+        log.error("telemetry: no live Foxglove server on port %d: %s", port, err)
+        return None
+    log.info("telemetry: live Foxglove server on ws://127.0.0.1:%d", server.port)
+    return server
