@@ -90,6 +90,15 @@ def lambda_lambda_visits(
     return len(is_ll), dwell, flicker
 
 
+def along_and_drift(disp: np.ndarray, heading_rad: float) -> tuple[float, float]:
+    """The displacement ``disp`` ``[2]`` along the heading, m, and its angle from it, degrees."""
+    h = np.array([np.cos(heading_rad), np.sin(heading_rad)])
+    along = float(disp @ h)
+    if np.hypot(*disp) <= 1e-6:
+        return along, 0.0
+    return along, float(np.degrees(np.arctan2(disp[0] * -h[1] + disp[1] * h[0], along)))
+
+
 def run_trial(
     ep: Episode,
     ctrl: Controller,
@@ -103,12 +112,8 @@ def run_trial(
     is hit or missed, score it. ``uphill``: the Ascent task (``sim.waypoints.uphill_path``);
     None: the terrain's own task (``Episode.reset``)."""
     topo = topology()
-    step = ep.reset(
-        seed,
-        heading_rad=heading_rad if constant_heading else None,
-        constant_heading=constant_heading,
-        uphill=uphill,
-    )
+    head = heading_rad if constant_heading else None
+    step = ep.reset(seed, heading_rad=head, constant_heading=constant_heading, uphill=uphill)
     ctrl.reset()
     start = step.truth.com_m[:2].copy()
     fwd, lat = [], []
@@ -145,15 +150,7 @@ def run_trial(
         if ep.tracker.finished:
             break
     ll, dwell, flicker = lambda_lambda_visits(faces, entered, len(track) - 1, topo.face_type)
-    end = np.array(track[-1])
-    disp = end - start
-    h = np.array([np.cos(heading_rad), np.sin(heading_rad)])
-    along = float(disp @ h)
-    drift = (
-        float(np.degrees(np.arctan2(disp[0] * -h[1] + disp[1] * h[0], along)))
-        if np.hypot(*disp) > 1e-6
-        else 0.0
-    )
+    along, drift = along_and_drift(np.array(track[-1]) - start, heading_rad)
     ev = ep.tracker.events
     stats = ctrl.stats()
     return TrialResult(

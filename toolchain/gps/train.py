@@ -136,6 +136,24 @@ def s_step(
     return net, losses
 
 
+def rollout_spec(net: PolicyNet | None, cfg: GpsConfig) -> tuple[str, object]:
+    """The controller an iteration's rollouts run (``toolchain.onboard_eval.controller_for``):
+    the first iteration's QuickStep shape, else the network, on the true state or behind the
+    onboard bundle's classifier."""
+    if net is None:
+        # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
+        # reduced in Eq. 10 frames and must match the frames the rollouts used
+        return (
+            "quickstep" if cfg.observation_layout == 1 else f"quickstep-v{cfg.observation_layout}",
+            np.asarray(json.loads(resolve(cfg.init_quickstep).read_text())["u_bar_b"])
+            if cfg.init_quickstep
+            else np.full(24, cfg.initial_shape_b),
+        )
+    if cfg.rollout_sensing == "onboard":
+        return ("onboard-onnx", (cfg.onboard_bundle, export_onnx(net)))
+    return ("onnx" if cfg.symmetry else "onnx-nosym", export_onnx(net))
+
+
 def iteration(
     world: WorldSpec,
     net: PolicyNet | None,
@@ -150,20 +168,7 @@ def iteration(
     from toolchain.pool import default_workers
 
     t0 = time.perf_counter()
-    spec: tuple[str, object]
-    if net is None:
-        # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
-        # reduced in Eq. 10 frames and must match the frames the rollouts used
-        spec = (
-            "quickstep" if cfg.observation_layout == 1 else f"quickstep-v{cfg.observation_layout}",
-            np.asarray(json.loads(resolve(cfg.init_quickstep).read_text())["u_bar_b"])
-            if cfg.init_quickstep
-            else np.full(24, cfg.initial_shape_b),
-        )
-    elif cfg.rollout_sensing == "onboard":
-        spec = ("onboard-onnx", (cfg.onboard_bundle, export_onnx(net)))
-    else:
-        spec = ("onnx" if cfg.symmetry else "onnx-nosym", export_onnx(net))
+    spec = rollout_spec(net, cfg)
     seeds = [training_rollout(cfg.seed, it, i) for i in range(cfg.rollouts)]
     clean = cfg.rollouts - cfg.clean_rollouts  # rollouts from here on run without noise
     jobs = [
