@@ -204,6 +204,31 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
         default=None,
         help="for the table's train→test column",
     )
+    _add_eval_world_options(e)
+    e.add_argument("--trials", type=POSITIVE, default=64)
+    e.add_argument("--seconds", type=cli.seconds, default=100.0)
+    e.add_argument("--constant-heading", action="store_true", help="hardware-style task (Sec. 8.2)")
+    _add_eval_sensing_options(e)
+    e.add_argument(
+        "--perturb",
+        type=_perturb_pair,
+        action="append",
+        default=[],
+        metavar="NAME=SCALE",
+        help="a reality-gap perturbation of the simulated robot, repeatable (sim/perturb.py, "
+        "docs/robustness.md): SCALE 0 off, 1 its nominal size, 2 twice that; NAME one of "
+        + ", ".join(Perturbation.names()),
+    )
+    e.add_argument("--workers", type=WORKERS, default=None)
+    e.add_argument("--no-progress", action="store_true")
+    e.add_argument(
+        "--out", type=Path, required=True, help="directory for table.md, results.json, tracks.png"
+    )
+    e.set_defaults(fn=handlers["eval"])
+
+
+def _add_eval_world_options(e: argparse.ArgumentParser) -> None:
+    """``eval``'s options for the world its trials run in: terrain, its seed, slope and field."""
     e.add_argument("--terrain", choices=TERRAINS, default="flat")
     e.add_argument("--terrain-seed", type=SEED, default=0)
     e.add_argument(
@@ -232,26 +257,6 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
         "(default: the shipped 0.25,0.4,0.3; coarser fields have bigger hills at the same "
         "facet slopes: toolchain/research/rough_scale.py, docs/sim.md)",
     )
-    e.add_argument("--trials", type=POSITIVE, default=64)
-    e.add_argument("--seconds", type=cli.seconds, default=100.0)
-    e.add_argument("--constant-heading", action="store_true", help="hardware-style task (Sec. 8.2)")
-    _add_eval_sensing_options(e)
-    e.add_argument(
-        "--perturb",
-        type=_perturb_pair,
-        action="append",
-        default=[],
-        metavar="NAME=SCALE",
-        help="a reality-gap perturbation of the simulated robot, repeatable (sim/perturb.py, "
-        "docs/robustness.md): SCALE 0 off, 1 its nominal size, 2 twice that; NAME one of "
-        + ", ".join(Perturbation.names()),
-    )
-    e.add_argument("--workers", type=WORKERS, default=None)
-    e.add_argument("--no-progress", action="store_true")
-    e.add_argument(
-        "--out", type=Path, required=True, help="directory for table.md, results.json, tracks.png"
-    )
-    e.set_defaults(fn=handlers["eval"])
 
 
 def _add_eval_sensing_options(e: argparse.ArgumentParser) -> None:
