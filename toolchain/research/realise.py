@@ -71,35 +71,8 @@ from toolchain.research.realise_runs import (
 from toolchain.rollout import Rollout
 
 
-def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="python -m toolchain.research.realise",
-        description=(
-            "Run the C-step's improved local controllers in the simulator and compare their "
-            "cost with the local models' prediction (docs/training.md). One set of rollouts; "
-            "every combination of --subspace, --step-kl, --v-star, --components and --t-sub is "
-            "a C-step on it, run from the same start points (for one --t-sub)."
-        ),
-    )
-    ap.add_argument(
-        "--config",
-        type=cli.existing_file,
-        required=True,
-        help="the run's experiment TOML (C-step settings)",
-    )
-    ap.add_argument(
-        "--policy",
-        type=policy_file,
-        required=True,
-        help="the policy ONNX whose rollouts are improved: a path or run:ID@N (iteration N of a "
-        "committed run, toolchain.store)",
-    )
-    ap.add_argument("--rollouts", type=POSITIVE, default=None, help="default: the config's")
-    ap.add_argument("--steps", type=int, default=None, help="default: the config's")
-    ap.add_argument(
-        "--points", type=POSITIVE, default=200, help="start points run in the simulator"
-    )
-    ap.add_argument("--seed", type=int, default=seeds.REALISE, help="first rollout seed")
+def _add_variant_options(ap: argparse.ArgumentParser) -> None:
+    """The settings whose every combination is one variant (a C-step and its S-step)."""
     ap.add_argument(
         "--subspace", nargs="+", default=None, help="the C-step's dynamics state (config's)"
     )
@@ -158,6 +131,38 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="with --s-step: s_step_blend, the share of the fitted weight change kept (config's)",
     )
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m toolchain.research.realise",
+        description=(
+            "Run the C-step's improved local controllers in the simulator and compare their "
+            "cost with the local models' prediction (docs/training.md). One set of rollouts; "
+            "every combination of --subspace, --step-kl, --v-star, --components and --t-sub is "
+            "a C-step on it, run from the same start points (for one --t-sub)."
+        ),
+    )
+    ap.add_argument(
+        "--config",
+        type=cli.existing_file,
+        required=True,
+        help="the run's experiment TOML (C-step settings)",
+    )
+    ap.add_argument(
+        "--policy",
+        type=policy_file,
+        required=True,
+        help="the policy ONNX whose rollouts are improved: a path or run:ID@N (iteration N of a "
+        "committed run, toolchain.store)",
+    )
+    ap.add_argument("--rollouts", type=POSITIVE, default=None, help="default: the config's")
+    ap.add_argument("--steps", type=int, default=None, help="default: the config's")
+    ap.add_argument(
+        "--points", type=POSITIVE, default=200, help="start points run in the simulator"
+    )
+    ap.add_argument("--seed", type=int, default=seeds.REALISE, help="first rollout seed")
+    _add_variant_options(ap)
     ap.add_argument(
         "--s-step",
         action="store_true",
@@ -261,17 +266,9 @@ def _variant(
         s_starts = pick_starts(samples, ccfg, mp) if s_step_from is not None else chosen[:0]
         both = np.union1d(s_starts, chosen)
         run_cfg = dataclasses.replace(ccfg, sim_labels="trajectory") if label_all else ccfg
-        key = (run_cfg, subspace, both.tobytes())
-        memo = {} if memo is None else memo
-        if key in memo:  # run for another variant: its time counts as this one's too
-            reused_s = memo[key][1]
-        else:
-            t_c = time.perf_counter()
-            got = improve_in_sim(
-                world, rollouts, states, samples, run_cfg, workers=workers, starts=both
-            )[0]
-            memo[key] = got, time.perf_counter() - t_c
-        whole = memo[key][0]
+        whole, reused_s = _sim_c_step(
+            world, rollouts, states, samples, run_cfg, both, workers, memo, subspace
+        )
         if ccfg.sim_labels == "start":
             whole = dataclasses.replace(whole, labels=None)
         imp = subset(whole, np.searchsorted(both, chosen))
@@ -289,47 +286,19 @@ def _variant(
             s_step_s = time.perf_counter() - t_fit
         imp = improve(samples, gmms, ccfg, workers=workers, starts=chosen, keep_policy=True)
     assert imp.policy is not None and imp.cost_sampling is not None and imp.cost_new is not None
-    K, k, cov = imp.policy
     t1 = time.perf_counter()
-    jobs, recorded, recorded_fwd = [], [], []
-    for i, s in enumerate(chosen):
-        ro, t = rollouts[int(samples.rollout[s])], int(samples.step[s])
-        jobs.append(
-            Job(
-                *window(rollouts, states, samples, int(s), T),
-                K[i],
-                k[i],
-                cov[i],
-                blob,
-                subspace,
-                ccfg,
-                seed + i,
-                fitted,
-            )
-        )
-        sub = slice(s, s + T)
-        recorded.append(float(step_cost(samples.x_next[sub], samples.goal[sub], ccfg).mean()))
-        v = ro.node_vel[t + 1 : t + T + 1].mean(axis=1)[:, :2]
-        recorded_fwd.append(float(np.mean(np.sum(v * ro.goal[t : t + T], axis=1))))
+    jobs, recorded, recorded_fwd = _jobs(
+        rollouts, states, samples, chosen, imp, blob, cfg, seed, fitted
+    )
     # every job restores five times (18 MB each on Rough, sim_cstep.STARTS_PER_WORKER)
     runs = list(run_parallel(world, realise, [(j,) for j in jobs], workers, 40))
     out = summarise(np.array(recorded), imp.cost_sampling, imp.cost_new, runs)
     out["recorded_forward"] = stat(np.array(recorded_fwd))
     out.update(
         {
-            "subspace": subspace,
-            "method": ccfg.method,
+            **_settings(cfg, samples, imp),
             "points": len(chosen),
-            "t_sub": T,
-            "step_kl": ccfg.step_kl,
-            "v_star_m_s": ccfg.v_star_m_s,
-            "components": ccfg.components,
-            "sim_labels": ccfg.sim_labels if ccfg.method == "sim" else None,
-            "epochs": cfg.epochs,
-            "s_step_blend": cfg.s_step_blend,
             "s_step_pairs": s_pairs,
-            "sample_cost": float(step_cost(samples.x_next, samples.goal, ccfg).mean()),
-            "mean_change_b": float(np.abs(imp.u_star - samples.u[imp.starts]).mean()),
             # reduction, GMMs and the chosen points' LQG; or the simulator C-step of the chosen
             # and the S-step's points
             "c_step_s": t1 - t0 - s_step_s + reused_s,
@@ -340,6 +309,78 @@ def _variant(
         }
     )
     return out
+
+
+def _settings(cfg: GpsConfig, samples: Any, imp: Any) -> dict[str, Any]:
+    """A variant's C-step and S-step settings, and its samples' and improvement's size."""
+    ccfg = cfg.cstep
+    return {
+        "subspace": cfg.subspace,
+        "method": ccfg.method,
+        "t_sub": ccfg.t_sub,
+        "step_kl": ccfg.step_kl,
+        "v_star_m_s": ccfg.v_star_m_s,
+        "components": ccfg.components,
+        "sim_labels": ccfg.sim_labels if ccfg.method == "sim" else None,
+        "epochs": cfg.epochs,
+        "s_step_blend": cfg.s_step_blend,
+        "sample_cost": float(step_cost(samples.x_next, samples.goal, ccfg).mean()),
+        "mean_change_b": float(np.abs(imp.u_star - samples.u[imp.starts]).mean()),
+    }
+
+
+def _sim_c_step(
+    world: Any,
+    rollouts: list[Rollout],
+    states: list[np.ndarray],
+    samples: Any,
+    cfg: Any,
+    starts: np.ndarray,
+    workers: int,
+    memo: dict[Any, Any] | None,
+    tag: str = "",
+) -> tuple[Any, float]:
+    """The simulator C-step on ``starts``, from ``memo`` when another variant (of the same
+    ``tag``) ran it: then its seconds, which count as this variant's too; else 0."""
+    key = (cfg, tag, starts.tobytes())
+    memo = {} if memo is None else memo
+    if key in memo:
+        return memo[key][0], memo[key][1]
+    t_c = time.perf_counter()
+    got = improve_in_sim(world, rollouts, states, samples, cfg, workers=workers, starts=starts)[0]
+    memo[key] = got, time.perf_counter() - t_c
+    return got, 0.0
+
+
+def _jobs(
+    rollouts: list[Rollout],
+    states: list[np.ndarray],
+    samples: Any,
+    chosen: np.ndarray,
+    imp: Any,
+    blob: bytes,
+    cfg: GpsConfig,
+    seed: int,
+    fitted: bytes | None,
+) -> tuple[list[Job], list[float], list[float]]:
+    """One ``Job`` per chosen start, with the recorded window's cost per step and forward
+    speed."""
+    K, k, cov = imp.policy
+    T, ccfg = cfg.cstep.t_sub, cfg.cstep
+    jobs, recorded, recorded_fwd = [], [], []
+    for i, s in enumerate(chosen):
+        ro, t = rollouts[int(samples.rollout[s])], int(samples.step[s])
+        jobs.append(
+            Job(
+                *window(rollouts, states, samples, int(s), T),
+                K[i], k[i], cov[i], blob, cfg.subspace, ccfg, seed + i, fitted,
+            )
+        )  # fmt: skip
+        sub = slice(s, s + T)
+        recorded.append(float(step_cost(samples.x_next[sub], samples.goal[sub], ccfg).mean()))
+        v = ro.node_vel[t + 1 : t + T + 1].mean(axis=1)[:, :2]
+        recorded_fwd.append(float(np.mean(np.sum(v * ro.goal[t : t + T], axis=1))))
+    return jobs, recorded, recorded_fwd
 
 
 def _s_step(
