@@ -88,6 +88,26 @@ def _kl_cost_at(sp: SamplingPolicy, t: int, dx: int) -> tuple[np.ndarray, np.nda
     return C, np.concatenate([cx, cu], axis=-1)
 
 
+def _inverse_above_floor(
+    Quu: np.ndarray, reg: float, eye_u: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """``Quu`` ``[N, du, du]`` inverted with its smallest eigenvalue held at a floor relative to
+    the matrix's own scale, so a barely positive Q_uu cannot produce enormous gains that
+    overflow V further back in time: the inverses, their log-determinants (of ``Quu``), and how
+    many were lifted to the floor."""
+    floor = np.maximum(reg, 1e-3 * np.abs(np.diagonal(Quu, axis1=1, axis2=2)).mean(axis=1))
+    try:  # all above the floor (the usual case): a Cholesky factorisation says so, cheaply
+        np.linalg.cholesky(Quu - floor[:, None, None] * eye_u)
+        L = np.linalg.cholesky(Quu)
+        return np.linalg.inv(Quu), 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1), 0
+    except np.linalg.LinAlgError:  # some are not: lift their spectrum to the floor
+        eig, vec = np.linalg.eigh(Quu)
+        bad = eig.min(axis=1) < floor
+        eig = eig + np.where(bad, floor - eig.min(axis=1), 0.0)[:, None]
+        inv = (vec / eig[:, None, :]) @ np.swapaxes(vec, -1, -2)
+        return inv, np.log(eig).sum(axis=1), int(bad.sum())
+
+
 def backward(
     F: np.ndarray,
     f: np.ndarray,
@@ -146,21 +166,8 @@ def backward(
             Q = Q + e3 * Ck
             q = q + e2 * ck
         Quu = 0.5 * (Q[:, iu, iu] + np.swapaxes(Q[:, iu, iu], -1, -2))
-        # floor for the smallest eigenvalue: relative to the matrix's own scale, so a barely
-        # positive Q_uu cannot produce enormous gains that overflow V further back in time
-        floor = np.maximum(reg, 1e-3 * np.abs(np.diagonal(Quu, axis1=1, axis2=2)).mean(axis=1))
-        try:  # all above the floor (the usual case): a Cholesky factorisation says so, cheaply
-            np.linalg.cholesky(Quu - floor[:, None, None] * eye_u)
-            L = np.linalg.cholesky(Quu)
-            Quu_inv = np.linalg.inv(Quu)
-            ld = 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
-        except np.linalg.LinAlgError:  # some are not: lift their spectrum to the floor
-            eig, vec = np.linalg.eigh(Quu)
-            bad = eig.min(axis=1) < floor
-            regularised += int(bad.sum())
-            eig = eig + np.where(bad, floor - eig.min(axis=1), 0.0)[:, None]
-            Quu_inv = (vec / eig[:, None, :]) @ np.swapaxes(vec, -1, -2)
-            ld = np.log(eig).sum(axis=1)
+        Quu_inv, ld, lifted = _inverse_above_floor(Quu, reg, eye_u)
+        regularised += lifted
         K[:, t] = -Quu_inv @ Q[:, iu, ix]
         k[:, t] = -(Quu_inv @ q[:, iu][..., None])[..., 0]
         cov[:, t] = cov_scale * Quu_inv  # Sigma_pi = (Q_uu / eta)^-1, never wider than S_bar
