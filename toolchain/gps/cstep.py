@@ -333,6 +333,34 @@ class Improvement:
     labels: Labels | None = None
 
 
+def _chunks(
+    samples: Samples,
+    gmms: dict[int, ClassGmm],
+    cfg: CStepConfig,
+    steps: np.ndarray,
+    chunk_points: int,
+    eta0: float,
+    keep_policy: bool,
+) -> list[Chunk]:
+    """The LQG problems of the sub-trajectories ``steps`` ``[m, T]`` (sample indices), in
+    chunks of ``chunk_points``, with the local models computed once per sample."""
+    used = np.unique(steps)
+    models = local_models(samples, gmms, used, policy=cfg.sampling == "gmm")
+    chunks = []
+    for lo in range(0, len(steps), chunk_points):
+        st = steps[lo : lo + chunk_points]
+        mine = np.unique(st)
+        m = models.rows(np.searchsorted(used, mine))
+        chunks.append(
+            Chunk(
+                m.F, m.f, m.dyn, samples.goal[mine], samples.u[mine], np.searchsorted(mine, st),
+                samples.x[st[:, 0]], cfg, eta0, K_bar=m.K_bar, k_bar=m.k_bar, S_bar=m.S_bar,
+                keep_policy=keep_policy,
+            )
+        )  # fmt: skip
+    return chunks
+
+
 def improve(
     samples: Samples,
     gmms: dict[int, ClassGmm],
@@ -363,30 +391,7 @@ def improve(
     if starts.size == 0:
         return Improvement(starts, np.zeros((0, du)), np.zeros((0, du, du)), {"points": 0.0})
     steps = starts[:, None] + np.arange(T)[None]  # [m, T]
-    used = np.unique(steps)
-    models = local_models(samples, gmms, used, policy=cfg.sampling == "gmm")
-    chunks = []
-    for lo in range(0, len(starts), chunk_points):
-        st = steps[lo : lo + chunk_points]
-        mine = np.unique(st)
-        m = models.rows(np.searchsorted(used, mine))
-        chunks.append(
-            Chunk(
-                m.F,
-                m.f,
-                m.dyn,
-                samples.goal[mine],
-                samples.u[mine],
-                np.searchsorted(mine, st),
-                samples.x[st[:, 0]],
-                cfg,
-                eta0,
-                K_bar=m.K_bar,
-                k_bar=m.k_bar,
-                S_bar=m.S_bar,
-                keep_policy=keep_policy,
-            )  # fmt: skip
-        )
+    chunks = _chunks(samples, gmms, cfg, steps, chunk_points, eta0, keep_policy)
     from toolchain.pool import map_plain
 
     results: list[ChunkResult] = map_plain(solve_chunk, chunks, workers)

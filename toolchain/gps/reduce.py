@@ -165,24 +165,17 @@ def reduce_rollouts(
         frames = [
             frame(r.node_pos[t], r.goal[min(t, r.steps - 1)], symmetry) for t in range(r.steps + 1)
         ]
+        # each state in its own frame: step t's next state is step t + 1's state
+        red = [
+            reduced_state(
+                r.node_pos[t], r.node_vel[t], h, subspace, r.rest[t], bar_length_m, ground
+            )
+            for t, h in enumerate(frames)
+        ]
         for t in range(r.steps):
             h, h1 = frames[t], frames[t + 1]
-            xs.append(
-                reduced_state(
-                    r.node_pos[t], r.node_vel[t], h, subspace, r.rest[t], bar_length_m, ground
-                )
-            )
-            xn.append(
-                reduced_state(
-                    r.node_pos[t + 1],
-                    r.node_vel[t + 1],
-                    h1,
-                    subspace,
-                    r.rest[t + 1],
-                    bar_length_m,
-                    ground,
-                )
-            )
+            xs.append(red[t])
+            xn.append(red[t + 1])
             if r.policy_frames is not None:  # onboard sensing: the frame the service chose
                 was = r.policy_frames[t]
                 same = was.j == h.j
@@ -214,14 +207,7 @@ def reduce_rollouts(
             ri.append(r_id)
             si.append(t)
     return Samples(
-        np.array(xs),
-        np.array(us),
-        np.array(xn),
-        np.array(xi),
-        np.array(goal),
-        np.array(obs),
-        np.array(ri),
-        np.array(si),
-        np.array(perms) if onboard else None,
+        np.array(xs), np.array(us), np.array(xn), np.array(xi), np.array(goal), np.array(obs),
+        np.array(ri), np.array(si), np.array(perms) if onboard else None,
         np.array(seen, dtype=bool) if onboard else None,
-    )
+    )  # fmt: skip
