@@ -9,6 +9,7 @@ seeds a result used says whether it may be reported, or only chosen on.
 | ``TRAINING`` 10,000,000 | GPS-SyNC rollouts: TRAINING + 100,000 seed + 1,000 iteration + i |
 | ``REALISE`` 20,000,000 | ``toolchain.research.realise``'s rollouts (the C-step check) |
 | ``OBSERVABILITY`` 30,000,000 | ``toolchain.research.observability``'s rollouts |
+| ``DISTIL`` 40,000,000 | ``toolchain.research.distil``'s planner rollouts |
 
 Each range holds 1,000,000 seeds; a training run stays in its own while its config's ``seed`` is
 below 100 and it has fewer than 100 iterations of fewer than 1,000 rollouts.
@@ -23,6 +24,7 @@ VALIDATION = 4_000_000
 TRAINING = 10_000_000
 REALISE = 20_000_000
 OBSERVABILITY = 30_000_000
+DISTIL = 40_000_000
 BASES = {
     "standard": STANDARD,
     "knn_train": KNN_TRAIN,
@@ -31,6 +33,7 @@ BASES = {
     "training": TRAINING,
     "realise": REALISE,
     "observability": OBSERVABILITY,
+    "distil": DISTIL,
 }
 
 

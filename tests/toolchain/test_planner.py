@@ -59,3 +59,33 @@ def test_the_budget_is_checked(tmp_path, capsys):
         ]
     )  # fmt: skip
     assert rc == 2 and "--planner runs on the simulator's state" in capsys.readouterr().err
+
+
+def test_the_planners_rollouts_label_a_fitted_network(tmp_path):
+    """toolchain.research.distil: the planner's noise-free rollouts around a policy record the
+    actions it commanded (not the policy's own), and the policy fitted to them is written."""
+    import onnxruntime as ort
+
+    from toolchain.research.distil import main as distil
+
+    rc = distil(
+        [
+            "--config", "configs/ablation/fast-blend.toml", "--policy", str(shipped.policy()),
+            "--rollouts", "2", "--steps", "8", "--planner", "3", "--planner-horizon", "3",
+            "--epochs", "30", "--blend", "1.0", "--workers", "1", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    d = json.loads((tmp_path / "results.json").read_text())
+    assert 2 * 8 <= d["pairs"] <= 3 * 2 * 8  # every step, and up to two SameTri copies
+    assert d["planner"]["samples"] == 3 and len(d["planner_distance_m"]) == 2
+    assert d["labels"] == 16 and d["mean_residual_b"] > 1e-4  # the planner's, not the policy's
+    fitted = tmp_path / d["variants"][0]["file"]
+    y = np.zeros((1, 45), dtype=np.float32)
+    y[0, 0] = 1.0
+
+    def run(path):
+        s = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return s.run(None, {s.get_inputs()[0].name: y})[0]
+
+    assert not np.allclose(run(fitted), run(shipped.policy()))  # it learned from the labels
