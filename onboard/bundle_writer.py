@@ -36,6 +36,73 @@ KNN_PRUNE_CANDIDATES = 64  # rows whose exact distance the pruned graph computes
 KNN_PRUNE_MARGIN = 1e-4  # squared-distance slack for float32 rounding in the exactness check
 
 
+def _pruned_search(
+    train: np.ndarray, const: dict[str, np.ndarray], full: list[Any], vote: Any
+) -> list[Any]:
+    """``knn_graph``'s pruned search (its docstring): the nodes that find the k nearest among
+    the candidates the principal components' bound leaves, and the ``If`` that falls back to
+    the ``full`` search; adds its constants to ``const``."""
+    from onnx import TensorProto, helper
+
+    make = helper.make_node
+    # principal axes of the rows (numpy SVD: deterministic, no scikit-learn at export)
+    mean = train.mean(axis=0, dtype=np.float64)
+    _, _, vt = np.linalg.svd(train - mean, full_matrices=False)
+    axes_ = vt[:KNN_PRUNE_COMPONENTS].T.astype(np.float32)  # [72, m]
+    mean32 = mean.astype(np.float32)
+    z = (train - mean32) @ axes_
+    const.update(
+        mean=mean32,
+        axes=axes_,
+        minus_two_zt=np.ascontiguousarray(-2.0 * z.T),
+        z_norm2=np.einsum("ij,ij->i", z, z),
+        n_candidates=np.array([KNN_PRUNE_CANDIDATES], dtype=np.int64),
+        axis2=np.array([2], dtype=np.int64),
+        minus_two=np.array(-2.0, dtype=np.float32),
+        margin=np.array(KNN_PRUNE_MARGIN, dtype=np.float32),
+    )
+    then_branch = helper.make_graph(
+        [make("Identity", ["label_fast"], ["label_then"])],
+        "exact_among_candidates",
+        [],
+        [helper.make_tensor_value_info("label_then", TensorProto.INT64, [None])],
+    )
+    else_branch = helper.make_graph(
+        [*full, make("Identity", ["label_full"], ["label_else"])],
+        "full_search",
+        [],
+        [helper.make_tensor_value_info("label_else", TensorProto.INT64, [None])],
+    )
+    return [
+        make("ReduceSumSquare", ["x"], ["x_norm2"], axes=[1], keepdims=1),  # [n, 1]
+        make("Sub", ["x", "mean"], ["x_centred"]),
+        make("MatMul", ["x_centred", "axes"], ["zq"]),  # [n, m]
+        make("ReduceSumSquare", ["zq"], ["zq_norm2"], axes=[1], keepdims=1),
+        make("MatMul", ["zq", "minus_two_zt"], ["cross_z"]),
+        make("Add", ["cross_z", "z_norm2"], ["bound_part"]),
+        make("Add", ["bound_part", "zq_norm2"], ["bound"]),  # [n, N] <= exact distance^2
+        make("TopK", ["bound", "n_candidates"], ["bound_c", "cand"], largest=0, sorted=0),
+        make("Gather", ["rows", "cand"], ["cand_rows"], axis=0),  # [n, C, 72]
+        make("Gather", ["t_norm2", "cand"], ["cand_norm2"], axis=0),  # [n, C]
+        make("Unsqueeze", ["x", "axis2"], ["x_col"]),  # [n, 72, 1]
+        make("MatMul", ["cand_rows", "x_col"], ["cross_c3"]),  # [n, C, 1]
+        make("Squeeze", ["cross_c3", "axis2"], ["cross_c"]),
+        make("Mul", ["cross_c", "minus_two"], ["cross_c2"]),
+        make("Add", ["cross_c2", "cand_norm2"], ["dist_c_part"]),
+        make("Add", ["dist_c_part", "x_norm2"], ["dist_c"]),  # exact distance^2 [n, C]
+        *vote("dist_c", "fast", index_map="cand"),
+        # exact iff the k-th distance found is below every bound left out (>= max bound_c)
+        make("ReduceMax", ["kdist_fast"], ["kth"], axes=[1], keepdims=0),
+        make("ReduceMax", ["bound_c"], ["bound_max"], axes=[1], keepdims=0),
+        make("Add", ["kth", "margin"], ["kth_margin"]),
+        make("LessOrEqual", ["kth_margin", "bound_max"], ["exact_each"]),
+        make("Cast", ["exact_each"], ["exact_f"], to=TensorProto.FLOAT),
+        make("ReduceMin", ["exact_f"], ["exact_all_f"], keepdims=0),
+        make("Cast", ["exact_all_f"], ["exact_all"], to=TensorProto.BOOL),
+        make("If", ["exact_all"], ["label"], then_branch=then_branch, else_branch=else_branch),
+    ]
+
+
 def knn_graph(rows: np.ndarray, labels: np.ndarray, k: int, method: str = "pruned") -> bytes:
     """The classifier graph of the k nearest neighbours among ``rows`` ``[n, 72]`` with their
     face ``labels`` ``[n]`` (uniform votes, euclidean distance: what scikit-learn's
@@ -102,62 +169,7 @@ def knn_graph(rows: np.ndarray, labels: np.ndarray, k: int, method: str = "prune
     if not pruned:
         nodes = [*full, make("Identity", ["label_full"], ["label"])]
     else:
-        # principal axes of the rows (numpy SVD: deterministic, no scikit-learn at export)
-        mean = train.mean(axis=0, dtype=np.float64)
-        _, _, vt = np.linalg.svd(train - mean, full_matrices=False)
-        axes_ = vt[:KNN_PRUNE_COMPONENTS].T.astype(np.float32)  # [72, m]
-        mean32 = mean.astype(np.float32)
-        z = (train - mean32) @ axes_
-        const.update(
-            mean=mean32,
-            axes=axes_,
-            minus_two_zt=np.ascontiguousarray(-2.0 * z.T),
-            z_norm2=np.einsum("ij,ij->i", z, z),
-            n_candidates=np.array([KNN_PRUNE_CANDIDATES], dtype=np.int64),
-            axis2=np.array([2], dtype=np.int64),
-            minus_two=np.array(-2.0, dtype=np.float32),
-            margin=np.array(KNN_PRUNE_MARGIN, dtype=np.float32),
-        )
-        then_branch = helper.make_graph(
-            [make("Identity", ["label_fast"], ["label_then"])],
-            "exact_among_candidates",
-            [],
-            [helper.make_tensor_value_info("label_then", TensorProto.INT64, [None])],
-        )
-        else_branch = helper.make_graph(
-            [*full, make("Identity", ["label_full"], ["label_else"])],
-            "full_search",
-            [],
-            [helper.make_tensor_value_info("label_else", TensorProto.INT64, [None])],
-        )
-        nodes = [
-            make("ReduceSumSquare", ["x"], ["x_norm2"], axes=[1], keepdims=1),  # [n, 1]
-            make("Sub", ["x", "mean"], ["x_centred"]),
-            make("MatMul", ["x_centred", "axes"], ["zq"]),  # [n, m]
-            make("ReduceSumSquare", ["zq"], ["zq_norm2"], axes=[1], keepdims=1),
-            make("MatMul", ["zq", "minus_two_zt"], ["cross_z"]),
-            make("Add", ["cross_z", "z_norm2"], ["bound_part"]),
-            make("Add", ["bound_part", "zq_norm2"], ["bound"]),  # [n, N] <= exact distance^2
-            make("TopK", ["bound", "n_candidates"], ["bound_c", "cand"], largest=0, sorted=0),
-            make("Gather", ["rows", "cand"], ["cand_rows"], axis=0),  # [n, C, 72]
-            make("Gather", ["t_norm2", "cand"], ["cand_norm2"], axis=0),  # [n, C]
-            make("Unsqueeze", ["x", "axis2"], ["x_col"]),  # [n, 72, 1]
-            make("MatMul", ["cand_rows", "x_col"], ["cross_c3"]),  # [n, C, 1]
-            make("Squeeze", ["cross_c3", "axis2"], ["cross_c"]),
-            make("Mul", ["cross_c", "minus_two"], ["cross_c2"]),
-            make("Add", ["cross_c2", "cand_norm2"], ["dist_c_part"]),
-            make("Add", ["dist_c_part", "x_norm2"], ["dist_c"]),  # exact distance^2 [n, C]
-            *vote("dist_c", "fast", index_map="cand"),
-            # exact iff the k-th distance found is below every bound left out (>= max bound_c)
-            make("ReduceMax", ["kdist_fast"], ["kth"], axes=[1], keepdims=0),
-            make("ReduceMax", ["bound_c"], ["bound_max"], axes=[1], keepdims=0),
-            make("Add", ["kth", "margin"], ["kth_margin"]),
-            make("LessOrEqual", ["kth_margin", "bound_max"], ["exact_each"]),
-            make("Cast", ["exact_each"], ["exact_f"], to=TensorProto.FLOAT),
-            make("ReduceMin", ["exact_f"], ["exact_all_f"], keepdims=0),
-            make("Cast", ["exact_all_f"], ["exact_all"], to=TensorProto.BOOL),
-            make("If", ["exact_all"], ["label"], then_branch=then_branch, else_branch=else_branch),
-        ]
+        nodes = _pruned_search(train, const, full, vote)
     graph = helper.make_graph(
         nodes,
         "knn_bottom_triangle",
