@@ -104,46 +104,73 @@ def run_hil(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = SimConfig(system=system(system_name))
-    ep = Episode(
-        cfg, terrains.flat(), spools=spools or SpoolParams.nominal(), mount_error=mount_error
-    )
+    spools = spools or SpoolParams.nominal()
+    ep = Episode(cfg, terrains.flat(), spools=spools, mount_error=mount_error)
     ep.reset(seed, constant_heading=True, heading_rad=0.0)
     heading_world = _world_heading(ep, heading_deg)
     start = ep.last.truth.com_m[:2].copy()  # type: ignore[union-attr]
     track: list[list[float]] = []
     truth_rest: dict[int, np.ndarray] = {}
     poses: dict[int, tuple[np.ndarray, int]] = {}  # period -> true node positions, bottom face
-    scene = Truth(np.zeros(0), np.zeros((0, 12, 3)), np.zeros((0, 24)), heading_rad=heading_world,
-                  rest_range_m=cfg.robot.rest_bounds_m)  # fmt: skip
-    live = None
-    if foxglove_port is not None:
-        from onboard.foxglove_live import LiveServer
-
-        live = LiveServer(foxglove_port, name="superball sim.hil")
-        (out / "foxglove.json").write_text(json.dumps({"host": "127.0.0.1", "port": live.port}))
+    scene = hil_report.empty_scene(heading_world, cfg.robot.rest_bounds_m)
+    live = _live_server(out, foxglove_port)
     cfg_service = service_config(
-        interface="tcp" if transport == "tcp" else "virtual",
-        channel="",
-        bundle=bundle,
-        calibration=calibration,
-        heading_deg=heading_deg,
-        telemetry_dir=str(out / "telemetry"),
-        rate_m_s=cfg.system.rate_m_s,
-        retry_s=retry_s,
-        clock="monotonic" if realtime else "bus",
-        cpu_dma_latency_us=cpu_dma_latency_us,
-    )
-    if service_config_file is not None:  # the robot's own file: only the simulator's parts replaced
-        own = load_config(service_config_file)
-        cfg_service = dataclasses.replace(
-            own,
-            control=dataclasses.replace(own.control, clock=cfg_service.control.clock),
-            telemetry=cfg_service.telemetry,
-            duration_s=0.0,
-        )
-        bundle = own.files.bundle
+        interface="tcp" if transport == "tcp" else "virtual", channel="", bundle=bundle,
+        calibration=calibration, heading_deg=heading_deg, telemetry_dir=str(out / "telemetry"),
+        rate_m_s=cfg.system.rate_m_s, retry_s=retry_s,
+        clock="monotonic" if realtime else "bus", cpu_dma_latency_us=cpu_dma_latency_us,
+    )  # fmt: skip
+    if service_config_file is not None:
+        cfg_service = _robots_own(service_config_file, cfg_service)
+        bundle = cfg_service.files.bundle
 
-    wall0 = time.time()
+    record = _recorder(ep, poses, live, scene, time.time())
+
+    def drive(bus: Any) -> None:
+        robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
+        _drive(robot, seconds, track, truth_rest, on_period, realtime, record)
+
+    try:
+        summary = (
+            _service_process_on_tcp(out, cfg_service, log_level, drive, service_cmd)
+            if transport == "tcp"
+            else _service_thread_on_virtual(out, cfg_service, drive)
+        )
+    finally:
+        if live is not None:
+            live.close()
+    if mcap:
+        hil_report.write_mcap(out, truth_rest, poses, scene)
+    rest_error = hil_report.setpoint_error(out / "telemetry", truth_rest)
+    res = dataclasses.replace(
+        hil_report.result(track, start, heading_world, seconds, summary, rest_error),
+        **hil_report.holds(out / "telemetry"),
+    )
+    hil_report.save(res, out, start, f"HIL {transport}, {system_name}, {bundle}")
+    return res
+
+
+def _live_server(out: Path, port: int | None) -> Any:
+    """The live Foxglove server of ``--foxglove-port`` (None: off), its port in
+    ``out/foxglove.json``."""
+    if port is None:
+        return None
+    from onboard.foxglove_live import LiveServer
+
+    live = LiveServer(port, name="superball sim.hil")
+    (out / "foxglove.json").write_text(json.dumps({"host": "127.0.0.1", "port": live.port}))
+    return live
+
+
+def _recorder(
+    ep: Episode,
+    poses: dict[int, tuple[np.ndarray, int]],
+    live: Any,
+    scene: Truth,
+    wall0: float,
+) -> Callable[[RobotOnBus], None]:
+    """What every period keeps of the true state (``poses``), and sends to ``live`` at the
+    service's control rate."""
 
     def record(robot: RobotOnBus) -> None:
         t = ep.last.truth  # type: ignore[union-attr]
@@ -155,30 +182,19 @@ def run_hil(
                        "com_m": [round(float(x), 4) for x in t.com_m],
                        "bottom_face": int(t.bottom_face)}, now)  # fmt: skip
 
-    def drive(bus: Any) -> None:
-        robot = RobotOnBus(ep, bus, silent=silent or set(), motor_tau_s=motor_tau_s)
-        _drive(robot, seconds, track, truth_rest, on_period, realtime, record)
+    return record
 
-    try:
-        if transport == "tcp":
-            summary = _service_process_on_tcp(out, cfg_service, log_level, drive, service_cmd)
-        else:
-            summary = _service_thread_on_virtual(out, cfg_service, drive)
-    finally:
-        if live is not None:
-            live.close()
-    if mcap:
-        hil_report.write_mcap(out, truth_rest, poses, scene)
-    rest_error = hil_report.setpoint_error(out / "telemetry", truth_rest)
-    res = dataclasses.replace(
-        hil_report.result(track, start, heading_world, seconds, summary, rest_error),
-        **hil_report.holds(out / "telemetry"),
+
+def _robots_own(path: str | Path, ours: ServiceConfig) -> ServiceConfig:
+    """The robot's own service file with only the simulator's parts replaced: the clock and
+    the telemetry folder (the bus is the hub's, set where the service starts), no duration."""
+    own = load_config(path)
+    return dataclasses.replace(
+        own,
+        control=dataclasses.replace(own.control, clock=ours.control.clock),
+        telemetry=ours.telemetry,
+        duration_s=0.0,
     )
-    (out / "result.json").write_text(json.dumps(res.__dict__, indent=1) + "\n")
-    hil_report.plot_track(
-        res, start, out / "ground_track.png", f"HIL {transport}, {system_name}, {bundle}"
-    )
-    return res
 
 
 def _service_process_on_tcp(

@@ -126,6 +126,18 @@ def write_mcap(
     export_run(latest_run(out / "telemetry"), out / "run.mcap", truth)
 
 
+def empty_scene(heading_rad: float, rest_range_m: tuple[float, float]) -> Truth:
+    """The MCAP scene's constants, its per-tick arrays still empty (``write_mcap`` fills them)."""
+    return Truth(np.zeros(0), np.zeros((0, 12, 3)), np.zeros((0, 24)), heading_rad=heading_rad,
+                 rest_range_m=rest_range_m)  # fmt: skip
+
+
+def save(res: HilResult, out: Path, start: np.ndarray, title: str) -> None:
+    """``out/result.json`` and ``out/ground_track.png``."""
+    (out / "result.json").write_text(json.dumps(res.__dict__, indent=1) + "\n")
+    plot_track(res, start, out / "ground_track.png", title)
+
+
 def plot_track(res: HilResult, start: np.ndarray, path: Path, title: str) -> None:
     from onboard.plotting import pyplot
 
