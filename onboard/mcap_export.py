@@ -94,6 +94,41 @@ def _colour(v: float) -> Any:
     return Color(r=v, g=0.25, b=1.0 - v, a=1.0)
 
 
+def _heading_entity(stamp: Any, com: np.ndarray, h: float) -> Any:
+    """The commanded heading as a green arrow from the CoM, on the ground."""
+    from foxglove.messages import ArrowPrimitive, Color, Pose, Quaternion, SceneEntity, Vector3
+
+    arrow = ArrowPrimitive(
+        pose=Pose(
+            position=Vector3(x=float(com[0]), y=float(com[1]), z=0.05),
+            orientation=Quaternion(x=0.0, y=0.0, z=float(np.sin(h / 2)), w=float(np.cos(h / 2))),
+        ),
+        shaft_length=1.0, shaft_diameter=0.04, head_length=0.25, head_diameter=0.12,
+        color=Color(r=0.0, g=0.6, b=0.0, a=1.0),
+    )  # fmt: skip
+    return SceneEntity(timestamp=stamp, frame_id=FRAME_ID, id="heading", arrows=[arrow])
+
+
+def _waypoints_entity(stamp: Any, w: np.ndarray) -> Any:
+    """The task's waypoints ``[n, 2 or 3]`` as dark spheres."""
+    from foxglove.messages import Color, Pose, Quaternion, SceneEntity, SpherePrimitive, Vector3
+
+    spheres = [
+        SpherePrimitive(
+            pose=Pose(
+                position=Vector3(
+                    x=float(x[0]), y=float(x[1]), z=float(x[2]) if len(x) > 2 else 0.0
+                ),
+                orientation=Quaternion(w=1.0),
+            ),
+            size=Vector3(x=0.2, y=0.2, z=0.2),
+            color=Color(r=0.1, g=0.1, b=0.1, a=0.8),
+        )
+        for x in w
+    ]
+    return SceneEntity(timestamp=stamp, frame_id=FRAME_ID, id="waypoints", spheres=spheres)
+
+
 def scene_update(
     t_unix_s: float,
     node_pos_m: np.ndarray,
@@ -105,19 +140,14 @@ def scene_update(
     shortest .. red longest of the robot's range), the bottom face (orange Delta, blue Lambda),
     and the heading arrow and waypoints when there are any."""
     from foxglove.messages import (
-        ArrowPrimitive,
         Color,
         LinePrimitive,
         LinePrimitiveLineType,
         Point3,
-        Pose,
-        Quaternion,
         SceneEntity,
         SceneUpdate,
-        SpherePrimitive,
         Timestamp,
         TriangleListPrimitive,
-        Vector3,
     )
 
     topo = topology()
@@ -150,38 +180,10 @@ def scene_update(
         entity["bottom"] = SceneEntity(
             timestamp=stamp, frame_id=FRAME_ID, id="bottom_face", triangles=[tri]
         )
-    com = q.mean(axis=0)
     if truth.heading_rad is not None:
-        h = truth.heading_rad
-        arrow = ArrowPrimitive(
-            pose=Pose(
-                position=Vector3(x=float(com[0]), y=float(com[1]), z=0.05),
-                orientation=Quaternion(x=0.0, y=0.0, z=float(np.sin(h / 2)), w=float(np.cos(h / 2))),
-            ),
-            shaft_length=1.0, shaft_diameter=0.04, head_length=0.25, head_diameter=0.12,
-            color=Color(r=0.0, g=0.6, b=0.0, a=1.0),
-        )  # fmt: skip
-        entity["heading"] = SceneEntity(
-            timestamp=stamp, frame_id=FRAME_ID, id="heading", arrows=[arrow]
-        )
+        entity["heading"] = _heading_entity(stamp, q.mean(axis=0), truth.heading_rad)
     if truth.waypoints is not None and len(truth.waypoints):
-        w = np.asarray(truth.waypoints, dtype=float)
-        spheres = [
-            SpherePrimitive(
-                pose=Pose(
-                    position=Vector3(
-                        x=float(x[0]), y=float(x[1]), z=float(x[2]) if len(x) > 2 else 0.0
-                    ),
-                    orientation=Quaternion(w=1.0),
-                ),
-                size=Vector3(x=0.2, y=0.2, z=0.2),
-                color=Color(r=0.1, g=0.1, b=0.1, a=0.8),
-            )
-            for x in w
-        ]
-        entity["waypoints"] = SceneEntity(
-            timestamp=stamp, frame_id=FRAME_ID, id="waypoints", spheres=spheres
-        )
+        entity["waypoints"] = _waypoints_entity(stamp, np.asarray(truth.waypoints, dtype=float))
     return SceneUpdate(entities=list(entity.values()))
 
 
