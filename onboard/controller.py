@@ -160,6 +160,50 @@ class Controller:
 
     def _update(self, inp: TickInput, table: SensorTable) -> TickOutput:
         t0 = time.perf_counter()
+        faults, measured = self._checks(inp, table)
+        t1 = time.perf_counter()
+        ok = sensors_ok(faults)
+        if self.fusion is not None:
+            if ok:
+                self.fusion.track(table, self.period)
+            else:  # start again from the accelerometers when the data is healthy again
+                self.fusion.gravity.reset()
+        result = None
+        if inp.control and ok and self.policy is not None and self.fusion is not None:
+            result = self.policy.step(self.fusion.fuse(table, measured))
+            self.last_result = result
+            if result.fault:
+                faults.append(Fault(FaultKind.POLICY, detail=result.fault))
+            elif result.targets_m is not None:
+                self.targets_m = self.bounds.clip(result.targets_m)
+        t2 = time.perf_counter()
+        faults += inp.report_faults
+        hold = self.watchdog.update(faults)
+        if hold or measured is None or self.pid is None or self.calib is None:
+            self._enter_hold(measured, reset_policy=any(f.holds for f in faults))
+            velocity = np.zeros(N)
+            hold = True
+        else:
+            velocity = self._run(table, measured, self.pid, self.calib)
+        self.run_ticks = 0 if hold else self.run_ticks + 1
+        estop = inp.local_estop or self.foreign_latched
+        stopped = estop or bool(table.estop_sources) or table.reports(ESTOP_LATCHED)
+        state = STATE_ESTOP if stopped else STATE_HOLD if hold else STATE_RUN
+        t3 = time.perf_counter()
+        if inp.control:
+            s = self.sections
+            s.checks += t1 - t0
+            s.policy += t2 - t1
+            s.pid += t3 - t2
+            s.n += 1
+        return TickOutput(
+            velocity, hold, tuple(faults), state, estop, self.setpoint_m, self.targets_m,
+            measured, result,
+        )  # fmt: skip
+
+    def _checks(self, inp: TickInput, table: SensorTable) -> tuple[list[Fault], np.ndarray | None]:
+        """This tick's faults from the files, the sensors, the modules, the bus and the clock,
+        and the measured rest lengths (None without a calibration)."""
         if table.foreign_frames > self.foreign_seen:
             self.foreign_seen = table.foreign_frames
             self.foreign_latched = True
@@ -207,55 +251,24 @@ class Controller:
                     describe(self.calibration_changed, self.calib.source if self.calib else ""),
                 )
             )
-        t1 = time.perf_counter()
-        ok = sensors_ok(faults)
-        if self.fusion is not None:
-            if ok:
-                self.fusion.track(table, self.period)
-            else:  # start again from the accelerometers when the data is healthy again
-                self.fusion.gravity.reset()
-        result = None
-        if inp.control and ok and self.policy is not None and self.fusion is not None:
-            result = self.policy.step(self.fusion.fuse(table, measured))
-            self.last_result = result
-            if result.fault:
-                faults.append(Fault(FaultKind.POLICY, detail=result.fault))
-            elif result.targets_m is not None:
-                self.targets_m = self.bounds.clip(result.targets_m)
-        t2 = time.perf_counter()
-        faults += inp.report_faults
-        hold = self.watchdog.update(faults)
-        if hold or measured is None or self.pid is None or self.calib is None:
-            self._enter_hold(measured, reset_policy=any(f.holds for f in faults))
-            velocity = np.zeros(N)
-            hold = True
-        else:
-            if self.setpoint_m is None:
-                self.setpoint_m = self.bounds.clip(measured)
-            if self.targets_m is not None:
-                step = self.rate_m_s * self.period
-                self.setpoint_m = self.setpoint_m + np.clip(
-                    self.targets_m - self.setpoint_m, -step, step
-                )
-            self.setpoint_m = self.bounds.clip(self.setpoint_m)
-            theta_target = self.calib.spools.angle(self.setpoint_m)
-            velocity = self.pid.update(theta_target, table.encoder_rad, self.period)
-            velocity = self.bounds.guard(np.where(np.isfinite(velocity), velocity, 0.0), measured)
-        self.run_ticks = 0 if hold else self.run_ticks + 1
-        estop = inp.local_estop or self.foreign_latched
-        stopped = estop or bool(table.estop_sources) or table.reports(ESTOP_LATCHED)
-        state = STATE_ESTOP if stopped else STATE_HOLD if hold else STATE_RUN
-        t3 = time.perf_counter()
-        if inp.control:
-            s = self.sections
-            s.checks += t1 - t0
-            s.policy += t2 - t1
-            s.pid += t3 - t2
-            s.n += 1
-        return TickOutput(
-            velocity, hold, tuple(faults), state, estop, self.setpoint_m, self.targets_m,
-            measured, result,
-        )  # fmt: skip
+        return faults, measured
+
+    def _run(
+        self, table: SensorTable, measured: np.ndarray, pid: SpoolPid, calib: Calibration
+    ) -> np.ndarray:
+        """Running: the setpoint slews toward the targets at the rate limit, within the bounds,
+        and the spool PID drives the motors toward it (guarded by the bounds)."""
+        if self.setpoint_m is None:
+            self.setpoint_m = self.bounds.clip(measured)
+        if self.targets_m is not None:
+            step = self.rate_m_s * self.period
+            self.setpoint_m = self.setpoint_m + np.clip(
+                self.targets_m - self.setpoint_m, -step, step
+            )
+        self.setpoint_m = self.bounds.clip(self.setpoint_m)
+        theta_target = calib.spools.angle(self.setpoint_m)
+        velocity = pid.update(theta_target, table.encoder_rad, self.period)
+        return self.bounds.guard(np.where(np.isfinite(velocity), velocity, 0.0), measured)
 
     def _check_reference(
         self, table: SensorTable, measured: np.ndarray, faults: list[Fault]
