@@ -32,6 +32,7 @@ lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m mypy onboard sim toolchain calibration scripts
 	$(VENV)/bin/lint-imports
+	$(PY) scripts/check_structure.py
 
 ## make demo: the onboard service (its own process) drives the simulated robot over the
 ## simulated CAN bus (TCP loopback hub), 60 s simulated, the shipped GPS-SyNC bundle, constant heading.

@@ -1,5 +1,6 @@
-"""scripts/check_structure.py finds import loops, long modules and long functions (on a tree of
-its own here; on the product it is a report until the tree meets it)."""
+"""scripts/check_structure.py finds import loops, long modules, long functions and product
+imports of the research diagnostics (on trees of its own here), and the product has none
+(``make lint`` runs it too)."""
 
 import importlib.util
 import sys
@@ -64,3 +65,8 @@ def test_the_product_does_not_import_the_research_diagnostics(tmp_path):
     # the shim of the old command may; the research package may import the product
     assert r.research_imports == [("toolchain.cli", "toolchain.research.probe")]
     assert not r.ok
+
+
+def test_the_product_tree_meets_the_structure_check():
+    r = cs.check(ROOT)
+    assert r.ok, (r.loops, r.long_modules, r.long_functions, r.research_imports)
