@@ -9,10 +9,11 @@ a residual sequence ``r`` ``[horizon, 24]`` (units of b, physical cable order) a
 controller's targets, ``target_t = base(x_t) + r_t``, the base run closed-loop in the planning
 world: ``iterations`` rounds of ``samples`` sequences ``r + eps`` (``eps`` smooth Gaussian noise
 of ``std_b``, as the rollouts' exploration noise), each scored by the Eq. 15 cost per step toward
-the waypoint's direction of the moment, the mean moved to their weighted average under the KL
-trust region of the simulator C-step (``toolchain.gps.sampling.kl_weights``), the cheapest run
-kept. The trial then runs the plan's first ``replan`` residuals; the plan is shifted and its
-tail filled with zeros (the base alone).
+the waypoint's direction of the moment; the cheapest run is kept, and with more than one round
+the next round samples around their weighted average under the KL trust region of the
+simulator C-step (``toolchain.gps.sampling.kl_weights``), which is run too. The trial then
+runs the plan's first ``replan`` residuals; the plan is shifted and its tail filled with zeros
+(the base alone), the warm start of the next replan.
 
 The planning world restores without a fresh collision detector (``fresh_contacts=False``): a
 fresh one on the Rough mesh costs 42 ms and 18 MB that the process never frees
@@ -152,7 +153,7 @@ class Planner:
             w = kl_weights(costs, cfg.kl)
             if w.any():
                 mean = np.einsum("k,kti->ti", w, seqs)
-                if cfg.iterations > 1:  # the last round's mean is the next plan's start only
+                if cfg.iterations > 1:  # (one round: the plan is the cheapest sequence)
                     c = self._run(state, goal, mean)
                     if c.mean() < best_cost:
                         best, best_cost, best_steps = mean, float(c.mean()), c
