@@ -16,7 +16,7 @@ def _eval(tmp_path, name, *more):
     rc = main(
         [
             "eval", "--bundle", str(shipped.bundle("gps-sync-flat-normal")), "--trials", "2",
-            "--seconds", "5", "--workers", "1", "--no-progress", "--out", str(out), *more,
+            "--seconds", "4", "--workers", "1", "--no-progress", "--out", str(out), *more,
         ]
     )  # fmt: skip
     assert rc == 0
@@ -28,14 +28,14 @@ def test_the_planner_moves_faster_toward_the_waypoint_than_its_base(tmp_path):
     same bundle moves faster along it on the same trials, and the planning world predicts the
     cost the trial then gets (Flat: a close model)."""
     base = _eval(tmp_path, "base")
-    plan = _eval(tmp_path, "plan", "--planner", "8", "--planner-horizon", "5")
-    assert plan["controller"].startswith("planner 1x8 h5/1 around ")
+    plan = _eval(tmp_path, "plan", "--planner", "4", "--planner-horizon", "4")
+    assert plan["controller"].startswith("planner 1x4 h4/1 around ")
     fwd = [sum(t["forward_cm_s"] for t in d["per_trial"]) for d in (base, plan)]
     assert fwd[1] > fwd[0] + 1.0
     for t in plan["per_trial"]:
         s = t["controller_stats"]
-        assert s["replans"] == 50 and s["runs"] == 50 * PlannerConfig(samples=8).runs_per_replan
-        assert s["steps"] == 5 * s["runs"] and s["diverged"] == 0
+        assert s["replans"] == 40 and s["runs"] == 40 * PlannerConfig(samples=4).runs_per_replan
+        assert s["steps"] == 4 * s["runs"] and s["diverged"] == 0
         assert s["realised_cost"] == pytest.approx(s["predicted_cost"], rel=0.02)
     assert "controller_stats" not in base["per_trial"][0]  # only the planner reports them
 
@@ -43,7 +43,7 @@ def test_the_planner_moves_faster_toward_the_waypoint_than_its_base(tmp_path):
 def test_replanning_every_few_steps_plans_less_often(tmp_path):
     d = _eval(tmp_path, "r", "--planner", "2", "--planner-horizon", "4", "--planner-replan", "2")
     s = d["per_trial"][0]["controller_stats"]
-    assert s["replans"] == 25 and s["runs"] == 25 * 3 and np.isfinite(s["predicted_cost"])
+    assert s["replans"] == 20 and s["runs"] == 20 * 3 and np.isfinite(s["predicted_cost"])
 
 
 def test_the_budget_is_checked(tmp_path, capsys):
