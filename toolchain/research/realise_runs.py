@@ -19,26 +19,23 @@ from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import act, action_to_rest_lengths
 from onboard.robot.remap import Remap
 from sim.errors import SimulationDiverged
-from toolchain.controllers import ReducedController, frame
+from toolchain.controllers import frame
+from toolchain.gps import sim_cstep
 from toolchain.gps.cstep import (
     CStepConfig,
     step_cost,
 )
 from toolchain.gps.reduce import reduced_state
-from toolchain.gps.sim_cstep import Snapshotting
 from toolchain.pool import default_workers, run_parallel
-from toolchain.rollout import Rollout, collect
+from toolchain.rollout import NOISE_AMPLITUDE_B, Rollout
 
 CONTROLLERS = ("replay", "improved", "improved-mean", "policy", "fitted")
 
 
 def collect_with_states(ep: Any, blob: bytes, seed: int, steps: int) -> tuple[Rollout, np.ndarray]:
-    """A training rollout of the policy ONNX ``blob`` and the state before each step."""
-    from onboard.bundle import onnx_policy
-
-    ctrl = Snapshotting(ReducedController(onnx_policy(blob), ep.cfg.robot.b), ep.physics)
-    r = collect(ep, ctrl, seed, steps)
-    return r, np.array(ctrl.states[: r.steps])
+    """A training rollout of the policy ONNX ``blob`` (its exploration noise included) and the
+    state before each step: the simulator C-step's (``sim_cstep.collect_with_states``)."""
+    return sim_cstep.collect_with_states(ep, ("onnx", blob), seed, steps, NOISE_AMPLITUDE_B)
 
 
 @dataclass(frozen=True, eq=False)
