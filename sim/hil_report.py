@@ -16,6 +16,7 @@ import numpy as np
 from onboard.mcap_export import Truth
 from onboard.telemetry import latest_run
 from sim.robot_bus import PERIOD_S
+from sim.waypoints import along_and_drift
 
 
 @dataclass(frozen=True)
@@ -51,14 +52,7 @@ def result(
     rest_rms_error_m: float,
 ) -> HilResult:
     """Distance along the commanded heading, speed and drift from the ground track."""
-    disp = np.array(track[-1]) - start
-    h = np.array([math.cos(heading_world), math.sin(heading_world)])
-    along = float(disp @ h)
-    drift = (
-        math.degrees(math.atan2(float(disp[0] * -h[1] + disp[1] * h[0]), along))
-        if np.hypot(*disp) > 1e-6
-        else 0.0
-    )
+    along, drift = along_and_drift(np.array(track[-1]) - start, heading_world)
     return HilResult(
         along,
         100 * along / seconds,

@@ -26,6 +26,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def along_and_drift(disp: np.ndarray, heading_rad: float) -> tuple[float, float]:
+    """The constant-heading task's score (Sec. 8.2): the displacement ``disp`` ``[2]`` along the
+    heading, m, and its angle from it (the drift), degrees (evaluation and ``sim.hil``)."""
+    h = np.array([np.cos(heading_rad), np.sin(heading_rad)])
+    along = float(disp @ h)
+    if np.hypot(*disp) <= 1e-6:
+        return along, 0.0
+    return along, float(np.degrees(np.arctan2(disp[0] * -h[1] + disp[1] * h[0], along)))
+
+
 @dataclass(frozen=True)
 class WaypointConfig:
     spacing_b: float = 0.5

@@ -22,6 +22,7 @@ import numpy as np
 from onboard.robot.topology import LAMBDA, topology
 from sim.episode import Episode
 from sim.errors import SimulationDiverged
+from sim.waypoints import along_and_drift
 from toolchain import seeds
 from toolchain.controllers import Controller
 
@@ -88,15 +89,6 @@ def lambda_lambda_visits(
         if i + 2 < len(faces) and faces[i + 2] == faces[i] and visit[i + 1] < FLICKER_STEPS
     )
     return len(is_ll), dwell, flicker
-
-
-def along_and_drift(disp: np.ndarray, heading_rad: float) -> tuple[float, float]:
-    """The displacement ``disp`` ``[2]`` along the heading, m, and its angle from it, degrees."""
-    h = np.array([np.cos(heading_rad), np.sin(heading_rad)])
-    along = float(disp @ h)
-    if np.hypot(*disp) <= 1e-6:
-        return along, 0.0
-    return along, float(np.degrees(np.arctan2(disp[0] * -h[1] + disp[1] * h[0], along)))
 
 
 def run_trial(
