@@ -57,7 +57,10 @@ class PlannerConfig:
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"planner {name} must be at least 1")
         if self.replan > self.horizon:
-            raise ValueError("planner replan must not exceed its horizon")
+            raise ValueError(
+                f"planner replan ({self.replan} steps) must not exceed its horizon "
+                f"({self.horizon} steps)"
+            )
 
     @property
     def runs_per_replan(self) -> int:
@@ -228,15 +231,13 @@ def wrap(a: Any, spec: tuple[str, object]) -> tuple[str, object]:
     """``spec`` inside the planner when ``--planner`` is given (``ValueError``: a bad budget)."""
     if getattr(a, "planner", None) is None:
         return spec
-    if a.planner_replan > a.planner_horizon:
-        raise ValueError(
-            f"--planner-replan {a.planner_replan} must not exceed --planner-horizon "
-            f"{a.planner_horizon}"
-        )
-    cfg = PlannerConfig(
-        samples=a.planner, horizon=a.planner_horizon, replan=a.planner_replan,
-        iterations=a.planner_iterations,
-    )  # fmt: skip
+    try:
+        cfg = PlannerConfig(
+            samples=a.planner, horizon=a.planner_horizon, replan=a.planner_replan,
+            iterations=a.planner_iterations,
+        )  # fmt: skip
+    except ValueError as err:  # PlannerConfig's own checks, said against the options
+        raise ValueError(f"--planner: {err}") from err
     if spec[0] == "onboard-bundle":
         raise ValueError("--planner runs on the simulator's state, not with --onboard-sensing")
     return ("planner", (cfg.as_dict(), spec))
