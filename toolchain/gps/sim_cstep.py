@@ -132,6 +132,11 @@ def sequence_cost(ep: Any, job: SimJob, frames: list[Any], actions: np.ndarray) 
     return total / len(actions)
 
 
+# ``cstep.Labels``' fields but ``point``, in the order label_run records them, each one's shape
+LABEL_FIELDS = {"node_pos": (12, 3), "node_vel": (12, 3), "rest": (24,), "bar_omega": (6, 3),
+                "goal": (2,), "target_m": (24,)}  # fmt: skip
+
+
 def label_run(
     ep: Any, job: SimJob, frames: list[Any], actions: np.ndarray
 ) -> dict[str, np.ndarray]:
@@ -153,12 +158,7 @@ def label_run(
         for k, x in zip(LABEL_FIELDS, got, strict=True):
             keep[k].append(np.array(x, dtype=np.float64))
     n = len(keep["node_pos"])
-    shapes = {"node_pos": (12, 3), "node_vel": (12, 3), "rest": (24,), "bar_omega": (6, 3),
-              "goal": (2,), "target_m": (24,)}  # fmt: skip
-    return {k: np.array(keep[k]).reshape(n, *shapes[k]) for k in LABEL_FIELDS}
-
-
-LABEL_FIELDS = ("node_pos", "node_vel", "rest", "bar_omega", "goal", "target_m")
+    return {k: np.array(keep[k]).reshape(n, *shape) for k, shape in LABEL_FIELDS.items()}
 
 
 def optimise(ep: Any, job: SimJob) -> SimResult:
