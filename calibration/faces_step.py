@@ -5,6 +5,7 @@ mounting (``calibration.faces``) and written as a new bundle (``onboard.bundle_w
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Any
@@ -86,7 +87,7 @@ def retrain_bundle(
     and a new bundle with it in ``out_dir``. Returns (problems, classifier report); nothing is
     written when there are problems."""
     from calibration import faces as fc
-    from onboard.bundle import load_bundle, run_onnx, run_onnx_each
+    from onboard.bundle import load_bundle, run_onnx, run_onnx_each, sha256_file
     from onboard.errors import BundleError
 
     try:
@@ -99,7 +100,6 @@ def retrain_bundle(
         return [f"{len(recorded)} faces recorded; at least 3 are needed"], {}
     try:
         base = load_bundle(base_dir)
-        files = base.manifest["files"]
         blob = (base.path / base.info.classifier_file).read_bytes()
         bx, by, k = knn_rows(blob)
         fit = fc.fit_mounts(bx, by, recorded)
@@ -121,7 +121,7 @@ def retrain_bundle(
         "source": "calibration wizard (python -m calibration, step 6)",
         "robot": robot,
         "base_bundle": str(base_dir),
-        "base_classifier_sha256": files["classifier"]["sha256"],
+        "base_classifier_sha256": sha256_file(base.path / base.info.classifier_file),
         "faces_recorded": fit.faces,
         "samples_recorded": int(len(rec_y)),
         "k": k,
@@ -147,16 +147,13 @@ def retrain_bundle(
         out_dir,
         (base.path / base.info.policy_file).read_bytes(),
         new_blob,
-        bar_length_m=base.bar_length_m,
-        controller=base.info.controller,
-        system=base.info.system,
-        terrain=base.info.terrain,
+        dataclasses.replace(
+            base.info, policy_file="policy.onnx", classifier_file="classifier.onnx"
+        ),
         evaluation=base.manifest.get("evaluation", {}),
         classifier_report=report,
         command=f"python -m calibration --bundle {base_dir} --bundle-out {out_dir}",
-        selection=base.manifest.get("selection"),  # the policy's rules go with it
-        stall=base.manifest.get("stall"),
-    )
+    )  # the policy's selection and stall rules go with it (base.info)
     load_bundle(out_dir)  # the service must accept what we wrote
     return [], report
 

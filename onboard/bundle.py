@@ -76,18 +76,45 @@ def sha256_file(path: Path) -> str:
 
 @dataclass(frozen=True)
 class Manifest:
-    """The typed view of a verified ``manifest.json`` (``docs/bundle.md``); the whole document,
-    with its free-form reports, stays in ``Bundle.manifest``."""
+    """The typed view of a ``manifest.json`` (``docs/bundle.md``): ``parse`` reads and checks a
+    document, ``to_json`` writes one (``onboard.bundle_writer.write_bundle``); the whole
+    document, with its free-form reports, stays in ``Bundle.manifest``."""
 
     bar_length_m: float
-    rest_bounds_b: tuple[float, float]
-    controller: str
-    system: str
-    terrain: str
-    selection: SelectionRule
-    stall: StallRule | None
-    policy_file: str
-    classifier_file: str
+    rest_bounds_b: tuple[float, float] = (REST_MIN_B, REST_MAX_B)
+    controller: str = ""
+    system: str = ""  # what it was trained on ("training")
+    terrain: str = ""
+    selection: SelectionRule = field(default_factory=SelectionRule)  # (absent: Eq. 10)
+    stall: StallRule | None = None  # (absent: none, the paper's controller)
+    policy_file: str = "policy.onnx"
+    classifier_file: str = "classifier.onnx"
+
+    def to_json(self, sha256: dict[str, str], **reports: Any) -> dict[str, Any]:
+        """The manifest document: the format's versions, this view, the free-form ``reports``
+        (``evaluation``, ``classifier_report``, ``created``, ``command``, ``provenance``) and
+        the files with their ``sha256`` by role (``policy``, ``classifier``). ``parse`` of it
+        gives this view back."""
+        doc: dict[str, Any] = {
+            "format": BUNDLE_FORMAT,
+            "format_version": BUNDLE_FORMAT_VERSION,
+            "layout_version": LAYOUT_VERSION,
+            "features_version": FEATURES_VERSION,
+            "bar_length_m": self.bar_length_m,
+            "rest_bounds_b": list(self.rest_bounds_b),
+            "controller": self.controller,
+            "training": {"system": self.system, "terrain": self.terrain},
+        }
+        if self.selection != SelectionRule():
+            doc["selection"] = self.selection.as_dict()
+        if self.stall is not None:
+            doc["stall"] = self.stall.as_dict()
+        doc |= reports
+        doc["files"] = {
+            "policy": {"name": self.policy_file, "sha256": sha256["policy"]},
+            "classifier": {"name": self.classifier_file, "sha256": sha256["classifier"]},
+        }
+        return doc
 
     @classmethod
     def parse(cls, manifest: Any, root: Path, bar_length_m: float | None = None) -> Manifest:

@@ -23,9 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from onboard.bundle import BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, MANIFEST, sha256_file
-from onboard.constants import REST_MAX_B, REST_MIN_B
-from onboard.features import FEATURES_VERSION, N_FEATURES
+from onboard.bundle import MANIFEST, Manifest, sha256_file
+from onboard.features import N_FEATURES
 from onboard.provenance import provenance
 from onboard.robot.layout import LAYOUT_VERSION, OBS_DIM
 
@@ -230,20 +229,17 @@ def write_bundle(
     out: Path,
     policy_onnx: bytes,
     classifier_onnx: bytes,
+    manifest: Manifest,
     *,
-    bar_length_m: float,
-    controller: str,
-    system: str,
-    terrain: str,
     evaluation: dict[str, Any] | None = None,
     classifier_report: dict[str, Any] | None = None,
     command: str = "",
-    selection: dict[str, float] | None = None,
-    stall: dict[str, float] | None = None,
 ) -> Path:
-    """Write a bundle directory (replacing ``out`` atomically) and return its path. A policy
-    that does not read the service's observation (layout ``LAYOUT_VERSION``, ``[n, 45]``: a
-    layout 2 policy is for the simulator only, ``docs/layout.md``) is refused first."""
+    """Write a bundle directory (replacing ``out`` atomically) and return its path: the two
+    models under ``manifest``'s file names and the manifest document (``Manifest.to_json``)
+    with these reports, the time and the provenance. A policy that does not read the
+    service's observation (layout ``LAYOUT_VERSION``, ``[n, 45]``: a layout 2 policy is for
+    the simulator only, ``docs/layout.md``) is refused first."""
     from onboard.bundle import policy_layout
 
     layout = policy_layout(policy_onnx)
@@ -258,33 +254,18 @@ def write_bundle(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    (tmp / "policy.onnx").write_bytes(policy_onnx)
-    (tmp / "classifier.onnx").write_bytes(classifier_onnx)
-    manifest = {
-        "format": BUNDLE_FORMAT,
-        "format_version": BUNDLE_FORMAT_VERSION,
-        "layout_version": LAYOUT_VERSION,
-        "features_version": FEATURES_VERSION,
-        "bar_length_m": bar_length_m,
-        "rest_bounds_b": [REST_MIN_B, REST_MAX_B],
-        "controller": controller,
-        "training": {"system": system, "terrain": terrain},
-        **({"selection": selection} if selection else {}),
-        **({"stall": stall} if stall else {}),
-        "evaluation": evaluation or {},
-        "classifier_report": classifier_report or {},
-        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "command": command,
-        "provenance": provenance(),
-        "files": {
-            "policy": {"name": "policy.onnx", "sha256": sha256_file(tmp / "policy.onnx")},
-            "classifier": {
-                "name": "classifier.onnx",
-                "sha256": sha256_file(tmp / "classifier.onnx"),
-            },
-        },
-    }
-    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+    files = {"policy": manifest.policy_file, "classifier": manifest.classifier_file}
+    (tmp / files["policy"]).write_bytes(policy_onnx)
+    (tmp / files["classifier"]).write_bytes(classifier_onnx)
+    doc = manifest.to_json(
+        {role: sha256_file(tmp / name) for role, name in files.items()},
+        evaluation=evaluation or {},
+        classifier_report=classifier_report or {},
+        created=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        command=command,
+        provenance=provenance(),
+    )
+    (tmp / MANIFEST).write_text(json.dumps(doc, indent=1) + "\n")
     if out.exists():
         shutil.rmtree(out)
     tmp.rename(out)

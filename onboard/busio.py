@@ -55,6 +55,9 @@ class RateLimitedLog:
 
 
 class BusIO:
+    """The bus into the ``SensorTable``: on the robot the table's one writer (frames, foreign
+    senders, e-stop latches and their release); the service and the controller read it."""
+
     def __init__(
         self,
         cfg: BusConfig,
@@ -83,6 +86,10 @@ class BusIO:
         self.last_error = ""
         self._next_open = 0.0
         self.nonce: int | None = None  # the run nonce of the frames the service sends
+
+    def release_estops(self) -> None:
+        """The operator's release, once the controller allows it (``Service.tick``)."""
+        self.table.release_estops()
 
     def ensure_open(self) -> bool:
         if self.bus is not None:

@@ -102,6 +102,18 @@ class SensorTable:
         if len(self.foreign_ids) < 64:
             self.foreign_ids.add(arbitration_id)
 
+    def release_estops(self) -> None:
+        """The operator's release (``Service``, once the controller allows it): clear the
+        latches."""
+        self.estops.clear()
+
+    def take_readings(self, encoder_rad: np.ndarray, accel: np.ndarray, gyro: np.ndarray) -> None:
+        """All modules' readings at once, already decoded (the simulator's sensors in
+        ``toolchain.onboard_eval``; the robot's come frame by frame through ``update``)."""
+        self.encoder_rad[:] = encoder_rad
+        self.accel[:] = accel
+        self.gyro[:] = gyro
+
     def estop_frame(self, data: bytes, nonce: int | None) -> EstopEvent:
         """An ESTOP frame's payload, taken as the modules take it (``EstopLatches``) under the
         service's run ``nonce``."""

@@ -212,7 +212,7 @@ class Service:
                 log.error("e-stop: operator release refused: %s", refusal)
                 release = False
             else:
-                self.table.estops.clear()
+                self.io.release_estops()
                 self._release_announce = True
         report = []
         why = self.telemetry.fault()

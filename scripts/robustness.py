@@ -5,8 +5,8 @@ with each reality-gap perturbation (sim/perturb.py) alone at each scale, plus an
         --bundle models/gps-sync-flat-normal --trials 16 --seconds 60
 
 Every trial is the one ``toolchain eval --bundle DIR --onboard-sensing --perturb NAME=SCALE``
-runs (the same functions: ``toolchain.cli``'s controller spec and trial, ``toolchain.pool``), so a
-row can be checked with that command. ``--truth`` runs the bundles on the simulator's true state
+runs (the same controller spec, ``toolchain.onboard_eval.OnboardSensing``, trial and
+``toolchain.pool``), so a row can be checked with that command. ``--truth`` runs the bundles on the simulator's true state
 instead. Writes ``table.md`` (rows: perturbation x scale; columns: per bundle, waypoint hits and
 forward speed) and ``results.json`` (the command line, the nominal sizes, every row's summaries
 and per-trial numbers) to ``--out``, rewritten after every row, so an interrupted run keeps the
@@ -20,11 +20,14 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from onboard import cli
 from onboard.provenance import provenance
 from toolchain.store import RESULTS
+
+if TYPE_CHECKING:
+    from toolchain.controllers import ControllerSpec
 
 DEFAULT_OUT = RESULTS / "robustness"
 
@@ -87,15 +90,12 @@ def _scales(text: str) -> tuple[float, ...]:
     return out
 
 
-def controller_spec(bundle: Path, truth: bool, debounce: int) -> tuple[str, object]:
-    """The spec ``toolchain eval`` builds for this bundle (its own parser and function)."""
-    from toolchain.cli import HANDLERS, _controller_spec
-    from toolchain.cli_args import build_parser
+def controller_spec(bundle: Path, truth: bool, debounce: int) -> ControllerSpec:
+    """The controller ``toolchain eval --bundle B [--onboard-sensing --debounce N]`` runs."""
+    from toolchain.controllers import BundlePolicy
+    from toolchain.onboard_eval import OnboardSensing
 
-    argv = ["eval", "--bundle", str(bundle), "--debounce", str(debounce), "--out", "unused"]
-    return _controller_spec(
-        build_parser(HANDLERS).parse_args(argv + ([] if truth else ["--onboard-sensing"]))
-    )
+    return BundlePolicy(str(bundle)) if truth else OnboardSensing(str(bundle), debounce)
 
 
 def rows(names: tuple[str, ...], scales: tuple[float, ...]) -> list[tuple[str, float]]:

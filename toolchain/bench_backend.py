@@ -27,6 +27,7 @@ from onboard import cli
 from sim.worldspec import WorldSpec
 from toolchain import backend
 from toolchain.backend import BackendConfig
+from toolchain.controllers import QuickStepShape
 from toolchain.pool import run_parallel
 from toolchain.seeds import TRAINING
 from toolchain.store import quickstep_file
@@ -38,7 +39,7 @@ def _batch(workers: int, rollouts: int, steps: int) -> float:
     from toolchain.gps.train import _collect
 
     u = np.asarray(json.loads(quickstep_file("normal").read_text())["u_bar_b"])
-    spec = ("quickstep", u)
+    spec = QuickStepShape(u)
     seeds = [TRAINING + i for i in range(rollouts)]
     t0 = time.perf_counter()
     out = list(run_parallel(WorldSpec(), _collect, [(spec, s, steps) for s in seeds], workers))

@@ -15,7 +15,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -23,6 +23,9 @@ from onboard import cli
 from onboard.constants import BAR_LENGTH_M
 from toolchain.cli_args import build_parser
 from toolchain.runs import run_policy
+
+if TYPE_CHECKING:  # the controllers import the simulator: not for --help
+    from toolchain.controllers import ControllerSpec
 
 log = logging.getLogger("toolchain")
 
@@ -138,7 +141,8 @@ def _cmd_steer(a: argparse.Namespace) -> int:
     return 0
 
 
-def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
+def controller_spec(a: argparse.Namespace) -> ControllerSpec:
+    """The controller ``toolchain eval``'s options name (``cli.UsageError``: they do not)."""
     from toolchain import planner
 
     try:
@@ -147,45 +151,50 @@ def _controller_spec(a: argparse.Namespace) -> tuple[str, object]:
         raise cli.UsageError(str(err)) from err
 
 
-def _stalled_spec(a: argparse.Namespace) -> tuple[str, object]:
+def _stalled_spec(a: argparse.Namespace) -> ControllerSpec:
+    from toolchain.controllers import SimulatorSpec, WithStall
+
     spec = _base_spec(a)
     rule = getattr(a, "stall_kick", None)
     if rule is None:
         return spec
-    if spec[0] == "onboard-bundle":
+    if not isinstance(spec, SimulatorSpec):
         raise cli.UsageError(
             "--stall-kick runs on the simulator's state; with --onboard-sensing the service "
             "runs the bundle's own rule (toolchain bundle --stall-kick)"
         )
-    return ("stall", (rule.as_dict(), spec))
+    return WithStall(rule, spec)
 
 
-def _base_spec(a: argparse.Namespace) -> tuple[str, object]:
+def _base_spec(a: argparse.Namespace) -> ControllerSpec:
+    from toolchain.controllers import BundlePolicy, OnnxPolicy, QuickStepFile
+    from toolchain.onboard_eval import OnboardSensing
+
     if getattr(a, "oracle", None) and not getattr(a, "onboard_sensing", False):
         raise cli.UsageError("--oracle needs --onboard-sensing")
     if getattr(a, "onboard_sensing", False):
         if not a.bundle:
             raise cli.UsageError("--onboard-sensing needs --bundle (the service runs bundles)")
-        return ("onboard-bundle", (str(a.bundle), a.debounce, tuple(a.oracle or ())))
+        return OnboardSensing(str(a.bundle), a.debounce, tuple(a.oracle or ()))
     if a.bundle:
-        return ("bundle", str(a.bundle))
+        return BundlePolicy(str(a.bundle))
     if a.quickstep:
-        return ("quickstep-json", str(a.quickstep))
+        return QuickStepFile(str(a.quickstep))
     if getattr(a, "policy", None):
         for path in a.policy:
             if not path.is_file():
                 raise cli.UsageError(f"no policy file {path}")
         if len(a.policy) == 1:
-            return ("onnx", a.policy[0].read_bytes())
+            return OnnxPolicy(a.policy[0].read_bytes())
         from toolchain.export import ensemble_policies
 
         try:
-            return ("onnx", ensemble_policies([p.read_bytes() for p in a.policy]))
+            return OnnxPolicy(ensemble_policies([p.read_bytes() for p in a.policy]))
         except ValueError as err:
             raise cli.UsageError(f"--policy: {err}") from err
     if a.run:
         policy, cfg = run_policy(a.run, a.iteration, a.average, a.ensemble)
-        return ("onnx" if cfg.get("symmetry", True) else "onnx-nosym", policy)
+        return OnnxPolicy(policy, symmetry=cfg.get("symmetry", True))
     raise cli.UsageError("give --bundle DIR, --quickstep JSON, --run DIR or --policy ONNX")
 
 
@@ -198,7 +207,7 @@ def _cmd_eval(a: argparse.Namespace) -> int:
 
     if a.rough_field is not None and a.terrain != "rough":
         raise cli.UsageError("--rough-field needs --terrain rough")
-    spec = _controller_spec(a)
+    spec = controller_spec(a)
     try:
         perturb = Perturbation.from_pairs(a.perturb)
     except ValueError as err:
@@ -262,7 +271,9 @@ def _cmd_knn(a: argparse.Namespace) -> int:
     from toolchain import knn
 
     if a.bundle:  # the classifier for this bundle, trained on its own policy's rollouts
-        source = knn.Source(controller=("bundle", str(a.bundle)))
+        from toolchain.controllers import BundlePolicy
+
+        source = knn.Source(controller=BundlePolicy(str(a.bundle)))
     else:
         q = json.loads(a.quickstep.read_text())
         source = knn.Source(u_bar=np.asarray(q["u_bar_b"]), selection=q.get("selection"))
@@ -314,7 +325,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
 
 
 def _cmd_bundle(a: argparse.Namespace) -> int:
-    from onboard.bundle import load_bundle, run_onnx
+    from onboard.bundle import Manifest, load_bundle, run_onnx
     from onboard.bundle_writer import write_bundle
     from onboard.robot.selection import SelectionRule
     from toolchain.export import quickstep_onnx
@@ -352,22 +363,25 @@ def _cmd_bundle(a: argparse.Namespace) -> int:
         else {}
     )
     try:
+        manifest = Manifest(
+            BAR_LENGTH_M,
+            controller=controller,
+            system=system,
+            terrain=terrain,
+            selection=SelectionRule.from_dict(selection),
+            stall=a.stall_kick,
+        )
         out = write_bundle(
             a.out,
             policy,
             a.classifier.read_bytes(),
-            bar_length_m=BAR_LENGTH_M,
-            controller=controller,
-            system=system,
-            terrain=terrain,
+            manifest,
             evaluation=evaluation,
             classifier_report={
                 k: classifier_report.get(k)
                 for k in ("accuracy", "samples", "k", "onnx_equals_sklearn")
             },
             command=_command_line(),
-            selection=selection,
-            stall=a.stall_kick.as_dict() if a.stall_kick is not None else None,
         )
     except ValueError as err:  # a policy the service cannot run
         raise cli.UsageError(f"bundle: {err}") from err

@@ -7,6 +7,7 @@ function, a reduced action, and H_j^-1 back to the 24 physical cables.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache
@@ -21,7 +22,7 @@ from onboard.robot.selection import SelectionRule, Selector
 from onboard.robot.stall import StallKick, StallRule
 from onboard.robot.symmetry import symmetry_group
 from onboard.robot.topology import topology
-from sim.episode import GroundTruth, Step
+from sim.episode import Episode, GroundTruth, Step
 
 # y [45] (layouts 2 and 3: [47], [57]) -> u [24] (units of b)
 ReducedPolicy = Callable[[np.ndarray], np.ndarray]
@@ -196,40 +197,114 @@ def load_quickstep(path: str, bar_length_m: float) -> ReducedController:
     )
 
 
-def from_spec(spec: tuple[str, object], bar_length_m: float) -> ReducedController:
-    """Build a controller from a picklable spec (for worker processes).
+class ControllerSpec(ABC):
+    """What crosses into a worker process to build a controller there (picklable, frozen).
+    One per kind of controller, beside its class; ``build`` makes it in the worker's episode.
+    ``as_tuple`` is the ``(kind, payload)`` form whose bytes a result's ``controller``
+    fingerprint hashes (``toolchain.fingerprint``, ``docs/results.md``): it keeps the shape the
+    committed results were fingerprinted with."""
 
-    ``("quickstep", u_bar)`` (Eq. 10 selection), ``("quickstep-vN", u_bar)`` (the same, recording
-    layout N's observation), ``("quickstep-json", path)`` (with the file's selection rule),
-    ``("onnx", bytes)``, ``("onnx-nosym", bytes)`` (the observation layout from the model's input
-    size) or ``("bundle", path)`` (with the manifest's selection and stall rules).
-    """
-    kind, payload = spec
-    if kind == "quickstep" or kind.startswith("quickstep-v"):
-        layout = int(kind.removeprefix("quickstep-v")) if kind != "quickstep" else 1
-        return quickstep(np.asarray(payload), bar_length_m, layout=layout)
-    if kind == "quickstep-json":
-        return load_quickstep(str(payload), bar_length_m)
-    if kind in ("onnx", "onnx-nosym"):  # policy ONNX bytes (training workers)
+    @abstractmethod
+    def build(self, ep: Episode) -> Controller:
+        """The controller, in the episode ``ep`` (its robot's bar length and bounds)."""
+
+    @abstractmethod
+    def as_tuple(self) -> tuple[str, object]:
+        """``(kind, payload)``, the fingerprinted form."""
+
+
+class SimulatorSpec(ControllerSpec):
+    """A controller that decides on the simulator's state: a ``ReducedController``, which a
+    stall rule (``WithStall``) or the planner (``toolchain.planner.PlannerSpec``) can wrap."""
+
+    def build(self, ep: Episode) -> ReducedController:
+        return self.reduced(ep.cfg.robot.b)
+
+    @abstractmethod
+    def reduced(self, bar_length_m: float) -> ReducedController:
+        """The controller for a robot of bar length ``bar_length_m``."""
+
+
+@dataclass(frozen=True, eq=False)
+class QuickStepShape(SimulatorSpec):
+    """QuickStep's shape ``u_bar`` ``[24]`` with Eq. 10 frames, recording observation layout
+    ``layout`` (a training run's first rollouts)."""
+
+    u_bar: np.ndarray
+    layout: int = 1
+
+    def reduced(self, bar_length_m: float) -> ReducedController:
+        return quickstep(np.asarray(self.u_bar), bar_length_m, layout=self.layout)
+
+    def as_tuple(self) -> tuple[str, object]:
+        return ("quickstep" if self.layout == 1 else f"quickstep-v{self.layout}", self.u_bar)
+
+
+@dataclass(frozen=True)
+class QuickStepFile(SimulatorSpec):
+    """A QuickStep JSON (``toolchain quickstep``), with its file's selection rule."""
+
+    path: str
+
+    def reduced(self, bar_length_m: float) -> ReducedController:
+        return load_quickstep(self.path, bar_length_m)
+
+    def as_tuple(self) -> tuple[str, object]:
+        return ("quickstep-json", self.path)
+
+
+@dataclass(frozen=True)
+class OnnxPolicy(SimulatorSpec):
+    """A policy's ONNX bytes (one network or an ensemble), its observation layout read from
+    the model's input size; ``symmetry=False``: the unreduced frame of the ablation."""
+
+    blob: bytes
+    symmetry: bool = True
+
+    def reduced(self, bar_length_m: float) -> ReducedController:
         from onboard.bundle import onnx_policy, policy_layout
 
-        assert isinstance(payload, bytes)
         return ReducedController(
-            onnx_policy(payload),
-            bar_length_m,
-            name="policy",
-            symmetry=kind == "onnx",
-            layout=policy_layout(payload),
-        )
-    if kind == "bundle":
+            onnx_policy(self.blob), bar_length_m, name="policy", symmetry=self.symmetry,
+            layout=policy_layout(self.blob),
+        )  # fmt: skip
+
+    def as_tuple(self) -> tuple[str, object]:
+        return ("onnx" if self.symmetry else "onnx-nosym", self.blob)
+
+
+@dataclass(frozen=True)
+class BundlePolicy(SimulatorSpec):
+    """A bundle's policy on the simulator's state, with its manifest's selection and stall
+    rules (the bundle on the robot's own sensing is ``toolchain.onboard_eval.OnboardSensing``)."""
+
+    path: str
+
+    def reduced(self, bar_length_m: float) -> ReducedController:
         from onboard.bundle import load_bundle
 
-        bundle = load_bundle(str(payload))
+        bundle = load_bundle(self.path)
         return ReducedController(
-            bundle.policy,
-            bar_length_m,
-            name=bundle.info.controller or "bundle",
-            selection=bundle.selection,
-            stall=bundle.stall,
-        )
-    raise ValueError(f"unknown controller kind {kind!r}")
+            bundle.policy, bar_length_m, name=bundle.info.controller or "bundle",
+            selection=bundle.selection, stall=bundle.stall,
+        )  # fmt: skip
+
+    def as_tuple(self) -> tuple[str, object]:
+        return ("bundle", self.path)
+
+
+@dataclass(frozen=True)
+class WithStall(SimulatorSpec):
+    """``inner`` with the stall rule ``rule`` above it (``onboard.robot.stall``), in place of
+    any rule its bundle has."""
+
+    rule: StallRule
+    inner: SimulatorSpec
+
+    def reduced(self, bar_length_m: float) -> ReducedController:
+        ctrl = self.inner.reduced(bar_length_m)
+        ctrl.set_stall(self.rule)
+        return ctrl
+
+    def as_tuple(self) -> tuple[str, object]:
+        return ("stall", (self.rule.as_dict(), self.inner.as_tuple()))

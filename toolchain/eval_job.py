@@ -17,6 +17,7 @@ import numpy as np
 from onboard.provenance import provenance
 from sim.terrain import ROUGH_MEAN_SLOPE_DEG
 from sim.worldspec import WorldSpec
+from toolchain.controllers import ControllerSpec, WithStall
 from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
 from toolchain.fingerprint import controller_fingerprint, trial_fingerprint
 from toolchain.pool import run_parallel
@@ -26,15 +27,14 @@ HEADING_SEED = 0  # the constant-heading trials' headings: one fixed draw for ev
 
 
 def trial(
-    ep: Any, spec: tuple[str, object], seed: int, seconds: float, constant: bool, heading: float
+    ep: Any, spec: ControllerSpec, seed: int, seconds: float, constant: bool, heading: float
 ) -> tuple[Any, list[list[float]]]:
-    """One evaluation trial in a worker: the controller ``spec`` (``toolchain.onboard_eval.
-    controller_for``) from reset ``seed``; returns the trial's result and the waypoints it
-    reached or missed (plus two), for the ground-track plot."""
+    """One evaluation trial in a worker: the controller ``spec`` builds, from reset ``seed``;
+    returns the trial's result and the waypoints it reached or missed (plus two), for the
+    ground-track plot."""
     from toolchain.evaluate import run_trial
-    from toolchain.onboard_eval import controller_for
 
-    ctrl = controller_for(spec, ep)
+    ctrl = spec.build(ep)
     # the terrain's own task (``Episode.reset``): on Ascent the uphill one (toolchain.ascent)
     r = run_trial(ep, ctrl, seed, seconds, constant_heading=constant, heading_rad=heading)
     shown = max(len(r.waypoints_hit) + len(r.waypoints_missed) + 2, 2)
@@ -43,7 +43,7 @@ def trial(
 
 @dataclass(frozen=True)
 class EvalJob:
-    spec: tuple[str, object]
+    spec: ControllerSpec
     world: WorldSpec
     trials: int
     seconds: float
@@ -96,8 +96,8 @@ def task_label(job: EvalJob, run: EvalRun, onboard_sensing: bool, oracle: Any, p
         task = f"uphill waypoints, {job.world.slope_deg:g} degrees"
     else:
         task = "waypoints"
-    if job.spec[0] == "stall":
-        r = job.spec[1][0]  # type: ignore[index]
+    if isinstance(job.spec, WithStall):
+        r = job.spec.rule.as_dict()
         task += f", stall kick {r['angle_deg']:g} degrees for {r['kick_s']:g} s"
         task += f" after {r['after_s']:g} s"
     if job.world.terrain == "rough" and job.world.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:

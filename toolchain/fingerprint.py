@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from sim.worldspec import WorldSpec
+from toolchain.controllers import ControllerSpec
 
 
 def _h(*parts: bytes) -> str:
@@ -51,7 +52,7 @@ def trial_fingerprint(
 
 
 def _spec_bytes(x: Any) -> bytes:
-    """A controller spec (``toolchain.controllers.from_spec``) as bytes, the files it names read:
+    """A controller spec's ``as_tuple`` form as bytes, the files it names read:
     a folder (a bundle) as its files' names and contents, a file as its contents."""
     if isinstance(x, bytes):
         return hashlib.sha256(x).digest()
@@ -73,7 +74,8 @@ def _spec_bytes(x: Any) -> bytes:
     return repr(x).encode()
 
 
-def controller_fingerprint(spec: tuple[str, object]) -> str:
+def controller_fingerprint(spec: ControllerSpec) -> str:
     """A short hash of the controller a spec builds: a policy rewritten in place, a bundle whose
-    classifier changed or a QuickStep search run again gives another."""
-    return _h(_spec_bytes(spec))
+    classifier changed or a QuickStep search run again gives another. It hashes the spec's
+    ``as_tuple`` form, the shape the committed results were fingerprinted with."""
+    return _h(_spec_bytes(spec.as_tuple()))

@@ -16,7 +16,7 @@ import numpy as np
 from onboard.robot.selection import SelectionRule
 from onboard.robot.topology import topology
 from sim.worldspec import WorldSpec
-from toolchain.controllers import quickstep
+from toolchain.controllers import ReducedController, SimulatorSpec, quickstep
 from toolchain.pool import run_parallel
 from toolchain.rollout import SENSE_SUBSTEPS, collect
 from toolchain.seeds import KNN_TEST, KNN_TRAIN
@@ -34,12 +34,11 @@ def _samples(
     seed: int,
     steps: int,
     selection: dict[str, float] | None = None,
-    controller: tuple[str, object] | None = None,
+    controller: SimulatorSpec | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    if controller is not None:  # e.g. ("bundle", path): the policy the classifier will serve
-        from toolchain.controllers import from_spec
-
-        ctrl = from_spec(controller, ep.cfg.robot.b)
+    ctrl: ReducedController
+    if controller is not None:  # e.g. a bundle's: the policy the classifier will serve
+        ctrl = controller.reduced(ep.cfg.robot.b)
     else:
         ctrl = quickstep(np.asarray(u_bar), ep.cfg.robot.b, SelectionRule.from_dict(selection))
     r = collect(ep, ctrl, seed, steps, sense_substeps=SENSE_SUBSTEPS)
@@ -54,11 +53,11 @@ def collect_samples(
     workers: int | None = None,
     progress: Any = None,
     selection: dict[str, float] | None = None,
-    controller: tuple[str, object] | None = None,
+    controller: SimulatorSpec | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Features ``[n, 72]`` and true faces ``[n]`` from rollouts with the given seeds of the
     QuickStep shape ``u_bar`` (``selection``: the QuickStep JSON's frame rule; None: Eq. 10) or
-    of ``controller`` (a ``toolchain.controllers.from_spec`` spec, e.g. a bundle's policy on the
+    of ``controller`` (a ``toolchain.controllers.SimulatorSpec``, e.g. a bundle's policy on the
     true state), with the rollouts' exploration noise."""
     xs, ys = [], []
     args = [(u_bar, s, steps, selection, controller) for s in seeds]
@@ -99,11 +98,11 @@ def report(model: Any, x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
 @dataclass(frozen=True)
 class Source:
     """Whose rollouts the classifier is trained on: a QuickStep shape ``u_bar`` (with its JSON's
-    frame rule ``selection``) or a ``toolchain.controllers.from_spec`` spec (a bundle's policy)."""
+    frame rule ``selection``) or a ``toolchain.controllers.SimulatorSpec`` (a bundle's policy)."""
 
     u_bar: np.ndarray | None = None
     selection: dict[str, float] | None = None
-    controller: tuple[str, object] | None = None
+    controller: SimulatorSpec | None = None
 
 
 @dataclass(frozen=True)

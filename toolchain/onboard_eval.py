@@ -29,6 +29,7 @@ from: ``"face"`` (the classifier answers the true bottom face; the debouncer sti
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -40,8 +41,8 @@ from onboard.robot.remap import reduce_cables, select
 from onboard.robot.topology import topology
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
-from sim.episode import Step
-from toolchain.controllers import Controller, ControllerStats, Decision
+from sim.episode import Episode, Step
+from toolchain.controllers import ControllerSpec, ControllerStats, Decision
 
 SENSOR_PERIODS = 5  # sensor (PID) periods per control tick: 50 Hz / 10 Hz
 DEBOUNCE = 3  # the service's default ([control] debounce, onboard.config)
@@ -119,9 +120,7 @@ class OnboardSensingController:
 
     def sense(self, step: Step) -> None:
         s = step.sensors
-        self.table.encoder_rad[:] = s.encoder_rad
-        self.table.accel[:] = s.accel_m_s2
-        self.table.gyro[:] = s.gyro_rad_s
+        self.table.take_readings(s.encoder_rad, s.accel_m_s2, s.gyro_rad_s)
         self.fusion.track(self.table, 0.1 / self.sensor_periods)  # starts from the accelerometers
         self._sensed = True
 
@@ -163,47 +162,40 @@ class OnboardSensingController:
         return Decision(h, y, u, self.targets, observed=observed)  # type: ignore[arg-type]
 
 
-def controller_for(spec: tuple[str, object], ep: Any) -> Controller:
-    """A controller from a picklable spec in a worker: ``("onboard-bundle", (path, debounce[,
-    oracle]))`` (a bundle on onboard sensing), ``("onboard-onnx", (bundle path, policy ONNX
-    bytes))`` (training: the policy behind the bundle's classifier), anything else
-    ``toolchain.controllers.from_spec``; ``("stall", (rule dict, spec))``: that controller with a
-    stall rule (``onboard.robot.stall``; simulator sensing only: a bundle on onboard sensing
-    carries its own in the manifest); ``("planner", (config dict, spec))``: the traversability
-    oracle around that controller (``toolchain.planner``; simulator sensing only)."""
-    from onboard.robot.stall import StallRule
-    from toolchain.controllers import ReducedController, from_spec
+@dataclass(frozen=True)
+class OnboardSensing(ControllerSpec):
+    """A bundle behind the service's estimation path (the module docstring), with the
+    service's ``debounce`` and the truth in place of the parts ``oracle`` names."""
 
-    kind, payload = spec
-    if kind == "stall":
-        assert isinstance(payload, tuple | list)
-        rule, inner = payload
-        ctrl = controller_for(tuple(inner), ep)
-        if not isinstance(ctrl, ReducedController):
-            raise ValueError("a stall rule from the command line needs simulator sensing")
-        ctrl.set_stall(StallRule.from_dict(rule))
-        return ctrl
-    if kind == "planner":
-        from toolchain.planner import Planner, PlannerConfig
+    bundle: str
+    debounce: int = DEBOUNCE
+    oracle: tuple[str, ...] = ()
 
-        assert isinstance(payload, tuple | list)
-        conf, inner = payload
-        base, model_base = (controller_for(tuple(inner), ep) for _ in range(2))
-        if not isinstance(base, ReducedController) or not isinstance(model_base, ReducedController):
-            raise ValueError("the planner runs on the simulator's state: no --onboard-sensing")
-        return Planner(base, model_base, ep, PlannerConfig(**conf))
-    bounds = ep.cfg.robot.rest_bounds_m
-    if kind == "onboard-bundle":
-        assert isinstance(payload, tuple | list)
-        items: tuple[Any, ...] = tuple(payload)
-        oracle: tuple[str, ...] = tuple(items[2]) if len(items) > 2 else ()
-        return OnboardSensingController(str(items[0]), bounds, int(items[1]), oracle)
-    if kind == "onboard-onnx":
-        assert isinstance(payload, tuple | list)
-        path, blob = payload
+    def build(self, ep: Episode) -> OnboardSensingController:
+        return OnboardSensingController(
+            self.bundle, ep.cfg.robot.rest_bounds_m, self.debounce, self.oracle
+        )
+
+    def as_tuple(self) -> tuple[str, object]:
+        return ("onboard-bundle", (self.bundle, self.debounce, tuple(self.oracle)))
+
+
+@dataclass(frozen=True)
+class OnboardPolicy(ControllerSpec):
+    """Training on onboard sensing: the policy ``blob`` (ONNX, observation layout 1) behind the
+    bundle ``bundle``'s classifier (``docs/training.md``, "Training on onboard sensing")."""
+
+    bundle: str
+    blob: bytes
+
+    def build(self, ep: Episode) -> OnboardSensingController:
         from onboard.bundle import policy_layout
 
-        if policy_layout(bytes(blob)) != 1:
+        if policy_layout(self.blob) != 1:
             raise ValueError("onboard sensing runs observation layout 1 policies only")
-        return OnboardSensingController(str(path), bounds, policy_onnx=bytes(blob))
-    return from_spec(spec, ep.cfg.robot.b)
+        return OnboardSensingController(
+            self.bundle, ep.cfg.robot.rest_bounds_m, policy_onnx=self.blob
+        )
+
+    def as_tuple(self) -> tuple[str, object]:
+        return ("onboard-onnx", (self.bundle, self.blob))

@@ -32,7 +32,14 @@ import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import rest_lengths_to_action
-from toolchain.controllers import ControllerStats, Decision, ReducedController
+from sim.episode import Episode
+from toolchain.controllers import (
+    ControllerSpec,
+    ControllerStats,
+    Decision,
+    ReducedController,
+    SimulatorSpec,
+)
 from toolchain.gps.sampling import kl_weights
 from toolchain.rollout import smooth_noise
 
@@ -92,8 +99,6 @@ class Planner:
     def __init__(
         self, base: ReducedController, model_base: ReducedController, ep: Any, cfg: PlannerConfig
     ) -> None:
-        from sim.episode import Episode
-
         if ep.gap is not None:
             raise ValueError("the planner plans on the nominal simulator: no --perturb")
         self.base, self.model_base, self.ep, self.cfg = base, model_base, ep, cfg
@@ -227,7 +232,23 @@ def add_options(p: Any) -> None:
     p.add_argument("--planner-iterations", type=cli.integer(1, 20), default=1, help="rounds (1)")
 
 
-def wrap(a: Any, spec: tuple[str, object]) -> tuple[str, object]:
+@dataclass(frozen=True)
+class PlannerSpec(ControllerSpec):
+    """The oracle with the budget ``config`` around the controller ``inner`` (simulator
+    sensing), which it builds twice: the trial's and the planning world's."""
+
+    config: PlannerConfig
+    inner: SimulatorSpec
+
+    def build(self, ep: Episode) -> Planner:
+        b = ep.cfg.robot.b
+        return Planner(self.inner.reduced(b), self.inner.reduced(b), ep, self.config)
+
+    def as_tuple(self) -> tuple[str, object]:
+        return ("planner", (self.config.as_dict(), self.inner.as_tuple()))
+
+
+def wrap(a: Any, spec: ControllerSpec) -> ControllerSpec:
     """``spec`` inside the planner when ``--planner`` is given (``ValueError``: a bad budget)."""
     if getattr(a, "planner", None) is None:
         return spec
@@ -238,6 +259,6 @@ def wrap(a: Any, spec: tuple[str, object]) -> tuple[str, object]:
         )  # fmt: skip
     except ValueError as err:  # PlannerConfig's own checks, said against the options
         raise ValueError(f"--planner: {err}") from err
-    if spec[0] == "onboard-bundle":
+    if not isinstance(spec, SimulatorSpec):
         raise ValueError("--planner runs on the simulator's state, not with --onboard-sensing")
-    return ("planner", (cfg.as_dict(), spec))
+    return PlannerSpec(cfg, spec)

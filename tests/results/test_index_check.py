@@ -201,20 +201,51 @@ def test_a_stale_row_is_regenerated_in_its_own_folder_and_then_reproduces(tiny_s
 
 
 def test_the_controller_fingerprint_follows_the_bytes_of_the_files_a_spec_names(tmp_path):
+    from onboard.robot.stall import StallRule
+    from toolchain.controllers import BundlePolicy, OnnxPolicy, QuickStepFile, WithStall
     from toolchain.fingerprint import controller_fingerprint
 
     policy = tmp_path / "p.onnx"
     policy.write_bytes(b"one")
     bundle = tmp_path / "b"
     shutil.copytree(shipped.bundle("gps-sync-flat-normal"), bundle)
-    specs = [("onnx", b"one"), ("quickstep-json", str(policy)), ("bundle", str(bundle)),
-             ("stall", ({"after_s": 3.0}, ("bundle", str(bundle))))]  # fmt: skip
+    specs = [OnnxPolicy(b"one"), QuickStepFile(str(policy)), BundlePolicy(str(bundle)),
+             WithStall(StallRule(3.0, 1.5, 45.0), BundlePolicy(str(bundle)))]  # fmt: skip
     before = [controller_fingerprint(s) for s in specs]
     assert len(set(before)) == 4 and before == [controller_fingerprint(s) for s in specs]
     policy.write_bytes(b"two")
     (bundle / "manifest.json").write_text((bundle / "manifest.json").read_text() + " ")
     after = [controller_fingerprint(s) for s in specs]
     assert after[0] == before[0] and all(a != b for a, b in zip(after[1:], before[1:], strict=True))
+
+
+def test_the_specs_of_committed_commands_fingerprint_as_their_rows_recorded():
+    """The controller specs hash in the ``(kind, payload)`` form the committed rows were
+    fingerprinted with: ``toolchain eval``'s options, parsed from a committed row's command,
+    give the fingerprint the row records (for the shipped bundles, on the true state and on
+    onboard sensing), and a stall rule or a planner around a spec changes it."""
+    import shlex
+
+    from toolchain.cli import HANDLERS, controller_spec
+    from toolchain.cli_args import build_parser
+    from toolchain.fingerprint import controller_fingerprint
+
+    parser = build_parser(HANDLERS)
+    specs = []
+    for row in ("rough-flat-normal-bundle", "gps-flat-normal-p2-onboard", "rough-quickstep-normal"):
+        doc = json.loads((store.RESULTS / "eval" / row / "results.json").read_text())
+        argv = shlex.split(doc["command"])[3:]  # after "python -m toolchain"
+        specs.append(controller_spec(parser.parse_args(argv)))
+        assert controller_fingerprint(specs[-1]) == doc["provenance"]["fingerprint"]["controller"]
+    wrapped = [
+        ["--stall-kick", "3,1.5,45"],
+        ["--planner", "4"],
+    ]
+    base = shlex.split(json.loads(
+        (store.RESULTS / "eval" / "rough-flat-normal-bundle" / "results.json").read_text()
+    )["command"])[3:]  # fmt: skip
+    prints = {controller_fingerprint(controller_spec(parser.parse_args(base + w))) for w in wrapped}
+    assert len(prints | {controller_fingerprint(specs[0])}) == 3
 
 
 def test_an_old_command_finds_its_run_under_the_name_it_was_committed_as(tmp_path):

@@ -36,7 +36,7 @@ def test_render_drives_a_bundle_as_the_toolchain_rolls_it_out(tmp_path, capsys):
     from pathlib import Path
 
     from sim.render import _driver, main
-    from toolchain.controllers import from_spec
+    from toolchain.controllers import BundlePolicy
 
     bundle = str(Path(__file__).resolve().parents[2] / "models" / "gps-sync-flat-normal")
     assert main(["--bundle", bundle, "--seconds", "1", "--out", str(tmp_path / "b.png")]) == 0
@@ -52,7 +52,7 @@ def test_render_drives_a_bundle_as_the_toolchain_rolls_it_out(tmp_path, capsys):
             drive, name = _driver(a, ep)
             assert name == "gps-sync-flat-normal"
         else:
-            ctrl = from_spec(("bundle", bundle), ep.cfg.robot.b)
+            ctrl = BundlePolicy(bundle).build(ep)
             ctrl.reset()
 
             def drive(step, ctrl=ctrl, ep=ep):
@@ -124,7 +124,7 @@ def test_render_runs_the_stall_kick_as_the_toolchain_does(tmp_path):
 
     from onboard.robot.stall import StallRule
     from sim.render import _driver
-    from toolchain.controllers import from_spec
+    from toolchain.controllers import QuickStepFile
 
     q = tmp_path / "still.json"
     q.write_text(json.dumps({"u_bar_b": np.linspace(0.4, 0.6, 24).tolist()}))  # asymmetric
@@ -139,7 +139,7 @@ def test_render_runs_the_stall_kick_as_the_toolchain_does(tmp_path):
             drive, name = _driver(a, ep)
             assert name == ("still, stall kick" if kick else "still")
         else:
-            ctrl = from_spec(("quickstep-json", str(q)), ep.cfg.robot.b)
+            ctrl = QuickStepFile(str(q)).build(ep)
             ctrl.set_stall(rule)
             ctrl.reset()
 

@@ -5,7 +5,7 @@ from onboard.robot import select
 from onboard.robot.remap import reduce_cables
 from sim.worldspec import WorldSpec
 from tests import shipped
-from toolchain.controllers import quickstep
+from toolchain.controllers import BundlePolicy, OnnxPolicy, QuickStepShape, quickstep
 from toolchain.evaluate import run_trial, summarise
 from toolchain.pool import run_parallel
 
@@ -47,9 +47,7 @@ def test_parallel_rollouts_reproduce_serial_ones():
 
 
 def _spec_trial(ep, spec, seed, seconds):
-    from toolchain.controllers import from_spec
-
-    return run_trial(ep, from_spec(spec, B), seed, seconds)
+    return run_trial(ep, spec.build(ep), seed, seconds)
 
 
 def test_the_shipped_steering_rule_beats_eq10_on_the_shipped_shape():
@@ -58,7 +56,7 @@ def test_the_shipped_steering_rule_beats_eq10_on_the_shipped_shape():
 
     bundle = "models/quickstep-flat-normal"
     shape = shipped.quickstep_shape()
-    steered_spec, eq10_spec = ("bundle", bundle), ("quickstep", shape)
+    steered_spec, eq10_spec = BundlePolicy(bundle), QuickStepShape(shape)
     seeds = [4_000_000 + i for i in range(8)]
     args = [(spec, s, 40.0) for spec in (steered_spec, eq10_spec) for s in seeds]
     res = list(run_parallel(WorldSpec(), _spec_trial, args))
@@ -76,7 +74,7 @@ def test_the_trained_normal_policy_beats_the_steered_quickstep():
     (1.5x QuickStep's hits, at least 7) fail for a policy no better than the shipped one."""
     policy = shipped.policy().read_bytes()
     seeds = [4_000_000 + i for i in range(6)]
-    specs = (("onnx", policy), ("bundle", "models/quickstep-flat-normal"))
+    specs = (OnnxPolicy(policy), BundlePolicy("models/quickstep-flat-normal"))
     args = [(spec, s, 40.0) for spec in specs for s in seeds]
     res = list(run_parallel(WorldSpec(), _spec_trial, args))
     gps, qs = summarise(res[:6]), summarise(res[6:])
@@ -104,7 +102,7 @@ def test_the_steered_quickstep_lambda_lambda_transitions_are_traverses_not_flick
     6 % (the decision log). Measured when written (4 validation trials x 40 s): 2 of 56
     transitions were Lambda->Lambda, entering a Lambda face for 16 and 22 control steps; none a
     flicker (the 64-trial numbers are in the ablation log)."""
-    args = [(("bundle", "models/quickstep-flat-normal"), 4_000_000 + i, 40.0) for i in range(4)]
+    args = [(BundlePolicy("models/quickstep-flat-normal"), 4_000_000 + i, 40.0) for i in range(4)]
     res = list(run_parallel(WorldSpec(), _spec_trial, args))
     s = summarise(res)
     assert sum(r.lambda_lambda for r in res) > 0, "the shape no longer crosses Lambda edges"

@@ -6,10 +6,12 @@ import shutil
 import numpy as np
 import pytest
 
-from onboard.bundle import load_bundle, run_onnx, run_onnx_each
+from onboard.bundle import Manifest, load_bundle, run_onnx, run_onnx_each
 from onboard.bundle_writer import knn_graph, knn_rows, write_bundle
 from onboard.errors import BundleError
 from onboard.features import classifier_features
+from onboard.robot.selection import SelectionRule
+from onboard.robot.stall import StallRule
 from toolchain.export import linear_policy_onnx, quickstep_onnx, skl2onnx_knn
 
 pytest.importorskip("sklearn")
@@ -152,10 +154,7 @@ def bundle(tmp_path):
         tmp_path / "b",
         quickstep_onnx(np.full(24, 0.5)),
         _graph(),
-        bar_length_m=1.94,
-        controller="quickstep",
-        system="Normal",
-        terrain="flat",
+        Manifest(1.94, controller="quickstep", system="Normal", terrain="flat"),
     )
 
 
@@ -232,8 +231,9 @@ def test_the_selection_rule_travels_in_the_manifest(bundle, tmp_path):
     model, _, _ = _knn()
     rule = {"delta_track_deg": -26.0, "hysteresis_deg": 30.0}
     steered = write_bundle(
-        tmp_path / "s", quickstep_onnx(np.full(24, 0.5)), _graph(), bar_length_m=1.94,
-        controller="quickstep", system="Normal", terrain="flat", selection=rule,
+        tmp_path / "s", quickstep_onnx(np.full(24, 0.5)), _graph(),
+        Manifest(1.94, controller="quickstep", system="Normal", terrain="flat",
+                 selection=SelectionRule.from_dict(rule)),
     )  # fmt: skip
     b = load_bundle(steered)
     assert b.selection.as_dict() == rule
@@ -247,8 +247,9 @@ def test_the_stall_rule_travels_in_the_manifest_and_a_bad_one_is_refused(bundle,
     assert b.stall is None and PolicyStep(b, 0.0, 3, (0.5, 1.5)).stall is None  # the paper's
     rule = {"after_s": 3.0, "kick_s": 1.5, "angle_deg": 45.0}
     kicked = write_bundle(
-        tmp_path / "k", quickstep_onnx(np.full(24, 0.5)), _graph(), bar_length_m=1.94,
-        controller="gps-sync", system="Fast", terrain="ascent", stall=rule,
+        tmp_path / "k", quickstep_onnx(np.full(24, 0.5)), _graph(),
+        Manifest(1.94, controller="gps-sync", system="Fast", terrain="ascent",
+                 stall=StallRule.from_dict(rule)),
     )  # fmt: skip
     b = load_bundle(kicked)
     assert b.stall is not None and b.stall.as_dict() == rule
@@ -258,6 +259,26 @@ def test_the_stall_rule_travels_in_the_manifest_and_a_bad_one_is_refused(bundle,
     (kicked / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(BundleError, match="bad stall rule: stall needs exactly the keys"):
         load_bundle(kicked)
+
+
+def test_the_manifest_view_is_what_the_written_document_parses_back_to(tmp_path):
+    """``Manifest.to_json`` writes the one document shape ``Manifest.parse`` reads: a view with
+    rules and non-default names comes back equal, and the written bundle loads with it."""
+    view = Manifest(
+        1.94, (0.3, 0.7), "gps-sync", "Fast", "rough",
+        SelectionRule.from_dict({"delta_track_deg": -26.0, "hysteresis_deg": 30.0}),
+        StallRule(3.0, 1.5, 45.0), "pol.onnx", "cls.onnx",
+    )  # fmt: skip
+    doc = view.to_json({"policy": "a" * 64, "classifier": "b" * 64}, command="x")
+    assert Manifest.parse(json.loads(json.dumps(doc)), tmp_path) == view
+    assert doc["command"] == "x" and doc["files"]["policy"] == {
+        "name": "pol.onnx",
+        "sha256": "a" * 64,
+    }
+    plain = Manifest(1.94).to_json({"policy": "a" * 64, "classifier": "b" * 64})
+    assert "selection" not in plain and "stall" not in plain  # absent: Eq. 10, no rule
+    out = write_bundle(tmp_path / "w", quickstep_onnx(np.full(24, 0.5)), _graph(), view)
+    assert load_bundle(out).info == view and (out / "pol.onnx").is_file()
 
 
 def test_missing_or_garbled_manifest_and_directory(bundle, tmp_path):
@@ -289,7 +310,7 @@ def test_a_layout_2_policy_is_refused_before_anything_is_written(tmp_path):
     wide = export_onnx(PolicyNet(47))  # reads the support tilt: simulator only
     with pytest.raises(ValueError, match="layout 2 policy runs in the simulator only"):
         write_bundle(
-            tmp_path / "b", wide, _graph(), bar_length_m=1.94, controller="gps-sync",
-            system="fast", terrain="rough",
+            tmp_path / "b", wide, _graph(),
+            Manifest(1.94, controller="gps-sync", system="fast", terrain="rough"),
         )  # fmt: skip
     assert not (tmp_path / "b").exists() and not (tmp_path / "b.tmp").exists()

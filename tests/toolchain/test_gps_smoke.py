@@ -7,6 +7,7 @@ import pytest
 
 from sim.worldspec import WorldSpec
 from tests import shipped
+from toolchain.controllers import QuickStepShape
 from toolchain.gps.config import GpsConfig
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.train import GpsState, iteration
@@ -34,8 +35,8 @@ def test_a_clean_rollout_applies_the_controllers_actions_without_noise():
     ep = WorldSpec().build()
     u = np.full(24, 0.55)
     u[:6] = 0.4
-    clean = _collect(ep, ("quickstep", u), 3, 15, 0.0)
-    noisy = _collect(ep, ("quickstep", u), 3, 15)
+    clean = _collect(ep, QuickStepShape(u), 3, 15, 0.0)
+    noisy = _collect(ep, QuickStepShape(u), 3, 15)
     assert np.array_equal(clean.action, np.broadcast_to(u, clean.action.shape))
     assert not np.allclose(noisy.action, u)
     with pytest.raises(ValueError, match="clean_rollouts"):

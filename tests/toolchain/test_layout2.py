@@ -11,7 +11,7 @@ import torch
 from onboard.bundle import policy_layout, run_onnx
 from sim.worldspec import WorldSpec
 from tests import shipped
-from toolchain.controllers import from_spec
+from toolchain.controllers import OnnxPolicy, QuickStepShape
 from toolchain.gps.config import GpsConfig
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.policy_net import PolicyNet, export_onnx
@@ -64,7 +64,7 @@ def test_controllers_read_the_layout_from_the_policy_and_record_it():
         policy_layout(b"not onnx")
     from toolchain.gps.train import _collect
 
-    r = _collect(ep, ("onnx", wide), 5, 12)
+    r = _collect(ep, OnnxPolicy(wide), 5, 12)
     assert r.obs.shape == (12, 47)
     # the recorded tilt is the bottom face's, in the frame of each step
     from onboard.robot.layout import support_tilt
@@ -72,9 +72,9 @@ def test_controllers_read_the_layout_from_the_policy_and_record_it():
 
     h = select(r.node_pos[4], r.goal[4])
     assert r.obs[4, 45:] == pytest.approx(support_tilt(h, r.node_pos[4]), abs=1e-6)
-    qs = from_spec(("quickstep-v2", np.full(24, 0.55)), ep.cfg.robot.b)
+    qs = QuickStepShape(np.full(24, 0.55), layout=2).build(ep)
     assert qs.layout == 2
-    r3 = _collect(ep, ("quickstep-v3", np.full(24, 0.55)), 5, 3)
+    r3 = _collect(ep, QuickStepShape(np.full(24, 0.55), layout=3), 5, 3)
     assert r3.obs.shape == (3, 57)
 
 
@@ -124,7 +124,7 @@ def test_layout_3_is_the_c_steps_bottom3_state():
 @pytest.mark.parametrize("layout", [2, 3])
 def test_render_drives_a_layout_2_or_3_policy_as_the_toolchain_does(layout):
     """``sim.render --policy`` builds the layout the policy reads, step for step what an
-    evaluation rollout (``from_spec(("onnx", ...))``) does."""
+    evaluation rollout (``OnnxPolicy(...).build``) does."""
     import argparse
     from pathlib import Path
 
@@ -144,7 +144,7 @@ def test_render_drives_a_layout_2_or_3_policy_as_the_toolchain_does(layout):
             a = argparse.Namespace(bundle=None, policy=str(path), quickstep=None, seed=3)
             drive, _ = _driver(a, ep)
         else:
-            ctrl = from_spec(("onnx", blob), ep.cfg.robot.b)
+            ctrl = OnnxPolicy(blob).build(ep)
 
             def drive(step, ctrl=ctrl, ep=ep):
                 return ctrl.decide(step, ep.goal_direction()).target_rest_m

@@ -11,9 +11,9 @@ from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
 from sim.worldspec import WorldSpec
 from tests import shipped
-from toolchain.controllers import from_spec
+from toolchain.controllers import BundlePolicy
 from toolchain.evaluate import run_trial
-from toolchain.onboard_eval import OnboardSensingController
+from toolchain.onboard_eval import OnboardSensing, OnboardSensingController
 
 BUNDLE = "models/gps-sync-flat-normal"
 
@@ -56,7 +56,7 @@ def test_a_trial_on_onboard_sensing_rolls_and_mostly_knows_its_face():
     ep = WorldSpec().build()
     ctrl = OnboardSensingController(BUNDLE, ep.cfg.robot.rest_bounds_m)
     onboard = run_trial(ep, ctrl, 4_000_000, 8.0)
-    truth = run_trial(ep, from_spec(("bundle", BUNDLE), 1.94), 4_000_000, 8.0)
+    truth = run_trial(ep, BundlePolicy(BUNDLE).reduced(1.94), 4_000_000, 8.0)
     assert not onboard.diverged and onboard.duration_s == pytest.approx(8.0)
     assert onboard.forward_cm_s > 8.0, onboard.forward_cm_s
     assert truth.forward_cm_s > 8.0, truth.forward_cm_s
@@ -96,11 +96,11 @@ def test_a_training_rollout_on_onboard_sensing_records_the_service_frames():
     from toolchain.controllers import frame
     from toolchain.gps.pairs import to_observed_frames
     from toolchain.gps.reduce import reduce_rollouts
-    from toolchain.onboard_eval import controller_for
+    from toolchain.onboard_eval import OnboardPolicy
     from toolchain.rollout import collect
 
     ep = WorldSpec().build()
-    ctrl = controller_for(("onboard-onnx", (BUNDLE, _policy_bytes())), ep)
+    ctrl = OnboardPolicy(BUNDLE, _policy_bytes()).build(ep)
     r = collect(ep, ctrl, 4_000_003, 40)
     assert r.policy_frames is not None and len(r.policy_frames) == r.steps == 40
     assert r.observed is not None and not r.observed[0] and r.observed[5:].all()  # debounce 3
@@ -170,7 +170,7 @@ def test_the_shipped_bundle_on_onboard_sensing_beats_quickstep_with_its_own_clas
     assert main([*argv, "models/quickstep-flat-normal/classifier.onnx", "--out", str(old)]) == 0
     seeds = [4_000_000 + i for i in range(4)]
     bundles = (BUNDLE, str(old), "models/quickstep-flat-normal")
-    specs = [("onboard-bundle", (b, 3, ())) for b in bundles]
+    specs = [OnboardSensing(b, 3) for b in bundles]
     args = [(spec, s, 40.0, False, 0.0) for spec in specs for s in seeds]
     res = [r for r, _ in run_parallel(WorldSpec(), _eval_trial, args)]
     ship, p2_qs_knn, qs = res[:4], res[4:8], res[8:]

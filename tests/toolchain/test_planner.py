@@ -89,3 +89,18 @@ def test_the_planners_rollouts_label_a_fitted_network(tmp_path):
         return s.run(None, {s.get_inputs()[0].name: y})[0]
 
     assert not np.allclose(run(fitted), run(shipped.policy()))  # it learned from the labels
+    # a DAgger round: the planner around the fitted network, on new seeds, fitted on its own
+    # pairs and the first round's (replayed from its pairs.npz)
+    with np.load(tmp_path / "pairs.npz") as z:
+        assert z["y"].shape == (d["pairs"], 45) and z["u"].shape == (d["pairs"], 24)
+    rc = distil(
+        [
+            "--config", "configs/ablation/fast-blend.toml", "--policy", str(fitted),
+            "--rollouts", "1", "--steps", "8", "--planner", "3", "--planner-horizon", "3",
+            "--epochs", "5", "--blend", "1.0", "--workers", "1", "--seed", "40000002",
+            "--replay", str(tmp_path), "--out", str(tmp_path / "round2"),
+        ]
+    )  # fmt: skip
+    assert rc == 0
+    d2 = json.loads((tmp_path / "round2" / "results.json").read_text())
+    assert d2["fit_pairs"] == d2["pairs"] + d["pairs"] and d2["replay"] == [str(tmp_path)]

@@ -6,7 +6,7 @@ import pytest
 from sim.worldspec import WorldSpec
 from tests import shipped
 from toolchain.cli import main
-from toolchain.controllers import from_spec, quickstep
+from toolchain.controllers import BundlePolicy, QuickStepFile, quickstep
 from toolchain.rollout import collect, smooth_noise
 from toolchain.runs import RunError
 
@@ -152,8 +152,8 @@ def test_cli_pipeline_smoke(tmp_path, capsys):
     b = load_bundle(bundle)
     assert np.allclose(b.policy(np.zeros(45)), json.loads(qs.read_text())["u_bar_b"], atol=1e-6)
     assert b.selection.as_dict() == {"delta_track_deg": -26.0, "hysteresis_deg": 30.0}
-    assert from_spec(("bundle", str(bundle)), 1.94).selection == b.selection
-    assert from_spec(("quickstep-json", str(qs)), 1.94).selection == b.selection
+    assert BundlePolicy(str(bundle)).reduced(1.94).selection == b.selection
+    assert QuickStepFile(str(qs)).reduced(1.94).selection == b.selection
     assert "eval: trials=2" in capsys.readouterr().out
 
 
@@ -385,7 +385,7 @@ def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
     rep = json.loads((out / "report.json").read_text())
     assert rep["onnx_equals_sklearn"] == rep["samples"] > 0
     # the rows differ from QuickStep's on the same seeds: they are the policy's own
-    spec = ("bundle", "models/gps-sync-flat-normal")
+    spec = BundlePolicy("models/gps-sync-flat-normal")
     x_p, _ = knn.collect_samples(WorldSpec(), None, [2_000_000], 20, 1, controller=spec)
     u = shipped.quickstep_shape()
     x_q, _ = knn.collect_samples(WorldSpec(), u, [2_000_000], 20, 1)

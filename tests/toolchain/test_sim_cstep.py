@@ -10,7 +10,7 @@ import pytest
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import action_to_rest_lengths
 from tests import shipped
-from toolchain.controllers import frame
+from toolchain.controllers import OnnxPolicy, frame
 from toolchain.gps.config import GpsConfig
 from toolchain.gps.cstep import CStepConfig
 from toolchain.gps.sampling import kl_weights
@@ -103,7 +103,7 @@ def test_trajectory_labels_of_a_recorded_run_are_its_own_pairs():
     from toolchain.gps.sim_cstep import collect_with_states
 
     ep = WorldSpec().build()
-    ro, states = collect_with_states(ep, ("onnx", shipped.policy().read_bytes()), 5, 6, 0.05)
+    ro, states = collect_with_states(ep, OnnxPolicy(shipped.policy().read_bytes()), 5, 6, 0.05)
     frames = [frame(ro.node_pos[t], ro.goal[t]) for t in range(ro.steps)]
     target = np.array(
         [action_to_rest_lengths(ro.action[t], frames[t], ep.cfg.robot.b) for t in range(ro.steps)]

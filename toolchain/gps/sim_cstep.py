@@ -41,7 +41,7 @@ import numpy as np
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import action_to_rest_lengths
 from sim.errors import SimulationDiverged
-from toolchain.controllers import Controller, ControllerStats, Decision, frame
+from toolchain.controllers import Controller, ControllerSpec, ControllerStats, Decision, frame
 from toolchain.gps.cstep import CStepConfig, Improvement, Labels, pick_starts, step_cost
 from toolchain.gps.reduce import Samples
 from toolchain.gps.sampling import kl_weights
@@ -80,13 +80,11 @@ class Snapshotting:
 
 
 def collect_with_states(
-    ep: Any, spec: tuple[str, object], seed: int, steps: int, noise_b: float
+    ep: Any, spec: ControllerSpec, seed: int, steps: int, noise_b: float
 ) -> tuple[Rollout, np.ndarray]:
-    """A rollout of the controller ``spec`` (``toolchain.onboard_eval.controller_for``) and the
-    simulator's state before each of its steps (``[steps, S]``)."""
-    from toolchain.onboard_eval import controller_for
-
-    ctrl = Snapshotting(controller_for(spec, ep), ep.physics)
+    """A rollout of the controller ``spec`` and the simulator's state before each of its steps
+    (``[steps, S]``)."""
+    ctrl = Snapshotting(spec.build(ep), ep.physics)
     r = collect(ep, ctrl, seed, steps, noise_b=noise_b)
     return r, np.array(ctrl.states[: r.steps])
 

@@ -14,11 +14,13 @@ import numpy as np
 
 from onboard.robot.layout import OBS_DIMS
 from sim.worldspec import WorldSpec
+from toolchain.controllers import ControllerSpec, OnnxPolicy, QuickStepShape
 from toolchain.gps.config import GpsConfig
 from toolchain.gps.cstep import fit_class_gmms, improve, step_cost
 from toolchain.gps.pairs import s_step_pairs
 from toolchain.gps.policy_net import PolicyNet, TrainConfig, export_onnx, train
 from toolchain.gps.reduce import ground_of, reduce_rollouts
+from toolchain.onboard_eval import OnboardPolicy
 from toolchain.pool import run_parallel
 from toolchain.rollout import NOISE_AMPLITUDE_B, Rollout, collect
 from toolchain.seeds import training_rollout
@@ -26,11 +28,9 @@ from toolchain.store import resolve
 
 
 def _collect(
-    ep: Any, spec: tuple[str, object], seed: int, steps: int, noise_b: float = NOISE_AMPLITUDE_B
+    ep: Any, spec: ControllerSpec, seed: int, steps: int, noise_b: float = NOISE_AMPLITUDE_B
 ) -> Rollout:
-    from toolchain.onboard_eval import controller_for
-
-    return collect(ep, controller_for(spec, ep), seed, steps, noise_b=noise_b)
+    return collect(ep, spec.build(ep), seed, steps, noise_b=noise_b)
 
 
 def speed_to_goal(rollouts: list[Rollout], dt_s: float = 0.1) -> float:
@@ -136,22 +136,21 @@ def s_step(
     return net, losses
 
 
-def rollout_spec(net: PolicyNet | None, cfg: GpsConfig) -> tuple[str, object]:
-    """The controller an iteration's rollouts run (``toolchain.onboard_eval.controller_for``):
-    the first iteration's QuickStep shape, else the network, on the true state or behind the
+def rollout_spec(net: PolicyNet | None, cfg: GpsConfig) -> ControllerSpec:
+    """The controller an iteration's rollouts run: the first iteration's QuickStep shape, else the network, on the true state or behind the
     onboard bundle's classifier."""
     if net is None:
         # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
         # reduced in Eq. 10 frames and must match the frames the rollouts used
-        return (
-            "quickstep" if cfg.observation_layout == 1 else f"quickstep-v{cfg.observation_layout}",
+        return QuickStepShape(
             np.asarray(json.loads(resolve(cfg.init_quickstep).read_text())["u_bar_b"])
             if cfg.init_quickstep
             else np.full(24, cfg.initial_shape_b),
+            layout=cfg.observation_layout,
         )
     if cfg.rollout_sensing == "onboard":
-        return ("onboard-onnx", (cfg.onboard_bundle, export_onnx(net)))
-    return ("onnx" if cfg.symmetry else "onnx-nosym", export_onnx(net))
+        return OnboardPolicy(str(cfg.onboard_bundle), export_onnx(net))
+    return OnnxPolicy(export_onnx(net), symmetry=cfg.symmetry)
 
 
 def iteration(

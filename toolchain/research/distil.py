@@ -13,6 +13,10 @@ allows it and the gap is a learning gap. This check takes the planner as the C-s
 3. write each fitted network as ONNX, to evaluate without the planner
    (``toolchain eval --policy``) on validation seeds.
 
+The pairs go to ``pairs.npz`` beside them. DAgger rounds (Ross et al. 2011): plan around the last
+round's fitted network, on seeds no round used, and fit on this round's pairs with the earlier
+rounds' (``--replay DIR ...``, their ``pairs.npz``), warm-started from that network.
+
 ``python -m toolchain.research.distil --help``.
 """
 
@@ -51,17 +55,22 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--epochs", type=cli.POSITIVE, nargs="+", default=None, help="(config's)")
     ap.add_argument("--blend", type=float, nargs="+", default=None, help="(config's)")
     ap.add_argument("--seed", type=int, default=seeds.DISTIL, help="first rollout seed")
+    ap.add_argument(
+        "--replay", type=Path, nargs="*", default=[],
+        help="earlier rounds' output folders: their pairs.npz join this round's fit",
+    )  # fmt: skip
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--out", type=Path, required=True, help="fitted-*.onnx and results.json")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
+    from toolchain.controllers import OnnxPolicy
     from toolchain.gps.pairs import duplicates
     from toolchain.gps.policy_net import export_onnx
     from toolchain.gps.run import load_init, world_spec
     from toolchain.gps.train import _collect, s_step
-    from toolchain.planner import PlannerConfig
+    from toolchain.planner import PlannerConfig, PlannerSpec
     from toolchain.pool import default_workers, run_parallel
 
     ap = _parser()
@@ -72,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         samples=a.planner, horizon=a.planner_horizon, replan=a.planner_replan,
         v_star_m_s=cfg.cstep.v_star_m_s, w_vertical=cfg.cstep.w_vertical,
     )  # fmt: skip
-    spec = ("planner", (pcfg.as_dict(), ("onnx", a.policy.read_bytes())))
+    spec = PlannerSpec(pcfg, OnnxPolicy(a.policy.read_bytes()))
     t0 = time.perf_counter()
     jobs = [(spec, a.seed + i, a.steps, 0.0) for i in range(a.rollouts)]
     rollouts = list(run_parallel(world_spec(exp), _collect, jobs, a.workers or default_workers()))
@@ -90,7 +99,13 @@ def main(argv: list[str] | None = None) -> int:
         y2, u2, _ = duplicates(rollouts, r_idx, t_idx, u, layout=cfg.observation_layout)
         y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
     a.out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(a.out / "pairs.npz", y=y.astype(np.float32), u=u.astype(np.float32))
+    own = len(y)
+    for d in a.replay:
+        with np.load(d / "pairs.npz") as z:
+            y, u = np.concatenate([y, z["y"]]), np.concatenate([u, z["u"]])
     variants = []
+    t1 = time.perf_counter()
     for ep, bl in itertools.product(a.epochs or [cfg.epochs], a.blend or [cfg.s_step_blend]):
         gcfg = dataclasses.replace(cfg, epochs=ep, s_step_blend=bl)
         net, losses = s_step(load_init(a.policy), y, u, None, gcfg, 0)
@@ -98,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         (a.out / name).write_bytes(export_onnx(net))
         variants.append({"file": name, "epochs": ep, "blend": bl, "loss": losses[-1]})
         print(f"{name}: {len(y)} pairs, final loss {losses[-1]:.5f}", flush=True)
+    fit_s = time.perf_counter() - t1
     com = [np.linalg.norm(r.node_pos[-1].mean(axis=0)[:2] - r.node_pos[0].mean(axis=0)[:2])
            for r in rollouts]  # fmt: skip
     out = {
@@ -109,7 +125,10 @@ def main(argv: list[str] | None = None) -> int:
         "rollouts": a.rollouts,
         "steps": a.steps,
         "seed": a.seed,
-        "pairs": int(len(y)),
+        "pairs": own,  # this round's (pairs.npz)
+        "replay": [str(d) for d in a.replay],
+        "fit_pairs": int(len(y)),  # with the replayed rounds'
+        "fit_s": fit_s,
         "labels": int(len(t_idx)),
         "mean_residual_b": residual,  # mean |planner's action - the policy's| per cable
         "planner_distance_m": [float(x) for x in com],

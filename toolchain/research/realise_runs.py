@@ -19,7 +19,7 @@ from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import act, action_to_rest_lengths
 from onboard.robot.remap import Remap
 from sim.errors import SimulationDiverged
-from toolchain.controllers import frame
+from toolchain.controllers import OnnxPolicy, frame
 from toolchain.gps import sim_cstep
 from toolchain.gps.cstep import (
     CStepConfig,
@@ -35,7 +35,7 @@ CONTROLLERS = ("replay", "improved", "improved-mean", "policy", "fitted")
 def collect_with_states(ep: Any, blob: bytes, seed: int, steps: int) -> tuple[Rollout, np.ndarray]:
     """A training rollout of the policy ONNX ``blob`` (its exploration noise included) and the
     state before each step: the simulator C-step's (``sim_cstep.collect_with_states``)."""
-    return sim_cstep.collect_with_states(ep, ("onnx", blob), seed, steps, NOISE_AMPLITUDE_B)
+    return sim_cstep.collect_with_states(ep, OnnxPolicy(blob), seed, steps, NOISE_AMPLITUDE_B)
 
 
 @dataclass(frozen=True, eq=False)
