@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("onboard", "sim", "toolchain", "calibration")
 # functions that are a table or the simulator's numba kernel: long by nature
-EXEMPT_FUNCTIONS = frozenset({"sim.kernel.cable_step", "onboard.bus.dbc_gen.database"})
+EXEMPT_FUNCTIONS = frozenset({"sim.physics.kernel.cable_step", "onboard.bus.dbc_gen.database"})
 RESEARCH = "toolchain.research"
 # modules outside it that may import it: the old command name of the C-step check, which the
 # committed results record

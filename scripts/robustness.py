@@ -1,5 +1,5 @@
 """The robustness table (docs/robustness.md): the waypoint evaluation of each bundle
-with each reality-gap perturbation (sim/perturb.py) alone at each scale, plus an unperturbed row.
+with each reality-gap perturbation (sim/physics/perturb.py) alone at each scale, plus an unperturbed row.
 
     python scripts/robustness.py --bundle models/quickstep-flat-normal \\
         --bundle models/gps-sync-flat-normal --trials 16 --seconds 60
@@ -33,9 +33,9 @@ DEFAULT_OUT = RESULTS / "robustness"
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    from sim.params import SYSTEM_NAMES
-    from sim.perturb import Perturbation
-    from sim.terrain import TERRAINS
+    from sim.physics.params import SYSTEM_NAMES
+    from sim.physics.perturb import Perturbation
+    from sim.physics.terrain import TERRAINS
 
     names = Perturbation.names()
     p = cli.ArgumentParser(
@@ -220,7 +220,7 @@ def _record(
     wall_s: float,
 ) -> dict[str, Any]:
     """What ``results.json`` holds: the run's settings and its rows so far."""
-    from sim.perturb import NOMINAL
+    from sim.physics.perturb import NOMINAL
 
     return {
         "command": command,
@@ -246,8 +246,8 @@ def main(argv: list[str] | None = None) -> int:
     if args and args[0] == "merge":
         return _merge_main(args[1:])
 
-    from sim.perturb import Perturbation
-    from sim.worldspec import WorldSpec
+    from sim.physics.perturb import Perturbation
+    from sim.physics.worldspec import WorldSpec
     from toolchain.eval_job import trial as _eval_trial
     from toolchain.evaluate import eval_seeds
     from toolchain.pool import run_parallel

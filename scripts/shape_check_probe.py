@@ -18,9 +18,9 @@ import argparse
 import numpy as np
 
 from onboard.robot.topology import neutral_nodes, topology
-from sim import terrain
-from sim.episode import Episode
-from sim.params import SimConfig
+from sim.physics import terrain
+from sim.physics.episode import Episode
+from sim.physics.params import SimConfig
 
 TOPO = topology()
 

@@ -29,9 +29,9 @@ from dataclasses import replace
 import numpy as np
 
 from onboard import cli
-from sim import terrain as terrains
-from sim.episode import Episode
-from sim.params import SimConfig
+from sim.physics import terrain as terrains
+from sim.physics.episode import Episode
+from sim.physics.params import SimConfig
 
 
 def _commands(steps: int, b: float) -> np.ndarray:

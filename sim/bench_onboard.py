@@ -44,9 +44,9 @@ from onboard.constants import CMD_GROUP, N_MODULES
 from onboard.errors import BundleError
 from onboard.telemetry import latest_run
 from sim.bus_flood import LINE_RATE_FRAMES_S, flood
+from sim.hardware.robot_bus import PERIOD_S, wait_for_heartbeat
 from sim.hil import run_hil
-from sim.params import system
-from sim.robot_bus import PERIOD_S, wait_for_heartbeat
+from sim.physics.params import system
 from sim.service_proc import (
     start_service_process,
     stop_service_process,

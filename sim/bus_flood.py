@@ -17,7 +17,7 @@ import numpy as np
 
 from onboard.constants import PID_PERIOD_S
 from onboard.telemetry import latest_run
-from sim.robot_bus import PERIOD_S, wait_for_heartbeat
+from sim.hardware.robot_bus import PERIOD_S, wait_for_heartbeat
 from sim.service_proc import (
     start_service_process,
     stop_service_process,

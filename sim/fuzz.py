@@ -125,10 +125,10 @@ def fuzz_hil(
     frames: int, seconds: float, out_dir: Path, seed: int = 0, bundle: str = BUNDLE
 ) -> FuzzResult:
     from onboard.bus.tcphub import Hub, TcpHubBus
-    from sim import terrain
-    from sim.episode import Episode
-    from sim.params import SimConfig
-    from sim.robot_bus import PERIOD_S, RobotOnBus
+    from sim.hardware.robot_bus import PERIOD_S, RobotOnBus
+    from sim.physics import terrain
+    from sim.physics.episode import Episode
+    from sim.physics.params import SimConfig
     from sim.service_proc import (
         start_service_process,
         stop_service_process,

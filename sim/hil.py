@@ -44,11 +44,11 @@ from onboard.robot.topology import topology
 from onboard.spool import SpoolParams
 from onboard.telemetry import latest_run
 from sim import hil_report
-from sim import terrain as terrains
-from sim.episode import Episode
+from sim.hardware.robot_bus import MOTOR_TAU_S, RobotOnBus
 from sim.hil_report import HilResult
-from sim.params import SYSTEMS, SimConfig, system
-from sim.robot_bus import MOTOR_TAU_S, RobotOnBus
+from sim.physics import terrain as terrains
+from sim.physics.episode import Episode
+from sim.physics.params import SYSTEMS, SimConfig, system
 from sim.service_proc import (
     SERVICE_CMD,
     service_config,

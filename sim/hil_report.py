@@ -15,8 +15,8 @@ import numpy as np
 
 from onboard.mcap_export import Truth
 from onboard.telemetry import latest_run
-from sim.robot_bus import PERIOD_S
-from sim.waypoints import along_and_drift
+from sim.hardware.robot_bus import PERIOD_S
+from sim.physics.waypoints import along_and_drift
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ class Recording:
     frames: Sequence[Frame]
     waypoints: np.ndarray  # [n, 2]
     events: Sequence[tuple[float, int, str]]
-    terrain: object  # sim.terrain.Terrain
+    terrain: object  # sim.physics.terrain.Terrain
     title: str = ""
 
 
@@ -51,7 +51,7 @@ def record(
     """Run ``controller(step) -> target_rest_m`` on a reset ``episode`` and keep every n-th frame,
     for ``seconds`` or until every waypoint is resolved (as ``toolchain.evaluate.run_trial``);
     ``on_step(simulated seconds)`` after each control step (progress)."""
-    from sim.episode import Episode
+    from sim.physics.episode import Episode
 
     assert isinstance(episode, Episode) and episode.last is not None
     frames = []
@@ -263,7 +263,7 @@ def write_mcap(rec: Recording, out: Path, rest_range_m: tuple[float, float]) -> 
     import time
 
     from onboard.mcap_export import Truth, export_scene
-    from sim.terrain import triangles
+    from sim.physics.terrain import triangles
 
     q = np.array([f.node_pos_m for f in rec.frames])
     com = q.mean(axis=1)
@@ -290,8 +290,8 @@ def write_mcap(rec: Recording, out: Path, rest_range_m: tuple[float, float]) -> 
 
 def _parser() -> argparse.ArgumentParser:
     from onboard import cli
-    from sim import terrain as terrains
-    from sim.params import SYSTEMS
+    from sim.physics import terrain as terrains
+    from sim.physics.params import SYSTEMS
 
     p = cli.ArgumentParser(
         prog="python -m sim.render",
@@ -356,9 +356,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from onboard import cli
-    from sim import terrain as terrains
-    from sim.episode import Episode
-    from sim.params import SimConfig, system
+    from sim.physics import terrain as terrains
+    from sim.physics.episode import Episode
+    from sim.physics.params import SimConfig, system
 
     p = _parser()
     a = p.parse_args(argv)

@@ -1,6 +1,6 @@
 """The simulated technician: ``python -m sim.technician`` (and the tests).
 
-Runs the simulated robot's modules on the bench (``sim.robot_bus.RobotOnBus(bench=True)``, with
+Runs the simulated robot's modules on the bench (``sim.hardware.robot_bus.RobotOnBus(bench=True)``, with
 every spool's parameters and motor time constant perturbed) behind the TCP hub, starts the real
 wizard (``python -m calibration``) in a pseudo-terminal, reads its prompts and answers them the
 way a person would: lengths from the simulator's ground truth (the true rest length of the
@@ -101,10 +101,10 @@ def robot_on_bench(
     seed: int = 0,
     mount_error: np.ndarray | None = None,
 ) -> Any:
-    from sim import terrain as terrains
-    from sim.episode import Episode
-    from sim.params import SimConfig, system
-    from sim.robot_bus import RobotOnBus
+    from sim.hardware.robot_bus import RobotOnBus
+    from sim.physics import terrain as terrains
+    from sim.physics.episode import Episode
+    from sim.physics.params import SimConfig, system
 
     ep = Episode(
         SimConfig(system=system("normal")), terrains.flat(), spools=spools, mount_error=mount_error
@@ -273,9 +273,9 @@ def perturbed_robot(seed: int = 7) -> tuple[SpoolParams, np.ndarray]:
 
 def perturbed_imus(seed: int = 7, clocking_deg: float = 180.0, tilt_deg: float = 3.0) -> np.ndarray:
     """Every module's IMU as mounted: clocked about its bar by any angle (default), tilted up to
-    3 degrees (``sim.sensors.mount_errors``; ``sim.worldspec.WorldSpec(imu_mount_seed=seed)``
+    3 degrees (``sim.physics.sensors.mount_errors``; ``sim.physics.worldspec.WorldSpec(imu_mount_seed=seed)``
     builds the same robot)."""
-    from sim.sensors import mount_errors
+    from sim.physics.sensors import mount_errors
 
     return mount_errors(np.random.default_rng(seed), clocking_deg, tilt_deg)
 

@@ -35,14 +35,14 @@ def test_a_loop_through_a_lazy_import_and_long_code_are_found(tmp_path):
         "onboard/e.py": "import onboard.f\n",
         "onboard/f.py": 'if __name__ == "__main__":\n    from onboard.e import main\n',
         "sim/__init__.py": "",
-        "sim/kernel.py": "def cable_step():\n" + body + "\n",
+        "sim/physics/kernel.py": "def cable_step():\n" + body + "\n",
     })  # fmt: skip
     r = cs.check(root)
     # d imports into it, no loop; f runs e as its program only
     assert r.loops == [["onboard.a", "onboard.b", "onboard.c"]]
     assert [m for m, _ in r.long_modules] == ["onboard.d"]
     assert [f for f, _ in r.long_functions] == ["onboard.c.g"]
-    assert [f for f, _ in r.exempt] == ["sim.kernel.cable_step"]  # the numba kernel
+    assert [f for f, _ in r.exempt] == ["sim.physics.kernel.cable_step"]  # the numba kernel
     assert not r.ok
 
 

@@ -1,5 +1,5 @@
 """The Ascent evaluation (paper Sec. 7.3, Fig. 22): on the ``ascent`` terrain every trial is the
-uphill task (``sim.waypoints.uphill_path``: 6 waypoints up the slope), scored by how many of its
+uphill task (``sim.physics.waypoints.uphill_path``: 6 waypoints up the slope), scored by how many of its
 waypoints the robot hit. ``summary`` gives the occurrence of each final count and the shares that
 reached the top and the halfway point, in the two readings below; ``plot_histograms`` draws
 Fig. 22 from evaluations' ``results.json`` (one panel per slope, one bar series per controller and

@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from onboard import cli
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from toolchain import backend
 from toolchain.backend import BackendConfig
 from toolchain.controllers import QuickStepShape

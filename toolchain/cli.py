@@ -40,7 +40,7 @@ def _command_line() -> str:
 
 
 def _cmd_quickstep(a: argparse.Namespace) -> int:
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain.quickstep import CemConfig, search
 
     cfg = CemConfig(
@@ -88,7 +88,7 @@ def _cmd_quickstep(a: argparse.Namespace) -> int:
 def _cmd_steer(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain.steer import grid_search
 
     if not a.quickstep.is_file():
@@ -201,8 +201,8 @@ def _base_spec(a: argparse.Namespace) -> ControllerSpec:
 def _cmd_eval(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from sim.perturb import Perturbation
-    from sim.worldspec import WorldSpec
+    from sim.physics.perturb import Perturbation
+    from sim.physics.worldspec import WorldSpec
     from toolchain.eval_job import EvalJob, run_job, task_label, write_job
 
     if a.rough_field is not None and a.terrain != "rough":
@@ -267,7 +267,7 @@ def _print_eval(a: argparse.Namespace, row: str, doc: dict[str, Any]) -> None:
 def _cmd_knn(a: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain import knn
 
     if a.bundle:  # the classifier for this bundle, trained on its own policy's rollouts
@@ -425,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.verbose:  # tracebacks for everything
         return int(a.fn(a))
     from onboard.errors import OnboardError
-    from sim.errors import SimError
+    from sim.physics.errors import SimError
 
     return cli.run_main(
         "python -m toolchain",

@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from onboard import cli
-from sim.params import SYSTEM_NAMES
-from sim.perturb import parse_pair
-from sim.terrain import ROUGH_MEAN_SLOPE_DEG, TERRAINS, parse_rough_field
+from sim.physics.params import SYSTEM_NAMES
+from sim.physics.perturb import parse_pair
+from sim.physics.terrain import ROUGH_MEAN_SLOPE_DEG, TERRAINS, parse_rough_field
 from toolchain import seeds
 from toolchain.backend import KINDS, BackendConfig, from_env
 
@@ -40,7 +40,7 @@ def _floats(text: str) -> list[float]:
 rough_field = cli.reasoned(parse_rough_field)  # --rough-field GRID,CORR,FINE
 
 
-_perturb_pair = cli.reasoned(parse_pair)  # --perturb NAME=SCALE (sim.perturb)
+_perturb_pair = cli.reasoned(parse_pair)  # --perturb NAME=SCALE (sim.physics.perturb)
 
 
 def _add_run_policy_options(p: argparse.ArgumentParser) -> None:
@@ -167,7 +167,7 @@ def evaluation_ref(text: str) -> Path:
 
 
 def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]) -> None:
-    from sim.perturb import Perturbation  # light: dataclasses and sim.errors
+    from sim.physics.perturb import Perturbation  # light: dataclasses and sim.physics.errors
 
     e = sub.add_parser("eval", help="evaluate a controller with the paper's metrics")
     e.add_argument("--bundle", type=cli.bundle_dir, help="bundle directory or registry name")
@@ -215,7 +215,7 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
         action="append",
         default=[],
         metavar="NAME=SCALE",
-        help="a reality-gap perturbation of the simulated robot, repeatable (sim/perturb.py, "
+        help="a reality-gap perturbation of the simulated robot, repeatable (sim/physics/perturb.py, "
         "docs/robustness.md): SCALE 0 off, 1 its nominal size, 2 twice that; NAME one of "
         + ", ".join(Perturbation.names()),
     )

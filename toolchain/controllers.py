@@ -22,7 +22,7 @@ from onboard.robot.selection import SelectionRule, Selector
 from onboard.robot.stall import StallKick, StallRule
 from onboard.robot.symmetry import symmetry_group
 from onboard.robot.topology import topology
-from sim.episode import Episode, GroundTruth, Step
+from sim.physics.episode import Episode, GroundTruth, Step
 
 # y [45] (layouts 2 and 3: [47], [57]) -> u [24] (units of b)
 ReducedPolicy = Callable[[np.ndarray], np.ndarray]

@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 
 from onboard.provenance import provenance
-from sim.terrain import ROUGH_MEAN_SLOPE_DEG
-from sim.worldspec import WorldSpec
+from sim.physics.terrain import ROUGH_MEAN_SLOPE_DEG
+from sim.physics.worldspec import WorldSpec
 from toolchain.controllers import ControllerSpec, WithStall
 from toolchain.evaluate import TABLE_HEADER, eval_seeds, plot_tracks, summarise, table_row
 from toolchain.fingerprint import controller_fingerprint, trial_fingerprint
@@ -167,11 +167,11 @@ def write_job(
     if w.terrain == "rough":
         doc["rough_slope_deg"] = w.rough_slope_deg
         if w.rough_field is not None:
-            from sim.terrain import ROUGH_FIELD_KEYS
+            from sim.physics.terrain import ROUGH_FIELD_KEYS
 
             doc["rough_field"] = dict(zip(ROUGH_FIELD_KEYS, w.rough_field, strict=True))
     if w.terrain == "ascent" and not job.constant_heading:
-        from sim.waypoints import WaypointConfig
+        from sim.physics.waypoints import WaypointConfig
         from toolchain import ascent
 
         doc["slope_deg"] = w.slope_deg

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from onboard.robot.topology import LAMBDA, topology
-from sim.episode import Episode
-from sim.errors import SimulationDiverged
-from sim.waypoints import along_and_drift
+from sim.physics.episode import Episode
+from sim.physics.errors import SimulationDiverged
+from sim.physics.waypoints import along_and_drift
 from toolchain import seeds
 from toolchain.controllers import Controller
 
@@ -101,7 +101,7 @@ def run_trial(
     uphill: bool | None = None,
 ) -> TrialResult:
     """One trial: reset with ``seed``, run ``ctrl`` for ``duration_s`` or until every waypoint
-    is hit or missed, score it. ``uphill``: the Ascent task (``sim.waypoints.uphill_path``);
+    is hit or missed, score it. ``uphill``: the Ascent task (``sim.physics.waypoints.uphill_path``);
     None: the terrain's own task (``Episode.reset``)."""
     topo = topology()
     head = heading_rad if constant_heading else None

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from toolchain.controllers import ControllerSpec
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from onboard.robot.selection import SelectionRule
 from onboard.robot.topology import topology
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from toolchain.controllers import ReducedController, SimulatorSpec, quickstep
 from toolchain.pool import run_parallel
 from toolchain.rollout import SENSE_SUBSTEPS, collect

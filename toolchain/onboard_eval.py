@@ -2,7 +2,7 @@
 path in lock-step with the simulator, so the waypoint task of ``toolchain.evaluate`` scores what
 the service would do with the same sensors.
 
-Every 20 ms sensor period (the service's PID rate) the simulator's module readings (``sim.sensors``:
+Every 20 ms sensor period (the service's PID rate) the simulator's module readings (``sim.physics.sensors``:
 encoder angles, accelerometers, gyros, with their noise) go into an ``onboard.sensing.SensorTable``
 and the service's ``Fusion`` advances its gravity filter; every 100 ms control tick the service's
 ``onboard.control.PolicyStep`` runs on the fused data: the bundle's kNN classifier, the debouncer,
@@ -41,7 +41,7 @@ from onboard.robot.remap import reduce_cables, select
 from onboard.robot.topology import topology
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
-from sim.episode import Episode, Step
+from sim.physics.episode import Episode, Step
 from toolchain.controllers import ControllerSpec, ControllerStats, Decision
 
 SENSOR_PERIODS = 5  # sensor (PID) periods per control tick: 50 Hz / 10 Hz

@@ -32,7 +32,7 @@ import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import rest_lengths_to_action
-from sim.episode import Episode
+from sim.physics.episode import Episode
 from toolchain.controllers import (
     ControllerSpec,
     ControllerStats,
@@ -121,7 +121,7 @@ class Planner:
     def _run(self, state: np.ndarray, goal: np.ndarray, residual: np.ndarray) -> np.ndarray:
         """Per-step costs of ``residual`` over the horizon from ``state`` in the planning world
         (inf from a divergence on)."""
-        from sim.errors import SimulationDiverged
+        from sim.physics.errors import SimulationDiverged
 
         ph, out = self.model.physics, np.full(len(residual), np.inf)
         ph.restore(state, fresh_contacts=False)

@@ -12,7 +12,7 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 
 _EPISODE: Any = None
 
@@ -53,7 +53,7 @@ def run_parallel(
     (``workers`` of them; 1: in this process), or on the configured Ray cluster.
     ``tasks_per_worker``: a worker process is replaced by a fresh one (its world built again)
     after that many tasks, for tasks whose memory the simulator does not give back
-    (``sim.world.Physics.restore``)."""
+    (``sim.physics.world.Physics.restore``)."""
     from toolchain import backend
 
     jobs = [(fn, tuple(a)) for a in arg_list]

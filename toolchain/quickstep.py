@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
-from sim.episode import Episode
-from sim.worldspec import WorldSpec
+from sim.physics.episode import Episode
+from sim.physics.worldspec import WorldSpec
 from toolchain.controllers import quickstep
 from toolchain.evaluate import run_trial
 from toolchain.pool import run_parallel

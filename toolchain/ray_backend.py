@@ -25,7 +25,7 @@ from typing import Any
 import ray
 from ray.util import ActorPool
 
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from toolchain.backend import BackendConfig
 
 TASK_RETRIES = 3

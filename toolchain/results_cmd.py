@@ -9,7 +9,7 @@ from collections.abc import Callable
 from typing import Any
 
 from onboard import cli
-from sim.params import SYSTEM_NAMES
+from sim.physics.params import SYSTEM_NAMES
 from toolchain import check, index, page, seeds
 from toolchain.check import Runner
 

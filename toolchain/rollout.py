@@ -17,8 +17,8 @@ import numpy as np
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.features import FILTER_RATE_HZ, GravityFilter
 from onboard.robot.layout import OBS_DIMS, action_to_rest_lengths
-from sim.episode import Episode
-from sim.errors import SimulationDiverged
+from sim.physics.episode import Episode
+from sim.physics.errors import SimulationDiverged
 from toolchain.controllers import Controller
 
 NOISE_AMPLITUDE_B = 0.08

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from onboard.robot.selection import SelectionRule
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from toolchain.controllers import quickstep
 from toolchain.evaluate import run_trial
 from toolchain.pool import run_parallel

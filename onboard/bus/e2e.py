@@ -12,7 +12,7 @@ replayed after its run ended, fails the CRC under the nonce the modules follow.
 
 ``protect`` fills in counter and CRC; ``check`` tells whether a frame's CRC holds;
 ``CounterCheck`` is the receiver's counter state machine for one identifier (the module
-firmware's: ``sim/module_firmware.py``): it also tells a second sender from a lost frame.
+firmware's: ``sim/hardware/module_firmware.py``): it also tells a second sender from a lost frame.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The e-stop latches: the one rule the modules' firmware (``sim/module_firmware.py``) and the
+"""The e-stop latches: the one rule the modules' firmware (``sim/hardware/module_firmware.py``) and the
 onboard service (``onboard.sensing.SensorTable``) both apply to ESTOP frames, so that they
 always agree on which e-stops hold the robot (``docs/bus.md``, ``docs/safety.md``).
 

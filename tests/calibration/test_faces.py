@@ -9,7 +9,7 @@ import pytest
 from calibration import faces as fc
 from onboard.bundle_writer import knn_rows
 from onboard.robot.topology import face_adjacency_matrix
-from sim.sensors import mount_errors
+from sim.physics.sensors import mount_errors
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "quickstep-flat-normal"
 

@@ -38,8 +38,8 @@ def test_wizard_bundle_classifies_and_rolls_a_robot_with_turned_imus(tmp_path):
     import numpy as np
 
     from onboard.bundle import load_bundle
+    from sim.physics.worldspec import WorldSpec
     from sim.technician import perturbed_imus
-    from sim.worldspec import WorldSpec
     from toolchain import knn
 
     spools, tau = perturbed_robot(7)

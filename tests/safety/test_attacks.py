@@ -157,10 +157,10 @@ def _attack_frames(k: int) -> list[can.Message]:
 
 def test_the_modules_ignore_an_attacker_when_the_service_is_dead():
     pytest.importorskip("dartpy")
-    from sim import terrain
-    from sim.episode import Episode
-    from sim.params import SimConfig
-    from sim.robot_bus import RobotOnBus
+    from sim.hardware.robot_bus import RobotOnBus
+    from sim.physics import terrain
+    from sim.physics.episode import Episode
+    from sim.physics.params import SimConfig
 
     ep = Episode(SimConfig(), terrain.flat())
     ep.reset(0)

@@ -1,5 +1,5 @@
 """End-to-end protection (``onboard.bus.e2e``) and the module firmware's reference behaviour
-(``sim.module_firmware``), without a simulator."""
+(``sim.hardware.module_firmware``), without a simulator."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from onboard.constants import (
     ONBOARD_SOURCE,
     HeartbeatState,
 )
-from sim.module_firmware import CMD_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, QUIET_S, ModuleFirmware
+from sim.hardware.module_firmware import CMD_TIMEOUT_S, HEARTBEAT_TIMEOUT_S, QUIET_S, ModuleFirmware
 
 
 def test_crc8_is_sae_j1850():

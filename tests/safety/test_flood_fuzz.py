@@ -12,7 +12,7 @@ from sim.bench_onboard import recorded_periods  # noqa: E402
 from sim.bus_flood import LINE_RATE_FRAMES_S, flood  # noqa: E402
 from sim.fuzz import fuzz_hil  # noqa: E402
 from sim.hil import run_hil  # noqa: E402
-from sim.params import system  # noqa: E402
+from sim.physics.params import system  # noqa: E402
 from tests.safety.rig import BUNDLE  # noqa: E402
 
 

@@ -5,10 +5,10 @@ import pytest
 
 from onboard.robot import symmetry_group
 from onboard.robot.orientation import LATERAL_REFLECTION, rot_z
-from sim.episode import Episode
-from sim.params import SimConfig
-from sim.terrain import flat
-from sim.world import matrix_to_rotvec, rotvec_to_matrix
+from sim.physics.episode import Episode
+from sim.physics.params import SimConfig
+from sim.physics.terrain import flat
+from sim.physics.world import matrix_to_rotvec, rotvec_to_matrix
 
 B = 1.94
 TOL_M = 0.01  # documented in docs/sim.md

@@ -1,4 +1,4 @@
-"""Reality-gap perturbations (sim.perturb, sim.reality_gap; issue 17)."""
+"""Reality-gap perturbations (sim.physics.perturb, sim.physics.reality_gap; issue 17)."""
 
 import math
 import pickle
@@ -6,12 +6,12 @@ import pickle
 import numpy as np
 import pytest
 
-from sim import kernel
-from sim import perturb as pt
-from sim.episode import Episode
-from sim.errors import ConfigError
-from sim.perturb import NOMINAL, Perturbation, parse_pair
-from sim.worldspec import WorldSpec
+from sim.physics import kernel
+from sim.physics import perturb as pt
+from sim.physics.episode import Episode
+from sim.physics.errors import ConfigError
+from sim.physics.perturb import NOMINAL, Perturbation, parse_pair
+from sim.physics.worldspec import WorldSpec
 from tests import shipped
 
 SEED = 5
@@ -277,7 +277,7 @@ def test_a_simulator_config_error_is_the_schema_config_error():
     """One ConfigError family: a caller that catches onboard.schema.ConfigError catches the
     simulator's too (a bad --perturb name here)."""
     from onboard.schema import ConfigError as SchemaConfigError
-    from sim.errors import SimError
+    from sim.physics.errors import SimError
 
     with pytest.raises(SchemaConfigError) as err:
         parse_pair("no_such_perturbation=1")

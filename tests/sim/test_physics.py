@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from onboard.robot import neutral_nodes
-from sim.episode import Episode
-from sim.errors import ConfigError, SimulationDiverged
-from sim.params import FAST, NORMAL, SimConfig
-from sim.terrain import flat
-from sim.world import Physics, generalized_from_nodes
+from sim.physics.episode import Episode
+from sim.physics.errors import ConfigError, SimulationDiverged
+from sim.physics.params import FAST, NORMAL, SimConfig
+from sim.physics.terrain import flat
+from sim.physics.world import Physics, generalized_from_nodes
 
 B = 1.94
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from sim import terrain as T
-from sim.episode import Episode
-from sim.params import SimConfig
+from sim.physics import terrain as T
+from sim.physics.episode import Episode
+from sim.physics.params import SimConfig
 from sim.render import Recording, record, render
 
 
@@ -105,7 +105,7 @@ def test_render_draws_the_rough_field_eval_was_asked_for(tmp_path, monkeypatch, 
 
 
 def test_a_recording_stops_when_every_waypoint_is_resolved():
-    from sim.waypoints import WaypointConfig
+    from sim.physics.waypoints import WaypointConfig
 
     ep = Episode(SimConfig(), T.make("ascent", seed=0))
     ep.waypoints = WaypointConfig(uphill_timeout_s=0.3)

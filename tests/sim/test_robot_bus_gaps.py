@@ -24,7 +24,7 @@ def test_a_gap_in_the_motor_commands_is_said_once_and_again_only_after_they_come
     try:
         robot = robot_on_bench(SpoolParams.nominal(), np.full(24, 0.05))(robot_bus)
         robot.command_timeout_s = 0.05
-        with caplog.at_level(logging.INFO, logger="sim.robot_bus"):
+        with caplog.at_level(logging.INFO, logger="sim.hardware.robot_bus"):
             for _ in range(6):  # six periods without commands: one warning
                 robot.receive(lockstep=True)
             said = [r for r in caplog.records if "no motor commands" in r.getMessage()]

@@ -12,7 +12,7 @@ def _script():
 
 def test_coarser_fields_with_the_same_facets_have_bigger_hills(capsys):
     rs = _script()
-    from sim.terrain import ROUGH_SPACING_M, rough
+    from sim.physics.terrain import ROUGH_SPACING_M, rough
 
     shipped = rs.scale_stats(rough(0).heights_m, ROUGH_SPACING_M)
     coarse = rs.scale_stats(rough(0, spacing_m=0.5, correlation_m=0.8, fine_share=0).heights_m, 0.5)

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 
 from onboard.spool import SpoolParams
-from sim import terrain as T
-from sim.episode import Episode
-from sim.params import SimConfig
-from sim.sensors import NoiseParams
+from sim.physics import terrain as T
+from sim.physics.episode import Episode
+from sim.physics.params import SimConfig
+from sim.physics.sensors import NoiseParams
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -73,7 +73,7 @@ def test_sensors_at_rest_read_gravity_and_spool_angle():
     acc = s.sensors.accel_m_s2
     assert np.allclose(np.linalg.norm(acc, axis=1), 9.8, atol=0.1)
     rots = ep.physics.bar_rotations()
-    from sim.sensors import module_mounts
+    from sim.physics.sensors import module_mounts
 
     bar, _, mount = module_mounts()
     up_in_module = np.einsum("mji,j->mi", rots[bar] @ mount, [0, 0, 9.8])
@@ -101,7 +101,7 @@ def test_a_robot_put_down_on_a_face_rests_on_it(face):
 
 
 def test_mounting_errors_turn_each_module_reading_by_its_own_rotation():
-    from sim.sensors import mount_errors
+    from sim.physics.sensors import mount_errors
 
     err = mount_errors(np.random.default_rng(2), 180.0, 3.0)
     angles = np.degrees(np.arccos(np.clip((np.trace(err, axis1=1, axis2=2) - 1) / 2, -1, 1)))
@@ -116,7 +116,7 @@ def test_mounting_errors_turn_each_module_reading_by_its_own_rotation():
 
 def test_fusion_with_the_imu_mountings_reads_the_bars_as_designed():
     from onboard.sensing import Fusion, SensorTable
-    from sim.sensors import mount_errors
+    from sim.physics.sensors import mount_errors
 
     err = mount_errors(np.random.default_rng(2), 180.0, 3.0)
     a = Episode(SimConfig(), T.flat(), noise=NoiseParams.none())
@@ -138,9 +138,9 @@ def test_fusion_with_the_imu_mountings_reads_the_bars_as_designed():
 
 
 def test_the_ascent_task_puts_six_waypoints_up_the_slope():
-    """Sec. 7.3's task (our reading, sim.waypoints): the robot starts before the foot of the
+    """Sec. 7.3's task (our reading, sim.physics.waypoints): the robot starts before the foot of the
     slope; six waypoints from the foot up (+x), b/2 apart, each within b/4 of the start's y."""
-    from sim.waypoints import WaypointConfig
+    from sim.physics.waypoints import WaypointConfig
 
     b = 1.94
     ep = Episode(
@@ -183,7 +183,7 @@ def test_a_reset_that_blows_up_on_rough_places_the_robot_again():
     drops the robot where forming its start shape blows the state up (50 m/s); the reset draws
     the next placement from the same generator instead of failing the whole iteration, so the
     same seed gives the same start again."""
-    from sim.params import system
+    from sim.physics.params import system
 
     ep = Episode(SimConfig(system=system("fast")), T.rough(0))
     first = ep.reset(10_000_024)
@@ -198,7 +198,7 @@ def test_a_reset_on_a_mesh_does_not_depend_on_what_the_episode_did_before(kind):
     """Issue 18: Bullet's contact manifolds outlived a reset, so on the Rough mesh the same seed
     started 6 cm elsewhere after another trial than in a fresh episode (Flat was unaffected).
     Workers reuse their episodes, so results depended on which worker ran which trial."""
-    from sim.params import system
+    from sim.physics.params import system
 
     def fresh():
         return Episode(SimConfig(system=system("fast")), T.make(kind, seed=0, slope_deg=25.0))
@@ -213,7 +213,7 @@ def test_a_reset_on_a_mesh_does_not_depend_on_what_the_episode_did_before(kind):
 
 def _bar_depth_m(ep: Episode) -> float:
     """How far the deepest point of any bar (its axis, every 5 cm) lies under the ground."""
-    from sim.episode import bar_axis_points
+    from sim.physics.episode import bar_axis_points
 
     pts = bar_axis_points(ep.physics.nodes()[0], ep.cfg.robot.b)
     return float(np.max(ep.terrain.height(pts[:, 0], pts[:, 1]) - pts[:, 2]))
@@ -223,7 +223,7 @@ def test_a_bar_does_not_pass_through_a_rough_hill():
     """Issue 18: with the end caps alone in contact, the robot's reset on Rough seed 0 left a
     bar 38 cm deep inside a hill, and in Rough rollouts bars stayed under the ground for most
     steps, anchoring the robot. The tubes' capsules keep every bar above it."""
-    from sim.params import BarParams, RobotParams
+    from sim.physics.params import BarParams, RobotParams
 
     old = Episode(SimConfig(robot=RobotParams(bar=BarParams(tube_radius_m=0.0))), T.rough(0))
     old.reset(seed=0)
@@ -246,7 +246,7 @@ def test_a_bounded_meander_turns_back_at_the_edge_and_is_unchanged_before_it():
     within 26 waypoints (the paper's Rough/Fast gets 25.8 hits), so a good policy would roll off
     the mesh (a trial that ends "diverged"). A bounded path mirrors off the box instead; until
     its first mirrored leg it is the unbounded path, draw for draw."""
-    from sim.waypoints import meandering_path
+    from sim.physics.waypoints import meandering_path
 
     b, box = 1.94, (-17.0, 17.0, -17.0, 17.0)
     left = 0
@@ -266,7 +266,7 @@ def test_a_bounded_meander_turns_back_at_the_edge_and_is_unchanged_before_it():
 
 
 def test_a_reset_on_rough_keeps_the_meander_on_the_mesh_and_flat_unbounded():
-    from sim.waypoints import WaypointConfig
+    from sim.physics.waypoints import WaypointConfig
 
     cfg = SimConfig()
     ep = Episode(cfg, T.rough(0, mean_slope_deg=1.0))
@@ -284,7 +284,7 @@ def test_a_reset_on_rough_keeps_the_meander_on_the_mesh_and_flat_unbounded():
 def test_a_bounded_meander_that_starts_outside_its_box_heads_in_and_stays():
     """On Ascent the start line (x = -2.5 m) lies outside the meander's box (1.5 b inside the
     mesh's edge at x = -5 m): the path must not be mirrored away from the box."""
-    from sim.waypoints import meandering_path
+    from sim.physics.waypoints import meandering_path
 
     box = (-2.1, 27.1, -7.1, 7.1)
     for seed in range(50):

@@ -83,7 +83,7 @@ def test_ray_runs_the_pools_work_with_the_same_results(tmp_path):
     world are reused by the next call; a worker that dies mid-task is restarted and its task
     run again, with the same result."""
     ray = pytest.importorskip("ray")
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain import backend, ray_backend
     from toolchain.pool import map_plain, run_parallel
 
@@ -181,7 +181,7 @@ def _pid(ep, _):
 def test_workers_are_replaced_after_their_tasks_when_asked():
     """tasks_per_worker: a fresh process (its world built again) after that many tasks, for
     tasks whose memory the simulator keeps (docs/platform-facts.md, section 2)."""
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain.pool import run_parallel
 
     pids = list(run_parallel(WorldSpec(), _pid, [(i,) for i in range(6)], 2, tasks_per_worker=1))

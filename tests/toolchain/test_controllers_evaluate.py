@@ -3,7 +3,7 @@ import pytest
 
 from onboard.robot import select
 from onboard.robot.remap import reduce_cables
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from tests import shipped
 from toolchain.controllers import BundlePolicy, OnnxPolicy, QuickStepShape, quickstep
 from toolchain.evaluate import run_trial, summarise
@@ -111,7 +111,7 @@ def test_the_steered_quickstep_lambda_lambda_transitions_are_traverses_not_flick
 
 
 def test_an_ascent_trial_ends_when_every_waypoint_is_resolved_and_is_scored_both_ways():
-    from sim.waypoints import WaypointConfig
+    from sim.physics.waypoints import WaypointConfig
     from toolchain import ascent
 
     ep = WorldSpec(terrain="ascent").build()

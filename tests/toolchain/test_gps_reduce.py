@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from toolchain.controllers import quickstep
 from toolchain.gps.reduce import SUBSPACES, reduce_rollouts
 from toolchain.rollout import collect
@@ -123,7 +123,7 @@ def test_the_ground_subspace_appends_the_heights_under_a_grid_in_the_vehicle_fra
 
 
 def test_a_worlds_ground_is_the_terrain_its_episodes_run_on():
-    from sim.terrain import rough
+    from sim.physics.terrain import rough
 
     spec = WorldSpec(terrain="rough", terrain_seed=3, rough_slope_deg=25.0)
     want = rough(seed=3, mean_slope_deg=25.0)

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from tests import shipped
 from toolchain.controllers import QuickStepShape
 from toolchain.gps.config import GpsConfig

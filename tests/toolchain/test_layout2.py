@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from onboard.bundle import policy_layout, run_onnx
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from tests import shipped
 from toolchain.controllers import OnnxPolicy, QuickStepShape
 from toolchain.gps.config import GpsConfig
@@ -128,9 +128,9 @@ def test_render_drives_a_layout_2_or_3_policy_as_the_toolchain_does(layout):
     import argparse
     from pathlib import Path
 
-    from sim import terrain as T
-    from sim.episode import Episode
-    from sim.params import SimConfig
+    from sim.physics import terrain as T
+    from sim.physics.episode import Episode
+    from sim.physics.params import SimConfig
     from sim.render import _driver, record
 
     path = Path(shipped.layout_policy(layout))

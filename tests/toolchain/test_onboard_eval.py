@@ -9,7 +9,7 @@ from onboard.bundle import load_bundle
 from onboard.control import PolicyStep
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from tests import shipped
 from toolchain.controllers import BundlePolicy
 from toolchain.evaluate import run_trial

@@ -44,7 +44,7 @@ def test_a_tracked_change_makes_the_tree_dirty_and_an_untracked_file_or_the_stor
 
 def test_the_fingerprint_follows_what_the_trials_depend_on():
     pytest.importorskip("dartpy")
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain.fingerprint import trial_fingerprint
 
     a = trial_fingerprint(WorldSpec(), 1_000_000)

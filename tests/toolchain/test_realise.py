@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from sim.errors import ConfigError
-from sim.worldspec import WorldSpec
+from sim.physics.errors import ConfigError
+from sim.physics.worldspec import WorldSpec
 from tests import shipped
 from toolchain.research.realise import main
 from toolchain.research.realise_runs import CONTROLLERS

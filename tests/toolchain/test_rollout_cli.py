@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from tests import shipped
 from toolchain.cli import main
 from toolchain.controllers import BundlePolicy, QuickStepFile, quickstep
@@ -346,7 +346,7 @@ def test_eval_on_another_rough_field_records_it_and_refuses_a_bad_one(tmp_path, 
     """``--rough-field GRID,CORR,FINE``: the trials run on that field (another mesh than the
     shipped one), the table and results.json say which; out-of-range or malformed values are
     one-line usage errors."""
-    from sim.terrain import make
+    from sim.physics.terrain import make
     from toolchain.gps.policy_net import PolicyNet, export_onnx
 
     coarse = make("rough", 0, rough_field=(0.5, 0.8, 0.0))
@@ -374,7 +374,7 @@ def test_eval_on_another_rough_field_records_it_and_refuses_a_bad_one(tmp_path, 
 def test_knn_from_a_bundle_policy_rollouts(tmp_path, capsys):
     """``toolchain knn --bundle``: the classifier's rows come from that bundle policy's rollouts
     (issue 17); ``--quickstep`` and ``--bundle`` exclude each other."""
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain import knn
     from toolchain.cli import main
 

@@ -79,7 +79,7 @@ def test_the_simulator_c_step_realises_what_it_reports(tmp_path):
 
 
 def test_a_training_iteration_runs_with_the_simulator_c_step():
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain.gps.train import iteration
 
     cfg = GpsConfig(
@@ -97,7 +97,7 @@ def test_trajectory_labels_of_a_recorded_run_are_its_own_pairs():
     """Labels taken along a run (the states it reaches and the targets it commands) give the
     S-step the pairs the policy itself made there: its observation and its action, in the
     frame it chose, and SameTri duplicates of each."""
-    from sim.worldspec import WorldSpec
+    from sim.physics.worldspec import WorldSpec
     from toolchain.gps.cstep import Labels
     from toolchain.gps.pairs import label_pairs
     from toolchain.gps.sim_cstep import collect_with_states

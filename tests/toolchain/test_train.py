@@ -133,7 +133,7 @@ def test_a_training_config_can_ask_for_another_rough_field():
     """``rough_field`` builds the rollouts' ground as ``toolchain eval --rough-field`` does."""
     import numpy as np
 
-    from sim import terrain as T
+    from sim.physics import terrain as T
     from toolchain.gps.run import curve_title, parse_experiment, world_spec
 
     assert parse_experiment('terrain = "rough"\n').rough_field is None

@@ -46,7 +46,7 @@ SUBSPACES = (
 # ``+ground``: the grid's points in the vehicle frame, units of b (x, y)
 GROUND_GRID_B = np.array([(x, y) for x in (-0.5, 0.0, 0.5) for y in (-0.5, 0.0, 0.5)])
 
-# the ground's height under world points (x, y), m: ``sim.terrain.Terrain.height``
+# the ground's height under world points (x, y), m: ``sim.physics.terrain.Terrain.height``
 Ground = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -57,7 +57,7 @@ def needs_ground(subspace: str) -> bool:
 
 def ground_of(world: Any, subspace: str) -> Ground | None:
     """The height function a ``+ground`` subspace's reduction needs, from the run's world
-    (``sim.worldspec.WorldSpec``); None for any other subspace."""
+    (``sim.physics.worldspec.WorldSpec``); None for any other subspace."""
     return world.ground().height if needs_ground(subspace) else None
 
 

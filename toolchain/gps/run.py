@@ -27,8 +27,8 @@ from typing import Any
 
 from onboard.provenance import provenance
 from onboard.schema import ConfigError, Count, NonNegInt, convert
-from sim.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
-from sim.worldspec import WorldSpec
+from sim.physics.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
+from sim.physics.worldspec import WorldSpec
 from toolchain import runs
 from toolchain.gps.config import GpsConfig
 from toolchain.gps.train import GpsState
@@ -45,20 +45,20 @@ class Experiment:
     workers: Count | None = None
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
     slope_deg: float = 25.0  # ascent: the incline; its rollouts run the Ascent task (uphill)
-    # rough: another field (grid spacing, correlation length, 0.25 m share: sim.terrain.rough),
+    # rough: another field (grid spacing, correlation length, 0.25 m share: sim.physics.terrain.rough),
     # None the shipped one; in TOML a table {spacing_m, correlation_m, fine_share}
     rough_field: tuple[float, float, float] | None = None
     # the Rough or Ascent mesh's seed; evaluations climb mesh 0, so a run that must not train
     # on the ground it is tested on picks another
     terrain_seed: NonNegInt = 0
-    # reality-gap randomisation in the rollouts (sim.perturb, docs/robustness.md): a TOML table
+    # reality-gap randomisation in the rollouts (sim.physics.perturb, docs/robustness.md): a TOML table
     # of name = scale, each drawn anew at every rollout's reset
     perturb: tuple[tuple[str, float], ...] = ()
     gps: GpsConfig = dataclasses.field(default_factory=GpsConfig)
 
     def __post_init__(self) -> None:
-        from sim.params import SYSTEMS
-        from sim.terrain import TERRAINS
+        from sim.physics.params import SYSTEMS
+        from sim.physics.terrain import TERRAINS
 
         if self.system not in SYSTEMS:
             raise ValueError(f"system must be one of {sorted(SYSTEMS)}, got {self.system!r}")
@@ -71,7 +71,7 @@ class Experiment:
                 f"slope_deg must be in (0, {ASCENT_MAX_SLOPE_DEG:g}), got {self.slope_deg}"
             )
         if self.rough_field is not None:
-            from sim.terrain import check_rough_field
+            from sim.physics.terrain import check_rough_field
 
             if self.terrain != "rough":
                 raise ValueError(f'rough_field needs terrain = "rough", got {self.terrain!r}')
@@ -110,8 +110,8 @@ def parse_experiment(text: str, source: str = "") -> Experiment:
         raise ConfigError(f"{prefix}unknown key {unknown[0]!r} (known: {known})")
     run = convert({k: v for k, v in doc.items() if k in run_keys}, _RunKeys, source)
     gps = convert({k: v for k, v in doc.items() if k in gps_keys}, GpsConfig, source)
-    from sim.perturb import Perturbation
-    from sim.terrain import ROUGH_FIELD_KEYS
+    from sim.physics.perturb import Perturbation
+    from sim.physics.terrain import ROUGH_FIELD_KEYS
 
     pairs = tuple((str(n), float(x)) for n, x in sorted(run.perturb.items()))
     field = None

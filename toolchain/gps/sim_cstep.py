@@ -40,7 +40,7 @@ import numpy as np
 
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import action_to_rest_lengths
-from sim.errors import SimulationDiverged
+from sim.physics.errors import SimulationDiverged
 from toolchain.controllers import Controller, ControllerSpec, ControllerStats, Decision, frame
 from toolchain.gps.cstep import CStepConfig, Improvement, Labels, pick_starts, step_cost
 from toolchain.gps.reduce import Samples

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from onboard.robot.layout import OBS_DIMS
-from sim.worldspec import WorldSpec
+from sim.physics.worldspec import WorldSpec
 from toolchain.controllers import ControllerSpec, OnnxPolicy, QuickStepShape
 from toolchain.gps.config import GpsConfig
 from toolchain.gps.cstep import fit_class_gmms, improve, step_cost

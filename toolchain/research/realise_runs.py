@@ -18,7 +18,7 @@ from onboard import cli
 from onboard.constants import REST_MAX_B, REST_MIN_B
 from onboard.robot.layout import act, action_to_rest_lengths
 from onboard.robot.remap import Remap
-from sim.errors import SimulationDiverged
+from sim.physics.errors import SimulationDiverged
 from toolchain.controllers import OnnxPolicy, frame
 from toolchain.gps import sim_cstep
 from toolchain.gps.cstep import (

@@ -5,7 +5,7 @@ The paper (Sec. 6.2) pins its Rough down by two statements: the per-facet maxima
 44 ± 16 degrees, and "hills and troughs exist on length scales similar to the size of SBv2, with
 frequent height changes on the order of b/2 and as high as b in extreme cases". The facet
 statistic depends on the grid the heights are sampled on, so it alone does not fix the hills.
-This prints, for the shipped field (``sim.terrain.rough``: 0.25 m grid, 0.4 m correlation plus
+This prints, for the shipped field (``sim.physics.terrain.rough``: 0.25 m grid, 0.4 m correlation plus
 30 % of a 0.25 m component) and for fields on coarser grids, each scaled so its facets have the
 same 44 degrees mean: the facet slopes, and the height difference between points one bar
 length b apart (median, 90th and 99th percentile, in units of b) along a grid axis.
@@ -21,7 +21,7 @@ import sys
 import numpy as np
 
 from onboard.constants import BAR_LENGTH_M
-from sim.terrain import (
+from sim.physics.terrain import (
     ROUGH_CORRELATION_M,
     ROUGH_FINE_SHARE,
     ROUGH_SPACING_M,

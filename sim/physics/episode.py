@@ -14,27 +14,29 @@ from onboard.robot.orientation import bottom_face, random_rotation, rot_z, rotve
 from onboard.robot.state import RobotState
 from onboard.robot.topology import neutral_nodes, topology
 from onboard.spool import SpoolParams
-from sim import kernel
-from sim.errors import SimulationDiverged
-from sim.params import SimConfig
-from sim.perturb import Perturbation
-from sim.reality_gap import RealityGap
-from sim.sensors import NoiseParams, SensorFrame, SensorModel
-from sim.terrain import Terrain
-from sim.waypoints import (
+from sim.physics import kernel
+from sim.physics.errors import SimulationDiverged
+from sim.physics.params import SimConfig
+from sim.physics.perturb import Perturbation
+from sim.physics.reality_gap import RealityGap
+from sim.physics.sensors import NoiseParams, SensorFrame, SensorModel
+from sim.physics.terrain import Terrain
+from sim.physics.waypoints import (
     WaypointConfig,
     WaypointTracker,
     meandering_path,
     straight_path,
     uphill_path,
 )
-from sim.world import Physics, generalized_from_nodes
+from sim.physics.world import Physics, generalized_from_nodes
 
 IMU_WINDOW_STEPS = 10
 SETTLE_RATE_M_S = 0.5  # rest lengths move this fast toward the random start shape during reset
 SETTLE_SHAPE_S = 2.0
 SETTLE_REST_S = 1.0
-RESET_ATTEMPTS = 5  # placements tried before a reset gives up (sim.errors.SimulationDiverged)
+RESET_ATTEMPTS = (
+    5  # placements tried before a reset gives up (sim.physics.errors.SimulationDiverged)
+)
 
 
 @dataclass(frozen=True)
@@ -111,9 +113,9 @@ class Episode:
         noise: sensor noise (default ``NoiseParams()``).
         waypoints: waypoint settings.
         resets: reset randomisation.
-        mount_error: ``[24, 3, 3]`` the modules' IMU mounting errors (``sim.sensors.mount_errors``;
+        mount_error: ``[24, 3, 3]`` the modules' IMU mounting errors (``sim.physics.sensors.mount_errors``;
             default none: every module mounted as designed).
-        perturb: reality-gap perturbations (``sim.perturb``, ``docs/robustness.md``), drawn from
+        perturb: reality-gap perturbations (``sim.physics.perturb``, ``docs/robustness.md``), drawn from
             each reset's seed; None or all zero: the unperturbed episode, bit for bit.
     """
 
@@ -159,7 +161,7 @@ class Episode:
         ``constant_heading`` gives a straight waypoint line (the hardware-style task) along
         ``heading_rad`` (random if None); otherwise a meandering path. ``face`` puts the robot
         down on that face (random yaw) instead of in a random orientation -- a person placing it.
-        ``uphill``: the Ascent task's waypoints (``sim.waypoints.uphill_path``); None (the
+        ``uphill``: the Ascent task's waypoints (``sim.physics.waypoints.uphill_path``); None (the
         default): the terrain's own task, the Ascent task on Ascent unless ``constant_heading``
         asks for a straight line, so that training, evaluation and rendering run one task there.
         """

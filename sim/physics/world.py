@@ -2,7 +2,7 @@
 cables in the kernel.
 
 ``Physics`` is the bare simulator: generalised state in and out, one control step at a time. The
-episode logic (resets, waypoints, sensors) lives in ``sim.episode`` and ``sim.sensors``.
+episode logic (resets, waypoints, sensors) lives in ``sim.physics.episode`` and ``sim.physics.sensors``.
 
 The six bars are FreeJoint trees of one Skeleton with self-collision off (the cables are forces,
 not constraints). Bar k's body frame has its z axis along the bar, from node 2k to node 2k+1.
@@ -17,10 +17,10 @@ import numpy as np
 
 from onboard.robot.orientation import matrix_to_rotvec, rotvecs_to_matrices  # (defined there)
 from onboard.robot.topology import topology
-from sim import kernel
-from sim.errors import ConfigError, SimulationDiverged
-from sim.params import SimConfig
-from sim.terrain import Terrain, mesh_file
+from sim.physics import kernel
+from sim.physics.errors import ConfigError, SimulationDiverged
+from sim.physics.params import SimConfig
+from sim.physics.terrain import Terrain, mesh_file
 
 TUBE_SEGMENTS = 4  # capsules per bar tube (mesh terrains)
 

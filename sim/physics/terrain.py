@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.errors import ConfigError
+from sim.physics.errors import ConfigError
 
 ROUGH_SPACING_M = 0.25
 ROUGH_CORRELATION_M = 0.4

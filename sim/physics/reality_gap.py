@@ -1,4 +1,4 @@
-"""Applies a ``sim.perturb.Perturbation`` to an ``Episode``'s world, sensors and actuation.
+"""Applies a ``sim.physics.perturb.Perturbation`` to an ``Episode``'s world, sensors and actuation.
 
 Built by ``Episode`` only for a perturbation that is on, so an unperturbed episode runs exactly the
 code it ran before. Everything is set per reset on the live world (no rebuild: the cable
@@ -30,12 +30,12 @@ from typing import Any
 import numpy as np
 
 from onboard.spool import SpoolParams
-from sim import kernel
-from sim import perturb as pt
-from sim.errors import ConfigError
-from sim.params import SimConfig
-from sim.sensors import SensorModel, mount_errors
-from sim.world import Physics
+from sim.physics import kernel
+from sim.physics import perturb as pt
+from sim.physics.errors import ConfigError
+from sim.physics.params import SimConfig
+from sim.physics.sensors import SensorModel, mount_errors
+from sim.physics.world import Physics
 
 _STREAM = 0x6A9  # the perturbations' seed-sequence tag: draws never share the episode's stream
 LAG_CHUNK_S = 0.005  # the motor lag is advanced in 5 ms slices

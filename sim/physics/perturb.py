@@ -4,7 +4,7 @@ A ``Perturbation`` holds one *scale* per named perturbation: 0 off, 1 its nomina
 that. The nominal sizes are the constants below; ``NOMINAL`` writes each one down with its source
 (the paper by section, our calibration results in ``docs/calibration.md``, the NTRT model facts in
 ``docs/platform-facts.md`` section 1 and ``docs/sim.md``) or says that it is our choice.
-``sim.reality_gap.RealityGap`` applies them to an ``Episode`` (``Episode(perturb=...)``); every
+``sim.physics.reality_gap.RealityGap`` applies them to an ``Episode`` (``Episode(perturb=...)``); every
 random draw comes from the reset seed, so a trial is reproducible and trials differ.
 """
 
@@ -15,7 +15,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, fields
 
 from onboard.constants import PID_PERIOD_S
-from sim.errors import ConfigError
+from sim.physics.errors import ConfigError
 
 # --- nominal sizes (scale 1) -------------------------------------------------------------------
 NOISE_GAIN = 2.0  # sensor_noise: white-noise sigmas x (1 + NOISE_GAIN * scale) over NoiseParams()
@@ -62,7 +62,7 @@ NOMINAL: dict[str, Nominal] = {
     ),
     "imu_mount": Nominal(
         f"IMU mounting error: clocking uniform in +-{IMU_MOUNT_DEG:g} deg about the bar, tilt up "
-        f"to {IMU_MOUNT_DEG:g} deg (sim.sensors.mount_errors), about 2 deg on average",
+        f"to {IMU_MOUNT_DEG:g} deg (sim.physics.sensors.mount_errors), about 2 deg on average",
         "per reset, per module",
         "docs/calibration.md step 6: the wizard finds the mountings to 2 deg (mean), 2.4-5.1 deg "
         "on perturbed_imus(7); the evaluation's fusion reads the modules as designed",
@@ -108,7 +108,7 @@ NOMINAL: dict[str, Nominal] = {
         f"{1000 * MOTOR_TAU_S[1]:g} ms) per spool, within the Table 2 rate limit as before",
         "per reset, per spool",
         "docs/calibration.md: the wizard's PID rule gives kp 12.9 rad/s per rad for a 50 ms motor "
-        "(sim.robot_bus.MOTOR_TAU_S), its test robot has motor taus of 30-80 ms; 8 cm/s x 0.13 s = "
+        "(sim.hardware.robot_bus.MOTOR_TAU_S), its test robot has motor taus of 30-80 ms; 8 cm/s x 0.13 s = "
         "10 mm, the HIL's RMS lag of the rest lengths behind their commands (10.1 mm); the rate "
         "stays paper Table 2's Hardware rate (Sec. 6.2)",
     ),

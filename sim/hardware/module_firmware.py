@@ -1,5 +1,5 @@
 """The spool modules' command handling: the reference behaviour of the module firmware
-(``docs/bus.md``, ``docs/safety.md``), used by the simulated robot (``sim.robot_bus``) and
+(``docs/bus.md``, ``docs/safety.md``), used by the simulated robot (``sim.hardware.robot_bus``) and
 tested on its own. Pure Python and numpy: no simulator.
 
 * HEARTBEAT: the modules follow one run at a time. They start following a run from an INIT

@@ -5,7 +5,7 @@ status) at 50 Hz, ACCEL and GYRO at 25 Hz, stamped with simulated time. Motors a
 velocity-commanded with a first-order response (time constant 50 ms) and the system's rate limit
 (the cable moves at most ``rate_m_s``); the encoder is the true spool angle of the cable's actual
 rest length through that module's true spool model (layering included). What a module does with
-the commanding frames is the firmware's reference behaviour, ``sim.module_firmware``: only
+the commanding frames is the firmware's reference behaviour, ``sim.hardware.module_firmware``: only
 end-to-end protected commands are taken, a module holds when none valid arrived for 100 ms,
 stops its motor when no valid heartbeat arrived for 250 ms, and latches off on ESTOP (per
 source).
@@ -35,8 +35,8 @@ import numpy as np
 
 from onboard.bus import codec
 from onboard.constants import CMD_GROUP, N_MODULES, PID_PERIOD_S, Status
-from sim.episode import Episode
-from sim.module_firmware import ModuleFirmware
+from sim.hardware.module_firmware import ModuleFirmware
+from sim.physics.episode import Episode
 
 log = logging.getLogger(__name__)
 
@@ -188,7 +188,7 @@ class RobotOnBus:
         self._send_all(frames)
 
     def take(self, msg: Any) -> bool:
-        """Apply one received frame (``sim.module_firmware``); True for an accepted MOTOR_CMD."""
+        """Apply one received frame (``sim.hardware.module_firmware``); True for an accepted MOTOR_CMD."""
         return self.firmware.take(msg, self.time_s)
 
     def receive(self, lockstep: bool) -> None:

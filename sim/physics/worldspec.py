@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from sim.terrain import ROUGH_MEAN_SLOPE_DEG
+from sim.physics.terrain import ROUGH_MEAN_SLOPE_DEG
 
 
 @dataclass(frozen=True)
@@ -21,16 +21,16 @@ class WorldSpec:
     rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
     # rough: another field's (grid spacing m, correlation length m, 0.25 m share); None: shipped
     rough_field: tuple[float, float, float] | None = None
-    # a robot whose IMUs are not mounted as designed (sim.sensors.mount_errors); None: as designed
+    # a robot whose IMUs are not mounted as designed (sim.physics.sensors.mount_errors); None: as designed
     imu_mount_seed: int | None = None
     imu_clocking_deg: float = 20.0
     imu_tilt_deg: float = 3.0
-    # reality-gap perturbations, (name, scale) pairs of sim.perturb.Perturbation; (): none
+    # reality-gap perturbations, (name, scale) pairs of sim.physics.perturb.Perturbation; (): none
     perturb: tuple[tuple[str, float], ...] = ()
 
     def ground(self) -> Any:
-        """The terrain (``sim.terrain.Terrain``) every episode of this world runs on."""
-        from sim import terrain as terrains
+        """The terrain (``sim.physics.terrain.Terrain``) every episode of this world runs on."""
+        from sim.physics import terrain as terrains
 
         return terrains.make(
             self.terrain, self.terrain_seed, self.slope_deg, self.rough_slope_deg, self.rough_field
@@ -39,10 +39,10 @@ class WorldSpec:
     def build(self) -> Any:
         import numpy as np
 
-        from sim.episode import Episode
-        from sim.params import SimConfig, system
-        from sim.perturb import Perturbation
-        from sim.sensors import mount_errors
+        from sim.physics.episode import Episode
+        from sim.physics.params import SimConfig, system
+        from sim.physics.perturb import Perturbation
+        from sim.physics.sensors import mount_errors
 
         mount = None
         if self.imu_mount_seed is not None:

@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, field, replace
 
 from onboard.constants import BAR_LENGTH_M, REST_MAX_B, REST_MIN_B
-from sim.errors import ConfigError
+from sim.physics.errors import ConfigError
 
 
 def _positive(name: str, value: float) -> None:
@@ -38,7 +38,7 @@ class BarParams:
     # the tube's contact capsule, end cap to end cap (0: the end caps alone touch the ground,
     # and a bar passes through a Rough hill between them); our choice, the paper gives none
     tube_radius_m: float = 0.03
-    roll_damping_n_m_s: float = 0.2  # about the bar axis; see sim.kernel.cable_step
+    roll_damping_n_m_s: float = 0.2  # about the bar axis; see sim.physics.kernel.cable_step
     roll_stiffness_n_m_rad: float = 20.0  # holds the bar's roll (off-axis cable attachment)
 
     def __post_init__(self) -> None:
