@@ -223,7 +223,8 @@ def test_the_specs_of_committed_commands_fingerprint_as_their_rows_recorded():
     """The controller specs hash in the ``(kind, payload)`` form the committed rows were
     fingerprinted with: ``toolchain eval``'s options, parsed from a committed row's command,
     give the fingerprint the row records (for the shipped bundles, on the true state and on
-    onboard sensing), and a stall rule or a planner around a spec changes it."""
+    onboard sensing; the planner around a run's policy), and a stall rule or a planner around a
+    spec changes it."""
     import shlex
 
     from toolchain.cli import HANDLERS, controller_spec
@@ -232,7 +233,9 @@ def test_the_specs_of_committed_commands_fingerprint_as_their_rows_recorded():
 
     parser = build_parser(HANDLERS)
     specs = []
-    for row in ("rough-flat-normal-bundle", "gps-flat-normal-p2-onboard", "rough-quickstep-normal"):
+    rows = ("rough-flat-normal-bundle", "gps-flat-normal-p2-onboard", "rough-quickstep-normal",
+            "oracle-rough44-p8")  # fmt: skip
+    for row in rows:
         doc = json.loads((store.RESULTS / "eval" / row / "results.json").read_text())
         argv = shlex.split(doc["command"])[3:]  # after "python -m toolchain"
         specs.append(controller_spec(parser.parse_args(argv)))
