@@ -137,8 +137,8 @@ def s_step(
 
 
 def rollout_spec(net: PolicyNet | None, cfg: GpsConfig) -> ControllerSpec:
-    """The controller an iteration's rollouts run: the first iteration's QuickStep shape, else the network, on the true state or behind the
-    onboard bundle's classifier."""
+    """The controller an iteration's rollouts run: the first iteration's QuickStep shape, else
+    the network, on the true state or behind the onboard bundle's classifier."""
     if net is None:
         # the shape only, with Eq. 10 frames (not the file's steering rule): the samples are
         # reduced in Eq. 10 frames and must match the frames the rollouts used
