@@ -43,7 +43,7 @@ class Recording:
 
 def record(
     episode: object,
-    controller: object,
+    controller: Callable[[Any], np.ndarray],
     seconds: float,
     every: int = 2,
     on_step: Callable[[float], None] | None = None,
@@ -72,7 +72,7 @@ def record(
             )
         if done:
             break
-        step = episode.step(controller(step))  # type: ignore[operator]
+        step = episode.step(controller(step))
         if on_step is not None:
             on_step(step.truth.time_s)
     return Recording(frames, episode.tracker.points, list(episode.tracker.events), episode.terrain)

@@ -29,6 +29,7 @@ from: ``"face"`` (the classifier answers the true bottom face; the debouncer sti
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,7 +38,7 @@ import numpy as np
 from onboard.bundle import Bundle, inference_session, load_bundle
 from onboard.control import PolicyStep
 from onboard.robot.orientation import face_heading_angle, horizontal_angle
-from onboard.robot.remap import reduce_cables, select
+from onboard.robot.remap import Remap, reduce_cables, select
 from onboard.robot.topology import topology
 from onboard.sensing import Fusion, SensorTable
 from onboard.spool import SpoolParams
@@ -104,7 +105,7 @@ class OnboardSensingController:
             self.debounce,
             self.bounds,
         )
-        self.remap: Any = None  # the last frame the service chose
+        self.remap: Remap | None = None  # the last frame the service chose
         self.targets: np.ndarray | None = None
         self.faces = 0  # control ticks with a debounced face
         self.wrong = 0  # ... of which the debounced face was not the true bottom face
@@ -124,13 +125,13 @@ class OnboardSensingController:
         self.fusion.track(self.table, 0.1 / self.sensor_periods)  # starts from the accelerometers
         self._sensed = True
 
-    def _heading_of(self, step: Step, goal_dir: np.ndarray):  # type: ignore[no-untyped-def]
+    def _heading_of(self, step: Step, goal_dir: np.ndarray) -> Callable[[int], float]:
         q = step.truth.node_pos_m
         goal = horizontal_angle(goal_dir)
 
         def heading_of(face: int) -> float:
-            nodes = tuple(int(n) for n in self.topo.faces[face])
-            return goal - face_heading_angle(q, nodes, int(self.topo.face_type[face]))  # type: ignore[arg-type]
+            a, b, c = (int(n) for n in self.topo.faces[face])
+            return goal - face_heading_angle(q, (a, b, c), int(self.topo.face_type[face]))
 
         return heading_of
 
@@ -158,8 +159,8 @@ class OnboardSensingController:
         # true one, which only serves to write the held shape as a reduced action
         h = self.remap if self.remap is not None else select(step.truth.node_pos_m, goal_dir)
         u = reduce_cables(self.targets, h) / self.bundle.bar_length_m
-        y = res.observation if observed else np.zeros(45)
-        return Decision(h, y, u, self.targets, observed=observed)  # type: ignore[arg-type]
+        y = res.observation if observed and res.observation is not None else np.zeros(45)
+        return Decision(h, y, u, self.targets, observed=observed)
 
 
 @dataclass(frozen=True)
