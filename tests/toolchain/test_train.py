@@ -113,7 +113,7 @@ def test_a_training_config_randomises_the_reality_gap_by_name():
     from toolchain.gps.run import parse_experiment
 
     exp = parse_experiment('system = "normal"\n[perturb]\nmotor = 1\nspool = 2.0\n')
-    assert exp.perturb == (("motor", 1.0), ("spool", 2.0))
+    assert exp.world.perturb == (("motor", 1.0), ("spool", 2.0))
     with pytest.raises(ValueError, match="motr"):
         parse_experiment("[perturb]\nmotr = 1\n")
     with pytest.raises(ValueError, match="table"):
@@ -123,8 +123,11 @@ def test_a_training_config_randomises_the_reality_gap_by_name():
 def test_a_training_config_can_ask_for_a_gentler_rough():
     from toolchain.gps.run import parse_experiment
 
-    assert parse_experiment('terrain = "rough"\n').rough_slope_deg == 44.0
-    assert parse_experiment('terrain = "rough"\nrough_slope_deg = 25.0\n').rough_slope_deg == 25.0
+    assert parse_experiment('terrain = "rough"\n').world.rough_slope_deg == 44.0
+    assert (
+        parse_experiment('terrain = "rough"\nrough_slope_deg = 25.0\n').world.rough_slope_deg
+        == 25.0
+    )
     with pytest.raises(ValueError, match="rough_slope_deg must be in"):
         parse_experiment("rough_slope_deg = 90.0\n")
 
@@ -134,15 +137,15 @@ def test_a_training_config_can_ask_for_another_rough_field():
     import numpy as np
 
     from sim.physics import terrain as T
-    from toolchain.gps.run import curve_title, parse_experiment, world_spec
+    from toolchain.gps.run import curve_title, parse_experiment
 
-    assert parse_experiment('terrain = "rough"\n').rough_field is None
+    assert parse_experiment('terrain = "rough"\n').world.rough_field is None
     text = (
         'terrain = "rough"\nrough_field = {spacing_m = 0.5, correlation_m = 0.8, fine_share = 0}\n'
     )
     exp = parse_experiment(text)
-    assert exp.rough_field == (0.5, 0.8, 0.0)
-    w = world_spec(exp)
+    assert exp.world.rough_field == (0.5, 0.8, 0.0)
+    w = exp.world
     assert w.rough_field == (0.5, 0.8, 0.0)
     want = T.make("rough", 0, rough_field=(0.5, 0.8, 0.0)).heights_m
     assert np.array_equal(T.make("rough", 0, rough_field=w.rough_field).heights_m, want)
@@ -229,15 +232,15 @@ def test_the_learning_curve_names_a_gentler_rough():
 def test_a_training_run_can_climb_an_ascent_on_a_mesh_it_is_not_tested_on():
     """Issue 18: training on Ascent names the incline and the mesh; the run's simulator is built
     from both (evaluations use mesh 0), and the curve's title names the incline."""
-    from toolchain.gps.run import curve_title, parse_experiment, world_spec
+    from toolchain.gps.run import curve_title, parse_experiment
 
     exp = parse_experiment(
         'system = "fast"\nterrain = "ascent"\nslope_deg = 30.0\nterrain_seed = 1\n'
     )
-    w = world_spec(exp)
+    w = exp.world
     assert (w.terrain, w.slope_deg, w.terrain_seed) == ("ascent", 30.0, 1)
     assert curve_title(exp) == "GPS-SyNC fast/ascent (30 degrees)"
-    assert world_spec(parse_experiment("")).terrain_seed == 0
+    assert parse_experiment("").world.terrain_seed == 0
     with pytest.raises(ValueError, match="slope_deg must be in"):
         parse_experiment('terrain = "ascent"\nslope_deg = 70.0\n')
     with pytest.raises(ValueError, match="terrain_seed"):

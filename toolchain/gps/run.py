@@ -26,9 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from onboard.provenance import provenance
-from onboard.schema import ConfigError, Count, NonNegInt, convert
-from sim.physics.terrain import ASCENT_MAX_SLOPE_DEG, ROUGH_MEAN_SLOPE_DEG
-from sim.physics.worldspec import WorldSpec
+from onboard.schema import ConfigError, Count, convert
+from sim.physics.terrain import ROUGH_MEAN_SLOPE_DEG
+from sim.physics.worldspec import WORLD_KEYS, WorldSpec
 from toolchain import runs
 from toolchain.gps.config import GpsConfig
 from toolchain.gps.train import GpsState
@@ -39,59 +39,22 @@ RUN_FORMAT_VERSION = 1
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
-    system: str = "normal"
-    terrain: str = "flat"
+    """A training config: the world its rollouts run in (``sim.physics.worldspec.WorldSpec``,
+    written as top-level keys), the run's own keys, and the GPS settings."""
+
+    world: WorldSpec = dataclasses.field(default_factory=WorldSpec)
     iterations: Count = 5
     workers: Count | None = None
-    rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG  # rough: the mean facet slope (paper: 44)
-    slope_deg: float = 25.0  # ascent: the incline; its rollouts run the Ascent task (uphill)
-    # rough: another field (grid spacing, correlation length, 0.25 m share: sim.physics.terrain.rough),
-    # None the shipped one; in TOML a table {spacing_m, correlation_m, fine_share}
-    rough_field: tuple[float, float, float] | None = None
-    # the Rough or Ascent mesh's seed; evaluations climb mesh 0, so a run that must not train
-    # on the ground it is tested on picks another
-    terrain_seed: NonNegInt = 0
-    # reality-gap randomisation in the rollouts (sim.physics.perturb, docs/robustness.md): a TOML table
-    # of name = scale, each drawn anew at every rollout's reset
-    perturb: tuple[tuple[str, float], ...] = ()
     gps: GpsConfig = dataclasses.field(default_factory=GpsConfig)
-
-    def __post_init__(self) -> None:
-        from sim.physics.params import SYSTEMS
-        from sim.physics.terrain import TERRAINS
-
-        if self.system not in SYSTEMS:
-            raise ValueError(f"system must be one of {sorted(SYSTEMS)}, got {self.system!r}")
-        if self.terrain not in TERRAINS:
-            raise ValueError(f"terrain must be one of {sorted(TERRAINS)}, got {self.terrain!r}")
-        if not 0 < self.rough_slope_deg < 80:
-            raise ValueError(f"rough_slope_deg must be in (0, 80), got {self.rough_slope_deg}")
-        if not 0 < self.slope_deg < ASCENT_MAX_SLOPE_DEG:  # checked before a run directory
-            raise ValueError(
-                f"slope_deg must be in (0, {ASCENT_MAX_SLOPE_DEG:g}), got {self.slope_deg}"
-            )
-        if self.rough_field is not None:
-            from sim.physics.terrain import check_rough_field
-
-            if self.terrain != "rough":
-                raise ValueError(f'rough_field needs terrain = "rough", got {self.terrain!r}')
-            check_rough_field(*self.rough_field)
 
 
 @dataclasses.dataclass(frozen=True)
 class _RunKeys:
-    """The experiment TOML's own keys; every other top-level key is a ``GpsConfig`` field (the
-    C-step's in ``[cstep]``)."""
+    """The experiment TOML's own keys, besides the world's (``WORLD_KEYS``); every other
+    top-level key is a ``GpsConfig`` field (the C-step's in ``[cstep]``)."""
 
-    system: str = "normal"
-    terrain: str = "flat"
     iterations: Count = 5
     workers: Count | None = None
-    rough_slope_deg: float = ROUGH_MEAN_SLOPE_DEG
-    slope_deg: float = 25.0
-    rough_field: dict[str, float] = dataclasses.field(default_factory=dict)
-    terrain_seed: NonNegInt = 0
-    perturb: dict[str, float] = dataclasses.field(default_factory=dict)
 
 
 def parse_experiment(text: str, source: str = "") -> Experiment:
@@ -104,41 +67,14 @@ def parse_experiment(text: str, source: str = "") -> Experiment:
         raise ConfigError(f"{prefix}not valid TOML ({err})") from None
     run_keys = {f.name for f in dataclasses.fields(_RunKeys)}
     gps_keys = {f.name for f in dataclasses.fields(GpsConfig)}
-    unknown = sorted(set(doc) - run_keys - gps_keys)
+    unknown = sorted(set(doc) - run_keys - gps_keys - WORLD_KEYS)
     if unknown:
-        known = ", ".join(sorted(run_keys | gps_keys))
+        known = ", ".join(sorted(run_keys | gps_keys | WORLD_KEYS))
         raise ConfigError(f"{prefix}unknown key {unknown[0]!r} (known: {known})")
+    world = WorldSpec.from_toml({k: v for k, v in doc.items() if k in WORLD_KEYS}, source)
     run = convert({k: v for k, v in doc.items() if k in run_keys}, _RunKeys, source)
     gps = convert({k: v for k, v in doc.items() if k in gps_keys}, GpsConfig, source)
-    from sim.physics.perturb import Perturbation
-    from sim.physics.terrain import ROUGH_FIELD_KEYS
-
-    pairs = tuple((str(n), float(x)) for n, x in sorted(run.perturb.items()))
-    field = None
-    if run.rough_field:
-        if set(run.rough_field) != set(ROUGH_FIELD_KEYS):
-            raise ConfigError(
-                f"{prefix}rough_field needs exactly the keys {list(ROUGH_FIELD_KEYS)}, "
-                f"got {sorted(run.rough_field)}"
-            )
-        spacing, corr, fine = (float(run.rough_field[k]) for k in ROUGH_FIELD_KEYS)
-        field = (spacing, corr, fine)
-    try:
-        Perturbation.from_pairs(pairs)  # names and scales checked here
-        return Experiment(
-            system=run.system,
-            terrain=run.terrain,
-            iterations=run.iterations,
-            workers=run.workers,
-            rough_slope_deg=run.rough_slope_deg,
-            slope_deg=run.slope_deg,
-            rough_field=field,
-            terrain_seed=run.terrain_seed,
-            perturb=pairs,
-            gps=gps,
-        )
-    except ValueError as err:
-        raise ConfigError(f"{prefix}{err}") from None
+    return Experiment(world=world, iterations=run.iterations, workers=run.workers, gps=gps)
 
 
 def for_layout(net: Any, layout: int) -> Any:
@@ -332,7 +268,7 @@ def train_run(
         state = GpsState.after(metrics[-1])
     metrics_path.write_text("".join(json.dumps(m) + "\n" for m in metrics))
     _record_backend(out, done, exp.workers)
-    world = world_spec(exp)
+    world = exp.world
     todo = range(
         done, exp.iterations if stop_after is None else min(exp.iterations, done + stop_after)
     )
@@ -366,28 +302,16 @@ def train_run(
     return metrics
 
 
-def world_spec(exp: Experiment) -> WorldSpec:
-    """The simulator every rollout of the run is collected in."""
-    return WorldSpec(
-        system=exp.system,
-        terrain=exp.terrain,
-        terrain_seed=exp.terrain_seed,
-        slope_deg=exp.slope_deg,
-        rough_slope_deg=exp.rough_slope_deg,
-        rough_field=exp.rough_field,
-        perturb=exp.perturb,
-    )
-
-
 def curve_title(exp: Experiment) -> str:
     """The learning curve's title: system and terrain, a gentler Rough's mean facet slope, the
     Ascent's incline."""
-    title = f"GPS-SyNC {exp.system}/{exp.terrain}"
-    if exp.terrain == "rough" and exp.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:
-        title += f" (mean facet slope {exp.rough_slope_deg:g} degrees)"
-    if exp.terrain == "rough" and exp.rough_field is not None:
-        spacing, corr, fine = exp.rough_field
+    w = exp.world
+    title = f"GPS-SyNC {w.system}/{w.terrain}"
+    if w.terrain == "rough" and w.rough_slope_deg != ROUGH_MEAN_SLOPE_DEG:
+        title += f" (mean facet slope {w.rough_slope_deg:g} degrees)"
+    if w.terrain == "rough" and w.rough_field is not None:
+        spacing, corr, fine = w.rough_field
         title += f" (field: {spacing:g} m grid, {corr:g} m correlation, 0.25 m share {fine:g})"
-    if exp.terrain == "ascent":
-        title += f" ({exp.slope_deg:g} degrees)"
+    if w.terrain == "ascent":
+        title += f" ({w.slope_deg:g} degrees)"
     return title

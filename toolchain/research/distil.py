@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     from toolchain.controllers import OnnxPolicy
     from toolchain.gps.pairs import duplicates
     from toolchain.gps.policy_net import export_onnx
-    from toolchain.gps.run import load_init, world_spec
+    from toolchain.gps.run import load_init
     from toolchain.gps.train import _collect, s_step
     from toolchain.planner import PlannerConfig, PlannerSpec
     from toolchain.pool import default_workers, run_parallel
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     spec = PlannerSpec(pcfg, OnnxPolicy(a.policy.read_bytes()))
     t0 = time.perf_counter()
     jobs = [(spec, a.seed + i, a.steps, 0.0) for i in range(a.rollouts)]
-    rollouts = list(run_parallel(world_spec(exp), _collect, jobs, a.workers or default_workers()))
+    rollouts = list(run_parallel(exp.world, _collect, jobs, a.workers or default_workers()))
     rollout_s = time.perf_counter() - t0
     r_idx = np.concatenate([np.full(r.steps, i) for i, r in enumerate(rollouts)])
     t_idx = np.concatenate([np.arange(r.steps) for r in rollouts])

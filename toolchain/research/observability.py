@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         + " ".join(sys.argv[1:] if argv is None else argv),
         "config": str(a.config),
         "policy": str(a.policy),
-        "terrain": exp.terrain,
+        "terrain": exp.world.terrain,
         "rollouts": n,
         "steps": check.steps,
         "seed": a.seed,

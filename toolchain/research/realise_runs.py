@@ -169,7 +169,6 @@ def check_rollouts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> CheckR
     """``CheckRollouts`` from the arguments ``--config``, ``--policy``, ``--rollouts``,
     ``--steps`` and ``--workers`` (the config's rollouts and steps, one worker per core, when
     not given); the config is checked by ``check_experiment``."""
-    from toolchain.gps.run import world_spec
 
     exp = check_experiment(ap, a.config)
     return CheckRollouts(
@@ -178,7 +177,7 @@ def check_rollouts(ap: argparse.ArgumentParser, a: argparse.Namespace) -> CheckR
         rollouts=a.rollouts or exp.gps.rollouts,
         steps=a.steps or exp.gps.steps,
         workers=a.workers or default_workers(),
-        world=world_spec(exp),
+        world=exp.world,
     )
 
 
