@@ -34,9 +34,8 @@ IMU_WINDOW_STEPS = 10
 SETTLE_RATE_M_S = 0.5  # rest lengths move this fast toward the random start shape during reset
 SETTLE_SHAPE_S = 2.0
 SETTLE_REST_S = 1.0
-RESET_ATTEMPTS = (
-    5  # placements tried before a reset gives up (sim.physics.errors.SimulationDiverged)
-)
+# placements tried before a reset gives up (sim.physics.errors.SimulationDiverged)
+RESET_ATTEMPTS = 5
 
 
 @dataclass(frozen=True)
