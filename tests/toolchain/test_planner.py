@@ -89,18 +89,31 @@ def test_the_planners_rollouts_label_a_fitted_network(tmp_path):
         return s.run(None, {s.get_inputs()[0].name: y})[0]
 
     assert not np.allclose(run(fitted), run(shipped.policy()))  # it learned from the labels
-    # a DAgger round: the planner around the fitted network, on new seeds, fitted on its own
-    # pairs and the first round's (replayed from its pairs.npz)
     with np.load(tmp_path / "pairs.npz") as z:
         assert z["y"].shape == (d["pairs"], 45) and z["u"].shape == (d["pairs"], 24)
-    rc = distil(
-        [
-            "--config", "configs/ablation/fast-blend.toml", "--policy", str(fitted),
-            "--rollouts", "1", "--steps", "8", "--planner", "3", "--planner-horizon", "3",
-            "--epochs", "5", "--blend", "1.0", "--workers", "1", "--seed", "40000002",
-            "--replay", str(tmp_path), "--out", str(tmp_path / "round2"),
-        ]
-    )  # fmt: skip
-    assert rc == 0
-    d2 = json.loads((tmp_path / "round2" / "results.json").read_text())
-    assert d2["fit_pairs"] == d2["pairs"] + d["pairs"] and d2["replay"] == [str(tmp_path)]
+
+
+def test_dagger_rounds_plan_around_the_last_network_and_replay_earlier_pairs(tmp_path, capsys):
+    """``distil --rounds 2``: round 2 plans around round 1's fitted network on the next seeds,
+    fits on its own pairs and round 1's, and a second call keeps both rounds (resume)."""
+    from toolchain.research.distil import main as distil
+
+    argv = [
+        "--config", "configs/ablation/fast-blend.toml", "--policy", str(shipped.policy()),
+        "--rollouts", "1", "--steps", "6", "--planner", "2", "--planner-horizon", "2",
+        "--epochs", "3", "--blend", "1.0", "--workers", "1", "--rounds", "2",
+        "--out", str(tmp_path),
+    ]  # fmt: skip
+    assert distil(argv) == 0
+    r1, r2 = (json.loads((tmp_path / f"round-{k}" / "results.json").read_text()) for k in (1, 2))
+    assert r1["replay"] == [] and r1["fit_pairs"] == r1["pairs"] and r1["seed"] == 40_000_000
+    assert r2["seed"] == 40_000_001 and r2["policy"] == str(
+        tmp_path / "round-1" / "fitted-e3-b1.onnx"
+    )
+    assert r2["replay"] == [str(tmp_path / "round-1")]
+    assert r2["fit_pairs"] == r2["pairs"] + r1["pairs"]
+    capsys.readouterr()
+    assert distil(argv) == 0  # both done: nothing run again
+    assert capsys.readouterr().out.count("done (its network plans the next round)") == 2
+    with pytest.raises(SystemExit):
+        distil([*argv, "--epochs", "3", "5"])

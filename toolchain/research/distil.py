@@ -13,9 +13,10 @@ allows it and the gap is a learning gap. This check takes the planner as the C-s
 3. write each fitted network as ONNX, to evaluate without the planner
    (``toolchain eval --policy``) on validation seeds.
 
-The pairs go to ``pairs.npz`` beside them. DAgger rounds (Ross et al. 2011): plan around the last
-round's fitted network, on seeds no round used, and fit on this round's pairs with the earlier
-rounds' (``--replay DIR ...``, their ``pairs.npz``), warm-started from that network.
+The pairs go to ``pairs.npz`` beside them. ``--rounds N``, DAgger (Ross et al. 2011): round k
+plans around round k-1's fitted network, on the next seeds, and fits on its own pairs with the
+earlier rounds' (and ``--replay DIR ...``'s), warm-started from that network; ``OUT/round-K/``
+each, a finished round kept (resume).
 
 ``python -m toolchain.research.distil --help``.
 """
@@ -30,6 +31,7 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -59,12 +61,51 @@ def _parser() -> argparse.ArgumentParser:
         "--replay", type=Path, nargs="*", default=[],
         help="earlier rounds' output folders: their pairs.npz join this round's fit",
     )  # fmt: skip
+    ap.add_argument(
+        "--rounds", type=cli.POSITIVE, default=1,
+        help="DAgger rounds (1): round k plans around round k-1's network, on the next "
+        "--rollouts seeds, and fits with every earlier round's pairs; into OUT/round-K/, "
+        "a round already there is kept (resume)",
+    )  # fmt: skip
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--out", type=Path, required=True, help="fitted-*.onnx and results.json")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
+    a = ap.parse_args(argv)
+    exp = check_experiment(ap, a.config)
+    if a.rounds > 1 and (len(a.epochs or [0]) > 1 or len(a.blend or [0]) > 1):
+        ap.error("--rounds above 1 fits one variant a round: one --epochs and one --blend")
+    command = "python -m toolchain.research.distil " + shlex.join(
+        sys.argv[1:] if argv is None else argv
+    )
+    policy, replay = a.policy, list(a.replay)
+    for k in range(a.rounds):
+        out = a.out if a.rounds == 1 else a.out / f"round-{k + 1}"
+        if a.rounds > 1 and (out / "results.json").exists():  # done: resume after it
+            done = json.loads((out / "results.json").read_text())
+            print(f"{out}: done (its network plans the next round)", flush=True)
+        else:
+            done = _round(a, exp, policy, a.seed + k * a.rollouts, replay, out, command)
+        policy = out / done["variants"][0]["file"]
+        replay.append(out)
+    return 0
+
+
+def _round(
+    a: argparse.Namespace,
+    exp: Any,
+    policy_path: Path,
+    seed: int,
+    replay: list[Path],
+    out_dir: Path,
+    command: str,
+) -> dict[str, Any]:
+    """One round: the planner's rollouts around ``policy_path`` from ``seed``, their pairs (with
+    ``replay``'s) fitted, written to ``out_dir``; returns its ``results.json``."""
+    from onboard.bundle import onnx_policy
     from toolchain.controllers import OnnxPolicy
     from toolchain.gps.pairs import duplicates
     from toolchain.gps.policy_net import export_onnx
@@ -73,71 +114,65 @@ def main(argv: list[str] | None = None) -> int:
     from toolchain.planner import PlannerConfig, PlannerSpec
     from toolchain.pool import default_workers, run_parallel
 
-    ap = _parser()
-    a = ap.parse_args(argv)
-    exp = check_experiment(ap, a.config)
     cfg = exp.gps
     pcfg = PlannerConfig(
         samples=a.planner, horizon=a.planner_horizon, replan=a.planner_replan,
         v_star_m_s=cfg.cstep.v_star_m_s, w_vertical=cfg.cstep.w_vertical,
     )  # fmt: skip
-    spec = PlannerSpec(pcfg, OnnxPolicy(a.policy.read_bytes()))
+    blob = policy_path.read_bytes()
     t0 = time.perf_counter()
-    jobs = [(spec, a.seed + i, a.steps, 0.0) for i in range(a.rollouts)]
+    jobs = [
+        (PlannerSpec(pcfg, OnnxPolicy(blob)), seed + i, a.steps, 0.0) for i in range(a.rollouts)
+    ]
     rollouts = list(run_parallel(exp.world, _collect, jobs, a.workers or default_workers()))
     rollout_s = time.perf_counter() - t0
     r_idx = np.concatenate([np.full(r.steps, i) for i, r in enumerate(rollouts)])
     t_idx = np.concatenate([np.arange(r.steps) for r in rollouts])
     y = np.concatenate([r.obs for r in rollouts])
     u = np.concatenate([r.action for r in rollouts])
-    # how far the planner moved from the policy, at the states it visited
-    from onboard.bundle import onnx_policy
-
-    policy = onnx_policy(a.policy.read_bytes())
+    policy = onnx_policy(blob)  # how far the planner moved from it, at the states it visited
     residual = float(np.mean(np.abs(u - np.array([policy(x) for x in y]))))
     if cfg.same_tri:
         y2, u2, _ = duplicates(rollouts, r_idx, t_idx, u, layout=cfg.observation_layout)
         y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
-    a.out.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(a.out / "pairs.npz", y=y.astype(np.float32), u=u.astype(np.float32))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out_dir / "pairs.npz", y=y.astype(np.float32), u=u.astype(np.float32))
     own = len(y)
-    for d in a.replay:
+    for d in replay:
         with np.load(d / "pairs.npz") as z:
             y, u = np.concatenate([y, z["y"]]), np.concatenate([u, z["u"]])
     variants = []
     t1 = time.perf_counter()
     for ep, bl in itertools.product(a.epochs or [cfg.epochs], a.blend or [cfg.s_step_blend]):
         gcfg = dataclasses.replace(cfg, epochs=ep, s_step_blend=bl)
-        net, losses = s_step(load_init(a.policy), y, u, None, gcfg, 0)
+        net, losses = s_step(load_init(policy_path), y, u, None, gcfg, 0)
         name = f"fitted-e{ep}-b{bl:g}.onnx"
-        (a.out / name).write_bytes(export_onnx(net))
+        (out_dir / name).write_bytes(export_onnx(net))
         variants.append({"file": name, "epochs": ep, "blend": bl, "loss": losses[-1]})
-        print(f"{name}: {len(y)} pairs, final loss {losses[-1]:.5f}", flush=True)
-    fit_s = time.perf_counter() - t1
+        print(f"{out_dir / name}: {len(y)} pairs, final loss {losses[-1]:.5f}", flush=True)
     com = [np.linalg.norm(r.node_pos[-1].mean(axis=0)[:2] - r.node_pos[0].mean(axis=0)[:2])
            for r in rollouts]  # fmt: skip
-    out = {
-        "command": "python -m toolchain.research.distil "
-        + shlex.join(sys.argv[1:] if argv is None else argv),
+    doc = {
+        "command": command,
         "config": str(a.config),
-        "policy": str(a.policy),
+        "policy": str(policy_path),
         "planner": pcfg.as_dict(),
         "rollouts": a.rollouts,
         "steps": a.steps,
-        "seed": a.seed,
+        "seed": seed,
         "pairs": own,  # this round's (pairs.npz)
-        "replay": [str(d) for d in a.replay],
+        "replay": [str(d) for d in replay],
         "fit_pairs": int(len(y)),  # with the replayed rounds'
-        "fit_s": fit_s,
+        "fit_s": time.perf_counter() - t1,
         "labels": int(len(t_idx)),
         "mean_residual_b": residual,  # mean |planner's action - the policy's| per cable
         "planner_distance_m": [float(x) for x in com],
         "rollout_s": rollout_s,
         "variants": variants,
-        "provenance": provenance(seed_base=a.seed),
+        "provenance": provenance(seed_base=seed),
     }
-    (a.out / "results.json").write_text(json.dumps(out, indent=1) + "\n")
-    return 0
+    (out_dir / "results.json").write_text(json.dumps(doc, indent=1) + "\n")
+    return doc
 
 
 if __name__ == "__main__":
