@@ -117,3 +117,11 @@ def test_dagger_rounds_plan_around_the_last_network_and_replay_earlier_pairs(tmp
     assert capsys.readouterr().out.count("done (its network plans the next round)") == 2
     with pytest.raises(SystemExit):
         distil([*argv, "--epochs", "3", "5"])
+    # --rollouts 0: a fit of the rounds' pairs alone, no planning
+    rounds = [str(tmp_path / f"round-{k}") for k in (1, 2)]
+    fit = [*argv[:-6], "--rollouts", "0", "--replay", *rounds, "--out", str(tmp_path / "fit")]
+    assert distil(fit) == 0
+    f = json.loads((tmp_path / "fit" / "results.json").read_text())
+    assert f["pairs"] == f["labels"] == 0 and f["fit_pairs"] == r1["pairs"] + r2["pairs"]
+    with pytest.raises(SystemExit):
+        distil([*fit[:-4], "--out", str(tmp_path / "no")])  # nothing to fit

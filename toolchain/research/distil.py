@@ -37,6 +37,7 @@ import numpy as np
 
 from onboard import cli
 from onboard.provenance import provenance
+from onboard.robot.layout import ACT_DIM, OBS_DIM
 from toolchain import seeds
 from toolchain.research.realise_runs import check_experiment, policy_file
 
@@ -49,7 +50,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--config", type=cli.existing_file, required=True, help="the run's TOML")
     ap.add_argument("--policy", type=policy_file, required=True, help="ONNX or run:ID@N")
-    ap.add_argument("--rollouts", type=cli.POSITIVE, default=8)
+    ap.add_argument(
+        "--rollouts", type=cli.integer(0, 10_000), default=8,
+        help="planner rollouts a round (8); 0: fit the --replay pairs alone",
+    )  # fmt: skip
     ap.add_argument("--steps", type=cli.POSITIVE, default=250, help="control steps each")
     ap.add_argument("--planner", type=cli.POSITIVE, default=8, help="samples a replan")
     ap.add_argument("--planner-replan", type=cli.POSITIVE, default=2)
@@ -76,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = _parser()
     a = ap.parse_args(argv)
     exp = check_experiment(ap, a.config)
+    if a.rollouts == 0 and (a.rounds > 1 or not a.replay):
+        ap.error("--rollouts 0 fits the --replay pairs alone: give --replay, one round")
     if a.rounds > 1 and (len(a.epochs or [0]) > 1 or len(a.blend or [0]) > 1):
         ap.error("--rounds above 1 fits one variant a round: one --epochs and one --blend")
     command = "python -m toolchain.research.distil " + shlex.join(
@@ -94,32 +100,21 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _round(
-    a: argparse.Namespace,
-    exp: Any,
-    policy_path: Path,
-    seed: int,
-    replay: list[Path],
-    out_dir: Path,
-    command: str,
-) -> dict[str, Any]:
-    """One round: the planner's rollouts around ``policy_path`` from ``seed``, their pairs (with
-    ``replay``'s) fitted, written to ``out_dir``; returns its ``results.json``."""
+def _planner_pairs(
+    a: argparse.Namespace, exp: Any, blob: bytes, seed: int
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """The planner's ``--rollouts`` noise-free rollouts around the policy ONNX ``blob`` from
+    ``seed``: its commanded actions as pairs ``(y [n, 45], u [n, 24])`` with their SameTri
+    duplicates, and what the rollouts were (labels, residual from the policy, distance, time)."""
     from onboard.bundle import onnx_policy
     from toolchain.controllers import OnnxPolicy
     from toolchain.gps.pairs import duplicates
-    from toolchain.gps.policy_net import export_onnx
-    from toolchain.gps.run import load_init
-    from toolchain.gps.train import _collect, s_step
-    from toolchain.planner import PlannerConfig, PlannerSpec
+    from toolchain.gps.train import _collect
+    from toolchain.planner import PlannerSpec
     from toolchain.pool import default_workers, run_parallel
 
     cfg = exp.gps
-    pcfg = PlannerConfig(
-        samples=a.planner, horizon=a.planner_horizon, replan=a.planner_replan,
-        v_star_m_s=cfg.cstep.v_star_m_s, w_vertical=cfg.cstep.w_vertical,
-    )  # fmt: skip
-    blob = policy_path.read_bytes()
+    pcfg = _planner_config(a, cfg)
     t0 = time.perf_counter()
     jobs = [
         (PlannerSpec(pcfg, OnnxPolicy(blob)), seed + i, a.steps, 0.0) for i in range(a.rollouts)
@@ -135,6 +130,50 @@ def _round(
     if cfg.same_tri:
         y2, u2, _ = duplicates(rollouts, r_idx, t_idx, u, layout=cfg.observation_layout)
         y, u = np.concatenate([y, y2]), np.concatenate([u, u2])
+    com = [np.linalg.norm(r.node_pos[-1].mean(axis=0)[:2] - r.node_pos[0].mean(axis=0)[:2])
+           for r in rollouts]  # fmt: skip
+    return (
+        y,
+        u,
+        {
+            "labels": int(len(t_idx)),
+            "mean_residual_b": residual,  # mean |planner's action - the policy's| per cable
+            "planner_distance_m": [float(x) for x in com],
+            "rollout_s": rollout_s,
+        },
+    )
+
+
+def _planner_config(a: argparse.Namespace, cfg: Any) -> Any:
+    from toolchain.planner import PlannerConfig
+
+    return PlannerConfig(
+        samples=a.planner, horizon=a.planner_horizon, replan=a.planner_replan,
+        v_star_m_s=cfg.cstep.v_star_m_s, w_vertical=cfg.cstep.w_vertical,
+    )  # fmt: skip
+
+
+def _round(
+    a: argparse.Namespace,
+    exp: Any,
+    policy_path: Path,
+    seed: int,
+    replay: list[Path],
+    out_dir: Path,
+    command: str,
+) -> dict[str, Any]:
+    """One round: the planner's pairs around ``policy_path`` from ``seed`` (none with
+    ``--rollouts 0``), fitted with ``replay``'s, written to ``out_dir``; returns its
+    ``results.json``."""
+    from toolchain.gps.policy_net import export_onnx
+    from toolchain.gps.run import load_init
+    from toolchain.gps.train import s_step
+
+    cfg = exp.gps
+    if a.rollouts:
+        y, u, info = _planner_pairs(a, exp, policy_path.read_bytes(), seed)
+    else:  # a fit of the replayed pairs alone
+        y, u, info = np.zeros((0, OBS_DIM)), np.zeros((0, ACT_DIM)), {"labels": 0}
     out_dir.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out_dir / "pairs.npz", y=y.astype(np.float32), u=u.astype(np.float32))
     own = len(y)
@@ -150,13 +189,11 @@ def _round(
         (out_dir / name).write_bytes(export_onnx(net))
         variants.append({"file": name, "epochs": ep, "blend": bl, "loss": losses[-1]})
         print(f"{out_dir / name}: {len(y)} pairs, final loss {losses[-1]:.5f}", flush=True)
-    com = [np.linalg.norm(r.node_pos[-1].mean(axis=0)[:2] - r.node_pos[0].mean(axis=0)[:2])
-           for r in rollouts]  # fmt: skip
     doc = {
         "command": command,
         "config": str(a.config),
         "policy": str(policy_path),
-        "planner": pcfg.as_dict(),
+        "planner": _planner_config(a, cfg).as_dict(),
         "rollouts": a.rollouts,
         "steps": a.steps,
         "seed": seed,
@@ -164,10 +201,7 @@ def _round(
         "replay": [str(d) for d in replay],
         "fit_pairs": int(len(y)),  # with the replayed rounds'
         "fit_s": time.perf_counter() - t1,
-        "labels": int(len(t_idx)),
-        "mean_residual_b": residual,  # mean |planner's action - the policy's| per cable
-        "planner_distance_m": [float(x) for x in com],
-        "rollout_s": rollout_s,
+        **info,
         "variants": variants,
         "provenance": provenance(seed_base=seed),
     }
