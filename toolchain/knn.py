@@ -16,7 +16,7 @@ import numpy as np
 from onboard.robot.selection import SelectionRule
 from onboard.robot.topology import topology
 from sim.physics.worldspec import WorldSpec
-from toolchain.controllers import ReducedController, SimulatorSpec, quickstep
+from toolchain.controllers import SimulatorSpec, quickstep
 from toolchain.pool import run_parallel
 from toolchain.rollout import SENSE_SUBSTEPS, collect
 from toolchain.seeds import KNN_TEST, KNN_TRAIN
@@ -36,9 +36,8 @@ def _samples(
     selection: dict[str, float] | None = None,
     controller: SimulatorSpec | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    ctrl: ReducedController
     if controller is not None:  # e.g. a bundle's: the policy the classifier will serve
-        ctrl = controller.reduced(ep.cfg.robot.b)
+        ctrl = controller.build(ep)
     else:
         ctrl = quickstep(np.asarray(u_bar), ep.cfg.robot.b, SelectionRule.from_dict(selection))
     r = collect(ep, ctrl, seed, steps, sense_substeps=SENSE_SUBSTEPS)

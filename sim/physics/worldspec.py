@@ -32,7 +32,7 @@ WORLD_KEYS = frozenset(f.name for f in fields(_WorldToml))  # a config's keys of
 class WorldSpec:
     """Enough to build the same Episode in every worker (picklable). Checked when made
     (``ValueError`` naming the field): a known system and terrain, slopes in range, a Rough
-    field only on Rough."""
+    field only on Rough, known perturbations with valid scales."""
 
     system: str = "normal"
     terrain: str = "flat"
@@ -66,13 +66,15 @@ class WorldSpec:
             if self.terrain != "rough":
                 raise ValueError(f'rough_field needs terrain = "rough", got {self.terrain!r}')
             check_rough_field(*self.rough_field)
+        if self.perturb:
+            from sim.physics.perturb import Perturbation
+
+            Perturbation.from_pairs(self.perturb)  # names and scales
 
     @classmethod
     def from_toml(cls, doc: Mapping[str, Any], source: str = "") -> WorldSpec:
         """From a config's world keys (``WORLD_KEYS``; ``rough_field`` and ``perturb`` as
         tables). Raises ``onboard.schema.ConfigError`` naming the key."""
-        from sim.physics.perturb import Perturbation
-
         prefix = f"{source}: " if source else ""
         w = convert(dict(doc), _WorldToml, source)
         rough_field = None
@@ -86,7 +88,6 @@ class WorldSpec:
             rough_field = (spacing, corr, fine)
         pairs = tuple((str(n), float(x)) for n, x in sorted(w.perturb.items()))
         try:
-            Perturbation.from_pairs(pairs)  # names and scales checked here
             return cls(
                 system=w.system, terrain=w.terrain, terrain_seed=w.terrain_seed,
                 slope_deg=w.slope_deg, rough_slope_deg=w.rough_slope_deg,

@@ -232,22 +232,21 @@ def test_the_specs_of_committed_commands_fingerprint_as_their_rows_recorded():
     from toolchain.fingerprint import controller_fingerprint
 
     parser = build_parser(HANDLERS)
-    specs = []
+    specs, argvs = [], []
     rows = ("rough-flat-normal-bundle", "gps-flat-normal-p2-onboard", "rough-quickstep-normal",
             "oracle-rough44-p8")  # fmt: skip
     for row in rows:
         doc = json.loads((store.RESULTS / "eval" / row / "results.json").read_text())
-        argv = shlex.split(doc["command"])[3:]  # after "python -m toolchain"
-        specs.append(controller_spec(parser.parse_args(argv)))
+        argvs.append(shlex.split(doc["command"])[3:])  # after "python -m toolchain"
+        specs.append(controller_spec(parser.parse_args(argvs[-1])))
         assert controller_fingerprint(specs[-1]) == doc["provenance"]["fingerprint"]["controller"]
     wrapped = [
         ["--stall-kick", "3,1.5,45"],
         ["--planner", "4"],
     ]
-    base = shlex.split(json.loads(
-        (store.RESULTS / "eval" / "rough-flat-normal-bundle" / "results.json").read_text()
-    )["command"])[3:]  # fmt: skip
-    prints = {controller_fingerprint(controller_spec(parser.parse_args(base + w))) for w in wrapped}
+    prints = {
+        controller_fingerprint(controller_spec(parser.parse_args(argvs[0] + w))) for w in wrapped
+    }
     assert len(prints | {controller_fingerprint(specs[0])}) == 3
 
 

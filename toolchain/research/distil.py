@@ -101,10 +101,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _planner_pairs(
-    a: argparse.Namespace, exp: Any, blob: bytes, seed: int
+    a: argparse.Namespace, exp: Any, pcfg: Any, blob: bytes, seed: int
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """The planner's ``--rollouts`` noise-free rollouts around the policy ONNX ``blob`` from
-    ``seed``: its commanded actions as pairs ``(y [n, 45], u [n, 24])`` with their SameTri
+    """The planner's (``pcfg``) ``--rollouts`` noise-free rollouts around the policy ONNX
+    ``blob`` from ``seed``: its commanded actions as pairs ``(y [n, 45], u [n, 24])`` with their SameTri
     duplicates, and what the rollouts were (labels, residual from the policy, distance, time)."""
     from onboard.bundle import onnx_policy
     from toolchain.controllers import OnnxPolicy
@@ -114,7 +114,6 @@ def _planner_pairs(
     from toolchain.pool import default_workers, run_parallel
 
     cfg = exp.gps
-    pcfg = _planner_config(a, cfg)
     t0 = time.perf_counter()
     jobs = [
         (PlannerSpec(pcfg, OnnxPolicy(blob)), seed + i, a.steps, 0.0) for i in range(a.rollouts)
@@ -170,8 +169,9 @@ def _round(
     from toolchain.gps.train import s_step
 
     cfg = exp.gps
+    pcfg = _planner_config(a, cfg)
     if a.rollouts:
-        y, u, info = _planner_pairs(a, exp, policy_path.read_bytes(), seed)
+        y, u, info = _planner_pairs(a, exp, pcfg, policy_path.read_bytes(), seed)
     else:  # a fit of the replayed pairs alone
         y, u, info = np.zeros((0, OBS_DIM)), np.zeros((0, ACT_DIM)), {"labels": 0}
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -193,7 +193,7 @@ def _round(
         "command": command,
         "config": str(a.config),
         "policy": str(policy_path),
-        "planner": _planner_config(a, cfg).as_dict(),
+        "planner": pcfg.as_dict(),
         "rollouts": a.rollouts,
         "steps": a.steps,
         "seed": seed,
