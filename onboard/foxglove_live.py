@@ -2,14 +2,24 @@
 unless asked for, bound to 127.0.0.1 (a robot's telemetry is not for its whole network; reach
 it over an SSH tunnel), on its own ``foxglove.Context`` so that nothing else logged in the
 process reaches it. ``sim.hil --foxglove-port`` streams the simulated robot's scene and ticks;
-the service streams its tick records (``[telemetry] foxglove_port``). Logging never blocks: the
+the service streams its tick records and its estimate (``[telemetry] foxglove_port``;
+``onboard.mcap_export.estimate_update``). Logging never blocks: the
 SDK queues for each client and drops for a slow one."""
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
-from onboard.mcap_export import TOPIC_SCENE, TOPIC_TICK, Truth, require_telemetry, scene_update
+from onboard.mcap_export import (
+    TOPIC_ESTIMATE,
+    TOPIC_SCENE,
+    TOPIC_TICK,
+    Truth,
+    estimate_update,
+    require_telemetry,
+    scene_update,
+)
 
 HOST = "127.0.0.1"
 
@@ -25,10 +35,17 @@ class LiveServer:
         self.port = int(self.server.port)
         self.ticks = foxglove.Channel(TOPIC_TICK, context=self.ctx)  # any JSON object
         self._scene_channel = SceneUpdateChannel(TOPIC_SCENE, context=self.ctx)
+        self._estimate_channel = SceneUpdateChannel(TOPIC_ESTIMATE, context=self.ctx)
 
-    def tick(self, record: dict[str, Any] | str, t_unix_s: float) -> None:
-        """A tick record (a dict, or its JSON text as telemetry wrote it)."""
+    def tick(self, record: dict[str, Any] | str, t_unix_s: float, estimate: bool = False) -> None:
+        """A tick record (a dict, or its JSON text as telemetry wrote it); with ``estimate``, the
+        service's belief drawn from it as well (``/superball/estimate``)."""
         self.ticks.log(record, log_time=int(t_unix_s * 1e9))
+        if estimate:
+            rec = json.loads(record) if isinstance(record, str) else record
+            belief = estimate_update(rec, t_unix_s)
+            if belief is not None:
+                self._estimate_channel.log(belief, log_time=int(t_unix_s * 1e9))
 
     def scene(self, t_unix_s: float, node_pos_m: Any, rest_m: Any, bottom: int | None,
               truth: Truth) -> None:  # fmt: skip

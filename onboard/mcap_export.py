@@ -5,7 +5,7 @@ channels. ``python -m onboard.mcap_export RUN_DIR`` converts a run written befor
 stays the service's own record: a line file survives a power cut, an unfinished MCAP does not).
 
 Needs the package's ``telemetry`` extra (``foxglove-sdk``, imported only here and in
-``onboard.live``); the onboard service itself does not.
+``onboard.foxglove_live``); the onboard service itself does not.
 """
 
 from __future__ import annotations
@@ -18,15 +18,18 @@ from typing import Any
 
 import numpy as np
 
+from onboard.constants import BAR_LENGTH_M
 from onboard.extras import require
-from onboard.robot.topology import DELTA, topology
+from onboard.robot.topology import DELTA, neutral_nodes, topology
 
 TOPIC_TICK = "/superball/tick"  # every ticks.jsonl record (10 Hz), its JSON Schema
 TOPIC_FAULTS = "/superball/faults"  # foxglove.Log: a fault appearing (WARNING) or clearing (INFO)
 TOPIC_RAW = "/can/raw"  # every bus.log frame as it was on the wire
 TOPIC_DECODED = "/can/decoded"  # every well-formed frame decoded (onboard.bus.codec)
 TOPIC_SCENE = "/superball/scene"  # foxglove.SceneUpdate a tick: bars, cables, bottom face, ...
+TOPIC_ESTIMATE = "/superball/estimate"  # foxglove.SceneUpdate a tick: what the service believes
 FRAME_ID = "world"
+ESTIMATE_FRAME_ID = "estimate"  # the estimate's own frame: the robot's, not placed in the world
 
 RAW_SCHEMA = {
     "title": "superball.CanFrame",
@@ -90,6 +93,8 @@ def _schema_for_ticks() -> dict[str, Any]:
 def _colour(v: float) -> Any:
     from foxglove.messages import Color
 
+    if not np.isfinite(v):  # no value (a cable whose module is silent): grey
+        return Color(r=0.6, g=0.6, b=0.6, a=1.0)
     v = float(np.clip(v, 0.0, 1.0))
     return Color(r=v, g=0.25, b=1.0 - v, a=1.0)
 
@@ -135,10 +140,11 @@ def scene_update(
     rest_m: np.ndarray,
     bottom: int | None,
     truth: Truth,
+    frame_id: str = FRAME_ID,
 ) -> Any:
     """One ``foxglove.SceneUpdate``: the 6 bars, the 24 cables coloured by rest length (blue
     shortest .. red longest of the robot's range), the bottom face (orange Delta, blue Lambda),
-    and the heading arrow and waypoints when there are any."""
+    and the heading arrow and waypoints when there are any, in ``frame_id``."""
     from foxglove.messages import (
         Color,
         LinePrimitive,
@@ -169,8 +175,8 @@ def scene_update(
         points=[p(int(n)) for cable in topo.cables for n in cable],
         colors=[c for c in shades for _ in (0, 1)],
     )  # fmt: skip
-    entity = {"bars": SceneEntity(timestamp=stamp, frame_id=FRAME_ID, id="bars", lines=[bars]),
-              "cables": SceneEntity(timestamp=stamp, frame_id=FRAME_ID, id="cables", lines=[cables])}  # fmt: skip
+    entity = {"bars": SceneEntity(timestamp=stamp, frame_id=frame_id, id="bars", lines=[bars]),
+              "cables": SceneEntity(timestamp=stamp, frame_id=frame_id, id="cables", lines=[cables])}  # fmt: skip
     if bottom is not None and bottom >= 0:
         delta = int(topo.face_type[bottom]) == DELTA
         tri = TriangleListPrimitive(
@@ -178,13 +184,52 @@ def scene_update(
             color=Color(r=1.0, g=0.55, b=0.0, a=0.6) if delta else Color(r=0.1, g=0.4, b=1.0, a=0.6),
         )  # fmt: skip
         entity["bottom"] = SceneEntity(
-            timestamp=stamp, frame_id=FRAME_ID, id="bottom_face", triangles=[tri]
+            timestamp=stamp, frame_id=frame_id, id="bottom_face", triangles=[tri]
         )
     if truth.heading_rad is not None:
         entity["heading"] = _heading_entity(stamp, q.mean(axis=0), truth.heading_rad)
     if truth.waypoints is not None and len(truth.waypoints):
         entity["waypoints"] = _waypoints_entity(stamp, np.asarray(truth.waypoints, dtype=float))
     return SceneUpdate(entities=list(entity.values()))
+
+
+_ESTIMATE = Truth(t_s=np.zeros(1), node_pos_m=np.zeros((1, 12, 3)), rest_m=np.zeros((1, 24)))
+
+
+def resting_on(face: int, b: float = BAR_LENGTH_M) -> np.ndarray:
+    """The neutral shape (``onboard.robot.topology.neutral_nodes``) turned so that ``face`` lies
+    flat on the ground (z = 0), its outward normal down: ``[12, 3]`` metres."""
+    q = neutral_nodes(b)
+    a, b2, c3 = q[topology().faces[face]]
+    n = np.cross(b2 - a, c3 - a)  # the face's plane, turned outward (away from the centre)
+    n = n / np.linalg.norm(n) * np.sign(n @ (a + b2 + c3))
+    down = np.array([0.0, 0.0, -1.0])
+    axis, c = np.cross(n, down), float(n @ down)
+    if np.linalg.norm(axis) < 1e-12:  # already down (or straight up: turn about x)
+        rot = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:  # Rodrigues: the rotation taking n onto down
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        rot = np.eye(3) + k + k @ k / (1.0 + c)
+    q = q @ rot.T
+    q[:, 2] -= q[:, 2].min()
+    return q
+
+
+def estimate_update(record: dict[str, Any], t_unix_s: float) -> Any | None:
+    """What the service believes at a tick, as a ``foxglove.SceneUpdate`` in the frame
+    ``estimate``: the neutral shape resting on the debounced bottom face (``mu``), the cables
+    coloured by their measured rest lengths (grey where a module is silent). The service
+    estimates the bottom face and the rest lengths, not the robot's 3D shape or its place, so
+    the bars are the neutral ones: a picture of the belief, not of the robot. None before the
+    service has a bottom face."""
+    mu = record.get("mu")
+    if not isinstance(mu, int) or not 0 <= mu < 20:
+        return None
+    measured = record.get("measured_m")
+    rest = np.full(24, np.nan)
+    if isinstance(measured, list) and len(measured) == 24:
+        rest = np.array([np.nan if v is None else float(v) for v in measured])
+    return scene_update(t_unix_s, resting_on(mu), rest, mu, _ESTIMATE, ESTIMATE_FRAME_ID)
 
 
 def ground_update(truth: Truth, t_unix_s: float) -> Any | None:
@@ -240,13 +285,15 @@ def export_run(run_dir: Path, out: Path, truth: Truth | None = None) -> dict[str
     out.parent.mkdir(parents=True, exist_ok=True)
     ctx = foxglove.Context()
     writer = foxglove.open_mcap(out, allow_overwrite=True, context=ctx)
-    counts = {TOPIC_TICK: 0, TOPIC_FAULTS: 0, TOPIC_RAW: 0, TOPIC_DECODED: 0, TOPIC_SCENE: 0}
+    counts = {TOPIC_TICK: 0, TOPIC_FAULTS: 0, TOPIC_RAW: 0, TOPIC_DECODED: 0, TOPIC_SCENE: 0,
+              TOPIC_ESTIMATE: 0}  # fmt: skip
     try:
         ticks = foxglove.Channel(TOPIC_TICK, schema=_schema_for_ticks(), context=ctx)
         faults = LogChannel(TOPIC_FAULTS, context=ctx)
         raw = foxglove.Channel(TOPIC_RAW, schema=RAW_SCHEMA, context=ctx)
         decoded = foxglove.Channel(TOPIC_DECODED, schema=DECODED_SCHEMA, context=ctx)
         scene = SceneUpdateChannel(TOPIC_SCENE, context=ctx) if truth is not None else None
+        estimate = SceneUpdateChannel(TOPIC_ESTIMATE, context=ctx)
         if truth is not None and scene is not None:
             g = ground_update(truth, epoch)
             if g is not None:
@@ -258,6 +305,10 @@ def export_run(run_dir: Path, out: Path, truth: Truth | None = None) -> dict[str
             t = epoch + float(rec["t"])
             ticks.log(rec, log_time=_ns(t))
             counts[TOPIC_TICK] += 1
+            belief = estimate_update(rec, t)
+            if belief is not None:
+                estimate.log(belief, log_time=_ns(t))
+                counts[TOPIC_ESTIMATE] += 1
             now = set(rec.get("faults") or ())
             sec = int(t)
             stamp = Timestamp(sec, int(round((t - sec) * 1e9)) % 1_000_000_000)

@@ -238,7 +238,7 @@ class Telemetry:
     def _live(self, text: str, t: float) -> None:
         """A tick line to the live server; a failure there turns it off, once, with a line."""
         try:
-            self.live.tick(text, self.epoch_s + t)
+            self.live.tick(text, self.epoch_s + t, estimate=True)
         except Exception as err:  # the live view must never cost the record
             log.error("telemetry: live Foxglove server stopped: %s", err)
             self.live = None

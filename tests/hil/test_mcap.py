@@ -6,11 +6,13 @@ message data: opcode 1, subscription id u32, log time u64, payload)."""
 
 from __future__ import annotations
 
+import base64
 import json
 import struct
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 
 import pytest
 
@@ -67,7 +69,7 @@ def test_a_hil_run_as_mcap_has_every_tick_frame_and_a_scene_a_tick(tmp_path):
     assert abs(first_tick.log_time / 1e9 - time.time()) < 3600
 
 
-def test_the_converter_turns_an_old_run_into_mcap_without_a_scene(tmp_path):
+def test_the_converter_turns_an_old_run_into_mcap_with_the_estimate_and_no_true_scene(tmp_path):
     from sim.hil import run_hil
 
     run_hil(seconds=1.0, bundle="gps-sync-flat-normal", out_dir=tmp_path, transport="virtual")
@@ -75,10 +77,35 @@ def test_the_converter_turns_an_old_run_into_mcap_without_a_scene(tmp_path):
     r = subprocess.run([sys.executable, "-m", "onboard.mcap_export", str(run)],
                        capture_output=True, text=True, timeout=120)  # fmt: skip
     assert r.returncode == 0, r.stderr
-    assert f"{mx.TOPIC_TICK}=10" in r.stdout and mx.TOPIC_SCENE not in r.stdout
+    assert f"{mx.TOPIC_TICK}=10" in r.stdout and f"{mx.TOPIC_SCENE}=" not in r.stdout
+    ticks = [json.loads(t) for t in (run / "ticks.jsonl").read_text().splitlines()]
+    believed = [t for t in ticks if t.get("mu") is not None]
+    assert believed and f"{mx.TOPIC_ESTIMATE}={len(believed)}" in r.stdout
+    with open(run / "run.mcap", "rb") as f:
+        reader = mcap_reader.make_reader(f)
+        summary = reader.get_summary()
+        ch = next(c for c in summary.channels.values() if c.topic == mx.TOPIC_ESTIMATE)
+        SceneUpdate = _scene_class(summary.schemas[ch.schema_id])
+        scenes = [SceneUpdate.FromString(m.data)
+                  for _, _, m in reader.iter_messages(topics=[mx.TOPIC_ESTIMATE])]  # fmt: skip
+    for s, tick in zip(scenes, believed, strict=True):
+        ent = {e.id: e for e in s.entities}
+        assert {e.frame_id for e in s.entities} == {mx.ESTIMATE_FRAME_ID}
+        assert len(ent["bars"].lines[0].points) == 12 and len(ent["cables"].lines[0].colors) == 48
+        face = ent["bottom_face"].triangles[0].points
+        assert max(abs(p.z) for p in face) < 1e-9  # the believed face lies on the ground
+        assert sorted(p.x for p in face) == pytest.approx(
+            sorted(mx.resting_on(tick["mu"])[i, 0] for i in _faces()[tick["mu"]])
+        )
     bad = subprocess.run([sys.executable, "-m", "onboard.mcap_export", str(tmp_path)],
                          capture_output=True, text=True, timeout=60)  # fmt: skip
     assert bad.returncode == 2 and "holds no service run" in bad.stderr
+
+
+def _faces():
+    from onboard.robot.topology import topology
+
+    return topology().faces
 
 
 def test_sim_hil_streams_live_ticks_to_a_foxglove_websocket_client(tmp_path):
@@ -124,6 +151,12 @@ def test_sim_hil_streams_live_ticks_to_a_foxglove_websocket_client(tmp_path):
         proc.communicate(timeout=60)
 
 
+@dataclass
+class _Schema:  # what _scene_class reads of an MCAP schema, from a WebSocket advertisement
+    name: str
+    data: bytes
+
+
 def _free_port() -> int:
     import socket
 
@@ -156,18 +189,34 @@ def test_the_service_streams_its_tick_records_live_and_runs_without_a_port_it_ca
         with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
                      open_timeout=10) as ws:  # fmt: skip
             got = None
+            got_by: dict[int, list[bytes]] = {3: [], 4: []}
             deadline = time.monotonic() + 30
             while got is None and time.monotonic() < deadline:
                 m = ws.recv(timeout=10)
                 if isinstance(m, str) and json.loads(m)["op"] == "advertise":
-                    ids = {c["topic"]: c["id"] for c in json.loads(m)["channels"]}
-                    sub = [{"id": 3, "channelId": ids[mx.TOPIC_TICK]}]
+                    channels = {c["topic"]: c for c in json.loads(m)["channels"]}
+                    sub = [{"id": 3, "channelId": channels[mx.TOPIC_TICK]["id"]},
+                           {"id": 4, "channelId": channels[mx.TOPIC_ESTIMATE]["id"]}]  # fmt: skip
                     ws.send(json.dumps({"op": "subscribe", "subscriptions": sub}))
                     time.sleep(0.3)
-                    svc.telemetry.line({"t": 0.1, "tick": 1, "hold": False})
+                    svc.telemetry.line({"t": 0.1, "tick": 1, "hold": False})  # no face yet
+                    svc.telemetry.line({"t": 0.2, "tick": 2, "hold": False, "mu": 7,
+                                        "measured_m": [0.9] * 23 + [None]})  # fmt: skip
                 elif isinstance(m, bytes):
-                    got = json.loads(m[13:])
-        assert got == {"t": 0.1, "tick": 1, "hold": False}
+                    sub_id = struct.unpack_from("<I", m, 1)[0]
+                    got_by[sub_id].append(m[13:])
+                    if len(got_by[3]) == 2 and got_by[4]:
+                        got = got_by
+        assert got is not None
+        assert json.loads(got[3][0]) == {"t": 0.1, "tick": 1, "hold": False}
+        assert len(got[4]) == 1  # the belief of the tick with a bottom face, only
+        est = channels[mx.TOPIC_ESTIMATE]
+        assert est["schemaName"] == "foxglove.SceneUpdate" and est["encoding"] == "protobuf"
+        scene = _scene_class(_Schema(est["schemaName"], base64.b64decode(est["schema"])))
+        ent = {e.id: e for e in scene.FromString(got[4][0]).entities}
+        assert len(ent["bottom_face"].triangles[0].points) == 3
+        grey = ent["cables"].lines[0].colors[-1]  # the cable without a reading
+        assert (grey.r, grey.g, grey.b) == pytest.approx((0.6, 0.6, 0.6))
         # the same port again, taken: one error line, the service runs without a live view
         with socket.socket() as busy:
             busy.bind(("127.0.0.1", other := _free_port()))
