@@ -257,9 +257,15 @@ def _driver(a: argparse.Namespace, ep: Any) -> tuple[Callable[[Any], np.ndarray]
     return random_shapes, "random shapes"
 
 
-def write_mcap(rec: Recording, out: Path, rest_range_m: tuple[float, float]) -> int:
+def write_mcap(
+    rec: Recording,
+    out: Path,
+    rest_range_m: tuple[float, float],
+    heading_rad: float | None = None,
+) -> int:
     """The recording as an MCAP scene (``onboard.mcap_export.export_scene``): the terrain under
-    the track (3 m around it) once, the waypoints, then the robot at every kept frame."""
+    the track (3 m around it) once, the waypoints, then the robot at every kept frame (with an
+    arrow for a constant-heading task's ``heading_rad``)."""
     import time
 
     from onboard.mcap_export import Truth, export_scene
@@ -280,6 +286,7 @@ def write_mcap(rec: Recording, out: Path, rest_range_m: tuple[float, float]) -> 
         rest_m=np.array(
             [f.rest_m if f.rest_m is not None else np.full(24, np.nan) for f in rec.frames]
         ),  # fmt: skip
+        heading_rad=heading_rad,
         waypoints=wp if wp.size else None,
         ground=triangles(terr, box),
         rest_range_m=rest_range_m,

@@ -207,6 +207,10 @@ def _cmd_eval(a: argparse.Namespace) -> int:
 
     if a.rough_field is not None and a.terrain != "rough":
         raise cli.UsageError("--rough-field needs --terrain rough")
+    if a.mcap is not None:  # before any trial: a missing extra is one line, not a late failure
+        from onboard.mcap_export import require_telemetry
+
+        require_telemetry("toolchain eval --mcap")
     spec = controller_spec(a)
     try:
         perturb = Perturbation.from_pairs(a.perturb)
@@ -237,6 +241,10 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         a.out, job, run, name, f"{a.train_system or '?'}→{a.system}", task, perturb, command
     )
     _print_eval(a, row, doc)
+    if a.mcap is not None and not run.interrupted:
+        from toolchain.trial_mcap import write_trial_mcaps
+
+        write_trial_mcaps(job, run.results, a.mcap_trials, a.mcap)
     if run.interrupted:
         print(
             f"eval: interrupted; the {len(run.results)} finished trials are in {a.out}",

@@ -224,6 +224,16 @@ def _add_eval(sub: Any, handlers: dict[str, Callable[[argparse.Namespace], int]]
     e.add_argument(
         "--out", type=Path, required=True, help="directory for table.md, results.json, tracks.png"
     )
+    e.add_argument(
+        "--mcap",
+        type=cli.output_dir,
+        default=None,
+        metavar="DIR",
+        help="also write the first --mcap-trials trials as DIR/trial-SEED.mcap (the robot a "
+        "control step on its terrain, for Foxglove; the telemetry extra; docs/telemetry.md). Keep "
+        "DIR out of a committed evaluation: a 100 s trial is a few MB",
+    )
+    e.add_argument("--mcap-trials", type=POSITIVE, default=1, help="how many for --mcap")
     e.set_defaults(fn=handlers["eval"])
 
 

@@ -14,13 +14,14 @@ Both in cm/s, averaged over the trial's control steps.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
 from onboard.robot.topology import LAMBDA, topology
-from sim.physics.episode import Episode
+from sim.physics.episode import Episode, Step
 from sim.physics.errors import SimulationDiverged
 from sim.physics.waypoints import along_and_drift
 from toolchain import seeds
@@ -99,14 +100,18 @@ def run_trial(
     constant_heading: bool = False,
     heading_rad: float = 0.0,
     uphill: bool | None = None,
+    on_step: Callable[[Step], None] | None = None,
 ) -> TrialResult:
     """One trial: reset with ``seed``, run ``ctrl`` for ``duration_s`` or until every waypoint
     is hit or missed, score it. ``uphill``: the Ascent task (``sim.physics.waypoints.uphill_path``);
-    None: the terrain's own task (``Episode.reset``)."""
+    None: the terrain's own task (``Episode.reset``). ``on_step(step)`` sees the reset step and
+    each control step's (``toolchain.trial_mcap`` records a trial so)."""
     topo = topology()
     head = heading_rad if constant_heading else None
     step = ep.reset(seed, heading_rad=head, constant_heading=constant_heading, uphill=uphill)
     ctrl.reset()
+    if on_step is not None:
+        on_step(step)
     start = step.truth.com_m[:2].copy()
     fwd, lat = [], []
     faces = [step.truth.bottom_face]
@@ -132,6 +137,8 @@ def run_trial(
         except SimulationDiverged:
             diverged = True
             break
+        if on_step is not None:
+            on_step(step)
         v = step.truth.com_vel_m_s[:2]
         fwd.append(float(v @ g))
         lat.append(float(v[0] * -g[1] + v[1] * g[0]))
