@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: setup test test-all lint demo clean size dist
+.PHONY: setup test test-all lint demo clean size dist tags
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -44,7 +44,12 @@ size:
 	python3 scripts/repo_size.py
 
 ## make dist: the wheel the robot computer installs (docs/deploy.md), in dist/.
-dist: $(STAMP)
+## make tags: the release tags CHANGELOG.md names (a clone without tags has none; the version
+## of a build comes from them)
+tags:
+	$(PY) scripts/release_tags.py --create || echo "make tags: none made (no git history here?)"
+
+dist: $(STAMP) tags
 	rm -rf dist build
 	$(PY) -m pip wheel --quiet --no-deps --no-build-isolation -w dist .
 
