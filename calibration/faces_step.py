@@ -93,7 +93,9 @@ def retrain_bundle(
     try:
         import onnx  # noqa: F401  (the bundle writer's one dependency: the "bundle" extra)
     except ImportError as err:
-        return [f"writing a bundle needs onnx: pip install 'superball[bundle]' ({err})"], {}
+        return [
+            f"writing a bundle needs onnx: the bundle extra, pip install -e '.[bundle]' in a checkout or the wheel's [bundle] ({err})"
+        ], {}
     from onboard.bundle_writer import knn_graph, knn_predict, knn_rows, write_bundle
 
     if len(recorded) < 3:

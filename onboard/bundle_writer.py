@@ -8,9 +8,10 @@
   against);
 * ``write_bundle``: a bundle directory, written atomically, with its manifest.
 
-It needs ``onnx`` (the ``bundle`` extra, ``pip install 'superball[bundle]'``), imported only
-when a graph is built or read, so the calibration wizard can rebuild a bundle beside the robot
-without the training toolchain (torch, scikit-learn, the simulator).
+It needs ``onnx`` (the ``bundle`` extra: ``pip install -e '.[bundle]'`` in a checkout, or the
+wheel with ``[bundle]``), imported only when a graph is built or read, so the calibration wizard
+can rebuild a bundle beside the robot without the training toolchain (torch, scikit-learn, the
+simulator).
 """
 
 from __future__ import annotations

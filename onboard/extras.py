@@ -49,8 +49,9 @@ def require(*extras: str, what: str) -> None:
         sys.excepthook = _excepthook
     raise MissingExtraError(
         f"{what} needs the package's {spec} {noun}, not installed here (missing: "
-        f'{", ".join(gone)}): pip install "superball[{spec}]", or from a wheel: pip install '
-        f'"superball-VERSION-py3-none-any.whl[{spec}]" (docs/deploy.md)',
+        f'{", ".join(gone)}): in a checkout pip install -e ".[{spec}]" (make setup installs '
+        f'every extra), from the release wheel pip install "superball-VERSION-py3-none-any.whl'
+        f'[{spec}]" (docs/deploy.md; there is no superball on PyPI)',
         name=gone[0],
     )
 

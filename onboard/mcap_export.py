@@ -268,13 +268,32 @@ def _bus_frames(path: Path) -> Iterator[Any]:
         yield from can.LogReader(str(path))
 
 
+def _log_faults(
+    channel: Any, rec: dict[str, Any], before: set[str], now: set[str], t: float
+) -> int:
+    """Each fault appearing at tick ``rec`` (WARNING, with its detail) or clearing (INFO) as a
+    ``foxglove.Log`` at ``t``; the messages logged."""
+    from foxglove.messages import Log, LogLevel, Timestamp
+
+    sec = int(t)
+    stamp = Timestamp(sec, int(round((t - sec) * 1e9)) % 1_000_000_000)
+    detail = rec.get("fault_detail") or {}
+    for f in sorted(now - before):
+        channel.log(Log(timestamp=stamp, level=LogLevel.Warning, name="superball-onboard",
+                        message=f"fault {f}: {detail.get(f.split(':')[0], '')}".rstrip(": ")),
+                    log_time=_ns(t))  # fmt: skip
+    for f in sorted(before - now):
+        channel.log(Log(timestamp=stamp, level=LogLevel.Info, name="superball-onboard",
+                        message=f"fault {f} cleared"), log_time=_ns(t))  # fmt: skip
+    return len(now - before) + len(before - now)
+
+
 def export_run(run_dir: Path, out: Path, truth: Truth | None = None) -> dict[str, int]:
     """Write ``out`` from the service run in ``run_dir`` (``ticks.jsonl``, ``bus.log``,
     ``run.json``); the messages written per topic."""
     require_telemetry("python -m onboard.mcap_export")
     import foxglove
     from foxglove.channels import LogChannel, SceneUpdateChannel
-    from foxglove.messages import Log, LogLevel, Timestamp
 
     from onboard.bus import codec
 
@@ -310,18 +329,7 @@ def export_run(run_dir: Path, out: Path, truth: Truth | None = None) -> dict[str
                 estimate.log(belief, log_time=_ns(t))
                 counts[TOPIC_ESTIMATE] += 1
             now = set(rec.get("faults") or ())
-            sec = int(t)
-            stamp = Timestamp(sec, int(round((t - sec) * 1e9)) % 1_000_000_000)
-            detail = rec.get("fault_detail") or {}
-            for f in sorted(now - active):
-                faults.log(Log(timestamp=stamp, level=LogLevel.Warning, name="superball-onboard",
-                               message=f"fault {f}: {detail.get(f.split(':')[0], '')}".rstrip(": ")),
-                           log_time=_ns(t))  # fmt: skip
-                counts[TOPIC_FAULTS] += 1
-            for f in sorted(active - now):
-                faults.log(Log(timestamp=stamp, level=LogLevel.Info, name="superball-onboard",
-                               message=f"fault {f} cleared"), log_time=_ns(t))  # fmt: skip
-                counts[TOPIC_FAULTS] += 1
+            counts[TOPIC_FAULTS] += _log_faults(faults, rec, active, now, t)
             active = now
             if scene is not None and truth is not None:
                 i = truth.at(float(rec["t"]))

@@ -299,6 +299,7 @@ def _parser() -> argparse.ArgumentParser:
         help="output folder, created if missing (make demo writes out/demo)",
     )
     p.add_argument("--prefix", default="hil", help="name on the result line (make demo: demo)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
     p.add_argument(
         "--service-cmd",
         type=shlex.split,
@@ -365,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     except (BundleError, CalibrationFileError, OSError, ValueError) as err:
         p.error(cli.one_line(err))
     t0 = time.perf_counter()
+    flown = cli.Progress(f"{a.prefix}: flying", a.seconds, " s", enabled=not a.no_progress)
     res = run_hil(
         seconds=a.seconds,
         bundle=str(a.bundle),
@@ -379,7 +381,9 @@ def main(argv: list[str] | None = None) -> int:
         service_config_file=a.service_config,
         mcap=a.mcap,
         foxglove_port=a.foxglove_port,
+        on_period=lambda robot: flown.update(robot.time_s),  # simulated seconds flown
     )
+    flown.close()
     mcap_note = f"; MCAP: {Path(a.out) / 'run.mcap'}" if a.mcap else ""
     print(
         f"ground track: {Path(a.out) / 'ground_track.png'}; telemetry: "

@@ -92,6 +92,18 @@ def lambda_lambda_visits(
     return len(is_ll), dwell, flicker
 
 
+def control_step(ep: Episode, ctrl: Controller, step: Step, goal: np.ndarray, periods: int) -> Step:
+    """The controller's decision on ``step`` held for one control step; a controller with its
+    own sensor rate (``toolchain.onboard_eval``: ``periods`` > 1) senses after each part."""
+    target = ctrl.decide(step, goal).target_rest_m
+    if periods == 1:
+        return ep.step(target)
+    for _ in range(periods):
+        step = ep.step(target, physics_steps=ep.cfg.substeps // periods)
+        ctrl.sense(step)
+    return step
+
+
 def run_trial(
     ep: Episode,
     ctrl: Controller,
@@ -127,13 +139,7 @@ def run_trial(
         if constant_heading:
             g = np.array([np.cos(heading_rad), np.sin(heading_rad)])
         try:
-            target = ctrl.decide(step, g).target_rest_m
-            if periods == 1:
-                step = ep.step(target)
-            else:  # a controller with its own sensor rate (toolchain.onboard_eval)
-                for _ in range(periods):
-                    step = ep.step(target, physics_steps=ep.cfg.substeps // periods)
-                    ctrl.sense(step)
+            step = control_step(ep, ctrl, step, g, periods)
         except SimulationDiverged:
             diverged = True
             break

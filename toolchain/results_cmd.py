@@ -74,13 +74,14 @@ def _check(a: argparse.Namespace, command: Runner) -> int:
         raise cli.UsageError("results check: no row matches")
     counts: dict[str, int] = {}
     for k, (id_, bundle) in enumerate(jobs, 1):
+        label = f"{bundle} on {id_}" if bundle else id_
+        print(f"[{k}/{len(jobs)}] {label}: re-running {a.trials} trials ...", flush=True)
         try:
             o = check.check(id_, a.trials, a.seconds, bundle, workers=a.workers, run=command)
         except KeyboardInterrupt:  # Ctrl-C: the rows checked so far are recorded, this one not
             print(f"check: interrupted at row {k} of {len(jobs)}")
             break
         counts[o.status] = counts.get(o.status, 0) + 1
-        label = f"{bundle} on {id_}" if bundle else id_
         print(f"[{k}/{len(jobs)}] {label}: {o.status} ({o.note}; {o.wall_s:.0f} s)", flush=True)
         if not a.no_record:
             check.record(o)

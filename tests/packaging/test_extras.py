@@ -35,7 +35,8 @@ def test_a_command_without_its_extra_says_what_to_install_in_one_line(module, bl
     r = _run_without(module, blocked, "--help")
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     (line,) = r.stderr.strip().splitlines()
-    assert line.startswith("error: ") and f'pip install "superball[{extra}]"' in line
+    assert line.startswith("error: ") and f'pip install -e ".[{extra}]"' in line
+    assert f'superball-VERSION-py3-none-any.whl[{extra}]"' in line
     assert f"missing: {blocked}" in line
 
 

@@ -169,7 +169,7 @@ def test_the_robot_install_has_no_simulator_and_says_which_extra_it_would_need(r
                 [str(robot.parent / "superball-toolchain"), "--help"]):  # fmt: skip
         r = _run(cmd, cwd=robot.parent)
         assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
-        assert 'pip install "superball[sim' in r.stderr and "missing: dartpy" in r.stderr
+        assert ".whl[sim" in r.stderr and "missing: dartpy" in r.stderr
     ok = _run([str(robot), "--version"], cwd=robot.parent)
     assert ok.returncode == 0 and ok.stdout.startswith("superball-onboard "), ok.stderr
 

@@ -232,7 +232,6 @@ def train_run(
     made."""
     from tqdm import tqdm
 
-    from toolchain.gps.policy_net import export_onnx
     from toolchain.gps.train import iteration
 
     exp = parse_experiment(config_text, source)
@@ -272,16 +271,18 @@ def train_run(
     todo = range(
         done, exp.iterations if stop_after is None else min(exp.iterations, done + stop_after)
     )
-    for it in tqdm(
-        todo,
-        desc="GPS-SyNC",
-        unit="iteration",
-        disable=not progress,
+    bar = tqdm(
+        total=exp.iterations, desc="GPS-SyNC", unit="iteration", disable=not progress,
         initial=done,
-        total=exp.iterations,
-    ):
+    )  # fmt: skip
+    for it in todo:
         t0 = time.perf_counter()
-        net, m = iteration(world, net, it, exp.gps, exp.workers, state)
+
+        def phase(name: str, it: int = it) -> None:  # which part of the iteration is running
+            bar.set_postfix_str(f"iteration {it}: {name}")
+
+        net, m = iteration(world, net, it, exp.gps, exp.workers, state, on_phase=phase)
+        bar.update(1)
         state = GpsState.after(m)
         elapsed += time.perf_counter() - t0
         m["cumulative_samples"] = (metrics[-1]["cumulative_samples"] if metrics else 0.0) + m[
@@ -289,17 +290,34 @@ def train_run(
         ]
         m["wall_s"] = elapsed
         metrics.append(m)
-        # what made it (onboard.provenance); the rollouts' seeds are 10,000,000 + 100,000 seed +
-        # 1,000 iteration + i (toolchain.gps.train)
-        record = {**m, "provenance": provenance(training_seed=exp.gps.seed)}
-        with metrics_path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        blob = export_onnx(net)
-        (out / runs.policy_name(it)).write_bytes(blob)  # each iteration's, for evaluations
-        (out / runs.LATEST_POLICY).write_bytes(blob)
-        _save_checkpoint(ck_path, net, it + 1, elapsed, state)
-        plot_curve(metrics, out / runs.CURVE, curve_title(exp))
+        _write_iteration(out, exp, metrics, net, it, elapsed, state)
+    bar.close()
     return metrics
+
+
+def _write_iteration(
+    out: Path,
+    exp: Experiment,
+    metrics: list[dict[str, float]],
+    net: Any,
+    it: int,
+    elapsed: float,
+    state: GpsState,
+) -> None:
+    """Iteration ``it``'s files in the run folder: its metrics line (with what made it), its
+    policy (kept per iteration, for evaluations) as the latest too, the checkpoint, the curve."""
+    from toolchain.gps.policy_net import export_onnx
+
+    # what made it (onboard.provenance); the rollouts' seeds are 10,000,000 + 100,000 seed +
+    # 1,000 iteration + i (toolchain.gps.train)
+    record = {**metrics[-1], "provenance": provenance(training_seed=exp.gps.seed)}
+    with (out / runs.METRICS).open("a") as f:
+        f.write(json.dumps(record) + "\n")
+    blob = export_onnx(net)
+    (out / runs.policy_name(it)).write_bytes(blob)  # each iteration's, for evaluations
+    (out / runs.LATEST_POLICY).write_bytes(blob)
+    _save_checkpoint(out / runs.CHECKPOINT, net, it + 1, elapsed, state)
+    plot_curve(metrics, out / runs.CURVE, curve_title(exp))
 
 
 def curve_title(exp: Experiment) -> str:

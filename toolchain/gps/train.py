@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -153,6 +154,31 @@ def rollout_spec(net: PolicyNet | None, cfg: GpsConfig) -> ControllerSpec:
     return OnnxPolicy(export_onnx(net), symmetry=cfg.symmetry)
 
 
+def _iteration_rollouts(
+    world: WorldSpec,
+    net: PolicyNet | None,
+    it: int,
+    cfg: GpsConfig,
+    workers: int | None,
+    with_states: bool,
+) -> tuple[list[Rollout], list[Any]]:
+    """The iteration's rollouts of the current policy (the last ``clean_rollouts`` without
+    noise), and, ``with_states`` (the simulator C-step restores the state before each step),
+    each step's simulator state."""
+    spec = rollout_spec(net, cfg)
+    seeds = [training_rollout(cfg.seed, it, i) for i in range(cfg.rollouts)]
+    clean = cfg.rollouts - cfg.clean_rollouts  # rollouts from here on run without noise
+    jobs = [
+        (spec, s, cfg.steps, 0.0 if i >= clean else NOISE_AMPLITUDE_B) for i, s in enumerate(seeds)
+    ]
+    if with_states:
+        from toolchain.gps.sim_cstep import collect_with_states
+
+        got = list(run_parallel(world, collect_with_states, jobs, workers))
+        return [r for r, _ in got], [st for _, st in got]
+    return list(run_parallel(world, _collect, jobs, workers)), []
+
+
 def iteration(
     world: WorldSpec,
     net: PolicyNet | None,
@@ -160,28 +186,21 @@ def iteration(
     cfg: GpsConfig,
     workers: int | None = None,
     prev: GpsState | None = None,
+    on_phase: Callable[[str], object] | None = None,
 ) -> tuple[PolicyNet, dict[str, float]]:
     """One iteration; ``workers`` processes for the rollouts and the C-step's LQG problems;
     ``prev``: what the last iteration handed on (where the KL-weight search starts, and the
-    adapted KL step). Its own is ``GpsState.after`` its metrics."""
+    adapted KL step). Its own is ``GpsState.after`` its metrics. ``on_phase(name)`` as each
+    phase starts (rollouts, C-step, S-step: the progress line)."""
     from toolchain.pool import default_workers
 
+    phase = on_phase or (lambda _name: None)
+    phase("rollouts")
     t0 = time.perf_counter()
-    spec = rollout_spec(net, cfg)
-    seeds = [training_rollout(cfg.seed, it, i) for i in range(cfg.rollouts)]
-    clean = cfg.rollouts - cfg.clean_rollouts  # rollouts from here on run without noise
-    jobs = [
-        (spec, s, cfg.steps, 0.0 if i >= clean else NOISE_AMPLITUDE_B) for i, s in enumerate(seeds)
-    ]
     sim_c = cfg.cstep.method == "sim"
-    if sim_c:  # the simulator C-step restores the state before each step
-        from toolchain.gps.sim_cstep import collect_with_states
-
-        got = list(run_parallel(world, collect_with_states, jobs, workers))
-        rollouts, states = [r for r, _ in got], [st for _, st in got]
-    else:
-        rollouts = list(run_parallel(world, _collect, jobs, workers))
+    rollouts, states = _iteration_rollouts(world, net, it, cfg, workers, with_states=sim_c)
     t1 = time.perf_counter()
+    phase("C-step")
     # the first rollouts come from QuickStep, which always uses the selection
     samples = reduce_rollouts(
         rollouts,
@@ -213,6 +232,7 @@ def iteration(
         )
     stats = imp.stats
     t2 = time.perf_counter()
+    phase("S-step")
     y, u, lam_fit, onboard_pairs = s_step_pairs(rollouts, samples, imp, cfg)
     net, losses = s_step(net, y, u, lam_fit, cfg, it)
     t3 = time.perf_counter()
