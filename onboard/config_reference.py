@@ -45,7 +45,7 @@ def _comments(cls: type) -> dict[str, str]:
     return out
 
 
-def _checks(cls: type, section: str, namespace: dict[str, Any]) -> dict[str, list[str]]:
+def checks(cls: type, section: str, namespace: dict[str, Any]) -> dict[str, list[str]]:
     """The ranges (``check_range``) and the rules (a ``ValueError``'s message) of each field,
     with the comment above a range (its reason)."""
     post = getattr(cls, "__post_init__", None)
@@ -110,13 +110,31 @@ def _toml(v: Any) -> str:
     return repr(v)
 
 
-def _table(cls: type, section: str, namespace: dict[str, Any]) -> list[str]:
-    notes, checks = _comments(cls), _checks(cls, section, namespace)
+TYPE_RULES = {  # onboard.schema's constrained types, as a reader checks them
+    "Count": "an integer >= 1",
+    "NonNegInt": "an integer >= 0",
+    "Positive": "> 0",
+    "NonNegative": ">= 0",
+}
+
+
+def _type_rule(annotation: Any) -> list[str]:
+    name = str(annotation).split(" |")[0].strip()
+    return [TYPE_RULES[name]] if name in TYPE_RULES else []
+
+
+def table(
+    cls: type, section: str, namespace: dict[str, Any], rules: dict[str, list[str]] | None = None
+) -> list[str]:
+    """A markdown table of ``cls``'s fields (key, type, default, allowed, meaning); ``rules``:
+    the allowed values per key, when another class checks them (default: ``cls``'s own)."""
+    notes = _comments(cls)
+    rules = checks(cls, section, namespace) if rules is None else rules
     rows = ["| key | type | default | allowed | meaning |", "|---|---|---|---|---|"]
     for f in dataclasses.fields(cls):
         if dataclasses.is_dataclass(_default(f)):
             continue
-        allowed = "; ".join(checks.get(f.name, [])) or "any"
+        allowed = "; ".join(rules.get(f.name, []) + _type_rule(f.type)) or "any"
         cells = [f"`{f.name}`", f"`{f.type}`", f"`{_toml(_default(f))}`", allowed,
                  notes.get(f.name, "")]  # fmt: skip
         rows.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
@@ -125,12 +143,12 @@ def _table(cls: type, section: str, namespace: dict[str, Any]) -> list[str]:
 
 def reference() -> str:
     namespace = {**vars(config_mod), **vars(transport)}
-    out = [HEADER, "## Top level", "", *_table(ServiceConfig, "", namespace)]
+    out = [HEADER, "## Top level", "", *table(ServiceConfig, "", namespace)]
     for f in dataclasses.fields(ServiceConfig):
         section = _default(f)
         if dataclasses.is_dataclass(section):
             cls = type(section)
-            out += ["", f"## [{f.name}]", "", *_table(cls, f.name, namespace)]
+            out += ["", f"## [{f.name}]", "", *table(cls, f.name, namespace)]
             doc = inspect.getdoc(cls)
             if doc and not doc.startswith(cls.__name__ + "("):
                 out += ["", doc]
