@@ -217,6 +217,10 @@ def _main_replay(a: argparse.Namespace, rate: float) -> int:
     def label(v: tuple[str, int]) -> str:
         return f"{v[0]}, cpu_dma_latency_us={v[1]}"
 
+    say = cli.Progress("sim.bench_onboard", 0).stage
+    rounds = 3 if len(variants) > 1 else 1
+    say(f"a closed-loop HIL run of {a.seconds:g} simulated s, then {rounds * len(variants)} "
+        "replays of its frames (the result lines after each)")  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         res = run_hil(
             seconds=a.seconds,
@@ -228,8 +232,7 @@ def _main_replay(a: argparse.Namespace, rate: float) -> int:
         _print("closed-loop", res.service)
         periods = recorded_periods(latest_run(Path(tmp) / "telemetry") / "bus.log")
         mode = "real-time" if a.realtime else "lock-step"
-        print(f"replay ({mode}): {len(periods)} recorded periods")
-        rounds = 3 if len(variants) > 1 else 1
+        print(f"replay ({mode}): {len(periods)} recorded periods", flush=True)
         p50: dict[tuple[str, int], list[float]] = {v: [] for v in variants}
         for _ in range(rounds):  # alternate, so a slow spell of this shared machine hits all
             for v in variants:
@@ -250,6 +253,10 @@ def _main_replay(a: argparse.Namespace, rate: float) -> int:
 
 def _main_flood(a: argparse.Namespace, rate_m_s: float) -> int:
     need = 5.0 + a.flood_seconds + 4.0
+    cli.Progress("sim.bench_onboard", 0).stage(
+        f"a closed-loop HIL run of {need + 1:g} simulated s, then its replay with "
+        f"{a.flood_seconds:g} s of flood (the result line at the end)"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         res = run_hil(
             seconds=need + 1.0,
