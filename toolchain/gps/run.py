@@ -271,27 +271,26 @@ def train_run(
     todo = range(
         done, exp.iterations if stop_after is None else min(exp.iterations, done + stop_after)
     )
-    bar = tqdm(
+    with tqdm(
         total=exp.iterations, desc="GPS-SyNC", unit="iteration", disable=not progress,
         initial=done,
-    )  # fmt: skip
-    for it in todo:
-        t0 = time.perf_counter()
+    ) as bar:  # fmt: skip
+        for it in todo:
+            t0 = time.perf_counter()
 
-        def phase(name: str, it: int = it) -> None:  # which part of the iteration is running
-            bar.set_postfix_str(f"iteration {it}: {name}")
+            def phase(name: str, it: int = it) -> None:  # which part of the iteration runs
+                bar.set_postfix_str(f"iteration {it}: {name}")
 
-        net, m = iteration(world, net, it, exp.gps, exp.workers, state, on_phase=phase)
-        bar.update(1)
-        state = GpsState.after(m)
-        elapsed += time.perf_counter() - t0
-        m["cumulative_samples"] = (metrics[-1]["cumulative_samples"] if metrics else 0.0) + m[
-            "samples"
-        ]
-        m["wall_s"] = elapsed
-        metrics.append(m)
-        _write_iteration(out, exp, metrics, net, it, elapsed, state)
-    bar.close()
+            net, m = iteration(world, net, it, exp.gps, exp.workers, state, on_phase=phase)
+            state = GpsState.after(m)
+            elapsed += time.perf_counter() - t0
+            m["cumulative_samples"] = (metrics[-1]["cumulative_samples"] if metrics else 0.0) + m[
+                "samples"
+            ]
+            m["wall_s"] = elapsed
+            metrics.append(m)
+            _write_iteration(out, exp, metrics, net, it, elapsed, state)
+            bar.update(1)
     return metrics
 
 
