@@ -228,7 +228,7 @@ def estimate_update(record: dict[str, Any], t_unix_s: float) -> Any | None:
     measured = record.get("measured_m")
     rest = np.full(24, np.nan)
     if isinstance(measured, list) and len(measured) == 24:
-        rest = np.array([np.nan if v is None else float(v) for v in measured])
+        rest = np.array([float(v) if isinstance(v, int | float) else np.nan for v in measured])
     return scene_update(t_unix_s, resting_on(mu), rest, mu, _ESTIMATE, ESTIMATE_FRAME_ID)
 
 

@@ -45,6 +45,9 @@ def test_no_scene_before_a_bottom_face_and_grey_for_a_silent_module():
     colours = ent["cables"].lines[0].colors
     assert len(colours) == 48 and colours[-1].r == pytest.approx(0.6) == colours[-1].b
     assert colours[0].b != pytest.approx(0.6)
+    # a value that is no number (a damaged record) is no reading, not an error
+    ent = _entities(estimate_update({"mu": 3, "measured_m": ["x"] + [1.0] * 23}, 1.0))
+    assert ent["cables"].lines[0].colors[0].g == pytest.approx(0.6)
     # without a reading at all, every cable grey, and the face still drawn
     ent = _entities(estimate_update({"mu": 3}, 1.0))
     assert all(c.g == pytest.approx(0.6) for c in ent["cables"].lines[0].colors)
