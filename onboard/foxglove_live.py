@@ -8,7 +8,6 @@ SDK queues for each client and drops for a slow one."""
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 from onboard.mcap_export import (
@@ -37,15 +36,16 @@ class LiveServer:
         self._scene_channel = SceneUpdateChannel(TOPIC_SCENE, context=self.ctx)
         self._estimate_channel = SceneUpdateChannel(TOPIC_ESTIMATE, context=self.ctx)
 
-    def tick(self, record: dict[str, Any] | str, t_unix_s: float, estimate: bool = False) -> None:
-        """A tick record (a dict, or its JSON text as telemetry wrote it); with ``estimate``, the
-        service's belief drawn from it as well (``/superball/estimate``)."""
+    def tick(self, record: dict[str, Any] | str, t_unix_s: float) -> None:
+        """A tick record (a dict, or its JSON text as telemetry wrote it)."""
         self.ticks.log(record, log_time=int(t_unix_s * 1e9))
-        if estimate:
-            rec = json.loads(record) if isinstance(record, str) else record
-            belief = estimate_update(rec, t_unix_s)
-            if belief is not None:
-                self._estimate_channel.log(belief, log_time=int(t_unix_s * 1e9))
+
+    def estimate(self, record: dict[str, Any], t_unix_s: float) -> None:
+        """The service's belief drawn from a tick record (``/superball/estimate``; none before
+        it has a bottom face)."""
+        belief = estimate_update(record, t_unix_s)
+        if belief is not None:
+            self._estimate_channel.log(belief, log_time=int(t_unix_s * 1e9))
 
     def scene(self, t_unix_s: float, node_pos_m: Any, rest_m: Any, bottom: int | None,
               truth: Truth) -> None:  # fmt: skip

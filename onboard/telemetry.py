@@ -235,10 +235,12 @@ class Telemetry:
 
     # --- writer thread ------------------------------------------------------------------------
 
-    def _live(self, text: str, t: float) -> None:
-        """A tick line to the live server; a failure there turns it off, once, with a line."""
+    def _live(self, text: str, record: dict[str, Any], t: float) -> None:
+        """A tick line (and the estimate drawn from its ``record``, as written) to the live
+        server; a failure there turns it off, once, with a line."""
         try:
-            self.live.tick(text, self.epoch_s + t, estimate=True)
+            self.live.tick(text, self.epoch_s + t)
+            self.live.estimate(record, self.epoch_s + t)
         except Exception as err:  # the live view must never cost the record
             log.error("telemetry: live Foxglove server stopped: %s", err)
             self.live = None
@@ -302,11 +304,12 @@ class Telemetry:
                     record = item[1]
                     if isinstance(record.get("obs"), np.ndarray):
                         record["obs"] = obs_summary(record["obs"])
-                    text = json.dumps(jsonable(record), separators=(",", ":"))
+                    plain = jsonable(record)
+                    text = json.dumps(plain, separators=(",", ":"))
                     self._ticks.write(text + "\n")
                     self._dropped_since_write = False
                     if self.live is not None:
-                        self._live(text, float(record.get("t", 0.0)))
+                        self._live(text, plain, float(record.get("t", 0.0)))
                 elif self._bus is not None:
                     ch, e = self.channel, self.epoch_s
                     self._bus.write(
