@@ -31,6 +31,13 @@ class Frame:
     active_waypoint: int
     rest_m: np.ndarray | None = None  # [24] the cables' rest lengths (an MCAP's colours)
 
+    @classmethod
+    def of(cls, episode: Any, step: Any) -> Frame:
+        """What ``step`` of ``episode`` shows (its true state, the active waypoint)."""
+        t = step.truth
+        return cls(t.time_s, t.node_pos_m.copy(), t.bottom_face, episode.tracker.active,
+                   t.rest_length_m.copy())  # fmt: skip
+
 
 @dataclass(frozen=True, eq=False)
 class Recording:
@@ -60,16 +67,7 @@ def record(
     for i in range(n + 1):
         done = i == n or episode.tracker.finished
         if i % every == 0 or done:
-            t = step.truth
-            frames.append(
-                Frame(
-                    t.time_s,
-                    t.node_pos_m,
-                    t.bottom_face,
-                    episode.tracker.active,
-                    t.rest_length_m.copy(),
-                )  # fmt: skip
-            )
+            frames.append(Frame.of(episode, step))
         if done:
             break
         step = episode.step(controller(step))

@@ -25,13 +25,8 @@ def write_trial_mcap(job: EvalJob, index: int, out_dir: Path) -> tuple[Path, Any
     ep = job.world.build()
     ctrl = spec.build(ep)
     frames: list[Frame] = []
-
-    def keep(step: Any) -> None:
-        t = step.truth
-        frames.append(Frame(t.time_s, t.node_pos_m.copy(), t.bottom_face, ep.tracker.active,
-                            t.rest_length_m.copy()))  # fmt: skip
-
-    result = run_trial(ep, ctrl, seed, seconds, constant, heading, on_step=keep)
+    result = run_trial(ep, ctrl, seed, seconds, constant, heading,
+                       on_step=lambda step: frames.append(Frame.of(ep, step)))  # fmt: skip
     rec = Recording(frames, ep.tracker.points, list(ep.tracker.events), ep.terrain)
     out = Path(out_dir) / f"trial-{seed}.mcap"
     write_mcap(rec, out, ep.cfg.robot.rest_bounds_m, heading_rad=heading if constant else None)
