@@ -22,16 +22,7 @@ mcap_reader = pytest.importorskip("mcap.reader")
 
 from onboard import mcap_export as mx  # noqa: E402
 from onboard.telemetry import latest_run  # noqa: E402
-
-
-def _scene_class(schema):  # the protobuf message class of a channel's FileDescriptorSet
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-    fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
-    pool = descriptor_pool.DescriptorPool()
-    for f in fds.file:
-        pool.Add(f)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+from tests.foxglove_decode import message_class as _scene_class  # noqa: E402
 
 
 def test_a_hil_run_as_mcap_has_every_tick_frame_and_a_scene_a_tick(tmp_path):

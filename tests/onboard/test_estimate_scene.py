@@ -9,6 +9,7 @@ import pytest
 from onboard.constants import BAR_LENGTH_M
 from onboard.mcap_export import resting_on
 from onboard.robot.topology import neutral_nodes, topology
+from tests.foxglove_decode import entities as _entities
 
 
 @pytest.mark.parametrize("face", range(20))
@@ -20,18 +21,6 @@ def test_the_shape_rests_on_its_face_and_keeps_its_size(face):
     assert q[others, 2].min() > 0.05  # every other node above the ground
     d0 = np.linalg.norm(neutral_nodes(BAR_LENGTH_M)[:, None] - neutral_nodes(BAR_LENGTH_M), axis=2)
     assert np.linalg.norm(q[:, None] - q, axis=2) == pytest.approx(d0, abs=1e-9)  # a rigid turn
-
-
-def _entities(update):
-    """The entities of a foxglove SDK SceneUpdate, decoded with its own protobuf schema."""
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-    schema = update.get_schema()
-    pool = descriptor_pool.DescriptorPool()
-    for f in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
-        pool.Add(f)
-    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
-    return {e.id: e for e in cls.FromString(update.encode()).entities}
 
 
 def test_no_scene_before_a_bottom_face_and_grey_for_a_silent_module():

@@ -8,14 +8,7 @@ import pytest
 pytest.importorskip("foxglove")
 mcap_reader = pytest.importorskip("mcap.reader")
 
-
-def _scene_class(schema):
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
-    pool = descriptor_pool.DescriptorPool()
-    for f in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
-        pool.Add(f)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+from tests.foxglove_decode import message_class as _scene_class  # noqa: E402
 
 
 def test_eval_writes_its_first_trials_as_mcap_on_their_terrain(tmp_path, capsys):
