@@ -83,7 +83,10 @@ def checks(cls: type, section: str, namespace: dict[str, Any]) -> dict[str, list
                         break
                     text.append(str(eval(expr, namespace)))  # noqa: S307 (module constants)
             msg = "".join(text).strip().rstrip(",")
+            # a rule's message names its key as "[section] key" or "section.key"
             msg = msg.removeprefix(f"[{section}] ")
+            if section:
+                msg = msg.removeprefix(f"{section}.")
             key = msg.split(" ")[0]
             rule = msg[len(key) :].strip()
             if rule.endswith(", got"):

@@ -32,13 +32,10 @@ def reference() -> str:
         ns.update(vars(mod))
     # the world's keys are read into WorldSpec, which checks them
     world = ref.table(worldspec._WorldToml, "", ns, rules=ref.checks(worldspec.WorldSpec, "", ns))
-    c_rules = {
-        k.removeprefix("cstep."): v for k, v in ref.checks(cstep.CStepConfig, "", ns).items()
-    }
     out = [HEADER, "## The world (top level)", "", *world]
     out += ["", "## The run (top level)", "", *ref.table(run._RunKeys, "", ns)]
     out += ["", "## The algorithm (top level)", "", *ref.table(config.GpsConfig, "", ns)]
-    out += ["", "## [cstep]", "", *ref.table(cstep.CStepConfig, "cstep", ns, rules=c_rules)]
+    out += ["", "## [cstep]", "", *ref.table(cstep.CStepConfig, "cstep", ns)]
     return "\n".join(out) + "\n"
 
 
